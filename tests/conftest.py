@@ -1,0 +1,23 @@
+"""Shared test set-up: float64 by default, explicit seeds printed on failure."""
+
+import numpy as np
+import pytest
+import torch
+
+
+@pytest.fixture(autouse=True)
+def _float64_default():
+    old = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)
+    yield
+    torch.set_default_dtype(old)
+
+
+@pytest.fixture
+def seed(request):
+    """A fixed seed per test (printed, so a failure can be replayed)."""
+    s = 20221214 + (hash(request.node.name) % 1000)
+    print(f"seed = {s}")
+    torch.manual_seed(s)
+    np.random.seed(s % (2**32))
+    return s
