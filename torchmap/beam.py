@@ -1,0 +1,382 @@
+"""Beam model and exact ray traversal: range readings -> which cells a beam passed or hit.
+
+Three pieces, kept apart so that each can be checked on its own:
+
+* :func:`traverse` — exact Amanatides-Woo grid traversal of many segments at once;
+* :class:`BeamModel` — the paper's inverse sensor model (Section 6.4) and the rules that turn
+  raw range readings into beam lengths (max range -> free beam, invalid readings dropped and
+  counted);
+* :class:`ScanLayout` and :func:`beam_segments` — the generic scan geometry: sensor mounts on
+  the robot, beam angles relative to each sensor's heading. The paper's two IR sensors at
+  +-30 degrees and a 180-beam lidar are two layouts of the same code.
+
+Units are the run's unit (cm for the paper's experiment, m for lidar logs) and radians.
+Cells are flat indices ``i * W + j`` of :class:`torchmap.grid.Grid` (row i along y).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+from torchmap.grid import Grid
+
+__all__ = [
+    "traverse",
+    "BeamModel",
+    "BeamReadings",
+    "ScanLayout",
+    "sensor_poses",
+    "beam_segments",
+]
+
+
+# --------------------------------------------------------------------------------------
+# Exact grid traversal
+# --------------------------------------------------------------------------------------
+def _axis_crossings(g0: torch.Tensor, g1: torch.Tensor, n_lines: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Crossings of one axis' grid lines by segments, in grid units (cell side = 1).
+
+    The start and end cells are ``floor(g0)`` and ``floor(g1)``. Both are clamped to
+    ``[-1, n_lines]`` (one cell outside the grid on each side): crossings of lines farther
+    out happen while the segment is outside the grid on this axis, so they can change no
+    in-grid cell, and clamping bounds the work by the grid size even for a pose far outside.
+
+    Args:
+        g0, g1: (B,) start / end coordinate along the axis, grid units from the origin
+        n_lines: number of cells along the axis (W for x, H for y)
+    Returns:
+        c0: (B,) int64 clamped start cell index along the axis
+        step: (B,) int64 +1 / -1 / 0, the direction of travel in cells
+        t: (B, K) float64 parameter in [0, 1] of the k-th crossing (sorted), +inf padding
+    """
+    c0 = torch.floor(g0).to(torch.int64).clamp(-1, n_lines)
+    c1 = torch.floor(g1).to(torch.int64).clamp(-1, n_lines)
+    n = (c1 - c0).abs()  # (B,) number of crossings
+    step = torch.sign(c1 - c0)
+    k_max = int(n.max()) if n.numel() else 0
+    k = torch.arange(1, k_max + 1, device=g0.device)  # (K,)
+    # Moving up, the k-th line crossed is c0 + k; moving down it is c0 - k + 1 (the cell's own
+    # lower line), so floor() of every point of the segment agrees with the cell we are in.
+    line = c0[:, None] + torch.where(step[:, None] > 0, k[None, :], 1 - k[None, :])  # (B, K)
+    delta = g1 - g0
+    safe = torch.where(delta == 0, torch.ones_like(delta), delta)
+    t = (line.to(g0.dtype) - g0[:, None]) / safe[:, None]  # (B, K)
+    t = torch.where(k[None, :] <= n[:, None], t, torch.full_like(t, math.inf))
+    return c0, step, t
+
+
+def traverse(grid: Grid, start: torch.Tensor, end: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Exact cell traversal (Amanatides-Woo) of B straight segments at once.
+
+    Every cell the closed segment from ``start`` to ``end`` passes through is listed, in order
+    from the start cell to the end cell, both included. Cells outside the grid are left out (a
+    segment may start outside, cross the grid and leave). A point on a grid line belongs to
+    the cell above / right of it (``floor`` convention of :meth:`Grid.ij_of`), so a segment
+    running exactly along a grid line traverses the row above it / the column right of it.
+
+    Tie rule at cell corners: when a segment crosses a vertical and a horizontal grid line at
+    the same parameter (it passes exactly through a corner) the x step is taken first, so the
+    diagonal neighbour is reached through the edge neighbour in the x direction. Every segment
+    therefore visits exactly ``1 + |dj| + |di|`` cells (before clipping to the grid).
+
+    All crossings are computed in closed form and the x and y crossings are merged per segment
+    with ``searchsorted``; no Python loop over segments or steps.
+
+    Args:
+        grid: the grid
+        start: (B, 2) world start points (x, y)  # [unit]
+        end: (B, 2) world end points (x, y)  # [unit]
+    Returns:
+        cells: (B, S) int64 flat cell indices ``i * W + j`` in traversal order, -1 padding;
+            S = max(counts) (S = 0 when no segment touches the grid)
+        counts: (B,) int64 number of in-grid cells of each segment
+    Raises:
+        ValueError: if start / end are not (B, 2) of the same shape or hold NaN / inf.
+    """
+    start = torch.as_tensor(start)
+    end = torch.as_tensor(end)
+    if start.ndim != 2 or start.shape[-1] != 2 or start.shape != end.shape:
+        raise ValueError(
+            f"start and end must both be (B, 2) world points, got {tuple(start.shape)} and {tuple(end.shape)}"
+        )
+    dtype = start.dtype if start.is_floating_point() else torch.float64
+    start = start.to(dtype)
+    end = end.to(dtype)
+    if not bool(torch.isfinite(start).all()):
+        raise ValueError("start must hold finite numbers (found NaN or inf)")
+    if not bool(torch.isfinite(end).all()):
+        raise ValueError("end must hold finite numbers (found NaN or inf)")
+    B = start.shape[0]
+    device = start.device
+    H, W = grid.shape
+    x0, y0 = grid.origin
+    r = grid.resolution
+    # Grid units, computed exactly as Grid.ij_of does, so that the first / last cells agree
+    # with grid.cell_of(start) / grid.cell_of(end).
+    gx0, gy0 = (start[:, 0] - x0) / r, (start[:, 1] - y0) / r
+    gx1, gy1 = (end[:, 0] - x0) / r, (end[:, 1] - y0) / r
+
+    j0, sj, tx = _axis_crossings(gx0, gx1, W)  # tx: (B, Kx)
+    i0, si, ty = _axis_crossings(gy0, gy1, H)  # ty: (B, Ky)
+    nx = torch.isfinite(tx).sum(dim=1)  # (B,)
+    ny = torch.isfinite(ty).sum(dim=1)
+    n_events = nx + ny
+    E = int(n_events.max()) if B else 0
+
+    # Merge the two sorted crossing lists. Position of the k-th x crossing in the merged order
+    # = k + #(y crossings strictly before it); of the m-th y crossing = m + #(x crossings at or
+    # before it). Ties therefore go to x first (the documented corner rule).
+    kx = torch.arange(tx.shape[1], device=device)
+    ky = torch.arange(ty.shape[1], device=device)
+    pos_x = kx[None, :] + torch.searchsorted(ty.contiguous(), tx.contiguous(), right=False)  # (B, Kx)
+    pos_y = ky[None, :] + torch.searchsorted(tx.contiguous(), ty.contiguous(), right=True)  # (B, Ky)
+    di = torch.zeros(B, E + 1, dtype=torch.int64, device=device)  # row steps per event
+    dj = torch.zeros(B, E + 1, dtype=torch.int64, device=device)  # column steps per event
+    real_x = torch.isfinite(tx)
+    real_y = torch.isfinite(ty)
+    # Padding crossings are sent to the spare column E and dropped.
+    dj.scatter_(1, torch.where(real_x, pos_x, E), sj[:, None].expand_as(pos_x) * real_x)
+    di.scatter_(1, torch.where(real_y, pos_y, E), si[:, None].expand_as(pos_y) * real_y)
+    # Cell after each event; position 0 is the start cell.
+    ii = i0[:, None] + torch.cat([torch.zeros_like(di[:, :1]), di[:, :E].cumsum(1)], dim=1)  # (B, E+1)
+    jj = j0[:, None] + torch.cat([torch.zeros_like(dj[:, :1]), dj[:, :E].cumsum(1)], dim=1)
+    pos = torch.arange(E + 1, device=device)
+    keep = (pos[None, :] <= n_events[:, None]) & grid.contains_ij(ii, jj)  # (B, E+1)
+
+    # Compact the kept cells to the left, preserving order.
+    counts = keep.sum(dim=1)
+    S = int(counts.max()) if B else 0
+    slot = torch.where(keep, keep.cumsum(1) - 1, S)  # (B, E+1); S is a spare column
+    cells = torch.full((B, S + 1), -1, dtype=torch.int64, device=device)
+    cells.scatter_(1, slot, torch.where(keep, ii * W + jj, -1))
+    return cells[:, :S], counts
+
+
+# --------------------------------------------------------------------------------------
+# Inverse sensor model
+# --------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class BeamReadings:
+    """Range readings turned into beams: what the grid builder traces.
+
+    Attributes:
+        length: (...) beam length to trace  # [unit]; max_range for no-return beams,
+            0 for invalid readings (which are not traced)
+        hit: (...) bool, the beam ends in an obstacle (its end cell gets the hit probabilities)
+        valid: (...) bool, the reading is used at all
+        counts: dict of int: ``readings`` (all), ``valid``, ``hits``, ``no_return``
+            (>= max_range or +inf: free beam, no hit), ``nan``, ``negative``,
+            ``below_min`` (finite, >= 0 and < min_range); the last three are dropped.
+    """
+
+    length: torch.Tensor
+    hit: torch.Tensor
+    valid: torch.Tensor
+    counts: dict
+
+
+@dataclass(frozen=True)
+class BeamModel:
+    """The paper's inverse sensor model (Section 6.4) and its range rules.
+
+    Along one beam: the cells it passes before the hit cell get
+    ``(p(z|occ), p(z|free)) = (p_occ_pass, p_free_pass)``; the hit cell (the cell holding the
+    beam's end point) gets ``(p_occ_hit, p_free_hit)`` and is *not* one of the passed cells;
+    cells beyond the hit or never reached get 0.5 / 0.5 (log-odds 0: not observed). A reading
+    ``>= max_range`` (or +inf) is a free beam of length ``max_range`` with no hit. A reading
+    below ``min_range``, a NaN or a negative reading is invalid: dropped and counted.
+
+    Args:
+        p_occ_hit: p(z | occupied) for the hit cell
+        p_free_hit: p(z | free) for the hit cell
+        p_occ_pass: p(z | occupied) for a cell the beam passes
+        p_free_pass: p(z | free) for a cell the beam passes
+        min_range: smallest valid reading  # [unit] (4 cm for the GP2Y0A41SK0F)
+        max_range: largest reading with a hit; longer ones are no-return beams  # [unit]
+    Raises:
+        ValueError: a probability outside the open interval (0, 1), or ranges that are not
+            ``0 <= min_range < max_range < inf``.
+    """
+
+    p_occ_hit: float = 0.998
+    p_free_hit: float = 0.002
+    p_occ_pass: float = 0.008
+    p_free_pass: float = 0.992
+    min_range: float = 4.0
+    max_range: float = 20.0
+
+    def __post_init__(self) -> None:
+        for name in ("p_occ_hit", "p_free_hit", "p_occ_pass", "p_free_pass"):
+            v = float(getattr(self, name))
+            if not (0.0 < v < 1.0):
+                raise ValueError(f"{name} must be a probability in the open interval (0, 1), got {v!r}")
+            object.__setattr__(self, name, v)
+        lo, hi = float(self.min_range), float(self.max_range)
+        if not (0.0 <= lo < hi < math.inf):
+            raise ValueError(
+                f"min_range and max_range must satisfy 0 <= min_range < max_range < inf, got {lo!r}, {hi!r}"
+            )
+        object.__setattr__(self, "min_range", lo)
+        object.__setattr__(self, "max_range", hi)
+
+    @property
+    def log_odds_hit(self) -> float:
+        """log p(z|occ) - log p(z|free) of the hit cell (6.21 for the paper's values)."""
+        return math.log(self.p_occ_hit) - math.log(self.p_free_hit)
+
+    @property
+    def log_odds_pass(self) -> float:
+        """log p(z|occ) - log p(z|free) of a passed cell (-4.82 for the paper's values)."""
+        return math.log(self.p_occ_pass) - math.log(self.p_free_pass)
+
+    def readings(self, ranges: torch.Tensor) -> BeamReadings:
+        """Apply the range rules to raw readings.
+
+        Args:
+            ranges: (...) range readings  # [unit]; NaN, negative, +inf allowed (see class doc)
+        Returns:
+            BeamReadings with tensors of the same shape as ``ranges``.
+        """
+        z = torch.as_tensor(ranges)
+        z = z.to(z.dtype if z.is_floating_point() else torch.float64)
+        nan = torch.isnan(z)
+        negative = z < 0  # includes -inf
+        below = (z >= 0) & (z < self.min_range)
+        valid = ~(nan | negative | below)
+        no_return = valid & (z >= self.max_range)  # includes +inf
+        hit = valid & ~no_return
+        length = torch.where(hit, z, torch.zeros_like(z))
+        length = torch.where(no_return, torch.full_like(z, self.max_range), length)
+        counts = {
+            "readings": int(z.numel()),
+            "valid": int(valid.sum()),
+            "hits": int(hit.sum()),
+            "no_return": int(no_return.sum()),
+            "nan": int(nan.sum()),
+            "negative": int(negative.sum()),
+            "below_min": int(below.sum()),
+        }
+        return BeamReadings(length=length, hit=hit, valid=valid, counts=counts)
+
+
+# --------------------------------------------------------------------------------------
+# Generic scan geometry
+# --------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class ScanLayout:
+    """Where the beams of one scan point, relative to the robot.
+
+    Beam b leaves the sensor whose pose on the robot is ``mounts[b] = (x, y, angle)`` (robot
+    frame: x forward, y left, angle from the robot's heading) in the direction
+    ``beam_angles[b]`` relative to that sensor's heading. In the world,
+    ``sensor = pose (+) mount`` and the beam end is ``sensor (+) (range, 0, beam_angle)``.
+
+    Args:
+        beam_angles: (B,) beam angles relative to the sensor heading  # [rad]
+        mounts: (B, 3) sensor pose of each beam in the robot frame  # [unit, unit, rad];
+            a single (3,) mount is broadcast to all beams
+    """
+
+    beam_angles: torch.Tensor
+    mounts: torch.Tensor
+
+    def __post_init__(self) -> None:
+        a = torch.as_tensor(self.beam_angles, dtype=torch.float64)
+        if a.ndim != 1 or a.numel() == 0 or not bool(torch.isfinite(a).all()):
+            raise ValueError(f"beam_angles must be a non-empty finite (B,) tensor, got shape {tuple(a.shape)}")
+        m = _as_mounts(self.mounts, a.shape[0])
+        object.__setattr__(self, "beam_angles", a)
+        object.__setattr__(self, "mounts", m)
+
+    @property
+    def n_beams(self) -> int:
+        return int(self.beam_angles.shape[0])
+
+    @classmethod
+    def ir_pair(cls, angle: float = math.pi / 6, offset: tuple[float, float] = (0.0, 0.0)) -> "ScanLayout":
+        """The paper's robot: two IR sensors looking at +angle (left) and -angle (right).
+
+        Args:
+            angle: sensor heading off the robot's heading  # [rad] (paper: 30 degrees)
+            offset: (forward, left) position of both sensors on the robot  # [unit];
+                (0, 0) puts them at the robot's centre
+        """
+        fx, fy = float(offset[0]), float(offset[1])
+        mounts = torch.tensor([[fx, fy, angle], [fx, fy, -angle]], dtype=torch.float64)
+        return cls(beam_angles=torch.zeros(2, dtype=torch.float64), mounts=mounts)
+
+    @classmethod
+    def fan(
+        cls,
+        n_beams: int,
+        fov: float = math.pi,
+        *,
+        center: float = 0.0,
+        endpoint: bool = True,
+        mount: tuple[float, float, float] = (0.0, 0.0, 0.0),
+    ) -> "ScanLayout":
+        """A lidar: ``n_beams`` evenly spread over ``fov`` about the sensor heading.
+
+        Args:
+            n_beams: number of beams (180 or 181 in the CARMEN logs)
+            fov: field of view  # [rad]
+            center: angle of the middle of the fan off the sensor heading  # [rad]
+            endpoint: True: first and last beams at ``center -+ fov/2`` (step fov/(n-1));
+                False: step fov/n starting at ``center - fov/2``
+            mount: (x, y, angle) of the sensor on the robot  # [unit, unit, rad]
+        """
+        if int(n_beams) != n_beams or n_beams < 1:
+            raise ValueError(f"n_beams must be a positive integer, got {n_beams!r}")
+        n = int(n_beams)
+        if endpoint and n > 1:
+            angles = center - fov / 2 + fov * torch.arange(n, dtype=torch.float64) / (n - 1)
+        else:
+            angles = center - fov / 2 + fov * torch.arange(n, dtype=torch.float64) / n
+        return cls(beam_angles=angles, mounts=torch.tensor(mount, dtype=torch.float64))
+
+
+def _as_mounts(mounts, n_beams: int) -> torch.Tensor:
+    m = torch.as_tensor(mounts, dtype=torch.float64)
+    if m.shape == (3,):
+        m = m.expand(n_beams, 3).clone()
+    if m.shape != (n_beams, 3) or not bool(torch.isfinite(m).all()):
+        raise ValueError(f"mounts must be finite, (3,) or (B, 3) = ({n_beams}, 3), got shape {tuple(m.shape)}")
+    return m
+
+
+def sensor_poses(pose: torch.Tensor, mounts: torch.Tensor) -> torch.Tensor:
+    """World pose of every beam's sensor: ``pose (+) mount``.
+
+    Args:
+        pose: (..., 3) robot poses (x, y, phi)  # [unit, unit, rad]
+        mounts: (B, 3) sensor poses in the robot frame
+    Returns:
+        (..., B, 3) sensor poses in the world (heading not wrapped)
+    """
+    x, y, phi = pose[..., 0, None], pose[..., 1, None], pose[..., 2, None]  # (..., 1)
+    c, s = torch.cos(phi), torch.sin(phi)
+    mx, my, ma = mounts[:, 0], mounts[:, 1], mounts[:, 2]  # (B,)
+    return torch.stack([x + c * mx - s * my, y + s * mx + c * my, phi + ma], dim=-1)
+
+
+def beam_segments(
+    pose: torch.Tensor, mounts: torch.Tensor, beam_angles: torch.Tensor, length: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Start and end points of beams: ``world = pose (+) mount (+) (length along beam angle)``.
+
+    Args:
+        pose: (..., 3) robot poses (x, y, phi)  # [unit, unit, rad]
+        mounts: (B, 3) sensor poses in the robot frame
+        beam_angles: (B,) beam angles relative to the sensor heading  # [rad]
+        length: (..., B) beam lengths  # [unit]
+    Returns:
+        start: (..., B, 2), end: (..., B, 2) world points  # [unit]
+    """
+    sp = sensor_poses(pose, mounts)  # (..., B, 3)
+    direction = sp[..., 2] + beam_angles  # (..., B)
+    start = sp[..., :2]
+    end = start + length[..., None] * torch.stack([torch.cos(direction), torch.sin(direction)], dim=-1)
+    return start, end
