@@ -1,0 +1,196 @@
+"""Two-state hidden Markov chains, one per cell, in log space (paper Section 3).
+
+State 0 = occupied (the paper's s1), state 1 = free (s2). Every function is batched over any
+leading dimensions (one chain per cell), works in float32 and float64, and is differentiable
+by autograd. The only Python loop is over time.
+
+Emissions are *normalised*: for cell c in loop t the grid builder gives one log-odds number
+L = log p(y_t | occ) - log p(y_t | free), and the emission pair is
+``(log sigmoid(L), log sigmoid(-L))`` (eqs 26-31). L = 0 (not observed) is the 0.5/0.5 pair,
+which leaves the posterior unchanged, exactly as the paper's "emission = 1" (end of Sec. 3.2).
+The normalising constants cancel in gamma and xi; ``log_likelihood`` is therefore the
+likelihood of the normalised emissions, which differs from log p(O) by a constant that does
+not depend on the chain's parameters, so it can be maximised in their place.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+import torch.nn.functional as F
+
+__all__ = [
+    "FBResult",
+    "forward_backward",
+    "log_likelihood",
+    "forward_filter",
+    "log_emission_from_log_odds",
+    "log_transition_from_logits",
+    "baum_welch_update",
+]
+
+
+class FBResult(NamedTuple):
+    """Result of :func:`forward_backward`.
+
+    Attributes:
+        gamma: (..., T, 2) posterior state probabilities p(m_t = s | y_0..y_{T-1}) (eq 24/30);
+            (..., 1, 2) holding only t = 0 when called with ``full_gamma=False``
+        xi: (..., 2, 2) expected transition counts summed over the T - 1 transitions,
+            xi[..., i, j] = sum_t p(m_t = i, m_{t+1} = j | y) (eq 25/31, summed over t)
+        log_likelihood: (...) log p(y_0..y_{T-1}) of the given emissions
+    """
+
+    gamma: torch.Tensor
+    xi: torch.Tensor
+    log_likelihood: torch.Tensor
+
+
+def log_emission_from_log_odds(log_odds: torch.Tensor) -> torch.Tensor:
+    """Normalised log emissions from per-loop log-odds.
+
+    Args:
+        log_odds: (..., T) log p(y_t|occ) - log p(y_t|free); 0 = not observed in loop t
+    Returns:
+        (..., T, 2) with [..., 0] = log sigmoid(L) (occupied) and [..., 1] = log sigmoid(-L)
+    """
+    log_odds = torch.as_tensor(log_odds)
+    if not torch.is_floating_point(log_odds):
+        log_odds = log_odds.to(torch.get_default_dtype())
+    return torch.stack([F.logsigmoid(log_odds), F.logsigmoid(-log_odds)], dim=-1)
+
+
+def log_transition_from_logits(logit_a11: torch.Tensor, logit_a22: torch.Tensor) -> torch.Tensor:
+    """Log transition matrices from the logits of a11 and a22.
+
+    Args:
+        logit_a11: (...) log(a11 / (1 - a11)), a11 = p(occupied -> occupied)
+        logit_a22: (...) log(a22 / (1 - a22)), a22 = p(free -> free)
+    Returns:
+        (..., 2, 2) log A with rows = from-state: [[log a11, log(1-a11)], [log(1-a22), log a22]]
+    """
+    l11, l22 = torch.broadcast_tensors(torch.as_tensor(logit_a11), torch.as_tensor(logit_a22))
+    row0 = torch.stack([F.logsigmoid(l11), F.logsigmoid(-l11)], dim=-1)
+    row1 = torch.stack([F.logsigmoid(-l22), F.logsigmoid(l22)], dim=-1)
+    return torch.stack([row0, row1], dim=-2)
+
+
+def _check(log_emission, log_transition, log_initial):
+    log_emission = torch.as_tensor(log_emission)
+    log_transition = torch.as_tensor(log_transition)
+    log_initial = torch.as_tensor(log_initial)
+    if log_emission.ndim < 2 or log_emission.shape[-1] != 2:
+        raise ValueError(f"log_emission must have shape (..., T, 2), got {tuple(log_emission.shape)}")
+    if log_emission.shape[-2] < 1:
+        raise ValueError("log_emission must hold at least one time step (T >= 1)")
+    if log_transition.ndim < 2 or log_transition.shape[-2:] != (2, 2):
+        raise ValueError(f"log_transition must have shape (..., 2, 2), got {tuple(log_transition.shape)}")
+    if log_initial.ndim < 1 or log_initial.shape[-1] != 2:
+        raise ValueError(f"log_initial must have shape (..., 2), got {tuple(log_initial.shape)}")
+    if torch.isnan(log_emission).any():
+        raise ValueError("log_emission contains NaN")
+    batch = torch.broadcast_shapes(
+        log_emission.shape[:-2], log_transition.shape[:-2], log_initial.shape[:-1]
+    )
+    T = log_emission.shape[-2]
+    log_emission = log_emission.expand(*batch, T, 2)
+    log_transition = log_transition.expand(*batch, 2, 2)
+    log_initial = log_initial.expand(*batch, 2)
+    return log_emission, log_transition, log_initial
+
+
+def _forward(log_emission, log_transition, log_initial):
+    """Log forward messages alpha_t(j) = log p(y_0..y_t, m_t = j): (..., T, 2)."""
+    T = log_emission.shape[-2]
+    a = log_initial + log_emission[..., 0, :]
+    alphas = [a]
+    for t in range(1, T):
+        # alpha_t(j) = logsumexp_i alpha_{t-1}(i) + log A(i, j), then the emission of t (eq 21)
+        a = torch.logsumexp(a.unsqueeze(-1) + log_transition, dim=-2) + log_emission[..., t, :]
+        alphas.append(a)
+    return torch.stack(alphas, dim=-2)
+
+
+def log_likelihood(log_emission, log_transition, log_initial) -> torch.Tensor:
+    """Log-likelihood of the emissions by the forward pass alone (differentiable).
+
+    Args:
+        log_emission: (..., T, 2); log_transition: (..., 2, 2) rows = from-state;
+        log_initial: (..., 2) log rho
+    Returns:
+        (...) log p(y_0..y_{T-1})
+    """
+    log_emission, log_transition, log_initial = _check(log_emission, log_transition, log_initial)
+    T = log_emission.shape[-2]
+    a = log_initial + log_emission[..., 0, :]
+    for t in range(1, T):
+        a = torch.logsumexp(a.unsqueeze(-1) + log_transition, dim=-2) + log_emission[..., t, :]
+    return torch.logsumexp(a, dim=-1)
+
+
+def forward_filter(log_emission, log_transition, log_initial) -> torch.Tensor:
+    """Filtered log posteriors log p(m_t | y_0..y_t), normalised per t.
+
+    Returns:
+        (..., T, 2)
+    """
+    log_emission, log_transition, log_initial = _check(log_emission, log_transition, log_initial)
+    alpha = _forward(log_emission, log_transition, log_initial)
+    return alpha - torch.logsumexp(alpha, dim=-1, keepdim=True)
+
+
+def forward_backward(log_emission, log_transition, log_initial, *, full_gamma: bool = True) -> FBResult:
+    """Posterior state probabilities and expected transition counts (E-step, eqs 20-31).
+
+    Args:
+        log_emission: (..., T, 2) log emission probabilities (normalised or not)
+        log_transition: (..., 2, 2) log transition matrix, rows = from-state
+        log_initial: (..., 2) log initial state probabilities rho
+        full_gamma: return gamma for every t (True) or for t = 0 only (False, saves the
+            (..., T, 2) output when only rho = gamma(0) is needed)
+    Returns:
+        FBResult(gamma, xi, log_likelihood); see its docstring for shapes.
+    """
+    log_emission, log_transition, log_initial = _check(log_emission, log_transition, log_initial)
+    T = log_emission.shape[-2]
+    alpha = _forward(log_emission, log_transition, log_initial)  # (..., T, 2)
+    loglik = torch.logsumexp(alpha[..., -1, :], dim=-1)  # (...)
+
+    # Backward pass (eq 23) with gamma and xi accumulated on the fly, so beta is never stored.
+    b = torch.zeros_like(alpha[..., -1, :])  # beta_{T-1} = log 1
+    gammas = [None] * T if full_gamma else None
+    xi = torch.zeros_like(log_transition)
+    for t in range(T - 1, -1, -1):
+        g = torch.exp(alpha[..., t, :] + b - loglik.unsqueeze(-1))
+        if full_gamma:
+            gammas[t] = g
+        if t == 0:
+            gamma0 = g
+            break
+        # log xi_{t-1}(i, j) = alpha_{t-1}(i) + log A(i,j) + e_t(j) + beta_t(j) - log L (eq 25)
+        eb = log_emission[..., t, :] + b  # (..., 2) over j
+        log_xi = alpha[..., t - 1, :].unsqueeze(-1) + log_transition + eb.unsqueeze(-2)
+        xi = xi + torch.exp(log_xi - loglik[..., None, None])
+        b = torch.logsumexp(log_transition + eb.unsqueeze(-2), dim=-1)
+    gamma = torch.stack(gammas, dim=-2) if full_gamma else gamma0.unsqueeze(-2)
+    return FBResult(gamma=gamma, xi=xi, log_likelihood=loglik)
+
+
+def baum_welch_update(fb: FBResult) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Closed-form per-cell M-step without prior (eqs 18-19 and 62).
+
+    a_ii = xi_ii / (xi_i0 + xi_i1), where the row sum equals sum_{t=0}^{T-2} gamma_i(t);
+    rho_1 = gamma_0(0). A row whose expected count is exactly zero (the state is never
+    visited, which needs T = 1 or emissions that exclude it) has no information: 0.5.
+
+    Returns:
+        (a11 (...), a22 (...), rho1 (...)) probabilities; rho1 = p(m_0 = occupied)
+    """
+    xi = fb.xi
+    row = xi.sum(dim=-1)  # (..., 2)
+    safe = torch.where(row > 0, row, torch.ones_like(row))
+    a11 = torch.where(row[..., 0] > 0, xi[..., 0, 0] / safe[..., 0], torch.full_like(safe[..., 0], 0.5))
+    a22 = torch.where(row[..., 1] > 0, xi[..., 1, 1] / safe[..., 1], torch.full_like(safe[..., 1], 0.5))
+    rho1 = fb.gamma[..., 0, 0]
+    return a11, a22, rho1
