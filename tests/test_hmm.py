@@ -1,0 +1,159 @@
+"""forward_backward against brute-force enumeration and against hmmlearn's lattices."""
+
+import itertools
+
+import numpy as np
+import pytest
+import torch
+
+from torchmap.hmm import (
+    baum_welch_update,
+    forward_backward,
+    forward_filter,
+    log_emission_from_log_odds,
+    log_likelihood,
+    log_transition_from_logits,
+)
+
+
+def random_problem(gen, batch, T):
+    log_odds = torch.randn(*batch, T, generator=gen) * 4.0
+    log_odds[..., ::3] = 0.0  # unobserved loops
+    logit11 = torch.randn(*batch, generator=gen) * 2.0
+    logit22 = torch.randn(*batch, generator=gen) * 2.0
+    rho = torch.rand(*batch, generator=gen) * 0.9 + 0.05
+    log_init = torch.stack([rho.log(), (1 - rho).log()], dim=-1)
+    return log_emission_from_log_odds(log_odds), log_transition_from_logits(logit11, logit22), log_init
+
+
+def brute_force(log_e, log_A, log_init):
+    """Enumerate all 2^T state paths of one chain (independent of the recursions)."""
+    e, A, p0 = log_e.exp().numpy(), log_A.exp().numpy(), log_init.exp().numpy()
+    T = e.shape[0]
+    total = 0.0
+    gamma = np.zeros((T, 2))
+    xi = np.zeros((2, 2))
+    for path in itertools.product((0, 1), repeat=T):
+        p = p0[path[0]] * e[0, path[0]]
+        for t in range(1, T):
+            p *= A[path[t - 1], path[t]] * e[t, path[t]]
+        total += p
+        for t in range(T):
+            gamma[t, path[t]] += p
+        for t in range(T - 1):
+            xi[path[t], path[t + 1]] += p
+    return gamma / total, xi / total, np.log(total)
+
+
+@pytest.mark.parametrize("T", [1, 2, 5, 10])
+def test_forward_backward_equals_brute_force_enumeration(T):
+    gen = torch.Generator().manual_seed(100 + T)
+    log_e, log_A, log_init = random_problem(gen, (4,), T)
+    fb = forward_backward(log_e, log_A, log_init)
+    for c in range(4):
+        gamma, xi, ll = brute_force(log_e[c], log_A[c], log_init[c])
+        torch.testing.assert_close(fb.gamma[c], torch.from_numpy(gamma), rtol=1e-10, atol=1e-12)
+        torch.testing.assert_close(fb.xi[c], torch.from_numpy(xi), rtol=1e-10, atol=1e-12)
+        torch.testing.assert_close(fb.log_likelihood[c], torch.tensor(ll), rtol=1e-10, atol=1e-12)
+
+
+def test_forward_backward_equals_hmmlearn_lattices():
+    hmmc = pytest.importorskip("hmmlearn._hmmc")
+    gen = torch.Generator().manual_seed(7)
+    log_e, log_A, log_init = random_problem(gen, (6,), 40)
+    fb = forward_backward(log_e, log_A, log_init)
+    for c in range(6):
+        start = log_init[c].exp().numpy().copy()
+        trans = log_A[c].exp().numpy().copy()
+        frame = np.ascontiguousarray(log_e[c].numpy())
+        ll, fwd = hmmc.forward_log(start, trans, frame)
+        bwd = hmmc.backward_log(start, trans, frame)
+        log_xi_sum = hmmc.compute_log_xi_sum(fwd, trans, bwd, frame)
+        gamma = np.exp(fwd + bwd - ll)
+        torch.testing.assert_close(fb.log_likelihood[c], torch.tensor(ll), rtol=1e-12, atol=1e-10)
+        torch.testing.assert_close(fb.gamma[c], torch.from_numpy(gamma), rtol=1e-9, atol=1e-12)
+        torch.testing.assert_close(fb.xi[c], torch.from_numpy(np.exp(log_xi_sum)), rtol=1e-9, atol=1e-12)
+        # the filter is the normalised forward lattice
+        filt = fwd - np.logaddexp(fwd[:, :1], fwd[:, 1:])
+        torch.testing.assert_close(forward_filter(log_e[c], log_A[c], log_init[c]), torch.from_numpy(filt), rtol=1e-10, atol=1e-10)
+
+
+def test_batching_float32_and_extreme_log_odds():
+    gen = torch.Generator().manual_seed(3)
+    log_e, log_A, log_init = random_problem(gen, (3, 5), 12)
+    fb = forward_backward(log_e, log_A, log_init)
+    flat = forward_backward(log_e.reshape(15, 12, 2), log_A.reshape(15, 2, 2), log_init.reshape(15, 2))
+    torch.testing.assert_close(fb.xi.reshape(15, 2, 2), flat.xi, rtol=1e-12, atol=1e-12)
+    fb32 = forward_backward(log_e.float(), log_A.float(), log_init.float())
+    torch.testing.assert_close(fb32.gamma.double(), fb.gamma, rtol=1e-4, atol=1e-4)
+    # 100 hits give L ~ 620: still finite, posterior sums to one, xi counts sum to T - 1
+    L = torch.tensor([620.0, -620.0, 0.0, 620.0])
+    fbx = forward_backward(log_emission_from_log_odds(L), log_A[0, 0], log_init[0, 0])
+    assert torch.isfinite(fbx.log_likelihood)
+    torch.testing.assert_close(fbx.gamma.sum(-1), torch.ones(4), rtol=0, atol=1e-12)
+    torch.testing.assert_close(fbx.xi.sum(), torch.tensor(3.0), rtol=0, atol=1e-12)
+
+
+def test_unobserved_loops_change_nothing_but_the_horizon():
+    # all L = 0: the posterior is the prior chain's marginal; the likelihood is (1/2)^T
+    A = log_transition_from_logits(torch.tensor(1.0), torch.tensor(2.0))
+    init = torch.log(torch.tensor([0.3, 0.7]))
+    fb = forward_backward(log_emission_from_log_odds(torch.zeros(6)), A, init)
+    torch.testing.assert_close(fb.log_likelihood, torch.tensor(6 * np.log(0.5)), rtol=0, atol=1e-12)
+    p = init.exp()
+    for t in range(6):
+        torch.testing.assert_close(fb.gamma[t], p, rtol=0, atol=1e-12)
+        p = p @ A.exp()
+
+
+def test_log_likelihood_gradient_equals_finite_differences():
+    gen = torch.Generator().manual_seed(11)
+    log_odds = torch.randn(3, 8, generator=gen) * 3
+    l11 = torch.randn(3, generator=gen, requires_grad=True)
+    l22 = torch.randn(3, generator=gen, requires_grad=True)
+
+    def f(a, b):
+        return log_likelihood(log_emission_from_log_odds(log_odds), log_transition_from_logits(a, b),
+                              torch.log(torch.tensor([0.5, 0.5]))).sum()
+
+    assert torch.autograd.gradcheck(f, (l11, l22), eps=1e-6, atol=1e-7, rtol=1e-6)
+
+
+def test_gradient_of_loglik_equals_expected_counts_identity():
+    # d log p / d logit(a11) = xi_00 (1 - a11) - xi_01 a11 (Fisher's identity, EM's Q gradient)
+    gen = torch.Generator().manual_seed(5)
+    log_odds = torch.randn(4, 15, generator=gen) * 2
+    l11 = torch.randn(4, generator=gen, requires_grad=True)
+    l22 = torch.randn(4, generator=gen)
+    e = log_emission_from_log_odds(log_odds)
+    init = torch.log(torch.tensor([0.4, 0.6]))
+    ll = log_likelihood(e, log_transition_from_logits(l11, l22), init).sum()
+    (g,) = torch.autograd.grad(ll, l11)
+    fb = forward_backward(e, log_transition_from_logits(l11.detach(), l22), init)
+    a11 = torch.sigmoid(l11.detach())
+    torch.testing.assert_close(g, fb.xi[:, 0, 0] * (1 - a11) - fb.xi[:, 0, 1] * a11, rtol=1e-9, atol=1e-10)
+
+
+def test_baum_welch_update_is_the_constrained_maximiser():
+    gen = torch.Generator().manual_seed(9)
+    log_e, log_A, log_init = random_problem(gen, (50,), 20)
+    fb = forward_backward(log_e, log_A, log_init)
+    a11, a22, rho1 = baum_welch_update(fb)
+    torch.testing.assert_close(a11 + fb.xi[:, 0, 1] / fb.xi[:, 0].sum(-1), torch.ones(50), rtol=0, atol=1e-12)
+    torch.testing.assert_close(rho1, fb.gamma[:, 0, 0], rtol=0, atol=0)
+    # row sums of xi are sum_{t=0}^{T-2} gamma_i(t)
+    torch.testing.assert_close(fb.xi.sum(-1), fb.gamma[:, :-1].sum(-2), rtol=1e-10, atol=1e-10)
+
+
+@pytest.mark.parametrize(
+    "args, match",
+    [
+        ((torch.zeros(5, 3), torch.zeros(2, 2), torch.zeros(2)), "log_emission"),
+        ((torch.zeros(5, 2), torch.zeros(3, 2), torch.zeros(2)), "log_transition"),
+        ((torch.zeros(5, 2), torch.zeros(2, 2), torch.zeros(3)), "log_initial"),
+        ((torch.full((5, 2), float("nan")), torch.zeros(2, 2), torch.zeros(2)), "NaN"),
+    ],
+)
+def test_bad_shapes_raise_naming_the_argument(args, match):
+    with pytest.raises(ValueError, match=match):
+        forward_backward(*args)
