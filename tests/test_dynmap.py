@@ -1,0 +1,254 @@
+"""Tests of torchmap.dynmap: derived maps on hand-computed cases, Table 2 edges, npz round trip."""
+
+import math
+import os
+
+import numpy as np
+import pytest
+import torch
+
+from torchmap.dynmap import (
+    FORMAT_VERSION,
+    ClassThresholds,
+    DynamicMap,
+    classify_probabilities,
+)
+from torchmap.grid import Grid
+
+
+def logit(p):
+    p = torch.as_tensor(p, dtype=torch.float64)
+    return torch.log(p) - torch.log1p(-p)
+
+
+def make_map(l11, l22, grid=None, observed=None, meta=None):
+    l11 = torch.as_tensor(l11, dtype=torch.float64)
+    l22 = torch.as_tensor(l22, dtype=torch.float64)
+    H, W = l11.shape
+    grid = grid or Grid(origin=(0.0, 0.0), resolution=1.0, shape=(H, W))
+    observed = torch.ones(H, W, dtype=torch.bool) if observed is None else observed
+    return DynamicMap(
+        grid=grid,
+        logit_a11=l11,
+        logit_a22=l22,
+        rho=torch.full((H, W), 0.5),
+        logit_variance=torch.zeros(2, H, W),
+        observed=observed,
+        history={},
+        meta=meta or {},
+    )
+
+
+def test_stationary_hand_computed():
+    a11 = torch.tensor([[0.9, 0.5, 0.2]])
+    a22 = torch.tensor([[0.99, 0.5, 0.7]])
+    m = make_map(logit(a11), logit(a22))
+    # eq 6: G1 = (1 - a22) / (2 - a11 - a22)
+    expected = torch.tensor([[0.01 / 0.11, 0.5, 0.3 / 1.1]])
+    torch.testing.assert_close(m.stationary(), expected, rtol=1e-12, atol=0.0)
+    torch.testing.assert_close(m.a11, a11, rtol=1e-14, atol=0.0)
+
+
+def test_stationary_limits_and_extreme_logits():
+    inf = math.inf
+    l11 = torch.tensor([[inf, inf, 800.0, 800.0, -inf]])
+    l22 = torch.tensor([[inf, 0.0, 800.0, 810.0, -inf]])
+    g = make_map(l11, l22).stationary()
+    # both absorbing -> defined as 0.5; a11 = 1, a22 = 0.5 -> always occupied eventually;
+    # equal huge logits -> 0.5 without 0/0; l22 = l11 + 10 -> 1 / (1 + e^10); a = 0 both -> 0.5
+    expected = torch.tensor([[0.5, 1.0, 0.5, 1.0 / (1.0 + math.exp(10.0)), 0.5]])
+    torch.testing.assert_close(g, expected, rtol=1e-12, atol=0.0)
+
+
+def test_expected_duration_hand_computed():
+    a11 = torch.tensor([[0.9, 0.5]])
+    a22 = torch.tensor([[0.99, 0.5]])
+    m = make_map(logit(a11), logit(a22))
+    # eq 4: (1/11) * 10 + (10/11) * 100 = 1010/11; the fair coin chain: 0.5 * 2 + 0.5 * 2 = 2
+    torch.testing.assert_close(m.expected_duration(), torch.tensor([[1010.0 / 11.0, 2.0]]), rtol=1e-12, atol=0.0)
+
+
+def test_expected_duration_stable_at_large_logits():
+    # equal logits l: G = 0.5 each and 1 / (1 - a) = 1 + e^l, so E = 1 + e^l
+    l = torch.tensor([[50.0, 300.0]])
+    e = make_map(l, l).expected_duration()
+    torch.testing.assert_close(e, 1.0 + torch.exp(l), rtol=1e-12, atol=0.0)
+    e_inf = make_map(torch.tensor([[math.inf]]), torch.tensor([[math.inf]])).expected_duration()
+    assert math.isinf(e_inf.item())
+
+
+def test_expected_duration_matches_monte_carlo_definition():
+    # Independent check of eq 3/4: mean run length of a stationary chain, counted per
+    # run-start and weighted by the state occupied at a random time (length-biased).
+    a11, a22 = 0.8, 0.95
+    rng = np.random.default_rng(7)
+    n = 400_000
+    s = np.empty(n, dtype=np.int8)
+    s[0] = 0
+    u = rng.random(n)
+    for t in range(1, n):  # plain chain simulation: oracle, not the code under test
+        stay = a11 if s[t - 1] == 0 else a22
+        s[t] = s[t - 1] if u[t] < stay else 1 - s[t - 1]
+    # E(d) = sum_i G_i / (1 - a_ii): expected run length of the state occupied at time t,
+    # counted from t onward (geometric, memoryless) -> estimate by remaining run length
+    change = np.flatnonzero(np.diff(s) != 0)
+    ends = np.append(change, n - 1)
+    # remaining length (including t) for each t = distance to the next end + 1
+    idx = np.searchsorted(ends, np.arange(n))
+    remaining = ends[np.minimum(idx, len(ends) - 1)] - np.arange(n) + 1
+    mc = remaining[: n - 2000].mean()
+    e = make_map(logit(torch.tensor([[a11]])), logit(torch.tensor([[a22]]))).expected_duration().item()
+    assert abs(mc - e) / e < 0.03, (mc, e)
+
+
+@pytest.mark.parametrize(
+    "a11, a22, code",
+    [
+        (0.3, 0.95, 0),  # free
+        (0.6, 0.95, 3),  # a11 == 0.6 is not < 0.6 -> not free; a11 < 0.85 -> not LD -> HD
+        (0.3, 0.85, 3),  # a22 == 0.85 is not > 0.85 -> HD
+        (0.95, 0.3, 1),  # occupied
+        (0.85, 0.3, 3),  # a11 == 0.85 not > 0.85 -> HD
+        (0.95, 0.6, 3),  # a22 == 0.6 not < 0.6 -> HD
+        (0.9, 0.9, 2),  # low dynamic
+        (0.85, 0.9, 3),  # edge of LD -> HD
+        (0.9, 0.85, 3),
+        (0.5, 0.5, 4),  # unknown
+        (0.47, 0.5, 3),  # open interval: 0.47 excluded
+        (0.5, 0.53, 3),  # 0.53 excluded
+        (0.4701, 0.5299, 4),
+        (0.2, 0.2, 3),  # fast switching -> HD
+        (0.0, 1.0, 0),
+        (1.0, 1.0, 2),
+    ],
+)
+def test_classify_edges(a11, a22, code):
+    got = classify_probabilities(torch.tensor([a11]), torch.tensor([a22]))
+    assert got.tolist() == [code]
+
+
+def test_classify_map_and_custom_thresholds():
+    a11 = torch.tensor([[0.1, 0.99, 0.95, 0.5, 0.3]])
+    a22 = torch.tensor([[0.99, 0.1, 0.97, 0.51, 0.4]])
+    m = make_map(logit(a11), logit(a22))
+    assert m.classify().tolist() == [[0, 1, 2, 4, 3]]
+    # the order matters when regions overlap: with a very permissive "free" rule the first
+    # rule wins over low dynamic
+    t = ClassThresholds(free_a11_below=0.99, free_a22_above=0.9)
+    assert m.classify(t).tolist() == [[0, 1, 0, 4, 3]]
+    with pytest.raises(ValueError, match="unknown_low"):
+        ClassThresholds(unknown_low=0.6, unknown_high=0.5)
+    with pytest.raises(ValueError, match="free_a11_below"):
+        ClassThresholds(free_a11_below=1.5)
+
+
+def test_save_load_round_trip_without_pickle(tmp_path, seed):
+    H, W = 3, 4
+    g = Grid(origin=(1.5, -2.0), resolution=0.25, shape=(H, W))
+    obs = torch.rand(H, W) > 0.3
+    m = DynamicMap(
+        grid=g,
+        logit_a11=torch.randn(H, W),
+        logit_a22=torch.randn(H, W) * 10,
+        rho=torch.rand(H, W),
+        logit_variance=torch.rand(2, H, W),
+        observed=obs,
+        history={"em": {"history": [-3.0, -2.0], "converged": True}},
+        meta={"solver": "em", "kernel": {"name": "ou", "lengthscale": 3.0, "variance": 25.0},
+              "iterations": 2, "vec": torch.tensor([1.0, 2.0])},
+    )
+    path = tmp_path / "map.npz"
+    m.save(path)
+    assert sorted(os.listdir(tmp_path)) == ["map.npz"]  # the temporary file was renamed away
+    with np.load(path, allow_pickle=False) as z:  # must not need pickle
+        assert int(z["format_version"]) == FORMAT_VERSION
+        assert z["observed"].dtype == np.bool_
+    m2 = DynamicMap.load(path)
+    assert m2.grid == g
+    for name in ("logit_a11", "logit_a22", "rho", "logit_variance"):
+        torch.testing.assert_close(getattr(m2, name), getattr(m, name), rtol=0.0, atol=0.0)
+    assert torch.equal(m2.observed, obs)
+    assert m2.history == m.history
+    assert m2.meta["vec"] == [1.0, 2.0] and m2.meta["kernel"]["lengthscale"] == 3.0
+
+
+def test_load_rejects_other_versions(tmp_path):
+    m = make_map(torch.zeros(2, 2), torch.zeros(2, 2))
+    path = tmp_path / "m.npz"
+    m.save(path)
+    with np.load(path, allow_pickle=False) as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays["format_version"] = np.array(FORMAT_VERSION + 1)
+    bad = tmp_path / "bad.npz"
+    np.savez(bad, **arrays)
+    with pytest.raises(ValueError, match="format_version"):
+        DynamicMap.load(bad)
+    del arrays["format_version"]
+    np.savez(tmp_path / "none.npz", **arrays)
+    with pytest.raises(ValueError, match="format_version"):
+        DynamicMap.load(tmp_path / "none.npz")
+
+
+def test_save_rejects_non_json_meta(tmp_path):
+    m = make_map(torch.zeros(1, 1), torch.zeros(1, 1), meta={"f": object()})
+    with pytest.raises(ValueError, match="JSON"):
+        m.save(tmp_path / "x.npz")
+    assert os.listdir(tmp_path) == []
+
+
+def _ou_gp_oracle(train_xy, train_y, test_xy, lengthscale, variance, mean):
+    """Noise-free GP prediction in numpy (eqs 66-67), written independently of torchmap.grf."""
+    def k(a, b):
+        d = np.sqrt(((a[:, None, :] - b[None, :, :]) ** 2).sum(-1))
+        return variance * np.exp(-d / lengthscale)
+    K = k(train_xy, train_xy) + 1e-10 * np.eye(len(train_xy))
+    Ks = k(test_xy, train_xy)
+    mu = mean + Ks @ np.linalg.solve(K, train_y - mean)
+    var = variance - np.einsum("ij,ji->i", Ks, np.linalg.solve(K, Ks.T))
+    return mu, var
+
+
+def test_query_equals_gp_oracle(seed):
+    H, W = 4, 5
+    g = Grid(origin=(0.0, 0.0), resolution=2.0, shape=(H, W))
+    obs = torch.rand(H, W) > 0.4
+    obs[0, 0] = True
+    l11, l22 = torch.randn(H, W) * 2 + 2, torch.randn(H, W) * 2 + 4
+    meta = {"kernel": {"name": "ou", "lengthscale": 3.0, "variance": 25.0},
+            "mean_logit_a11": math.log(9.0), "mean_logit_a22": math.log(99.0)}
+    m = make_map(l11, l22, grid=g, observed=obs, meta=meta)
+    xy = torch.rand(7, 2) * torch.tensor([10.0, 8.0])
+    xy[0] = torch.tensor([1.0, 1.0])  # centre of the observed cell (0, 0)
+    q = m.query(xy)
+    train_xy = g.centers()[obs.reshape(-1)].numpy()
+    for key, l, mu in (("a11", l11, math.log(9.0)), ("a22", l22, math.log(99.0))):
+        mean, var = _ou_gp_oracle(train_xy, l.reshape(-1)[obs.reshape(-1)].numpy(), xy.numpy(), 3.0, 25.0, mu)
+        torch.testing.assert_close(q[f"logit_{key}"], torch.from_numpy(mean), rtol=1e-6, atol=1e-6)
+        torch.testing.assert_close(q[key], torch.sigmoid(torch.from_numpy(mean)), rtol=1e-6, atol=1e-6)
+        torch.testing.assert_close(q["logit_variance"], torch.from_numpy(var), rtol=1e-6, atol=1e-5)
+    torch.testing.assert_close(q["logit_a11"][0], l11[0, 0], rtol=0.0, atol=1e-5)
+
+
+def test_query_bad_input():
+    m = make_map(torch.zeros(2, 2), torch.zeros(2, 2))
+    with pytest.raises(ValueError, match="kernel"):
+        m.query(torch.zeros(3, 2))
+    m.meta.update({"kernel": {"name": "ou", "lengthscale": 1.0, "variance": 1.0},
+                   "mean_logit_a11": 0.0, "mean_logit_a22": 0.0})
+    with pytest.raises(ValueError, match="xy"):
+        m.query(torch.zeros(3, 3))
+
+
+@pytest.mark.parametrize("field, value", [
+    ("logit_a11", torch.zeros(2, 3)),
+    ("rho", torch.zeros(3, 2, dtype=torch.int64)),
+    ("logit_variance", torch.zeros(3, 2)),
+    ("observed", torch.ones(3, 2)),
+])
+def test_constructor_shape_checks(field, value):
+    kwargs = dict(grid=Grid((0.0, 0.0), 1.0, (3, 2)), logit_a11=torch.zeros(3, 2), logit_a22=torch.zeros(3, 2),
+                  rho=torch.zeros(3, 2), logit_variance=torch.zeros(2, 3, 2),
+                  observed=torch.ones(3, 2, dtype=torch.bool))
+    kwargs[field] = value
+    with pytest.raises(ValueError, match=field):
+        DynamicMap(**kwargs)
