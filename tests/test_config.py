@@ -1,0 +1,146 @@
+"""Config tree: packaged defaults, TOML files, typed --set overrides, errors naming the key."""
+
+import dataclasses
+import math
+
+import pytest
+
+from torchmap.config import (
+    Config,
+    ConfigError,
+    config_to_dict,
+    config_to_toml,
+    default_config_path,
+    load_config,
+)
+
+
+def test_packaged_default_is_the_paper_config():
+    assert default_config_path().is_file()
+    cfg = load_config()
+    # Values the paper states (Section 6), read back from the packaged file.
+    assert cfg.run.loops == 100
+    assert (cfg.sensor.p_occ_hit, cfg.sensor.p_free_hit) == (0.998, 0.002)
+    assert (cfg.sensor.p_occ_pass, cfg.sensor.p_free_pass) == (0.008, 0.992)
+    assert cfg.sensor.max_range == 20.0
+    assert cfg.pose.motion_noise == (1e-5, 1e-5, 5e-5)
+    assert cfg.pose.mark_noise == (8e-6, 8e-6, 8e-6)
+    assert cfg.pose.mark == (45.0, 25.0, -math.pi)
+    assert cfg.pose.mark_offset == (-4.75, 0.0, 0.0)
+    assert (cfg.prior.lengthscale, cfg.prior.variance) == (3.0, 25.0)
+    assert (cfg.prior.mean_a11, cfg.prior.mean_a22, cfg.prior.init_a) == (0.9, 0.99, 0.5)
+    assert (cfg.robot.wheel_base, cfg.robot.diameter, cfg.robot.ir_angle_deg) == (8.2, 9.5, 30.0)
+    # The world path is relative to the config file and comes back absolute.
+    assert cfg.sim.world == str((default_config_path().parent / "worlds" / "paper.toml").resolve())
+
+
+def test_file_keys_and_relative_paths(tmp_path):
+    f = tmp_path / "run.toml"
+    f.write_text('[run]\nloops = 7\n[sim]\nworld = "w/x.toml"\n[grid]\nshape = [4, 5]\n')
+    cfg = load_config(f)
+    assert cfg.run.loops == 7
+    assert cfg.grid.shape == (4, 5)
+    assert cfg.sim.world == str((tmp_path / "w" / "x.toml").resolve())
+    assert cfg.fit.solver == Config().fit.solver  # untouched keys keep their defaults
+
+
+def test_set_overrides_are_typed():
+    cfg = load_config(
+        None,
+        [
+            "run.loops=5",
+            "prior.lengthscale=4",  # an int literal for a float field becomes a float
+            "fit.solver=map",  # a bare word is a string
+            'run.device="cpu"',
+            "run.progress=false",
+            "grid.origin=[-1, 2.5]",
+            "pose.mark_noise=[1e-4, 1e-4, 2e-4]",
+        ],
+    )
+    assert cfg.run.loops == 5 and type(cfg.run.loops) is int
+    assert cfg.prior.lengthscale == 4.0 and type(cfg.prior.lengthscale) is float
+    assert cfg.fit.solver == "map"
+    assert cfg.run.progress is False
+    assert cfg.grid.origin == (-1.0, 2.5)
+    assert cfg.pose.mark_noise == (1e-4, 1e-4, 2e-4)
+
+
+@pytest.mark.parametrize(
+    "override, key, suggestion",
+    [
+        ("fit.solvr=map", "fit.solvr", "fit.solver"),
+        ("prior.lenghtscale=3", "prior.lenghtscale", "prior.lengthscale"),
+        ("priro.lengthscale=3", "priro", "prior"),
+    ],
+)
+def test_typo_in_set_names_the_key(override, key, suggestion):
+    with pytest.raises(ConfigError, match=key) as err:
+        load_config(None, [override])
+    assert suggestion in str(err.value)
+
+
+def test_typo_in_file_names_the_dotted_key(tmp_path):
+    f = tmp_path / "bad.toml"
+    f.write_text("[sensor]\nmax_rnage = 30.0\n")
+    with pytest.raises(ConfigError, match=r"sensor\.max_rnage.*sensor\.max_range"):
+        load_config(f)
+    f.write_text("[sensors]\nmax_range = 30.0\n")
+    with pytest.raises(ConfigError, match="sensors"):
+        load_config(f)
+
+
+@pytest.mark.parametrize(
+    "override, key",
+    [
+        ("run.loops=2.5", "run.loops"),
+        ("run.loops=true", "run.loops"),  # bool is not an int here
+        ("prior.lengthscale=abc", "prior.lengthscale"),
+        ("run.progress=1", "run.progress"),
+        ("grid.shape=[3]", "grid.shape"),
+        ("grid.shape=[3, 4.5]", "grid.shape"),
+        ("pose.mark=3", "pose.mark"),
+        ("fit.solver=3", "fit.solver"),
+    ],
+)
+def test_wrong_types_rejected(override, key):
+    with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
+        load_config(None, [override])
+
+
+@pytest.mark.parametrize(
+    "override, key",
+    [
+        ("sensor.p_occ_hit=1.0", "sensor.p_occ_hit"),
+        ("prior.lengthscale=0", "prior.lengthscale"),
+        ("prior.mean_a22=1.5", "prior.mean_a22"),
+        ("sensor.max_range=3.0", "sensor.max_range"),
+        ("fit.solver=newton", "fit.solver"),
+        ("run.device=tpu", "run.device"),
+        ("run.loops=1", "run.loops"),
+        ("grid.resolution=-1", "grid.resolution"),
+        ("input.source=telemetry", "input.path"),
+    ],
+)
+def test_bad_values_rejected(override, key):
+    with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
+        load_config(None, [override])
+
+
+def test_config_error_is_value_error_and_malformed_override():
+    with pytest.raises(ValueError, match="section.key=value"):
+        load_config(None, ["run.loops"])
+    with pytest.raises(ConfigError, match="does not exist"):
+        load_config("/nonexistent/config.toml")
+
+
+def test_resolved_config_round_trips(tmp_path):
+    cfg = load_config(None, ["run.loops=9", "pose.alpha=0.001", "run.name=with \"quotes\""])
+    f = tmp_path / "config.toml"
+    f.write_text(config_to_toml(cfg))
+    back = load_config(f)
+    assert config_to_dict(back) == config_to_dict(cfg)
+    # Every section and every field of the dataclass tree is written.
+    d = config_to_dict(cfg)
+    assert set(d) == {fl.name for fl in dataclasses.fields(Config)}
+    for fl in dataclasses.fields(Config):
+        assert set(d[fl.name]) == {g.name for g in dataclasses.fields(getattr(cfg, fl.name))}

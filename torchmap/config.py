@@ -1,0 +1,459 @@
+"""Every default of a torchmap run in one dataclass tree, TOML loading and ``--set`` overrides.
+
+The tree is flat on purpose (nanoGPT style): one section per stage, each field a plain value
+with its unit and its origin ("paper" = a value the paper states, "ours" = a choice of this
+project) in a comment. A config file is a TOML file whose tables are these sections; it only
+needs the keys it changes. Command-line overrides ``section.key=value`` go on top, the value
+written as a TOML literal (``3``, ``0.5``, ``true``, ``"em"``, ``[1, 2]``; a bare word such as
+``cuda`` is taken as a string).
+
+Everything is checked before any work: an unknown section or key (in a file or an override)
+raises :class:`ConfigError` naming the dotted key and the closest valid one, a value of the
+wrong type raises naming the key and the expected type, and :func:`validate` checks the values
+(probabilities in (0, 1), positive lengths, ...).
+
+Example:
+    >>> cfg = load_config(None, ["run.loops=5", "fit.solver=map"])
+    >>> cfg.run.loops, cfg.fit.solver
+    (5, 'map')
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import math
+import tomllib
+import typing
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any, Iterable
+
+__all__ = [
+    "ConfigError",
+    "Config",
+    "RunConfig",
+    "InputConfig",
+    "SimConfig",
+    "RobotConfig",
+    "SensorConfig",
+    "PoseConfig",
+    "GridConfig",
+    "PriorConfig",
+    "FitConfig",
+    "ClassifyConfig",
+    "EvaluateConfig",
+    "load_config",
+    "apply_overrides",
+    "validate",
+    "config_to_dict",
+    "config_to_toml",
+    "default_config_path",
+]
+
+
+class ConfigError(ValueError):
+    """A config key that does not exist, a value of the wrong type or an invalid value."""
+
+
+# --------------------------------------------------------------------------------------
+# The tree of defaults
+# --------------------------------------------------------------------------------------
+@dataclass
+class RunConfig:
+    name: str = "paper"  # run name, used in the report title (ours)
+    seed: int = 0  # seed of the simulator and of every random choice (ours)
+    loops: int = 100  # number of loops = time instants T (paper: 100)
+    device: str = "cpu"  # "cpu" or "cuda" for the map estimator (ours)
+    dtype: str = "float64"  # "float64" or "float32" for the map estimator; poses are always float64 (ours)
+    out: str = "runs/paper"  # output directory, relative to the working directory (ours)
+    progress: bool = True  # tqdm bars over loops and fit iterations (ours)
+    figures: bool = True  # write figures/*.png (ours)
+    checkpoint_every: int = 10  # fit iterations between checkpoints for --resume (ours)
+
+
+@dataclass
+class InputConfig:
+    source: str = "sim"  # "sim" (simulate the experiment), "telemetry" (a recording), "carmen" (a lidar log) (ours)
+    path: str = ""  # recording or log file for source != "sim", relative to the config file (ours)
+    unit: str = "cm"  # length unit of poses, ranges and the grid; cm for the paper's experiment (paper)
+
+
+@dataclass
+class SimConfig:
+    world: str = "worlds/paper.toml"  # world file (objects, track, mark), relative to the config file (ours: a replica of Fig. 4/5)
+    dt: float = 0.05  # sample period of the robot's telemetry  # [s] (ours; the paper does not give it)
+    speed: float = 10.0  # nominal forward speed on the track  # [cm/s] (ours)
+    motion_noise: bool = True  # true motion draws process noise from pose.motion_noise (ours)
+    ir_noise: float = 0.02  # std of the IR voltage noise at 4 cm, growing with distance  # [V] (ours)
+
+
+@dataclass
+class RobotConfig:
+    wheel_base: float = 8.2  # distance W between the wheels  # [cm] (paper)
+    diameter: float = 9.5  # robot diameter  # [cm] (paper)
+    ir_angle_deg: float = 30.0  # the two IR sensors look at +-this angle off the heading  # [deg] (paper)
+    ir_offset: tuple[float, float] = (0.0, 0.0)  # (forward, left) position of the IR sensors on the robot  # [cm] (ours)
+
+
+@dataclass
+class SensorConfig:
+    p_occ_hit: float = 0.998  # p(z | occupied) for the hit cell (paper)
+    p_free_hit: float = 0.002  # p(z | free) for the hit cell (paper)
+    p_occ_pass: float = 0.008  # p(z | occupied) for a cell the beam passes (paper)
+    p_free_pass: float = 0.992  # p(z | free) for a cell the beam passes (paper)
+    min_range: float = 4.0  # smallest valid IR reading  # [cm] (GP2Y0A41SK0F datasheet)
+    max_range: float = 20.0  # readings beyond are free beams of this length  # [cm] (paper)
+    sharp_coef: float = 12.08  # distance at 1 V of d = coef * V**power  # [cm] (public datasheet fit)
+    sharp_power: float = -1.058  # exponent of the power law (public datasheet fit)
+    adc_vref: float = 3.3  # mbed LPC1768 ADC reference  # [V] (hardware)
+    adc_bits: int = 12  # mbed LPC1768 ADC resolution  # [bit] (hardware)
+
+
+@dataclass
+class PoseConfig:
+    motion_noise: tuple[float, float, float] = (1e-5, 1e-5, 5e-5)  # diagonal of R per step  # [cm^2, cm^2, rad^2] (paper)
+    mark_noise: tuple[float, float, float] = (8e-6, 8e-6, 8e-6)  # diagonal of Q of the mark observation  # [cm^2, cm^2, rad^2] (paper)
+    alpha: float = 1e-5  # sigma-point spread of the smoother (paper)
+    beta: float = 2.0  # sigma-point prior knowledge term (paper)
+    kappa: float = 0.0  # sigma-point secondary scaling (paper)
+    mark: tuple[float, float, float] = (45.0, 25.0, -math.pi)  # pose observed at the mark (x, y, phi)  # [cm, cm, rad] (paper)
+    mark_offset: tuple[float, float, float] = (-4.75, 0.0, 0.0)  # observation offset of eq 89  # [cm, cm, rad] (paper)
+    pose_points: str = "merwe1"  # positive-weight point set of the beam mixture, eq 97 (ours; see DESIGN.md)
+
+
+@dataclass
+class GridConfig:
+    origin: tuple[float, float] = (0.0, 0.0)  # lower-left corner of cell (0, 0)  # [cm] (ours)
+    resolution: float = 1.0  # cell side  # [cm] (ours: 1 cm cells, the kernel's l = 3 is in cells)
+    shape: tuple[int, int] = (70, 90)  # (H, W) rows along y, columns along x (ours: covers the replica world)
+
+
+@dataclass
+class PriorConfig:
+    lengthscale: float = 3.0  # OU kernel length-scale l  # [cm] (paper)
+    variance: float = 25.0  # OU kernel signal variance sigma_f^2 (paper)
+    mean_a11: float = 0.9  # prior mean of a11, logit mu1 = log 9 (paper)
+    mean_a22: float = 0.99  # prior mean of a22, logit mu2 = log 99 (paper)
+    init_a: float = 0.5  # initial a11 and a22 of the optimisation (paper)
+    kind: str = "auto"  # "dense" (Cholesky), "fft" (circulant embedding) or "auto" by size (ours)
+
+
+@dataclass
+class FitConfig:
+    solver: str = "em"  # "em", "map", "paper" or "independent" (ours: "em"; "paper" reproduces the paper's optimiser)
+    max_iter: int = 200  # outer iterations (EM steps or LBFGS iterations) (ours)
+    tol: float = 1e-8  # relative change of the objective to stop (ours)
+    paper_max_iter_a11: int = 800  # iteration cap of the paper's a-space line search for a11 (paper: 800)
+    paper_max_iter_a22: int = 1500  # iteration cap of the paper's a-space line search for a22 (paper: up to 1500)
+
+
+@dataclass
+class ClassifyConfig:
+    free_a11_max: float = 0.6  # free: a11 < this and a22 > free_a22_min (paper, Table 2)
+    free_a22_min: float = 0.85  # (paper, Table 2)
+    occupied_a11_min: float = 0.85  # occupied: a11 > this and a22 < occupied_a22_max (paper, Table 2)
+    occupied_a22_max: float = 0.6  # (paper, Table 2)
+    low_dynamic_min: float = 0.85  # low dynamic: a11 > this and a22 > this (paper, Table 2)
+    unknown_low: float = 0.47  # unknown: both in (unknown_low, unknown_high) (paper, Table 2)
+    unknown_high: float = 0.53  # (paper, Table 2)
+
+
+@dataclass
+class EvaluateConfig:
+    table1_targets: tuple[int, int, int, int] = (19, 55, 89, 100)  # free-observation counts of the paper's Table 1 points (paper)
+    table1_observed_only: bool = True  # Table 1 points are chosen among observed cells (paper)
+
+
+@dataclass
+class Config:
+    run: RunConfig = field(default_factory=RunConfig)
+    input: InputConfig = field(default_factory=InputConfig)
+    sim: SimConfig = field(default_factory=SimConfig)
+    robot: RobotConfig = field(default_factory=RobotConfig)
+    sensor: SensorConfig = field(default_factory=SensorConfig)
+    pose: PoseConfig = field(default_factory=PoseConfig)
+    grid: GridConfig = field(default_factory=GridConfig)
+    prior: PriorConfig = field(default_factory=PriorConfig)
+    fit: FitConfig = field(default_factory=FitConfig)
+    classify: ClassifyConfig = field(default_factory=ClassifyConfig)
+    evaluate: EvaluateConfig = field(default_factory=EvaluateConfig)
+
+
+# Fields holding paths that a config file states relative to its own directory.
+_RELATIVE_PATHS = (("sim", "world"), ("input", "path"))
+
+
+# --------------------------------------------------------------------------------------
+# Typed assignment
+# --------------------------------------------------------------------------------------
+def _sections() -> dict[str, type]:
+    return {f.name: typing.get_type_hints(Config)[f.name] for f in dataclasses.fields(Config)}
+
+
+def _field_types(section_cls: type) -> dict[str, Any]:
+    return typing.get_type_hints(section_cls)
+
+
+def _closest(name: str, options: Iterable[str], prefix: str = "") -> str:
+    match = difflib.get_close_matches(name, list(options), n=1, cutoff=0.5)
+    return f"; did you mean '{prefix}{match[0]}'?" if match else ""
+
+
+def _type_name(tp: Any) -> str:
+    if typing.get_origin(tp) is tuple:
+        args = typing.get_args(tp)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return f"a list of {_type_name(args[0])}"
+        return f"a list of {len(args)} {_type_name(args[0])}"
+    return {int: "int", float: "float", str: "string", bool: "bool"}.get(tp, str(tp))
+
+
+def _coerce(key: str, value: Any, tp: Any) -> Any:
+    """Check ``value`` against the field type ``tp``; return it converted (int -> float, list -> tuple).
+
+    Raises:
+        ConfigError: naming ``key`` and the expected type.
+    """
+    wrong = ConfigError(f"{key} must be {_type_name(tp)}, got {value!r} ({type(value).__name__})")
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise wrong
+        return value
+    if tp is int:
+        # bool is a subclass of int in Python; "true" for a count is a mistake, not 1.
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise wrong
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise wrong
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise wrong
+        return value
+    if typing.get_origin(tp) is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise wrong
+        args = typing.get_args(tp)
+        if len(args) == 2 and args[1] is Ellipsis:
+            elem_types = [args[0]] * len(value)
+        else:
+            if len(value) != len(args):
+                raise wrong
+            elem_types = list(args)
+        return tuple(_coerce(f"{key}[{i}]", v, t) for i, (v, t) in enumerate(zip(value, elem_types)))
+    raise ConfigError(f"{key}: unsupported field type {tp!r}")  # a bug in this module, not in the config
+
+
+def _set(cfg: Config, dotted: str, value: Any) -> None:
+    parts = dotted.split(".")
+    sections = _sections()
+    if len(parts) != 2 or not all(parts):
+        raise ConfigError(f"config key {dotted!r} must have the form section.key (sections: {', '.join(sections)})")
+    section, key = parts
+    if section not in sections:
+        raise ConfigError(f"unknown config section {section!r} in {dotted!r}{_closest(section, sections)}")
+    types = _field_types(sections[section])
+    if key not in types:
+        raise ConfigError(f"unknown config key {dotted!r}{_closest(key, types, prefix=section + '.')}")
+    setattr(getattr(cfg, section), key, _coerce(dotted, value, types[key]))
+
+
+def _apply_tree(cfg: Config, tree: dict, source: str) -> None:
+    sections = _sections()
+    for section, table in tree.items():
+        if section not in sections:
+            raise ConfigError(f"{source}: unknown config section {section!r}{_closest(section, sections)}")
+        if not isinstance(table, dict):
+            raise ConfigError(f"{source}: {section!r} must be a table [{section}], got {table!r}")
+        for key, value in table.items():
+            if isinstance(value, dict):
+                raise ConfigError(f"{source}: unknown config key '{section}.{key}' (sections are flat)")
+            try:
+                _set(cfg, f"{section}.{key}", value)
+            except ConfigError as err:
+                raise ConfigError(f"{source}: {err}") from None
+
+
+def _parse_value(text: str) -> Any:
+    """A TOML literal; a bare word that is not one (``cuda``, ``runs/x``) is a string."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def apply_overrides(cfg: Config, overrides: Iterable[str]) -> Config:
+    """Apply ``section.key=value`` strings in order, in place; returns ``cfg``.
+
+    Raises:
+        ConfigError: an override without ``=``, an unknown key, or a wrong type.
+    """
+    for item in overrides:
+        if "=" not in item:
+            raise ConfigError(f"override {item!r} must have the form section.key=value")
+        dotted, text = item.split("=", 1)
+        try:
+            _set(cfg, dotted.strip(), _parse_value(text.strip()))
+        except ConfigError as err:
+            raise ConfigError(f"--set {item!r}: {err}") from None
+    return cfg
+
+
+# --------------------------------------------------------------------------------------
+# Value checks
+# --------------------------------------------------------------------------------------
+def validate(cfg: Config) -> Config:
+    """Check every value that a module would reject later, so a run fails before any work.
+
+    Raises:
+        ConfigError: naming the first offending dotted key and the allowed values.
+    """
+
+    def need(ok: bool, key: str, what: str) -> None:
+        if not ok:
+            section, name = key.split(".")
+            raise ConfigError(f"{key} must be {what}, got {getattr(getattr(cfg, section), name)!r}")
+
+    def finite(x) -> bool:
+        return all(math.isfinite(v) for v in (x if isinstance(x, tuple) else (x,)))
+
+    r = cfg.run
+    need(r.loops >= 2, "run.loops", "an integer >= 2 (an HMM needs two time instants)")
+    need(r.device in ("cpu", "cuda") or r.device.startswith("cuda:"), "run.device", '"cpu" or "cuda"')
+    need(r.dtype in ("float64", "float32"), "run.dtype", '"float64" or "float32"')
+    need(r.out != "", "run.out", "a non-empty directory path")
+    need(r.checkpoint_every >= 1, "run.checkpoint_every", "an integer >= 1")
+    need(cfg.input.source in ("sim", "telemetry", "carmen"), "input.source", '"sim", "telemetry" or "carmen"')
+    need(cfg.input.source == "sim" or cfg.input.path != "", "input.path", "a file path when input.source is not \"sim\"")
+    need(cfg.input.unit in ("cm", "m", "mm"), "input.unit", '"cm", "m" or "mm"')
+    s = cfg.sim
+    need(s.world != "", "sim.world", "a world file path")
+    need(s.dt > 0 and finite(s.dt), "sim.dt", "a positive number of seconds")
+    need(s.speed > 0 and finite(s.speed), "sim.speed", "a positive speed")
+    need(s.ir_noise >= 0 and finite(s.ir_noise), "sim.ir_noise", "a number >= 0")
+    b = cfg.robot
+    need(b.wheel_base > 0 and finite(b.wheel_base), "robot.wheel_base", "a positive length")
+    need(b.diameter > 0 and finite(b.diameter), "robot.diameter", "a positive length")
+    need(0 <= b.ir_angle_deg <= 180, "robot.ir_angle_deg", "an angle in [0, 180] degrees")
+    need(finite(b.ir_offset), "robot.ir_offset", "two finite numbers")
+    e = cfg.sensor
+    for name in ("p_occ_hit", "p_free_hit", "p_occ_pass", "p_free_pass"):
+        need(0 < getattr(e, name) < 1, f"sensor.{name}", "a probability in the open interval (0, 1)")
+    need(e.min_range >= 0, "sensor.min_range", "a length >= 0")
+    need(e.max_range > e.min_range and finite(e.max_range), "sensor.max_range", "a finite length > sensor.min_range")
+    need(e.sharp_coef > 0, "sensor.sharp_coef", "a positive number [cm at 1 V]")
+    need(e.sharp_power < 0, "sensor.sharp_power", "a negative exponent")
+    need(e.adc_vref > 0, "sensor.adc_vref", "a positive voltage")
+    need(1 <= e.adc_bits <= 16, "sensor.adc_bits", "an integer in [1, 16]")
+    p = cfg.pose
+    need(all(v > 0 for v in p.motion_noise) and finite(p.motion_noise), "pose.motion_noise", "three positive variances")
+    need(all(v > 0 for v in p.mark_noise) and finite(p.mark_noise), "pose.mark_noise", "three positive variances")
+    need(p.alpha > 0, "pose.alpha", "a positive number")
+    need(p.beta >= 0, "pose.beta", "a number >= 0")
+    need(finite(p.mark) and finite(p.mark_offset), "pose.mark", "three finite numbers")
+    need(p.pose_points != "", "pose.pose_points", "the name of a point set")
+    g = cfg.grid
+    need(finite(g.origin), "grid.origin", "two finite numbers")
+    need(g.resolution > 0 and finite(g.resolution), "grid.resolution", "a positive length")
+    need(all(n >= 1 for n in g.shape), "grid.shape", "two positive integers (H, W)")
+    q = cfg.prior
+    need(q.lengthscale > 0 and finite(q.lengthscale), "prior.lengthscale", "a positive length")
+    need(q.variance > 0 and finite(q.variance), "prior.variance", "a positive number")
+    for name in ("mean_a11", "mean_a22", "init_a"):
+        need(0 < getattr(q, name) < 1, f"prior.{name}", "a probability in the open interval (0, 1)")
+    need(q.kind in ("dense", "fft", "auto"), "prior.kind", '"dense", "fft" or "auto"')
+    f = cfg.fit
+    need(f.solver in ("em", "map", "paper", "independent"), "fit.solver", '"em", "map", "paper" or "independent"')
+    need(f.max_iter >= 1, "fit.max_iter", "an integer >= 1")
+    need(f.tol >= 0 and finite(f.tol), "fit.tol", "a number >= 0")
+    need(f.paper_max_iter_a11 >= 1, "fit.paper_max_iter_a11", "an integer >= 1")
+    need(f.paper_max_iter_a22 >= 1, "fit.paper_max_iter_a22", "an integer >= 1")
+    c = cfg.classify
+    for name in dataclasses.fields(c):
+        need(0 <= getattr(c, name.name) <= 1, f"classify.{name.name}", "a probability in [0, 1]")
+    need(c.unknown_low < c.unknown_high, "classify.unknown_low", "below classify.unknown_high")
+    need(all(t >= 0 for t in cfg.evaluate.table1_targets), "evaluate.table1_targets", "four counts >= 0")
+    return cfg
+
+
+# --------------------------------------------------------------------------------------
+# Loading and writing
+# --------------------------------------------------------------------------------------
+def default_config_path() -> Path:
+    """The packaged ``torchmap/configs/paper.toml`` (editable install, wheel or source tree)."""
+    return Path(str(resources.files("torchmap").joinpath("configs", "paper.toml")))
+
+
+def load_config(path: str | Path | None = None, overrides: Iterable[str] = ()) -> Config:
+    """Defaults, then the TOML file, then the overrides; checked and validated.
+
+    Paths in the file (``sim.world``, ``input.path``) are relative to the file's directory and
+    are returned absolute, so that the resolved config written next to the outputs still
+    points at the same files. Overridden paths are relative to the working directory.
+
+    Args:
+        path: a TOML config file; None means the packaged paper config.
+        overrides: ``section.key=value`` strings applied after the file, in order.
+    Returns:
+        The resolved :class:`Config`.
+    Raises:
+        ConfigError: a missing or malformed file, an unknown key, a wrong type or a bad value.
+    """
+    cfg = Config()
+    file = default_config_path() if path is None else Path(path)
+    try:
+        tree = tomllib.loads(file.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ConfigError(f"config file {str(file)!r} does not exist") from None
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"config file {str(file)!r} is not valid TOML: {err}") from None
+    _apply_tree(cfg, tree, str(file))
+    base = file.resolve().parent
+    for section, key in _RELATIVE_PATHS:
+        value = getattr(getattr(cfg, section), key)
+        if value:
+            setattr(getattr(cfg, section), key, str((base / value).resolve()))
+    overrides = list(overrides)
+    apply_overrides(cfg, overrides)
+    for section, key in _RELATIVE_PATHS:
+        value = getattr(getattr(cfg, section), key)
+        if value and any(o.split("=", 1)[0].strip() == f"{section}.{key}" for o in overrides):
+            setattr(getattr(cfg, section), key, str(Path(value).resolve()))
+    return validate(cfg)
+
+
+def config_to_dict(cfg: Config) -> dict:
+    """The config as a plain nested dict of TOML/JSON types (tuples become lists)."""
+
+    def plain(v):
+        return [plain(x) for x in v] if isinstance(v, (tuple, list)) else v
+
+    return {s: {k: plain(v) for k, v in vars(getattr(cfg, s)).items()} for s in _sections()}
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, float):
+        return repr(v)  # shortest round-trip form; TOML reads 1e-05 and -3.141592653589793
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {v!r} as TOML")
+
+
+def config_to_toml(cfg: Config) -> str:
+    """The resolved config as TOML text that :func:`load_config` reads back to an equal config."""
+    lines = []
+    for section, table in config_to_dict(cfg).items():
+        lines.append(f"[{section}]")
+        lines.extend(f"{k} = {_toml_value(v)}" for k, v in table.items())
+        lines.append("")
+    return "\n".join(lines)
