@@ -1,0 +1,354 @@
+"""CARMEN lidar logs: reading ``FLASER`` lines, cutting time windows, one log-odds grid per window.
+
+A CARMEN ``FLASER`` line is::
+
+    FLASER n r_1 ... r_n x y theta odom_x odom_y odom_theta ipc_timestamp ipc_hostname logger_timestamp
+
+with n ranges in metres, beams spread evenly over 180 degrees from -90 to +90 degrees about
+the laser heading (first and last beam exactly at -90 / +90 degrees, step pi / (n - 1), the
+CARMEN convention), ``x y theta`` the (here SLAM-corrected) laser pose [m, m, rad] and
+``odom_*`` the raw odometry pose, which is not used.
+
+Time: every scan is stamped with its ``ipc_timestamp``, the time the laser module published the
+scan (the closest available stamp to the acquisition time). ``logger_timestamp`` is the time the
+logger wrote it; in the shipped logs the two are equal.
+
+Poses: the corrected poses are treated as exact (known poses, ``pose_points="mean"`` with no
+covariance): the logs carry no pose uncertainty, and a SLAM-corrected pose is accurate to a few
+centimetres, below the 0.1-0.2 m cells used for lidar maps.
+
+Units are metres, seconds and radians throughout this module.
+"""
+
+from __future__ import annotations
+
+import gzip
+import math
+import os
+from collections import Counter
+from dataclasses import dataclass, field
+
+import torch
+
+from torchmap.beam import BeamModel, ScanLayout
+from torchmap.grid import Grid
+
+__all__ = [
+    "LaserScans",
+    "read_carmen",
+    "carmen_beam_angles",
+    "window_indices",
+    "lidar_beam_model",
+    "grid_for_scans",
+    "build_window_grids",
+    "MALFORMED_KINDS",
+]
+
+#: Kinds of skipped ``FLASER`` lines counted by :func:`read_carmen`.
+MALFORMED_KINDS = ("wrong_count", "non_numeric", "non_finite", "other_beam_count")
+
+# Tokens after the ranges: x y theta odom_x odom_y odom_theta ipc_timestamp ipc_hostname logger_timestamp
+_N_TAIL = 9
+
+
+@dataclass(frozen=True)
+class LaserScans:
+    """The laser scans of one log, in time order.
+
+    Attributes:
+        t: (N,) float64 scan times, the ``ipc_timestamp`` of each line  # [s]
+        pose: (N, 3) float64 corrected laser poses (x, y, theta)  # [m, m, rad]
+        ranges: (N, B) float64 raw range readings  # [m]
+        angles: (B,) float64 beam angles relative to the laser heading, -pi/2 .. +pi/2  # [rad]
+        max_reading: the largest reading in the log (the sensor's 'no return' value, 50 m or
+            51.1 m in the shipped logs; nan for an empty log)  # [m]
+        meta: dict: ``path``, ``time_field`` ("ipc_timestamp"), ``n_beams``
+    """
+
+    t: torch.Tensor
+    pose: torch.Tensor
+    ranges: torch.Tensor
+    angles: torch.Tensor
+    max_reading: float
+    meta: dict = field(default_factory=dict)
+
+    @property
+    def n_scans(self) -> int:
+        return int(self.t.shape[0])
+
+    @property
+    def n_beams(self) -> int:
+        return int(self.angles.shape[0])
+
+
+def carmen_beam_angles(n_beams: int) -> torch.Tensor:
+    """Beam angles of an ``n_beams`` CARMEN ``FLASER`` scan: evenly from -pi/2 to +pi/2 inclusive.
+
+    Args:
+        n_beams: number of readings in the scan (180 or 181 in practice)
+    Returns:
+        (n_beams,) float64 angles relative to the laser heading  # [rad]
+    """
+    if int(n_beams) != n_beams or n_beams < 2:
+        raise ValueError(f"n_beams must be an integer >= 2, got {n_beams!r}")
+    return ScanLayout.fan(int(n_beams), math.pi, endpoint=True).beam_angles
+
+
+def _open_text(path: str | os.PathLike):
+    with open(path, "rb") as fh:
+        magic = fh.read(2)
+    if magic == b"\x1f\x8b":
+        return gzip.open(path, "rt", encoding="ascii", errors="replace")
+    return open(path, "rt", encoding="ascii", errors="replace")
+
+
+def _parse_flaser(tokens: list[str]) -> tuple[str, tuple | None]:
+    """Parse the tokens of one FLASER line; return (kind, record or None)."""
+    try:
+        n = int(tokens[1])
+    except (IndexError, ValueError):
+        return "wrong_count", None
+    if n < 2 or len(tokens) != 2 + n + _N_TAIL:
+        return "wrong_count", None
+    try:
+        ranges = [float(v) for v in tokens[2 : 2 + n]]
+        x, y, theta = (float(v) for v in tokens[2 + n : 5 + n])
+        t_ipc = float(tokens[2 + n + 6])
+        float(tokens[2 + n + 8])  # the logger timestamp must be a number too
+    except ValueError:
+        return "non_numeric", None
+    values = ranges + [x, y, theta, t_ipc]
+    if not all(math.isfinite(v) for v in values):
+        return "non_finite", None
+    return "ok", (n, t_ipc, (x, y, theta), ranges)
+
+
+def read_carmen(path: str | os.PathLike) -> tuple[LaserScans, dict]:
+    """Read the ``FLASER`` scans of a CARMEN log (plain text or gzip, detected by content).
+
+    Malformed ``FLASER`` lines are counted by kind and skipped, never raised on:
+    ``wrong_count`` (beam count not an integer >= 2, or the number of tokens is not
+    ``n + 11``, which includes lines cut short), ``non_numeric`` (a range, pose or timestamp
+    field that is not a number), ``non_finite`` (NaN or inf in a range, the pose or the
+    time). A log that mixes beam counts keeps the scans of its most common count (the first
+    one seen on a tie) and counts the others as ``other_beam_count``: one scan layout per log
+    keeps the grid builder batched, and real logs mix counts only when a second laser or a
+    reconfiguration is involved, which a user should split by hand. A gzip file cut short is
+    read up to the cut and counted as ``truncated_gzip``. Scans are sorted by time (stable).
+
+    Args:
+        path: the log file
+    Returns:
+        scans: :class:`LaserScans`
+        counts: dict of int: ``lines`` (all lines read), ``flaser`` (FLASER lines), ``scans``
+            (kept), one entry per malformed kind in :data:`MALFORMED_KINDS`, ``other_messages``
+            (ODOM, PARAM, ... lines, ignored), ``comments`` (``#`` and blank lines),
+            ``truncated_gzip`` (0 or 1)
+    Raises:
+        ValueError: if ``path`` is not an existing file.
+    """
+    if not os.path.isfile(path):
+        raise ValueError(f"path must be an existing CARMEN log file, got {str(path)!r}")
+    counts = {"lines": 0, "flaser": 0, "scans": 0, "other_messages": 0, "comments": 0, "truncated_gzip": 0}
+    counts.update({k: 0 for k in MALFORMED_KINDS})
+    records = []
+    with _open_text(path) as fh:
+        try:
+            for line in fh:
+                counts["lines"] += 1
+                tokens = line.split()
+                if not tokens or tokens[0].startswith("#"):
+                    counts["comments"] += 1
+                    continue
+                if tokens[0] != "FLASER":
+                    counts["other_messages"] += 1
+                    continue
+                counts["flaser"] += 1
+                kind, rec = _parse_flaser(tokens)
+                if rec is None:
+                    counts[kind] += 1
+                else:
+                    records.append(rec)
+        except (EOFError, gzip.BadGzipFile):
+            counts["truncated_gzip"] = 1
+
+    by_n = Counter(r[0] for r in records)
+    if records:
+        # most_common keeps insertion order on ties, so the first count seen wins a tie.
+        n_keep = by_n.most_common(1)[0][0]
+        counts["other_beam_count"] = sum(c for n, c in by_n.items() if n != n_keep)
+        records = [r for r in records if r[0] == n_keep]
+    else:
+        n_keep = 180  # the shipped logs' count; only used to shape the empty tensors
+    counts["scans"] = len(records)
+
+    t = torch.tensor([r[1] for r in records], dtype=torch.float64)
+    pose = torch.tensor([r[2] for r in records], dtype=torch.float64).reshape(-1, 3)
+    ranges = torch.tensor([r[3] for r in records], dtype=torch.float64).reshape(-1, n_keep)
+    order = torch.argsort(t, stable=True)
+    t, pose, ranges = t[order], pose[order], ranges[order]
+    max_reading = float(ranges.max()) if ranges.numel() else float("nan")
+    scans = LaserScans(
+        t=t,
+        pose=pose,
+        ranges=ranges,
+        angles=carmen_beam_angles(n_keep),
+        max_reading=max_reading,
+        meta={"path": str(path), "time_field": "ipc_timestamp", "n_beams": n_keep},
+    )
+    return scans, counts
+
+
+def window_indices(t: torch.Tensor, window: float = 120.0, *, keep_empty: bool = True) -> list[torch.Tensor]:
+    """Split scan times into fixed windows of ``window`` seconds from the first scan.
+
+    Window k holds the scans with ``t0 + k * window <= t < t0 + (k + 1) * window``, t0 = t.min().
+    Empty windows are kept by default: a window is one step of every cell's Markov chain, so
+    dropping an empty one would silently make that step twice as long; an empty window gives
+    an all-zero log-odds grid, which is exactly "not observed" for the HMM.
+
+    Args:
+        t: (N,) scan times  # [s]
+        window: window length  # [s], > 0
+        keep_empty: keep windows holding no scan (True) or drop them (False)
+    Returns:
+        list of (n_k,) int64 index tensors into ``t``, in time order (indices sorted)
+    Raises:
+        ValueError: if ``t`` is not a finite 1-D tensor or ``window`` is not positive.
+    """
+    t = torch.as_tensor(t, dtype=torch.float64)
+    if t.ndim != 1 or not bool(torch.isfinite(t).all()):
+        raise ValueError(f"t must be a finite (N,) tensor of times, got shape {tuple(t.shape)}")
+    if not (isinstance(window, (int, float)) and math.isfinite(window) and window > 0):
+        raise ValueError(f"window must be a positive number of seconds, got {window!r}")
+    if t.numel() == 0:
+        return []
+    k = torch.floor((t - t.min()) / window).to(torch.int64)  # (N,) window of each scan
+    n_windows = int(k.max()) + 1
+    order = torch.argsort(k, stable=True)
+    sizes = torch.bincount(k, minlength=n_windows).tolist()
+    parts = [torch.sort(p).values for p in torch.split(order, sizes)]
+    if not keep_empty:
+        parts = [p for p in parts if p.numel() > 0]
+    return parts
+
+
+def lidar_beam_model(
+    *,
+    p_occ_hit: float = 0.7,
+    p_free_hit: float = 0.3,
+    p_occ_pass: float = 0.4,
+    p_free_pass: float = 0.6,
+    min_range: float = 0.05,
+    max_range: float = 15.0,
+) -> BeamModel:
+    """The beam model with lidar defaults (metres).
+
+    Why these defaults: a 180-beam scan every few seconds puts tens of beams through a cell in
+    one window and those beams are far from independent (same pose error, same surface), so the
+    per-beam evidence must be mild; hit 0.7 / 0.3 and pass 0.4 / 0.6 (log-odds +0.85 / -0.41,
+    the usual lidar occupancy-grid values) keep one window's log-odds in the tens, not the
+    hundreds the paper's IR values (0.998 / 0.008) would give. ``max_range`` = 15 m: 96 % of the
+    shipped logs' readings are shorter, longer rays are the least accurate (angular error grows
+    with range) and cost the most cells to trace; readings >= 15 m, including the 50 / 51.1 m
+    'no return' values, become free rays of 15 m with no hit. ``min_range`` = 0.05 m drops only
+    zero / garbage readings (the logs' shortest reading is 0.32 m).
+
+    Returns:
+        BeamModel
+    """
+    return BeamModel(
+        p_occ_hit=p_occ_hit,
+        p_free_hit=p_free_hit,
+        p_occ_pass=p_occ_pass,
+        p_free_pass=p_free_pass,
+        min_range=min_range,
+        max_range=max_range,
+    )
+
+
+def grid_for_scans(scans: LaserScans, *, resolution: float = 0.2, margin: float = 15.0) -> Grid:
+    """The grid covering every laser pose plus ``margin`` on each side.
+
+    Args:
+        scans: the scans
+        resolution: cell side  # [m]
+        margin: extra border around the poses' bounding box, normally the modelling
+            max_range so that every traced ray stays on the grid  # [m]
+    Returns:
+        Grid
+    Raises:
+        ValueError: if there are no scans, or resolution / margin are not positive / >= 0.
+    """
+    if scans.n_scans == 0:
+        raise ValueError("scans must hold at least one scan to size a grid")
+    if not (resolution > 0 and math.isfinite(resolution)):
+        raise ValueError(f"resolution must be a positive number of metres, got {resolution!r}")
+    if not (margin >= 0 and math.isfinite(margin)):
+        raise ValueError(f"margin must be a non-negative number of metres, got {margin!r}")
+    lo = scans.pose[:, :2].min(dim=0).values - margin
+    hi = scans.pose[:, :2].max(dim=0).values + margin
+    return Grid.covering(float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]), resolution)
+
+
+def build_window_grids(
+    scans: LaserScans,
+    windows: list[torch.Tensor],
+    grid: Grid,
+    model: BeamModel,
+    *,
+    beam_step: int = 1,
+    scan_chunk: int = 64,
+) -> tuple[torch.Tensor, dict]:
+    """One log-odds grid per time window, with the corrected poses taken as exact.
+
+    Every scan of window k is traced through ``model`` by :func:`torchmap.loopgrid.loop_log_odds`
+    with no pose covariance (``pose_points="mean"``) and the laser at the pose itself (mount
+    (0, 0, 0)); the window's grid is the sum of its scans' log-odds (independent beams, eq 1).
+    Scans of a window are traced ``scan_chunk`` at a time to bound memory; log-odds add, so the
+    result does not depend on the chunking.
+
+    Args:
+        scans: the scans of one log
+        windows: list of T index tensors into the scans (from :func:`window_indices`)
+        grid: the grid  # [m]
+        model: the beam model (metres)
+        beam_step: use every ``beam_step``-th beam (1 = all)
+        scan_chunk: scans traced at once
+    Returns:
+        log_odds: (T, H, W) float64, 0 where a window did not observe a cell
+        stats: dict: ``n_scans`` (T,) list of scans per window, ``n_beams`` beams per scan used,
+            ``readings`` summed beam-reading counts from the beam model (hits, no_return, ...)
+    Raises:
+        ValueError: on a bad ``beam_step`` / ``scan_chunk`` or an index outside the scans.
+    """
+    from torchmap.loopgrid import loop_log_odds
+
+    if int(beam_step) != beam_step or beam_step < 1:
+        raise ValueError(f"beam_step must be a positive integer, got {beam_step!r}")
+    if int(scan_chunk) != scan_chunk or scan_chunk < 1:
+        raise ValueError(f"scan_chunk must be a positive integer, got {scan_chunk!r}")
+    angles = scans.angles[::beam_step]  # (B',)
+    ranges_all = scans.ranges[:, ::beam_step]  # (N, B')
+    mounts = torch.zeros(angles.shape[0], 3, dtype=torch.float64)  # laser at the logged pose
+    H, W = grid.shape
+    out = torch.zeros(len(windows), H, W, dtype=torch.float64)
+    readings: Counter = Counter()
+    for k, idx in enumerate(windows):
+        idx = torch.as_tensor(idx, dtype=torch.int64)
+        if idx.numel() and (int(idx.min()) < 0 or int(idx.max()) >= scans.n_scans):
+            raise ValueError(f"windows[{k}] holds indices outside [0, {scans.n_scans})")
+        for chunk in torch.split(idx, int(scan_chunk)):
+            L, st = loop_log_odds(
+                grid, scans.pose[chunk], None, ranges_all[chunk], angles, mounts, model, pose_points="mean"
+            )
+            out[k] += L
+            for key, v in (st.get("readings", {}) if isinstance(st, dict) else {}).items():
+                if isinstance(v, (int, float)):
+                    readings[key] += v
+    stats = {
+        "n_scans": [int(torch.as_tensor(w).numel()) for w in windows],
+        "n_beams": int(angles.shape[0]),
+        "readings": dict(readings),
+    }
+    return out, stats

@@ -1,0 +1,320 @@
+"""Held-out prediction on real data, without ground truth: how well does a map predict the future?
+
+For every evaluation window t, each model predicts every cell's occupancy probability in
+window t from windows ``0 .. t-1`` only, and the prediction is scored against window t's own
+confident observations: the cells with ``|L_t| > threshold``, labelled 1 (occupied) where
+``L_t > 0`` and 0 (free) where ``L_t < 0``.
+
+Protocol (stated, and cheaper than a refit per t): the HMM parameters are fitted once on the
+*training* windows ``0 .. n_train-1`` (default: the first half), then every window
+``t >= n_train`` is predicted by forward filtering through windows ``0 .. t-1`` with those
+fixed parameters and one transition: ``p(occ at t) = sum_i p(m_{t-1} = i | y_0..y_{t-1}) A[i, 0]``.
+No parameter ever sees an evaluation window; the filter only sees the past.
+
+Three models:
+
+* ``static``: the classical occupancy grid of all earlier windows, ``p = sigmoid(sum_{s<t} L_s)``;
+* ``independent``: per-cell HMM without prior (closed-form per-cell EM, eqs 18-19), via
+  ``estimate.fit_map(solver="independent")``;
+* ``grf``: torchmap's GRF-HMM, ``estimate.fit_map(solver="em")``.
+
+Scores are pooled over all (cell, window) pairs of the evaluation windows: ROC AUC (ties by
+average ranks), log-loss and Brier score, with every prediction clipped to ``[eps, 1 - eps]``
+(``eps = 1e-6`` by default) before the log-loss and Brier score so that an over-confident wrong
+prediction costs ``-log(eps) = 13.8`` nats rather than infinity; the AUC ranks the unclipped
+predictions.
+
+The forward filter is :func:`torchmap.hmm.forward_filter` (normalised log-space forward messages).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import torch
+
+from torchmap.grid import Grid
+from torchmap.hmm import forward_filter, log_emission_from_log_odds, log_transition_from_logits
+
+__all__ = [
+    "MODELS",
+    "roc_auc",
+    "log_loss",
+    "brier_score",
+    "score_predictions",
+    "predict_static",
+    "predict_hmm",
+    "heldout_evaluation",
+    "plot_heldout_logloss",
+]
+
+#: The models compared, in report order.
+MODELS = ("static", "independent", "grf")
+
+
+# --------------------------------------------------------------------------------------
+# Scores
+# --------------------------------------------------------------------------------------
+def _check_scores_labels(scores, labels, name: str = "scores"):
+    s = torch.as_tensor(scores, dtype=torch.float64).reshape(-1)
+    y = torch.as_tensor(labels).reshape(-1)
+    if s.shape != y.shape:
+        raise ValueError(f"{name} and labels must have the same number of elements, got {s.numel()} and {y.numel()}")
+    if not bool(torch.isfinite(s).all()):
+        raise ValueError(f"{name} must be finite")
+    y = y.to(torch.float64)
+    if not bool(((y == 0) | (y == 1)).all()):
+        raise ValueError("labels must hold only 0 and 1 (or False / True)")
+    return s, y
+
+
+def roc_auc(scores: torch.Tensor, labels: torch.Tensor) -> float:
+    """Area under the ROC curve by the Mann-Whitney statistic, ties counted by average ranks.
+
+    AUC = (R_1 - n_1 (n_1 + 1) / 2) / (n_1 n_0) where R_1 is the sum of the (average) ranks of
+    the positives among all scores: a tie between a positive and a negative counts 1/2.
+
+    Args:
+        scores: (n,) any real scores (higher = more likely positive)
+        labels: (n,) 0 / 1 (or bool)
+    Returns:
+        the AUC in [0, 1]; nan when one class is absent (the AUC is undefined then)
+    Raises:
+        ValueError: shapes differ, non-finite scores or labels other than 0 / 1.
+    """
+    s, y = _check_scores_labels(scores, labels)
+    n1 = float(y.sum())
+    n0 = float(y.numel()) - n1
+    if n1 == 0 or n0 == 0:
+        return float("nan")
+    sorted_s, order = torch.sort(s)
+    _, inverse, group_sizes = torch.unique_consecutive(sorted_s, return_inverse=True, return_counts=True)
+    # 1-based rank of the last member of each tie group, minus half the group's spread.
+    last = torch.cumsum(group_sizes, 0).to(torch.float64)
+    avg_rank = last - (group_sizes.to(torch.float64) - 1.0) / 2.0  # (G,)
+    ranks_sorted = avg_rank[inverse]  # (n,) ranks in sorted order
+    r1 = float((ranks_sorted * y[order]).sum())
+    return (r1 - n1 * (n1 + 1.0) / 2.0) / (n1 * n0)
+
+
+def log_loss(p: torch.Tensor, labels: torch.Tensor, *, eps: float = 1e-6) -> float:
+    """Mean negative log-likelihood of 0 / 1 labels under predictions clipped to [eps, 1 - eps].
+
+    Args:
+        p: (n,) predicted probabilities of label 1
+        labels: (n,) 0 / 1
+        eps: clipping  # in (0, 0.5)
+    Returns:
+        mean of ``-(y log p + (1 - y) log(1 - p))`` [nats]; nan for n = 0
+    """
+    if not (0.0 < eps < 0.5):
+        raise ValueError(f"eps must be in (0, 0.5), got {eps!r}")
+    q, y = _check_scores_labels(p, labels, "p")
+    if q.numel() == 0:
+        return float("nan")
+    q = q.clamp(eps, 1.0 - eps)
+    return float(-(y * torch.log(q) + (1.0 - y) * torch.log1p(-q)).mean())
+
+
+def brier_score(p: torch.Tensor, labels: torch.Tensor, *, eps: float = 1e-6) -> float:
+    """Mean squared error of predictions clipped to [eps, 1 - eps] against 0 / 1 labels.
+
+    Args:
+        p: (n,) predicted probabilities of label 1
+        labels: (n,) 0 / 1
+        eps: clipping, the same as for :func:`log_loss` so that both score the same numbers
+    Returns:
+        mean of ``(p - y)^2``; nan for n = 0
+    """
+    if not (0.0 < eps < 0.5):
+        raise ValueError(f"eps must be in (0, 0.5), got {eps!r}")
+    q, y = _check_scores_labels(p, labels, "p")
+    if q.numel() == 0:
+        return float("nan")
+    return float(((q.clamp(eps, 1.0 - eps) - y) ** 2).mean())
+
+
+def score_predictions(p: torch.Tensor, labels: torch.Tensor, *, eps: float = 1e-6) -> dict:
+    """AUC, log-loss and Brier score of one set of predictions.
+
+    Args:
+        p: (n,) predicted probabilities of label 1 (occupied)
+        labels: (n,) 0 / 1
+        eps: clipping of the predictions
+    Returns:
+        ``{"auc", "logloss", "brier", "n"}``
+    """
+    return {
+        # AUC only ranks, so it is taken on the unclipped predictions (clipping would create ties).
+        "auc": roc_auc(p, labels),
+        "logloss": log_loss(p, labels, eps=eps),
+        "brier": brier_score(p, labels, eps=eps),
+        "n": int(torch.as_tensor(labels).numel()),
+    }
+
+
+# --------------------------------------------------------------------------------------
+# The models' one-step-ahead predictions
+# --------------------------------------------------------------------------------------
+def _check_log_odds(log_odds) -> torch.Tensor:
+    L = torch.as_tensor(log_odds)
+    if L.ndim != 3 or not L.is_floating_point():
+        raise ValueError(f"log_odds must be a float (T, H, W) tensor, got {tuple(L.shape)} {L.dtype}")
+    if not bool(torch.isfinite(L).all()):
+        raise ValueError("log_odds must be finite (0 marks an unobserved cell)")
+    return L
+
+
+def predict_static(log_odds: torch.Tensor) -> torch.Tensor:
+    """Static occupancy-grid prediction of every window from all earlier ones.
+
+    Args:
+        log_odds: (T, H, W) per-window log-odds
+    Returns:
+        (T, H, W) ``p[t] = sigmoid(sum_{s<t} L_s)`` (0.5 for t = 0), unclipped
+    """
+    L = _check_log_odds(log_odds)
+    past = torch.cumsum(L, dim=0) - L  # exclusive cumulative sum: windows s < t
+    return torch.sigmoid(past)
+
+
+def predict_hmm(
+    log_odds: torch.Tensor, logit_a11: torch.Tensor, logit_a22: torch.Tensor, rho: torch.Tensor
+) -> torch.Tensor:
+    """One-step-ahead HMM prediction of every window from all earlier ones, fixed parameters.
+
+    ``p[0] = rho``; for t >= 1, ``p[t] = sum_i f_{t-1}(i) A[i, 0]`` where
+    ``f_{t-1}(i) = p(m_{t-1} = i | y_0..y_{t-1})`` is the forward filter (normalised emissions
+    ``logsigmoid(+-L)``, state 0 = occupied). Only windows before t enter ``p[t]``.
+
+    Args:
+        log_odds: (T, H, W) per-window log-odds
+        logit_a11: (H, W) logit of P(occupied -> occupied)
+        logit_a22: (H, W) logit of P(free -> free)
+        rho: (H, W) initial occupancy probability P(m_0 = occupied), in [0, 1]
+    Returns:
+        (T, H, W) predicted P(occupied in window t | windows < t)
+    """
+    L = _check_log_odds(log_odds)
+    T, H, W = L.shape
+    for name, v in (("logit_a11", logit_a11), ("logit_a22", logit_a22), ("rho", rho)):
+        if torch.as_tensor(v).shape != (H, W):
+            raise ValueError(f"{name} must be (H, W) = {(H, W)}, got {tuple(torch.as_tensor(v).shape)}")
+    rho = torch.as_tensor(rho, dtype=L.dtype)
+    if not bool(((rho >= 0) & (rho <= 1)).all()):
+        raise ValueError("rho must hold probabilities in [0, 1]")
+    log_e = log_emission_from_log_odds(L.permute(1, 2, 0))  # (H, W, T, 2)
+    log_A = log_transition_from_logits(torch.as_tensor(logit_a11, dtype=L.dtype), torch.as_tensor(logit_a22, dtype=L.dtype))  # (H, W, 2, 2)
+    log_init = torch.stack([torch.log(rho), torch.log1p(-rho)], dim=-1)  # (H, W, 2)
+    log_f = forward_filter(log_e, log_A, log_init)  # (H, W, T, 2)
+    # log p(m_t = occ | y_<t) = logsumexp_i log f_{t-1}(i) + log A(i, 0)
+    log_pred = torch.logsumexp(log_f[..., :-1, :] + log_A[..., None, :, 0], dim=-1)  # (H, W, T-1)
+    pred = torch.cat([rho[..., None], torch.exp(log_pred)], dim=-1)  # (H, W, T)
+    return pred.permute(2, 0, 1).contiguous()
+
+
+# --------------------------------------------------------------------------------------
+# The evaluation
+# --------------------------------------------------------------------------------------
+def heldout_evaluation(
+    log_odds: torch.Tensor,
+    grid: Grid,
+    *,
+    n_train: int | None = None,
+    threshold: float = 2.0,
+    eps: float = 1e-6,
+    models: tuple[str, ...] = MODELS,
+    fit_kwargs: dict | None = None,
+) -> dict:
+    """Fit on the training windows, predict every later window from its past, score all models.
+
+    Args:
+        log_odds: (T, H, W) per-window log-odds, T >= 2
+        grid: the grid of ``log_odds``
+        n_train: number of training windows (parameters are fitted on windows < n_train and
+            windows n_train..T-1 are scored); default ``T // 2``, at least 1
+        threshold: a cell is a confident observation of window t when ``|L_t| > threshold``
+        eps: predictions are clipped to [eps, 1 - eps] before scoring
+        models: which of :data:`MODELS` to run
+        fit_kwargs: extra keyword arguments for ``estimate.fit_map`` (lengthscale [m],
+            variance, mean_a11, mean_a22, max_iter, tol, ...), shared by both HMM models
+    Returns:
+        dict: ``{"heldout": {model: {"auc", "logloss", "brier", "n"}}, "per_window": {"t": [...],
+        "n": [...], model: [log-loss per window]}, "fit_seconds": {model: s}, "protocol": {...}}``
+        and ``"maps"``: ``{model: DynamicMap}`` for the HMM models (not JSON: drop it to save).
+    Raises:
+        ValueError: on bad shapes or arguments.
+    """
+    from torchmap.estimate import fit_map
+
+    L = _check_log_odds(log_odds)
+    T = L.shape[0]
+    if tuple(grid.shape) != tuple(L.shape[1:]):
+        raise ValueError(f"grid.shape {grid.shape} must equal log_odds.shape[1:] {tuple(L.shape[1:])}")
+    if T < 2:
+        raise ValueError(f"log_odds must hold at least 2 windows, got T = {T}")
+    if n_train is None:
+        n_train = max(1, T // 2)
+    if int(n_train) != n_train or not (1 <= n_train < T):
+        raise ValueError(f"n_train must be an integer in [1, T) = [1, {T}), got {n_train!r}")
+    if not (threshold >= 0 and math.isfinite(threshold)):
+        raise ValueError(f"threshold must be a non-negative number, got {threshold!r}")
+    unknown = [m for m in models if m not in MODELS]
+    if unknown or not models:
+        raise ValueError(f"models must be a non-empty subset of {MODELS}, got {models!r}")
+    fit_kwargs = dict(fit_kwargs or {})
+
+    preds: dict[str, torch.Tensor] = {}
+    fit_seconds: dict[str, float] = {}
+    maps = {}
+    for name in models:
+        t0 = time.perf_counter()
+        if name == "static":
+            preds[name] = predict_static(L)
+        else:
+            solver = "independent" if name == "independent" else "em"
+            dm = fit_map(L[:n_train], grid, solver=solver, **fit_kwargs)
+            maps[name] = dm
+            preds[name] = predict_hmm(L, dm.logit_a11, dm.logit_a22, dm.rho)
+        fit_seconds[name] = time.perf_counter() - t0
+
+    eval_t = list(range(int(n_train), T))
+    mask = L[eval_t].abs() > threshold  # (T_eval, H, W) confident observations
+    labels = (L[eval_t] > 0)[mask]
+    heldout = {name: score_predictions(preds[name][eval_t][mask], labels, eps=eps) for name in models}
+    per_window = {"t": eval_t, "n": [int(m.sum()) for m in mask]}
+    for name in models:
+        per_window[name] = [
+            log_loss(preds[name][t][m], (L[t] > 0)[m], eps=eps) for t, m in zip(eval_t, mask)
+        ]
+    return {
+        "heldout": heldout,
+        "per_window": per_window,
+        "fit_seconds": fit_seconds,
+        "protocol": {"n_windows": T, "n_train": int(n_train), "threshold": float(threshold), "eps": float(eps)},
+        "maps": maps,
+    }
+
+
+def plot_heldout_logloss(ax, per_window: dict, *, title: str | None = None):
+    """Per-window held-out log-loss of each model (pure: draws on ``ax`` only).
+
+    Args:
+        ax: a matplotlib Axes
+        per_window: the ``"per_window"`` entry of :func:`heldout_evaluation`
+        title: optional axes title
+    Returns:
+        ax
+    """
+    t = per_window["t"]
+    for name, marker in zip(MODELS, ("s", "o", "^")):
+        if name in per_window:
+            ax.plot(t, per_window[name], marker=marker, label=name)
+    ax.set_xlabel("window t")
+    ax.set_ylabel("held-out log-loss [nats]")
+    ax.grid(True, alpha=0.3)
+    ax.legend()
+    if title:
+        ax.set_title(title)
+    return ax
