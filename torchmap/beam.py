@@ -28,7 +28,9 @@ __all__ = [
     "BeamModel",
     "BeamReadings",
     "ScanLayout",
+    "compose_poses",
     "sensor_poses",
+    "ray_segments",
     "beam_segments",
 ]
 
@@ -347,6 +349,21 @@ def _as_mounts(mounts, n_beams: int) -> torch.Tensor:
     return m
 
 
+def compose_poses(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Pose composition ``a (+) b``: pose b, given in the frame of pose a, in a's parent frame.
+
+    Args:
+        a: (..., 3) poses (x, y, phi)  # [unit, unit, rad]
+        b: (..., 3) poses relative to a, broadcast against a
+    Returns:
+        (..., 3) composed poses (heading not wrapped)
+    """
+    c, s = torch.cos(a[..., 2]), torch.sin(a[..., 2])
+    x = a[..., 0] + c * b[..., 0] - s * b[..., 1]
+    y = a[..., 1] + s * b[..., 0] + c * b[..., 1]
+    return torch.stack(torch.broadcast_tensors(x, y, a[..., 2] + b[..., 2]), dim=-1)
+
+
 def sensor_poses(pose: torch.Tensor, mounts: torch.Tensor) -> torch.Tensor:
     """World pose of every beam's sensor: ``pose (+) mount``.
 
@@ -356,10 +373,25 @@ def sensor_poses(pose: torch.Tensor, mounts: torch.Tensor) -> torch.Tensor:
     Returns:
         (..., B, 3) sensor poses in the world (heading not wrapped)
     """
-    x, y, phi = pose[..., 0, None], pose[..., 1, None], pose[..., 2, None]  # (..., 1)
-    c, s = torch.cos(phi), torch.sin(phi)
-    mx, my, ma = mounts[:, 0], mounts[:, 1], mounts[:, 2]  # (B,)
-    return torch.stack([x + c * mx - s * my, y + s * mx + c * my, phi + ma], dim=-1)
+    return compose_poses(pose[..., None, :], mounts)
+
+
+def ray_segments(
+    sensor_pose: torch.Tensor, beam_angle: torch.Tensor, length: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Start and end of rays leaving sensors: ``sensor (+) (length along beam_angle)``.
+
+    Args:
+        sensor_pose: (..., 3) sensor poses in the world  # [unit, unit, rad]
+        beam_angle: (...) beam angles relative to the sensor heading  # [rad]
+        length: (...) ray lengths  # [unit]
+    Returns:
+        start: (..., 2), end: (..., 2) world points  # [unit]
+    """
+    direction = sensor_pose[..., 2] + beam_angle
+    start = sensor_pose[..., :2]
+    end = start + length[..., None] * torch.stack([torch.cos(direction), torch.sin(direction)], dim=-1)
+    return start, end
 
 
 def beam_segments(
@@ -375,8 +407,4 @@ def beam_segments(
     Returns:
         start: (..., B, 2), end: (..., B, 2) world points  # [unit]
     """
-    sp = sensor_poses(pose, mounts)  # (..., B, 3)
-    direction = sp[..., 2] + beam_angles  # (..., B)
-    start = sp[..., :2]
-    end = start + length[..., None] * torch.stack([torch.cos(direction), torch.sin(direction)], dim=-1)
-    return start, end
+    return ray_segments(sensor_poses(pose, mounts), beam_angles, length)

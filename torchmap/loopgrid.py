@@ -1,0 +1,275 @@
+"""Per-loop log-odds grids: one loop's poses and range readings -> L (H, W) (eqs 1, 74/75, 97).
+
+For each beam reading z and cell c the paper's beam model gives p(z | m_c = occ) and
+p(z | m_c = free) at a known pose. With an uncertain pose (Section 5) the likelihood is mixed
+over a weighted set of pose points P_i, *separately* for the two states and per (beam, cell)::
+
+    p(z | occ)  = sum_i w_i p(z | occ,  P_i)        (0.5 where P_i's beam misses the cell)
+    p(z | free) = sum_i w_i p(z | free, P_i)
+    L[c]        = sum over beams of  log p(z | occ) - log p(z | free)
+
+The weights must be positive: the paper's eq 97 uses the smoother's alpha = 1e-5 weights
+(central weight about -1e10), and a mixture with those leaves [0, 1] as soon as one point's
+beam crosses a cell border the others do not. Here the default point set is the scaled
+sigma points with alpha = 1, beta = 0, kappa = 0 ("merwe1"): ``Wm_0 = 0`` and six points of
+weight 1/6 at ``mean +- sqrt(3) S_i`` (S S^T = cov). Those six carry the pose mean and
+covariance exactly; the zero-weight central point is dropped (it would add nothing). A pose
+whose covariance is exactly zero uses its mean alone with weight 1, so a loop with zero
+covariance gives bit for bit the plain, known-pose model.
+
+L = 0 exactly for cells no beam reached: the paper's "not observed" (end of Section 3.2).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import torch
+
+from torchmap.beam import BeamModel, compose_poses, ray_segments, traverse
+from torchmap.grid import Grid
+from torchmap.sigma import MerweSigmaPoints, check_covariance
+
+__all__ = ["POSE_POINTS", "pose_point_set", "loop_log_odds", "stack_loops"]
+
+#: Named pose point sets accepted by ``pose_points`` (an int n means n random samples).
+POSE_POINTS = ("merwe1", "mean")
+
+
+def pose_point_set(
+    pose_mean: torch.Tensor,
+    pose_cov: torch.Tensor | None,
+    pose_points: str | int = "merwe1",
+    *,
+    generator: torch.Generator | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Positive-weight pose points for the mixture of eq 74/75.
+
+    Args:
+        pose_mean: (P, 3) pose means (x, y, phi)  # [unit, unit, rad]
+        pose_cov: (P, 3, 3) symmetric PSD covariances, or None (= zero covariance)
+        pose_points: "merwe1" (the 7 scaled sigma points of alpha = 1, beta = 0, kappa = 0:
+            the centre with weight 0, which :func:`loop_log_odds` skips, and 6 points of
+            weight 1/6), "mean" (the mean alone, weight 1; the
+            covariance is ignored), or an int n >= 1 (n Gaussian samples, weights 1/n, drawn
+            with ``generator``)
+        generator: random generator for the sampled set
+    Returns:
+        points: (P, K, 3) pose points
+        weights: (P, K) non-negative weights, each row sums to 1; zero weights mark unused
+            points (poses with exactly zero covariance keep only point 0 = the mean)
+    Raises:
+        ValueError: bad shapes, non-finite means, a covariance that is not symmetric PSD, or
+            an unknown ``pose_points``.
+    """
+    mean = torch.as_tensor(pose_mean, dtype=torch.float64)
+    if mean.ndim != 2 or mean.shape[-1] != 3:
+        raise ValueError(f"pose_mean must be (P, 3) poses (x, y, phi), got shape {tuple(mean.shape)}")
+    if not bool(torch.isfinite(mean).all()):
+        raise ValueError("pose_mean must be finite (found NaN or inf)")
+    P = mean.shape[0]
+    if isinstance(pose_points, bool) or not (pose_points in POSE_POINTS or isinstance(pose_points, int)):
+        raise ValueError(f"pose_points must be one of {POSE_POINTS} or a positive int, got {pose_points!r}")
+    if isinstance(pose_points, int) and pose_points < 1:
+        raise ValueError(f"pose_points as a sample count must be >= 1, got {pose_points}")
+    if pose_points == "mean":
+        return mean[:, None, :], torch.ones(P, 1, dtype=torch.float64)
+    if pose_cov is None:
+        cov = torch.zeros(P, 3, 3, dtype=torch.float64)
+    else:
+        cov = torch.as_tensor(pose_cov, dtype=torch.float64)
+        if cov.shape != (P, 3, 3):
+            raise ValueError(f"pose_cov must be (P, 3, 3) = ({P}, 3, 3) or None, got shape {tuple(cov.shape)}")
+        cov = check_covariance(cov, "pose_cov")  # symmetrised; ValueError if not PSD
+    zero = (cov == 0).flatten(1).all(dim=1)  # (P,)
+
+    if pose_points == "merwe1":
+        sp = MerweSigmaPoints(3, alpha=1.0, beta=0.0, kappa=0.0)
+        pts = sp.points(mean, cov)  # (P, 7, 3); point 0 the mean, Wm_0 = 0
+        w = sp.Wm.to(mean).expand(P, -1).clone()  # (P, 7) = [0, 1/6, ..., 1/6]
+    else:
+        n = int(pose_points)
+        eig, vec = torch.linalg.eigh(cov)
+        root = vec * eig.clamp_min(0.0).sqrt()[:, None, :]  # (P, 3, 3), root root^T = cov
+        z = torch.randn(P, n, 3, dtype=torch.float64, generator=generator)
+        pts = mean[:, None, :] + z @ root.transpose(-1, -2)  # (P, n, 3)
+        # Point 0 of a zero-covariance pose is then the mean exactly (root = 0).
+        w = torch.full((P, n), 1.0 / n, dtype=torch.float64)
+    # Zero covariance: the mean alone, weight 1 (exactly the known-pose model).
+    w_zero = torch.zeros_like(w)
+    w_zero[:, 0] = 1.0
+    pts = torch.where(zero[:, None, None], mean[:, None, :], pts)
+    w = torch.where(zero[:, None], w_zero, w)
+    return pts, w
+
+
+def loop_log_odds(
+    grid: Grid,
+    pose_mean: torch.Tensor,
+    pose_cov: torch.Tensor | None,
+    ranges: torch.Tensor,
+    beam_angles: torch.Tensor,
+    mounts: torch.Tensor,
+    model: BeamModel,
+    *,
+    pose_points: str | int = "merwe1",
+    generator: torch.Generator | None = None,
+    max_chunk_entries: int = 2_000_000,
+) -> tuple[torch.Tensor, dict]:
+    """One loop's log-odds grid with pose uncertainty mixed in (eq 74/75/97).
+
+    Every valid reading is traced from every pose point of its pose (all rays of the loop at
+    once, in chunks of readings); per (reading, cell) the weighted probabilities of the points
+    whose ray reached the cell are summed and the rest of the weight counts 0.5. The log-ratio
+    of the two mixtures is then summed over readings per cell.
+
+    Args:
+        grid: the grid
+        pose_mean: (P, 3) robot poses (x, y, phi) at the P readings  # [unit, unit, rad]
+        pose_cov: (P, 3, 3) pose covariances (symmetric PSD), or None for known poses
+        ranges: (P, B) range readings  # [unit]; NaN, negative and < min_range readings are
+            dropped and counted, >= max_range (or +inf) are free beams of max_range
+        beam_angles: (B,) beam angles relative to the sensor heading  # [rad]
+        mounts: (B, 3) or (3,) sensor poses (x, y, angle) on the robot  # [unit, unit, rad]
+        model: the inverse sensor model and range rules
+        pose_points: the pose point set, see :func:`pose_point_set`
+        generator: random generator for a sampled point set
+        max_chunk_entries: bound on (rays x cells per ray) handled at once; sets the memory
+            (about 100 bytes per entry at the peak)
+    Returns:
+        L: (H, W) float64 log-odds, exactly 0 where no beam reached
+        stats: dict with the reading counts of :meth:`BeamModel.readings` (``readings``,
+            ``valid``, ``hits``, ``no_return``, ``nan``, ``negative``, ``below_min``) and
+            ``observations`` (H, W) int64 (number of readings whose rays touched each cell),
+            ``rays`` (rays traced), ``points_per_pose`` (K), ``zero_cov_poses``,
+            ``entries`` (traced (reading, cell) pairs), ``mixed_p_min`` / ``mixed_p_max``
+            (range of the mixed probabilities, NaN if none)
+    Raises:
+        ValueError: inconsistent shapes, non-finite poses / angles / mounts, a covariance
+            that is not PSD, a bad ``pose_points`` or ``max_chunk_entries``.
+    """
+    if not isinstance(model, BeamModel):
+        raise ValueError(f"model must be a torchmap.beam.BeamModel, got {type(model).__name__}")
+    if int(max_chunk_entries) != max_chunk_entries or max_chunk_entries < 1:
+        raise ValueError(f"max_chunk_entries must be a positive integer, got {max_chunk_entries!r}")
+    mean = torch.as_tensor(pose_mean, dtype=torch.float64)
+    z = torch.as_tensor(ranges, dtype=torch.float64)
+    angles = torch.as_tensor(beam_angles, dtype=torch.float64)
+    if mean.ndim != 2 or mean.shape[-1] != 3:
+        raise ValueError(f"pose_mean must be (P, 3) poses (x, y, phi), got shape {tuple(mean.shape)}")
+    P = mean.shape[0]
+    if angles.ndim != 1 or not bool(torch.isfinite(angles).all()):
+        raise ValueError(f"beam_angles must be a finite (B,) tensor, got shape {tuple(angles.shape)}")
+    B = angles.shape[0]
+    if z.shape != (P, B):
+        raise ValueError(f"ranges must be (P, B) = ({P}, {B}) readings, got shape {tuple(z.shape)}")
+    m = torch.as_tensor(mounts, dtype=torch.float64)
+    if m.shape == (3,):
+        m = m.expand(B, 3)
+    if m.shape != (B, 3) or not bool(torch.isfinite(m).all()):
+        raise ValueError(f"mounts must be finite, (3,) or (B, 3) = ({B}, 3), got shape {tuple(m.shape)}")
+
+    n_cells = grid.n_cells
+    L = torch.zeros(n_cells, dtype=torch.float64)
+    obs = torch.zeros(n_cells, dtype=torch.int64)
+    pts, w = pose_point_set(mean, pose_cov, pose_points, generator=generator)  # (P, K, 3), (P, K)
+    K = pts.shape[1]
+    readings = model.readings(z)
+    stats = dict(readings.counts)
+    stats.update(
+        points_per_pose=K,
+        zero_cov_poses=P if pose_cov is None else int((torch.as_tensor(pose_cov) == 0).flatten(1).all(1).sum()),
+        rays=0,
+        entries=0,
+        mixed_p_min=math.nan,
+        mixed_p_max=math.nan,
+    )
+
+    # Rays = (valid reading, pose point of positive weight), ordered by reading.
+    ray_mask = readings.valid[:, :, None] & (w[:, None, :] > 0)  # (P, B, K)
+    rp, rb, rk = ray_mask.nonzero(as_tuple=True)  # (R,) each
+    R = int(rp.numel())
+    stats["rays"] = R
+    if R == 0:
+        stats["observations"] = obs.view(grid.shape)
+        return L.view(grid.shape), stats
+    reading_id = rp * B + rb  # (R,) non-decreasing
+    ray_w = w[rp, rk]  # (R,)
+    ray_hit = readings.hit[rp, rb]
+    sensor = compose_poses(pts[rp, rk], m[rb])  # (R, 3)
+    start, end = ray_segments(sensor, angles[rb], readings.length[rp, rb])  # (R, 2) each
+    end_in_grid = grid.cell_of(end) >= 0  # then the last traversed cell is the end (hit) cell
+    all_unit = bool((ray_w == 1.0).all())  # one ray per reading: no mixing needed
+
+    # Chunk over whole readings so each (reading, cell) mixture is complete in one chunk.
+    # A ray of length max_range crosses at most sqrt(2) max_range / r + 1 lines per axis sum.
+    cells_per_ray = min(int(math.sqrt(2.0) * model.max_range / grid.resolution) + 3, grid.H + grid.W + 3)
+    rays_per_chunk = max(K, max_chunk_entries // cells_per_ray)
+    boundaries = torch.nonzero(reading_id[1:] != reading_id[:-1]).flatten() + 1  # ray index of each new reading
+    starts = torch.cat([torch.zeros(1, dtype=torch.int64), boundaries, torch.tensor([R])])  # (Q+1,)
+    lo_q = 0
+    p_lo, p_hi = math.inf, -math.inf
+    # (pass, hit) probabilities as float64 tensors (python floats would give float32 in where).
+    po = torch.tensor([model.p_occ_pass, model.p_occ_hit], dtype=torch.float64)
+    pf = torch.tensor([model.p_free_pass, model.p_free_hit], dtype=torch.float64)
+    while lo_q < starts.numel() - 1:
+        a = int(starts[lo_q])
+        # the last reading boundary that keeps the chunk within rays_per_chunk rays (>= 1 reading)
+        hi_q = int(torch.searchsorted(starts, torch.tensor(a + rays_per_chunk), right=True)) - 1
+        hi_q = max(hi_q, lo_q + 1)
+        b = int(starts[hi_q])
+        cells, counts = traverse(grid, start[a:b], end[a:b])  # (r, S), (r,)
+        lo_q = hi_q
+        if cells.shape[1] == 0:
+            continue
+        slot = torch.arange(cells.shape[1])
+        inside = slot[None, :] < counts[:, None]  # (r, S)
+        is_hit = (slot[None, :] == (counts - 1)[:, None]) & (ray_hit[a:b] & end_in_grid[a:b])[:, None]
+        rows, cols = inside.nonzero(as_tuple=True)  # (E,) entries, row-major
+        cell = cells[rows, cols]
+        hit_e = is_hit[rows, cols]
+        p_occ = po[hit_e.long()]  # (E,)
+        p_free = pf[hit_e.long()]
+        if all_unit:
+            # Each (reading, cell) pair occurs once: the mixture is the plain model.
+            mix_occ, mix_free, cell_u = p_occ, p_free, cell
+        else:
+            key = reading_id[a:b][rows] * n_cells + cell
+            ukey, inv = torch.unique(key, return_inverse=True)
+            we = ray_w[a:b][rows]
+            s_w = torch.zeros(ukey.numel(), dtype=torch.float64).index_add_(0, inv, we)
+            s_occ = torch.zeros_like(s_w).index_add_(0, inv, we * p_occ)
+            s_free = torch.zeros_like(s_w).index_add_(0, inv, we * p_free)
+            # Points whose ray missed the cell count 0.5 / 0.5 with their weight.
+            rest = 0.5 * (1.0 - s_w).clamp_min(0.0)
+            mix_occ, mix_free, cell_u = s_occ + rest, s_free + rest, ukey % n_cells
+        L.index_add_(0, cell_u, torch.log(mix_occ) - torch.log(mix_free))
+        obs.index_add_(0, cell_u, torch.ones_like(cell_u))
+        stats["entries"] += int(cell_u.numel())
+        p_lo = min(p_lo, float(torch.minimum(mix_occ, mix_free).min()))
+        p_hi = max(p_hi, float(torch.maximum(mix_occ, mix_free).max()))
+    if stats["entries"]:
+        stats["mixed_p_min"], stats["mixed_p_max"] = p_lo, p_hi
+    stats["observations"] = obs.view(grid.shape)
+    return L.view(grid.shape), stats
+
+
+def stack_loops(loops: Sequence[torch.Tensor]) -> torch.Tensor:
+    """Stack per-loop log-odds grids into the (T, H, W) tensor ``fit_map`` takes.
+
+    Args:
+        loops: T >= 1 tensors of shape (H, W), all the same shape
+    Returns:
+        (T, H, W) float64
+    Raises:
+        ValueError: empty list, or grids that are not 2-D of one shape.
+    """
+    loops = [torch.as_tensor(x) for x in loops]
+    if not loops:
+        raise ValueError("loops must be a non-empty list of (H, W) grids")
+    shape = loops[0].shape
+    for t, x in enumerate(loops):
+        if x.ndim != 2 or x.shape != shape:
+            raise ValueError(f"loops must all be (H, W) = {tuple(shape)} grids; loop {t} has shape {tuple(x.shape)}")
+    return torch.stack([x.to(torch.float64) for x in loops], dim=0)
