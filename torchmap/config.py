@@ -151,11 +151,12 @@ class FitConfig:
 
 @dataclass
 class ClassifyConfig:
-    free_a11_max: float = 0.6  # free: a11 < this and a22 > free_a22_min (paper, Table 2)
-    free_a22_min: float = 0.85  # (paper, Table 2)
-    occupied_a11_min: float = 0.85  # occupied: a11 > this and a22 < occupied_a22_max (paper, Table 2)
-    occupied_a22_max: float = 0.6  # (paper, Table 2)
-    low_dynamic_min: float = 0.85  # low dynamic: a11 > this and a22 > this (paper, Table 2)
+    # Field names are those of torchmap.dynmap.ClassThresholds; all inequalities are strict.
+    free_a11_below: float = 0.6  # free: a11 < this and a22 > free_a22_above (paper, Table 2)
+    free_a22_above: float = 0.85  # (paper, Table 2)
+    occ_a11_above: float = 0.85  # occupied: a11 > this and a22 < occ_a22_below (paper, Table 2)
+    occ_a22_below: float = 0.6  # (paper, Table 2)
+    ld_above: float = 0.85  # low dynamic: a11 > this and a22 > this (paper, Table 2)
     unknown_low: float = 0.47  # unknown: both in (unknown_low, unknown_high) (paper, Table 2)
     unknown_high: float = 0.53  # (paper, Table 2)
 

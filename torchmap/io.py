@@ -1,0 +1,125 @@
+"""Atomic file writes: an output file is either the old one, the complete new one, or absent.
+
+Every writer goes through :func:`_atomic_open`: the data goes to a temporary file in the
+destination's own directory (so that ``os.replace`` is a rename on one file system, which
+POSIX makes atomic), is flushed and ``fsync``ed, and only then replaces the destination. If
+the writer raises midway, the temporary file is removed and the destination is untouched.
+An interrupted ``python -m torchmap.fit`` therefore never leaves a truncated ``map.npz`` or
+``report.json`` that ``--resume`` or a reader would trust.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+
+__all__ = ["atomic_write_bytes", "atomic_write_text", "atomic_write_json", "atomic_savez", "save_figure"]
+
+
+@contextlib.contextmanager
+def _atomic_open(path: str | os.PathLike) -> Iterator[io.BufferedWriter]:
+    """Yield a binary file that becomes ``path`` only if the ``with`` block completes."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            yield f
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+    # Make the rename itself durable (best effort: not every platform can fsync a directory).
+    with contextlib.suppress(OSError):
+        dir_fd = os.open(path.parent, os.O_RDONLY)
+        try:
+            os.fsync(dir_fd)
+        finally:
+            os.close(dir_fd)
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
+    """Write ``data`` to ``path`` atomically; returns the path."""
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise ValueError(f"data must be bytes, got {type(data).__name__}")
+    with _atomic_open(path) as f:
+        f.write(data)
+    return Path(path)
+
+
+def atomic_write_text(path: str | os.PathLike, text: str, encoding: str = "utf-8") -> Path:
+    """Write ``text`` to ``path`` atomically; returns the path."""
+    if not isinstance(text, str):
+        raise ValueError(f"text must be a str, got {type(text).__name__}")
+    return atomic_write_bytes(path, text.encode(encoding))
+
+
+def _jsonable(obj: Any) -> Any:
+    """Plain JSON types from numpy / torch scalars and arrays, tuples and paths."""
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _jsonable(obj.tolist())
+    if isinstance(obj, (np.bool_,)):
+        return bool(obj)
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, np.floating):
+        return float(obj)
+    if isinstance(obj, os.PathLike):
+        return os.fspath(obj)
+    if hasattr(obj, "detach") and hasattr(obj, "tolist"):  # a torch tensor, without importing torch
+        return _jsonable(obj.detach().cpu().tolist())
+    return obj
+
+
+def atomic_write_json(path: str | os.PathLike, obj: Any, *, indent: int = 2) -> Path:
+    """Write ``obj`` as JSON atomically (numpy / torch values converted); returns the path.
+
+    NaN and infinities are written as JSON's ``NaN`` / ``Infinity`` extensions, which Python's
+    ``json`` reads back; a value that is not JSON-able raises ValueError before any write.
+    """
+    try:
+        text = json.dumps(_jsonable(obj), indent=indent, sort_keys=False)
+    except TypeError as err:
+        raise ValueError(f"obj must be JSON-able (numbers, strings, lists, dicts, arrays): {err}") from None
+    return atomic_write_text(path, text + "\n")
+
+
+def atomic_savez(path: str | os.PathLike, **arrays: Any) -> Path:
+    """``numpy.savez_compressed`` to ``path`` atomically (no pickled objects); returns the path.
+
+    Args:
+        path: destination; numpy would append ``.npz`` to a bare name, this writes ``path`` as given.
+        **arrays: name -> array-like (torch tensors are moved to CPU numpy).
+    """
+    plain = {}
+    for name, value in arrays.items():
+        if hasattr(value, "detach"):
+            value = value.detach().cpu().numpy()
+        a = np.asarray(value)
+        if a.dtype == object:
+            raise ValueError(f"array {name!r} has dtype object; only plain numeric, bool or string arrays are saved")
+        plain[name] = a
+    with _atomic_open(path) as f:
+        np.savez_compressed(f, **plain)
+    return Path(path)
+
+
+def save_figure(fig, path: str | os.PathLike, *, dpi: int = 120) -> Path:
+    """Save a matplotlib figure as PNG atomically; returns the path. Does not close the figure."""
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight")
+    return atomic_write_bytes(path, buf.getvalue())
