@@ -47,6 +47,9 @@ __all__ = [
 #: Kinds of skipped ``FLASER`` lines counted by :func:`read_carmen`.
 MALFORMED_KINDS = ("wrong_count", "non_numeric", "non_finite", "other_beam_count")
 
+# Reading counts reported by loopgrid.loop_log_odds (from BeamModel.readings), summed per log.
+_READING_KEYS = ("readings", "valid", "hits", "no_return", "nan", "negative", "below_min")
+
 # Tokens after the ranges: x y theta odom_x odom_y odom_theta ipc_timestamp ipc_hostname logger_timestamp
 _N_TAIL = 9
 
@@ -298,15 +301,15 @@ def build_window_grids(
     model: BeamModel,
     *,
     beam_step: int = 1,
-    scan_chunk: int = 64,
+    scan_chunk: int = 256,
 ) -> tuple[torch.Tensor, dict]:
     """One log-odds grid per time window, with the corrected poses taken as exact.
 
     Every scan of window k is traced through ``model`` by :func:`torchmap.loopgrid.loop_log_odds`
     with no pose covariance (``pose_points="mean"``) and the laser at the pose itself (mount
     (0, 0, 0)); the window's grid is the sum of its scans' log-odds (independent beams, eq 1).
-    Scans of a window are traced ``scan_chunk`` at a time to bound memory; log-odds add, so the
-    result does not depend on the chunking.
+    Scans of a window are passed ``scan_chunk`` at a time (loop_log_odds bounds its own memory
+    further); log-odds add, so the result does not depend on the chunking.
 
     Args:
         scans: the scans of one log
@@ -317,8 +320,11 @@ def build_window_grids(
         scan_chunk: scans traced at once
     Returns:
         log_odds: (T, H, W) float64, 0 where a window did not observe a cell
-        stats: dict: ``n_scans`` (T,) list of scans per window, ``n_beams`` beams per scan used,
-            ``readings`` summed beam-reading counts from the beam model (hits, no_return, ...)
+        stats: dict: ``n_scans`` list of T scan counts, ``n_beams`` beams per scan used,
+            ``readings`` beam-reading counts summed over the log (``readings``, ``valid``,
+            ``hits``, ``no_return``, ``nan``, ``negative``, ``below_min``, see
+            :meth:`BeamModel.readings`), ``observations`` (T, H, W) int64 number of readings
+            whose rays touched each cell in each window
     Raises:
         ValueError: on a bad ``beam_step`` / ``scan_chunk`` or an index outside the scans.
     """
@@ -333,6 +339,7 @@ def build_window_grids(
     mounts = torch.zeros(angles.shape[0], 3, dtype=torch.float64)  # laser at the logged pose
     H, W = grid.shape
     out = torch.zeros(len(windows), H, W, dtype=torch.float64)
+    observations = torch.zeros(len(windows), H, W, dtype=torch.int64)
     readings: Counter = Counter()
     for k, idx in enumerate(windows):
         idx = torch.as_tensor(idx, dtype=torch.int64)
@@ -343,12 +350,13 @@ def build_window_grids(
                 grid, scans.pose[chunk], None, ranges_all[chunk], angles, mounts, model, pose_points="mean"
             )
             out[k] += L
-            for key, v in (st.get("readings", {}) if isinstance(st, dict) else {}).items():
-                if isinstance(v, (int, float)):
-                    readings[key] += v
+            observations[k] += st["observations"].reshape(H, W)
+            for key in _READING_KEYS:
+                readings[key] += int(st[key])
     stats = {
         "n_scans": [int(torch.as_tensor(w).numel()) for w in windows],
         "n_beams": int(angles.shape[0]),
-        "readings": dict(readings),
+        "readings": {key: int(readings[key]) for key in _READING_KEYS},
+        "observations": observations,
     }
     return out, stats

@@ -1,0 +1,256 @@
+"""Tests for torchmap.carmen: the FLASER reader, time windows, per-window grids."""
+
+import gzip
+import math
+import shutil
+from pathlib import Path
+
+import pytest
+import torch
+
+from torchmap.carmen import (
+    build_window_grids,
+    carmen_beam_angles,
+    grid_for_scans,
+    lidar_beam_model,
+    read_carmen,
+    window_indices,
+)
+from torchmap.grid import Grid
+
+DATA = Path(__file__).parent / "data"
+SMALL = DATA / "carmen_small.log"
+LOG181 = DATA / "carmen_181.log"
+
+
+# --------------------------------------------------------------------------------------
+# Reader
+# --------------------------------------------------------------------------------------
+def test_reader_counts_every_kind_of_line_exactly():
+    scans, counts = read_carmen(SMALL)
+    # The file is documented line by line in tests/data: 17 lines, 11 FLASER.
+    assert counts == {
+        "lines": 17,
+        "comments": 3,  # two '#' lines and one blank line
+        "other_messages": 3,  # PARAM, ODOM, ODOM
+        "flaser": 11,
+        "scans": 4,
+        "wrong_count": 3,  # 4 ranges for n = 5, n = 'five', the truncated last line
+        "non_numeric": 1,  # 'abc' among the ranges
+        "non_finite": 2,  # NaN range, inf heading
+        "other_beam_count": 1,  # one 181-beam scan among 5-beam ones
+        "truncated_gzip": 0,
+    }
+    assert scans.n_scans == 4 and scans.n_beams == 5
+    assert scans.meta["time_field"] == "ipc_timestamp"
+
+
+def test_reader_values_sorted_by_time():
+    scans, _ = read_carmen(SMALL)
+    # The t = 5 scan comes late in the file: scans are sorted by time.
+    torch.testing.assert_close(scans.t, torch.tensor([5.0, 10.0, 12.5, 130.0]), rtol=0.0, atol=0.0)
+    torch.testing.assert_close(
+        scans.pose,
+        torch.tensor([[-1.0, -1.0, 3.14159], [0.0, 0.0, 0.0], [1.0, 2.0, 0.5], [3.0, 4.0, -1.5]]),
+        rtol=0.0,
+        atol=0.0,
+    )
+    torch.testing.assert_close(scans.ranges[1], torch.tensor([1.0, 2.0, 3.0, 4.0, 50.0]), rtol=0.0, atol=0.0)
+    torch.testing.assert_close(scans.ranges[0], torch.tensor([0.5, 0.6, 0.7, 0.8, 0.9]), rtol=0.0, atol=0.0)
+    assert scans.max_reading == 50.0
+    # 5 beams over -90..+90 degrees, both ends included: 45 degree steps.
+    torch.testing.assert_close(
+        scans.angles, torch.deg2rad(torch.tensor([-90.0, -45.0, 0.0, 45.0, 90.0])), rtol=0.0, atol=1e-15
+    )
+
+
+def test_reader_181_beams_are_one_degree_apart():
+    scans, counts = read_carmen(LOG181)
+    assert counts["scans"] == 2 and counts["other_beam_count"] == 0
+    assert scans.ranges.shape == (2, 181)
+    torch.testing.assert_close(scans.angles, torch.deg2rad(torch.arange(-90.0, 90.5, 1.0)), rtol=0.0, atol=1e-14)
+    torch.testing.assert_close(scans.ranges[0, 180], torch.tensor(3.8), rtol=0.0, atol=1e-12)
+
+
+def test_carmen_beam_angles_180_step_is_pi_over_179():
+    a = carmen_beam_angles(180)
+    assert a.shape == (180,)
+    torch.testing.assert_close(a[0], torch.tensor(-math.pi / 2), rtol=0.0, atol=1e-15)
+    torch.testing.assert_close(a[-1], torch.tensor(math.pi / 2), rtol=0.0, atol=1e-15)
+    torch.testing.assert_close(a.diff(), torch.full((179,), math.pi / 179), rtol=0.0, atol=1e-14)
+    with pytest.raises(ValueError, match="n_beams"):
+        carmen_beam_angles(1)
+
+
+def test_reader_gzip_equals_plain(tmp_path):
+    gz = tmp_path / "small.log.gz"
+    with open(SMALL, "rb") as src, gzip.open(gz, "wb") as dst:
+        shutil.copyfileobj(src, dst)
+    a, ca = read_carmen(SMALL)
+    b, cb = read_carmen(gz)
+    assert ca == cb
+    torch.testing.assert_close(a.ranges, b.ranges, rtol=0.0, atol=0.0)
+    torch.testing.assert_close(a.pose, b.pose, rtol=0.0, atol=0.0)
+
+
+def test_reader_truncated_gzip_keeps_what_was_read(tmp_path):
+    # A long log compressed, then cut: the reader keeps the complete lines before the cut.
+    lines = [f"FLASER 3 1.0 2.0 3.0 {i}.0 0.0 0.0 0.0 0.0 0.0 {i}.5 host {i}.5" for i in range(2000)]
+    blob = gzip.compress(("\n".join(lines) + "\n").encode())
+    cut = tmp_path / "cut.log.gz"
+    cut.write_bytes(blob[: len(blob) // 2])
+    scans, counts = read_carmen(cut)
+    assert counts["truncated_gzip"] == 1
+    assert 0 < counts["scans"] < 2000
+    # Whatever was read is a prefix of the log, intact.
+    torch.testing.assert_close(scans.t, torch.arange(counts["scans"], dtype=torch.float64) + 0.5, rtol=0.0, atol=0.0)
+
+
+def test_reader_rejects_missing_file(tmp_path):
+    with pytest.raises(ValueError, match="path"):
+        read_carmen(tmp_path / "nope.log")
+
+
+def test_reader_empty_log(tmp_path):
+    p = tmp_path / "empty.log"
+    p.write_text("# nothing\nODOM 0 0 0 0 0 0 1.0 h 1.0\n")
+    scans, counts = read_carmen(p)
+    assert counts["scans"] == 0 and counts["flaser"] == 0
+    assert scans.ranges.shape == (0, 180) and math.isnan(scans.max_reading)
+
+
+# --------------------------------------------------------------------------------------
+# Windows
+# --------------------------------------------------------------------------------------
+def test_window_indices_hand_timestamps():
+    t = torch.tensor([100.0, 101.0, 109.99, 110.0, 135.0, 131.0, 102.0])
+    # window 10 s from t0 = 100: [100,110) -> 0,1,2,6 ; [110,120) -> 3 ; [120,130) empty ; [130,140) -> 4,5
+    w = window_indices(t, 10.0)
+    assert [x.tolist() for x in w] == [[0, 1, 2, 6], [3], [], [4, 5]]
+    w = window_indices(t, 10.0, keep_empty=False)
+    assert [x.tolist() for x in w] == [[0, 1, 2, 6], [3], [4, 5]]
+    assert [x.tolist() for x in window_indices(t, 1000.0)] == [[0, 1, 2, 3, 4, 5, 6]]
+    assert window_indices(torch.zeros(0), 5.0) == []
+
+
+def test_window_indices_bad_input():
+    with pytest.raises(ValueError, match="window"):
+        window_indices(torch.tensor([0.0, 1.0]), 0.0)
+    with pytest.raises(ValueError, match="t must"):
+        window_indices(torch.tensor([[0.0, 1.0]]), 1.0)
+    with pytest.raises(ValueError, match="t must"):
+        window_indices(torch.tensor([0.0, float("nan")]), 1.0)
+
+
+def test_window_indices_partition_random(seed):
+    g = torch.Generator().manual_seed(seed)
+    t = torch.rand(500, generator=g, dtype=torch.float64) * 1000.0
+    w = window_indices(t, 37.0)
+    allidx = torch.cat(w)
+    assert sorted(allidx.tolist()) == list(range(500))
+    t0 = float(t.min())
+    for k, idx in enumerate(w):
+        assert bool(((t[idx] >= t0 + 37.0 * k) & (t[idx] < t0 + 37.0 * (k + 1))).all())
+
+
+# --------------------------------------------------------------------------------------
+# Grids
+# --------------------------------------------------------------------------------------
+def test_grid_for_scans_covers_poses_plus_margin():
+    scans, _ = read_carmen(SMALL)
+    g = grid_for_scans(scans, resolution=0.5, margin=2.0)
+    x_min, x_max, y_min, y_max = g.extent
+    assert x_min == pytest.approx(-3.0) and y_min == pytest.approx(-3.0)
+    assert x_max >= 5.0 and y_max >= 6.0 and x_max < 5.5 and y_max < 6.5
+    with pytest.raises(ValueError, match="resolution"):
+        grid_for_scans(scans, resolution=0.0)
+
+
+def test_lidar_beam_model_defaults():
+    m = lidar_beam_model()
+    assert m.max_range == 15.0 and m.min_range == 0.05
+    assert m.log_odds_hit == pytest.approx(math.log(0.7 / 0.3))
+    assert m.log_odds_pass == pytest.approx(math.log(0.4 / 0.6))
+
+
+def _one_beam_scans(ranges, poses, t):
+    from torchmap.carmen import LaserScans
+
+    return LaserScans(
+        t=torch.as_tensor(t, dtype=torch.float64),
+        pose=torch.as_tensor(poses, dtype=torch.float64),
+        ranges=torch.as_tensor(ranges, dtype=torch.float64),
+        angles=carmen_beam_angles(3),
+        max_reading=50.0,
+    )
+
+
+def test_build_window_grids_hand_case():
+    """Three beams (-90, 0, +90 deg) from the centre of a 1 m grid, hand-counted log-odds."""
+    pytest.importorskip("torchmap.loopgrid")
+    grid = Grid(origin=(-5.0, -5.0), resolution=1.0, shape=(10, 10))
+    model = lidar_beam_model(max_range=3.7)
+    # Scan 0 at (0.5, 0.5) heading +x: beam 0 (-90 deg) range 2.0 hits (0.5, -1.5);
+    # beam 1 (0 deg) range 50 = no return: free to 3.7 m, (0.5..4.2, 0.5);
+    # beam 2 (+90 deg) range 1.0 hits (0.5, 1.5). Scan 1 (window 1) repeats beam 1 only usefully.
+    scans = _one_beam_scans(
+        ranges=[[2.0, 50.0, 1.0], [0.01, 3.0, 0.01]],
+        poses=[[0.5, 0.5, 0.0], [0.5, 0.5, 0.0]],
+        t=[0.0, 10.0],
+    )
+    windows = window_indices(scans.t, 6.0)  # [0, 6) and [6, 12)
+    L, stats = build_window_grids(scans, windows, grid, model)
+    assert L.shape == (2, 10, 10)
+    assert stats["n_scans"] == [1, 1]
+    lp, lh = model.log_odds_pass, model.log_odds_hit
+    expect0 = torch.zeros(10, 10)
+
+    def cell(x, y):
+        i, j = grid.ij_of(torch.tensor([x, y]))
+        return int(i), int(j)
+
+    # The start cell is passed by all three beams.
+    expect0[cell(0.5, 0.5)] = 3 * lp
+    expect0[cell(0.5, -0.5)] += lp
+    expect0[cell(0.5, -1.5)] += lh
+    for x in (1.5, 2.5, 3.5):  # free ray of 3.7 m ends at x = 4.2, inside cell x in [4, 5)
+        expect0[cell(x, 0.5)] += lp
+    expect0[cell(4.5, 0.5)] += lp
+    expect0[cell(0.5, 1.5)] += lh
+    torch.testing.assert_close(L[0], expect0, rtol=0.0, atol=1e-12)
+    # Window 1: readings of 0.01 m are below min_range and dropped; beam 1 hits at 3.0 m.
+    expect1 = torch.zeros(10, 10)
+    expect1[cell(0.5, 0.5)] = lp
+    for x in (1.5, 2.5):
+        expect1[cell(x, 0.5)] += lp
+    expect1[cell(3.5, 0.5)] += lh
+    torch.testing.assert_close(L[1], expect1, rtol=0.0, atol=1e-12)
+    assert stats["readings"]["below_min"] == 2 and stats["readings"]["no_return"] == 1
+    assert stats["readings"]["hits"] == 3
+    torch.testing.assert_close(stats["observations"][1], (expect1 != 0).to(torch.int64), rtol=0, atol=0)
+
+
+def test_build_window_grids_chunking_and_beam_step_agree(seed):
+    pytest.importorskip("torchmap.loopgrid")
+    g = torch.Generator().manual_seed(seed)
+    n, B = 12, 9
+    poses = torch.cat([torch.rand(n, 2, generator=g) * 4.0 - 2.0, torch.rand(n, 1, generator=g) * 6.0], dim=1)
+    ranges = torch.rand(n, B, generator=g, dtype=torch.float64) * 5.0 + 0.2
+    from torchmap.carmen import LaserScans
+
+    scans = LaserScans(t=torch.arange(n, dtype=torch.float64), pose=poses, ranges=ranges,
+                       angles=carmen_beam_angles(B), max_reading=50.0)
+    grid = Grid.covering(-6.0, -6.0, 6.0, 6.0, 0.25)
+    model = lidar_beam_model(max_range=4.0)
+    windows = window_indices(scans.t, 4.0)
+    a, _ = build_window_grids(scans, windows, grid, model, scan_chunk=64)
+    b, _ = build_window_grids(scans, windows, grid, model, scan_chunk=1)
+    torch.testing.assert_close(a, b, rtol=0.0, atol=1e-10)
+    # Beam subsampling equals a log holding only every second beam.
+    sub = LaserScans(t=scans.t, pose=poses, ranges=ranges[:, ::2], angles=scans.angles[::2], max_reading=50.0)
+    c, st = build_window_grids(scans, windows, grid, model, beam_step=2)
+    d, _ = build_window_grids(sub, windows, grid, model)
+    assert st["n_beams"] == 5
+    torch.testing.assert_close(c, d, rtol=0.0, atol=1e-12)
+    with pytest.raises(ValueError, match="beam_step"):
+        build_window_grids(scans, windows, grid, model, beam_step=0)
