@@ -1,0 +1,115 @@
+"""report.json / report.md content and the atomic writers of torchmap.io."""
+
+import json
+import os
+
+import numpy as np
+import pytest
+import torch
+
+from torchmap.config import config_to_dict, load_config
+from torchmap.evaluate import TABLE3_KEYS, confusion
+from torchmap.io import atomic_savez, atomic_write_bytes, atomic_write_json, atomic_write_text, save_figure
+from torchmap.report import write_report
+
+
+def _evaluation(seed=0):
+    g = torch.Generator().manual_seed(seed)
+    pred = torch.randint(0, 5, (6, 8), generator=g)
+    truth = torch.randint(0, 4, (6, 8), generator=g)
+    obs = torch.rand(6, 8, generator=g) < 0.5
+    return {"observed": confusion(pred, truth, obs), "unobserved": confusion(pred, truth, ~obs), "all": confusion(pred, truth)}
+
+
+def test_write_report_json_and_markdown(tmp_path):
+    ev = _evaluation()
+    table1 = [{"point": 1, "ij": [2, 3], "flat": 19, "free": 20, "occupied": 0, "target": 19, "a11": 0.51, "a22": 0.97}]
+    history = {"name": "log_posterior", "history": [-10.0, -5.0, -4.9]}
+    jpath, mpath = write_report(
+        tmp_path / "out", evaluation=ev, timings={"simulate": 0.5, "fit": 1.25},
+        config_dict=config_to_dict(load_config()), table1=table1, iterations={"total": 3}, history=history,
+        loop_report={"loops": 5, "dropped": 0},
+    )
+    report = json.loads(jpath.read_text())
+    for key in ("observed", "unobserved", "all", "timings", "config", "table1", "iterations", "history"):
+        assert key in report
+    for block in ("observed", "unobserved", "all"):
+        assert sum(report[block][k] for k in TABLE3_KEYS) == report[block]["cells"]
+    assert report["observed"]["cells"] + report["unobserved"]["cells"] == report["all"]["cells"] == 48
+    assert report["paper"]["table3"]["TF"] == 4648 and report["paper"]["accuracy_observed"] == 0.96
+    assert report["config"]["prior"]["lengthscale"] == 3.0
+    md = mpath.read_text()
+    assert "| paper (Table 3) | 4648 | 146 | 16 | 11 | 0 | 752 | 2 | 725 | 0 |" in md
+    acc = report["observed"]["accuracy"]
+    assert f"{100 * acc:.1f} %" in md
+    assert "| free observations | 20 |" in md
+    assert "fit | 1.250" in md
+    assert not [p for p in os.listdir(tmp_path / "out") if p.endswith(".tmp")]
+
+
+def test_write_report_rejects_counts_that_do_not_add_up(tmp_path):
+    ev = _evaluation()
+    ev["all"] = dict(ev["all"], TF=ev["all"]["TF"] + 1)
+    with pytest.raises(ValueError, match="add up"):
+        write_report(tmp_path, evaluation=ev, timings={}, config_dict={}, table1=[], iterations={}, history={})
+    assert not (tmp_path / "report.json").exists()
+
+
+def test_atomic_writes_round_trip(tmp_path):
+    atomic_write_bytes(tmp_path / "a.bin", b"\x00\x01")
+    atomic_write_text(tmp_path / "sub" / "b.txt", "héllo")
+    atomic_write_json(tmp_path / "c.json", {"x": np.float64(1.5), "y": np.arange(3), "t": torch.tensor([1, 2])})
+    atomic_savez(tmp_path / "d.npz", a=np.eye(2), b=torch.ones(3, dtype=torch.bool))
+    assert (tmp_path / "a.bin").read_bytes() == b"\x00\x01"
+    assert (tmp_path / "sub" / "b.txt").read_text(encoding="utf-8") == "héllo"
+    assert json.loads((tmp_path / "c.json").read_text()) == {"x": 1.5, "y": [0, 1, 2], "t": [1, 2]}
+    with np.load(tmp_path / "d.npz", allow_pickle=False) as z:
+        np.testing.assert_array_equal(z["a"], np.eye(2))
+        assert z["b"].dtype == bool and z["b"].all()
+
+
+class _Boom(RuntimeError):
+    pass
+
+
+def test_writer_raising_midway_leaves_old_file_and_no_partial(tmp_path):
+    target = tmp_path / "report.json"
+    atomic_write_text(target, "old")
+
+    class Exploding:
+        """Serialises half-way, then raises (like a figure whose savefig fails)."""
+
+        def savefig(self, f, **kwargs):
+            f.write(b"\x89PNG partial")
+            raise _Boom("disk full")
+
+    with pytest.raises(_Boom):
+        save_figure(Exploding(), target)
+    assert target.read_text() == "old"
+    assert sorted(os.listdir(tmp_path)) == ["report.json"]
+
+    # atomic_savez: an array that numpy cannot write after some have been written.
+    class BadArray:
+        def __array__(self, dtype=None, copy=None):
+            raise _Boom("cannot convert")
+
+    with pytest.raises(_Boom):
+        atomic_savez(tmp_path / "m.npz", ok=np.zeros(3), bad=BadArray())
+    assert sorted(os.listdir(tmp_path)) == ["report.json"]
+
+    # A JSON value that is not serialisable fails before anything is written.
+    with pytest.raises(ValueError, match="JSON"):
+        atomic_write_json(tmp_path / "x.json", {"f": object()})
+    assert sorted(os.listdir(tmp_path)) == ["report.json"]
+
+
+def test_atomic_write_fails_inside_the_temp_file(tmp_path, monkeypatch):
+    """A crash between writing and renaming (fsync raising) leaves neither target nor temp file."""
+
+    def failing_fsync(fd):
+        raise _Boom("fsync failed")
+
+    monkeypatch.setattr(os, "fsync", failing_fsync)
+    with pytest.raises(_Boom):
+        atomic_write_bytes(tmp_path / "z.bin", b"data" * 1000)
+    assert os.listdir(tmp_path) == []

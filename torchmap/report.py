@@ -1,0 +1,183 @@
+"""The run's report: ``report.json`` for programs and ``report.md`` for people.
+
+Both hold the same content: Table 3 confusion blocks (observed, unobserved, all cells) beside
+the paper's own Table 3 and its 96 % accuracy on observed space, per-class recall and the full
+confusion matrix, Table 1 (the four free points), iteration counts, the convergence history,
+stage timings and the resolved config. Both files are written atomically.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+from torchmap.evaluate import PAPER_ACCURACY_OBSERVED, PAPER_TABLE1, PAPER_TABLE3, TABLE3_KEYS, TRUTH_CLASSES
+from torchmap.io import atomic_write_json, atomic_write_text
+
+__all__ = ["write_report", "render_markdown"]
+
+_BLOCKS = ("observed", "unobserved", "all")
+
+
+def _fmt(x: Any, digits: int = 3) -> str:
+    if x is None:
+        return "-"
+    if isinstance(x, float):
+        return f"{x:.{digits}f}"
+    return str(x)
+
+
+def _pct(x: float | None) -> str:
+    return "-" if x is None else f"{100 * x:.1f} %"
+
+
+def _table(header: list[str], rows: list[list[str]]) -> list[str]:
+    out = ["| " + " | ".join(header) + " |", "|" + "|".join(" --- " for _ in header) + "|"]
+    out += ["| " + " | ".join(r) + " |" for r in rows]
+    return out
+
+
+def render_markdown(report: dict) -> str:
+    """``report.md`` text from the report dict that :func:`write_report` writes as JSON."""
+    cfg = report.get("config", {})
+    name = cfg.get("run", {}).get("name", "run")
+    solver = cfg.get("fit", {}).get("solver", "?")
+    lines = [f"# torchmap report: {name}", ""]
+    lines += [f"Solver `{solver}`; {report.get('iterations', {}).get('total', '?')} iterations.", ""]
+
+    lines += ["## Classification (the paper's Table 3)", ""]
+    lines += [
+        "Letter pair = predicted class; T when the truth is the same class, F when not; UN = predicted unknown. "
+        "Accuracy = (TF + TO + TLD + THD) / cells. The paper's row is its whole experiment grid.",
+        "",
+    ]
+    header = ["block", *TABLE3_KEYS, "cells", "accuracy"]
+    rows = []
+    for block in _BLOCKS:
+        b = report.get(block)
+        if b:
+            rows.append([block, *[str(b[k]) for k in TABLE3_KEYS], str(b["cells"]), _pct(b["accuracy"])])
+    paper_cells = sum(PAPER_TABLE3.values())
+    rows.append(
+        ["paper (Table 3)", *[str(PAPER_TABLE3[k]) for k in TABLE3_KEYS], str(paper_cells),
+         f"{_pct(PAPER_ACCURACY_OBSERVED)} (observed)"]
+    )
+    lines += _table(header, rows) + [""]
+
+    lines += ["## Recall per true class", ""]
+    rows = [[block, *[_pct(report[block]["recall"][c]) for c in TRUTH_CLASSES]] for block in _BLOCKS if report.get(block)]
+    lines += _table(["block", *TRUTH_CLASSES], rows) + [""]
+
+    if report.get("all"):
+        lines += ["## Confusion matrix, all cells (rows: truth, columns: predicted)", ""]
+        m = report["all"]["matrix"]
+        pred_names = report["all"]["labels"]["pred"]
+        lines += _table(["truth \\ pred", *pred_names], [[t, *map(str, m[k])] for k, t in enumerate(TRUTH_CLASSES)])
+        lines += [""]
+
+    table1 = report.get("table1") or []
+    lines += ["## Table 1: selected free points", ""]
+    if table1:
+        header = ["free point", *[str(p["point"]) for p in table1]]
+        rows = [
+            ["cell (row, col)", *[f"({p['ij'][0]}, {p['ij'][1]})" for p in table1]],
+            ["free observations", *[str(p["free"]) for p in table1]],
+            ["occupied observations", *[str(p["occupied"]) for p in table1]],
+            ["paper's free observations", *[str(t) for t in PAPER_TABLE1[: len(table1)]]],
+        ]
+        for key in ("a11", "a22", "iterations"):
+            if all(key in p for p in table1):
+                rows.append([key, *[_fmt(p[key], 4) for p in table1]])
+        lines += _table(header, rows) + [""]
+    else:
+        lines += ["No cell with free and without occupied observations.", ""]
+
+    lines += ["## Iterations", ""]
+    lines += _table(["quantity", "value"], [[k, _fmt(v, 4)] for k, v in (report.get("iterations") or {}).items()])
+    lines += [""]
+    history = report.get("history") or {}
+    values = history.get("values") or history.get("history") or []
+    if values:
+        lines += [
+            f"Convergence ({history.get('name', 'objective')}): first {_fmt(float(values[0]), 6)}, "
+            f"last {_fmt(float(values[-1]), 6)}, {len(values)} values.",
+            "",
+        ]
+
+    lines += ["## Timings [s]", ""]
+    timings = report.get("timings") or {}
+    lines += _table(["stage", "seconds"], [[k, f"{v:.3f}"] for k, v in timings.items()]) + [""]
+
+    for key, title in (("telemetry_counts", "Telemetry"), ("loop_report", "Loops")):
+        if report.get(key):
+            lines += [f"## {title}", ""]
+            lines += _table(["quantity", "value"], [[k, _fmt(v)] for k, v in report[key].items() if not isinstance(v, (list, dict))])
+            lines += [""]
+    if report.get("extra"):
+        lines += ["## Other", ""]
+        lines += _table(["quantity", "value"], [[k, _fmt(v)] for k, v in report["extra"].items() if not isinstance(v, (list, dict))])
+        lines += [""]
+    lines += ["The resolved config is in `config.toml` and under `config` in `report.json`.", ""]
+    return "\n".join(lines)
+
+
+def write_report(
+    out_dir: str | os.PathLike,
+    *,
+    evaluation: dict,
+    timings: dict,
+    config_dict: dict,
+    table1: list,
+    iterations: dict,
+    history: dict,
+    telemetry_counts: dict | None = None,
+    loop_report: dict | None = None,
+    extra: dict | None = None,
+) -> tuple[Path, Path]:
+    """Write ``report.json`` and ``report.md`` into ``out_dir`` (atomically).
+
+    Args:
+        out_dir: output directory (created if missing)
+        evaluation: :func:`torchmap.evaluate.evaluate_map`'s {"observed", "unobserved", "all"};
+            without truth (a real recording) pass {} and the tables are left out
+        timings: stage name -> seconds
+        config_dict: the resolved config (:func:`torchmap.config.config_to_dict`)
+        table1: :func:`torchmap.evaluate.table1_free_points` entries, optionally with
+            ``a11``, ``a22``, ``iterations`` of their per-cell estimates
+        iterations: iteration counts (e.g. {"total": 37, "e_steps": 37})
+        history: convergence history (``ConvergenceMonitor.to_dict()`` or any JSON-able dict)
+        telemetry_counts: parser counts by kind, when the input was telemetry
+        loop_report: the loop splitter's report
+        extra: anything else JSON-able worth keeping (e.g. invalid-reading counts)
+    Returns:
+        (path of report.json, path of report.md)
+    Raises:
+        ValueError: an evaluation block that lacks a Table 3 key, or whose counts do not add
+            up to its number of cells.
+    """
+    for block, b in evaluation.items():
+        missing = [k for k in (*TABLE3_KEYS, "cells", "accuracy", "recall") if k not in b]
+        if missing:
+            raise ValueError(f"evaluation[{block!r}] lacks {missing}; pass torchmap.evaluate.confusion() blocks")
+        if sum(b[k] for k in TABLE3_KEYS) != b["cells"]:
+            raise ValueError(f"evaluation[{block!r}]: Table 3 counts do not add up to cells = {b['cells']}")
+    report = {
+        **{block: evaluation.get(block) for block in _BLOCKS},
+        "paper": {"table3": dict(PAPER_TABLE3), "accuracy_observed": PAPER_ACCURACY_OBSERVED, "table1": list(PAPER_TABLE1)},
+        "timings": {k: float(v) for k, v in timings.items()},
+        "config": config_dict,
+        "table1": table1,
+        "iterations": iterations,
+        "history": history,
+    }
+    if telemetry_counts is not None:
+        report["telemetry_counts"] = telemetry_counts
+    if loop_report is not None:
+        report["loop_report"] = loop_report
+    if extra is not None:
+        report["extra"] = extra
+    out = Path(out_dir)
+    json_path = atomic_write_json(out / "report.json", report)
+    md_path = atomic_write_text(out / "report.md", render_markdown(report))
+    return json_path, md_path
