@@ -1,0 +1,298 @@
+"""Tests of torchmap.loopgrid: a hand-computed scene, the pose mixture against a brute-force
+cell-by-cell reference (segment-box intersection, no traversal code), exactness at zero
+covariance, and the documented handling of bad input."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from torchmap.beam import BeamModel, ScanLayout
+from torchmap.grid import Grid
+from torchmap.loopgrid import loop_log_odds, pose_point_set, stack_loops
+from torchmap.sigma import MerweSigmaPoints
+
+PASS = math.log(0.008 / 0.992)  # log-odds of a passed cell, paper's values
+HIT = math.log(0.998 / 0.002)  # log-odds of the hit cell
+
+
+# --------------------------------------------------------------------------------------
+# Hand-made scene
+# --------------------------------------------------------------------------------------
+def test_hand_made_scene_equals_hand_computed_log_odds():
+    grid = Grid(origin=(0.0, 0.0), resolution=1.0, shape=(4, 6))  # rows y in [0,4), cols x in [0,6)
+    model = BeamModel(min_range=0.5, max_range=4.0)
+    # Beam 0 along the sensor heading, beam 1 at +90 degrees (left).
+    layout = ScanLayout(beam_angles=torch.tensor([0.0, math.pi / 2]), mounts=torch.zeros(3))
+    poses = torch.tensor([[0.5, 0.5, 0.0], [5.5, 0.5, math.pi], [2.5, 2.5, 0.0]])
+    ranges = torch.tensor(
+        [
+            [3.0, 9.0],  # A: hit at (3.5, 0.5) -> cell (0,3); no return up the column x = 0.5
+            [2.0, float("nan")],  # B: facing -x, hit at (3.5, 0.5) -> cell (0,3) again; NaN dropped
+            [1.0, 0.2],  # C: hit at (3.5, 2.5) -> cell (2,3); 0.2 < min_range dropped
+        ]
+    )
+    L, stats = loop_log_odds(grid, poses, None, ranges, layout.beam_angles, layout.mounts, model)
+    expected = torch.zeros(4, 6)
+    expected[0, 0] = 2 * PASS  # passed by A's two beams
+    expected[0, 1] = expected[0, 2] = PASS  # A beam 0
+    expected[0, 3] = 2 * HIT  # hit by A and by B
+    expected[0, 4] = expected[0, 5] = PASS  # B beam 0
+    expected[1, 0] = expected[2, 0] = expected[3, 0] = PASS  # A beam 1 (free, leaves the grid at y = 4)
+    expected[2, 2] = PASS  # C's start cell
+    expected[2, 3] = HIT
+    torch.testing.assert_close(L, expected, rtol=1e-13, atol=1e-13)
+    assert L.dtype == torch.float64 and L.shape == (4, 6)
+    assert (L[expected == 0] == 0).all()  # unobserved: exactly 0
+    obs = torch.zeros(4, 6, dtype=torch.int64)
+    obs[0, 0] = obs[0, 3] = 2
+    obs[expected != 0] = torch.where(obs[expected != 0] == 0, 1, obs[expected != 0])
+    torch.testing.assert_close(stats["observations"], obs, rtol=0, atol=0)
+    assert {k: stats[k] for k in ("readings", "valid", "hits", "no_return", "nan", "negative", "below_min")} == {
+        "readings": 6, "valid": 4, "hits": 3, "no_return": 1, "nan": 1, "negative": 0, "below_min": 1,
+    }
+
+
+def test_ir_pair_with_forward_offset_equals_brute_force():
+    # The paper's layout: two IR sensors at +-30 degrees, here 2 cells ahead of the centre.
+    # Robot at (3.5, 3.5) facing +x: both sensors sit at (5.5, 3.5).
+    grid = Grid(origin=(0.0, 0.0), resolution=1.0, shape=(10, 10))
+    layout = ScanLayout.ir_pair(angle=math.pi / 6, offset=(2.0, 0.0))
+    model = BeamModel(min_range=0.1, max_range=9.0)
+    pose = torch.tensor([[3.5, 3.5, 0.0]])
+    ranges = torch.tensor([[2.8, 50.0]])
+    L, stats = loop_log_odds(grid, pose, None, ranges, layout.beam_angles, layout.mounts, model)
+    ref = _brute_force_log_odds(grid, pose[:, None, :], torch.ones(1, 1), ranges, layout.beam_angles,
+                                layout.mounts, model)
+    torch.testing.assert_close(L, ref, rtol=1e-12, atol=1e-12)
+    # Left beam ends at (5.5 + 2.8 cos 30, 3.5 + 1.4) = (7.92, 4.9): cell (4, 7) is the hit.
+    assert math.isclose(float(L[4, 7]), HIT, rel_tol=1e-12)
+    assert math.isclose(float(L[3, 5]), 2 * PASS, rel_tol=1e-12)  # both beams start in (3, 5)
+    assert stats["hits"] == 1 and stats["no_return"] == 1
+
+
+# --------------------------------------------------------------------------------------
+# Pose mixture
+# --------------------------------------------------------------------------------------
+def _segment_meets_cell(s, e, x0, y0, r):
+    """Does the segment s->e pass through the interior of the box [x0, x0+r] x [y0, y0+r]?
+    Liang-Barsky clipping; the exact-boundary cases have probability zero in these tests."""
+    t0, t1 = 0.0, 1.0
+    d = e - s
+    for p, q in ((-d[0], s[0] - x0), (d[0], x0 + r - s[0]), (-d[1], s[1] - y0), (d[1], y0 + r - s[1])):
+        if p == 0.0:
+            if q < 0.0:
+                return False
+        else:
+            t = q / p
+            if p < 0.0:
+                t0 = max(t0, t)
+            else:
+                t1 = min(t1, t)
+    return t0 < t1 or (t0 == t1 == 0.0)
+
+
+def _brute_force_log_odds(grid, points, weights, ranges, angles, mounts, model):
+    """Cell-by-cell, reading-by-reading, point-by-point reference (plain Python loops)."""
+    H, W = grid.shape
+    r = grid.resolution
+    L = np.zeros((H, W))
+    P, B = ranges.shape
+    for p in range(P):
+        for b in range(B):
+            z = float(ranges[p, b])
+            if not (z >= model.min_range):  # NaN, negative, too short
+                continue
+            hit = z < model.max_range
+            length = z if hit else model.max_range
+            rays = []
+            for k in range(points.shape[1]):
+                w = float(weights[p, k])
+                if w == 0.0:
+                    continue
+                x, y, phi = (float(v) for v in points[p, k])
+                mx, my, ma = (float(v) for v in mounts[b])
+                sx = x + math.cos(phi) * mx - math.sin(phi) * my
+                sy = y + math.sin(phi) * mx + math.cos(phi) * my
+                a = phi + ma + float(angles[b])
+                s = np.array([sx, sy])
+                e = s + length * np.array([math.cos(a), math.sin(a)])
+                rays.append((w, s, e))
+            for i in range(H):
+                for j in range(W):
+                    cx, cy = grid.origin[0] + j * r, grid.origin[1] + i * r
+                    p_occ = p_free = 0.0
+                    for w, s, e in rays:
+                        end_here = (math.floor((e[0] - grid.origin[0]) / r) == j
+                                    and math.floor((e[1] - grid.origin[1]) / r) == i)
+                        if hit and end_here:
+                            p_occ += w * model.p_occ_hit
+                            p_free += w * model.p_free_hit
+                        elif end_here or _segment_meets_cell(s, e, cx, cy, r):
+                            p_occ += w * model.p_occ_pass
+                            p_free += w * model.p_free_pass
+                        else:
+                            p_occ += w * 0.5
+                            p_free += w * 0.5
+                    assert 0.0 <= p_occ <= 1.0 and 0.0 <= p_free <= 1.0
+                    L[i, j] += math.log(p_occ) - math.log(p_free)
+    return torch.from_numpy(L)
+
+
+def _small_case(seed):
+    g = torch.Generator().manual_seed(seed)
+    grid = Grid(origin=(-0.3, 0.2), resolution=0.5, shape=(9, 11))
+    P, B = 4, 3
+    mean = torch.stack([
+        -0.3 + 5.5 * torch.rand(P, generator=g, dtype=torch.float64),
+        0.2 + 4.5 * torch.rand(P, generator=g, dtype=torch.float64),
+        math.pi * (2 * torch.rand(P, generator=g, dtype=torch.float64) - 1),
+    ], 1)
+    A = 0.3 * torch.randn(P, 3, 3, generator=g, dtype=torch.float64)
+    cov = A @ A.transpose(1, 2) * torch.tensor([0.2, 0.2, 0.05]).sqrt()[:, None] * torch.tensor(
+        [0.2, 0.2, 0.05]).sqrt()[None, :]
+    ranges = 0.3 + 3.0 * torch.rand(P, B, generator=g, dtype=torch.float64)
+    ranges[0, 0] = 10.0  # a no-return beam
+    angles = torch.tensor([-0.7, 0.0, 0.9])
+    mounts = torch.tensor([[0.2, 0.1, 0.1], [0.2, 0.0, 0.0], [0.2, -0.1, -0.1]])
+    model = BeamModel(min_range=0.25, max_range=2.5)
+    return grid, mean, cov, ranges, angles, mounts, model
+
+
+@pytest.mark.parametrize("seed", [11, 12])
+def test_mixture_equals_brute_force_reference(seed):
+    grid, mean, cov, ranges, angles, mounts, model = _small_case(seed)
+    L, stats = loop_log_odds(grid, mean, cov, ranges, angles, mounts, model, pose_points="merwe1")
+    pts, w = pose_point_set(mean, cov, "merwe1")
+    ref = _brute_force_log_odds(grid, pts, w, ranges, angles, mounts, model)
+    torch.testing.assert_close(L, ref, rtol=1e-12, atol=1e-12)
+    assert stats["rays"] == 6 * 4 * 3  # centre (weight 0) skipped
+    assert 0.0 <= stats["mixed_p_min"] and stats["mixed_p_max"] <= 1.0
+    # The mixture is a genuine one: some cells get a probability no single point gives.
+    assert not np.isin(np.round(L.numpy(), 9), np.round([0.0, PASS, HIT, 2 * PASS], 9)).all()
+
+
+def test_sampled_point_set_equals_brute_force_reference():
+    grid, mean, cov, ranges, angles, mounts, model = _small_case(13)
+    g1 = torch.Generator().manual_seed(7)
+    L, stats = loop_log_odds(grid, mean, cov, ranges, angles, mounts, model, pose_points=5, generator=g1)
+    pts, w = pose_point_set(mean, cov, 5, generator=torch.Generator().manual_seed(7))
+    ref = _brute_force_log_odds(grid, pts, w, ranges, angles, mounts, model)
+    torch.testing.assert_close(L, ref, rtol=1e-12, atol=1e-12)
+    assert stats["rays"] == 5 * 4 * 3
+
+
+def test_merwe1_point_set_carries_mean_and_covariance():
+    grid, mean, cov, *_ = _small_case(21)
+    pts, w = pose_point_set(mean, cov, "merwe1")
+    assert pts.shape == (4, 7, 3)
+    torch.testing.assert_close(w, torch.tensor([0.0] + [1 / 6] * 6).expand(4, 7), rtol=0, atol=1e-16)
+    m = (w[..., None] * pts).sum(1)
+    d = pts - mean[:, None, :]
+    c = torch.einsum("pk,pki,pkj->pij", w, d, d)
+    torch.testing.assert_close(m, mean, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(c, cov, rtol=1e-12, atol=1e-12)
+    # Same points as the project's sigma-point object (alpha = 1, beta = 0, kappa = 0).
+    torch.testing.assert_close(pts, MerweSigmaPoints(3, 1.0, 0.0, 0.0).points(mean, cov), rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("pose_points", ["merwe1", 4])
+def test_zero_covariance_is_exactly_the_plain_model(pose_points):
+    grid, mean, _, ranges, angles, mounts, model = _small_case(31)
+    plain, _ = loop_log_odds(grid, mean, None, ranges, angles, mounts, model, pose_points="mean")
+    zero, st = loop_log_odds(grid, mean, torch.zeros(4, 3, 3), ranges, angles, mounts, model,
+                             pose_points=pose_points, generator=torch.Generator().manual_seed(0))
+    assert torch.equal(zero, plain)
+    assert st["zero_cov_poses"] == 4 and st["rays"] == 4 * 3
+    # Known poses by the brute-force reference too.
+    ref = _brute_force_log_odds(grid, mean[:, None, :], torch.ones(4, 1), ranges, angles, mounts, model)
+    torch.testing.assert_close(plain, ref, rtol=1e-12, atol=1e-12)
+
+
+def test_mixed_probabilities_in_unit_interval_and_chunking_invariant():
+    # A lidar-like loop with large pose uncertainty.
+    g = torch.Generator().manual_seed(41)
+    grid = Grid(origin=(0.0, 0.0), resolution=0.1, shape=(60, 80))
+    P = 20
+    layout = ScanLayout.fan(37, math.pi)
+    mean = torch.stack([torch.linspace(1.0, 7.0, P), torch.full((P,), 3.0), torch.linspace(0, 3, P)], 1)
+    cov = torch.diag(torch.tensor([0.05, 0.05, 0.02])).expand(P, 3, 3)
+    ranges = 0.5 + 6.0 * torch.rand(P, 37, generator=g, dtype=torch.float64)
+    model = BeamModel(p_occ_hit=0.9, p_free_hit=0.1, p_occ_pass=0.3, p_free_pass=0.7, min_range=0.1, max_range=5.0)
+    L, st = loop_log_odds(grid, mean, cov, ranges, layout.beam_angles, layout.mounts, model)
+    assert 0.0 <= st["mixed_p_min"] <= st["mixed_p_max"] <= 1.0
+    # Per-reading log-ratio bounds: each observation lies between the pass and hit log-odds.
+    obs = st["observations"]
+    assert (L >= obs * math.log(0.3 / 0.7) - 1e-9).all() and (L <= obs * math.log(0.9 / 0.1) + 1e-9).all()
+    assert (L[obs == 0] == 0).all() and (obs > 0).sum() > 500
+    L_small, st_small = loop_log_odds(grid, mean, cov, ranges, layout.beam_angles, layout.mounts, model,
+                                      max_chunk_entries=500)
+    torch.testing.assert_close(L_small, L, rtol=1e-12, atol=1e-10)
+    torch.testing.assert_close(st_small["observations"], obs, rtol=0, atol=0)
+
+
+# --------------------------------------------------------------------------------------
+# Bad input
+# --------------------------------------------------------------------------------------
+def test_bad_ranges_are_dropped_and_counted():
+    grid, mean, cov, ranges, angles, mounts, model = _small_case(51)
+    good, _ = loop_log_odds(grid, mean, cov, ranges, angles, mounts, model)
+    bad = ranges.clone()
+    bad[1, 0], bad[2, 1], bad[3, 2], bad[0, 1] = float("nan"), -1.0, 0.1, -float("inf")
+    keep = torch.ones_like(ranges, dtype=torch.bool)
+    keep[1, 0] = keep[2, 1] = keep[3, 2] = keep[0, 1] = False
+    L, st = loop_log_odds(grid, mean, cov, bad, angles, mounts, model)
+    assert (st["nan"], st["negative"], st["below_min"], st["valid"]) == (1, 2, 1, 12 - 4)
+    assert torch.isfinite(L).all()
+    # Equal to the reference with those readings left out.
+    pts, w = pose_point_set(mean, cov)
+    dropped = torch.where(keep, ranges, torch.full_like(ranges, float("nan")))
+    ref = _brute_force_log_odds(grid, pts, w, dropped, angles, mounts, model)
+    torch.testing.assert_close(L, ref, rtol=1e-12, atol=1e-12)
+    assert not torch.equal(L, good)
+
+
+def test_poses_far_outside_the_grid():
+    grid, mean, cov, ranges, angles, mounts, model = _small_case(61)
+    far = mean + torch.tensor([1e6, -1e6, 0.0])
+    L, st = loop_log_odds(grid, far, cov, ranges, angles, mounts, model)
+    assert torch.equal(L, torch.zeros(grid.shape, dtype=torch.float64))
+    assert st["entries"] == 0 and st["observations"].sum() == 0 and math.isnan(st["mixed_p_min"])
+
+
+def test_invalid_arguments_raise_value_error():
+    grid, mean, cov, ranges, angles, mounts, model = _small_case(71)
+    not_psd = cov.clone()
+    not_psd[2] = torch.diag(torch.tensor([1.0, -0.5, 0.1]))
+    with pytest.raises(ValueError, match="pose_cov"):
+        loop_log_odds(grid, mean, not_psd, ranges, angles, mounts, model)
+    asym = cov.clone()
+    asym[0, 0, 1] += 0.5
+    with pytest.raises(ValueError, match="pose_cov"):
+        loop_log_odds(grid, mean, asym, ranges, angles, mounts, model)
+    nan_pose = mean.clone()
+    nan_pose[1, 2] = float("nan")
+    with pytest.raises(ValueError, match="pose_mean"):
+        loop_log_odds(grid, nan_pose, cov, ranges, angles, mounts, model)
+    with pytest.raises(ValueError, match="ranges"):
+        loop_log_odds(grid, mean, cov, ranges[:, :2], angles, mounts, model)
+    with pytest.raises(ValueError, match="mounts"):
+        loop_log_odds(grid, mean, cov, ranges, angles, mounts[:2], model)
+    with pytest.raises(ValueError, match="pose_points"):
+        loop_log_odds(grid, mean, cov, ranges, angles, mounts, model, pose_points="merwe")
+    with pytest.raises(ValueError, match="pose_points"):
+        loop_log_odds(grid, mean, cov, ranges, angles, mounts, model, pose_points=0)
+    with pytest.raises(ValueError, match="model"):
+        loop_log_odds(grid, mean, cov, ranges, angles, mounts, {"max_range": 3})
+
+
+def test_stack_loops():
+    a, b = torch.zeros(3, 4), torch.ones(3, 4)
+    out = stack_loops([a, b, a])
+    assert out.shape == (3, 3, 4) and out.dtype == torch.float64
+    torch.testing.assert_close(out[1], b.double(), rtol=0, atol=0)
+    with pytest.raises(ValueError, match="loops"):
+        stack_loops([])
+    with pytest.raises(ValueError, match="loop 1"):
+        stack_loops([a, torch.zeros(4, 3)])
