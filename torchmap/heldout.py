@@ -246,8 +246,6 @@ def heldout_evaluation(
     Raises:
         ValueError: on bad shapes or arguments.
     """
-    from torchmap.estimate import fit_map
-
     L = _check_log_odds(log_odds)
     T = L.shape[0]
     if tuple(grid.shape) != tuple(L.shape[1:]):
@@ -273,6 +271,8 @@ def heldout_evaluation(
         if name == "static":
             preds[name] = predict_static(L)
         else:
+            from torchmap.estimate import fit_map  # imported here: the static model needs no fit
+
             solver = "independent" if name == "independent" else "em"
             dm = fit_map(L[:n_train], grid, solver=solver, **fit_kwargs)
             maps[name] = dm

@@ -1,0 +1,227 @@
+"""Tests for torchmap.heldout: the scores, the one-step predictions, the evaluation protocol."""
+
+import itertools
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from torchmap.heldout import (
+    brier_score,
+    heldout_evaluation,
+    log_loss,
+    plot_heldout_logloss,
+    predict_hmm,
+    predict_static,
+    roc_auc,
+    score_predictions,
+)
+
+
+# --------------------------------------------------------------------------------------
+# Scores: hand-computed
+# --------------------------------------------------------------------------------------
+def test_auc_hand_no_ties():
+    # Positive-negative pairs: (0.35, 0.1) yes, (0.35, 0.4) no, (0.8, *) yes, yes -> 3 / 4.
+    assert roc_auc(torch.tensor([0.1, 0.4, 0.35, 0.8]), torch.tensor([0, 0, 1, 1])) == pytest.approx(0.75, abs=1e-15)
+
+
+def test_auc_hand_ties_count_half():
+    # pos {0.5, 0.9}, neg {0.5, 0.2}: pairs 0.5-0.5 tie (1/2), 0.5-0.2, 0.9-0.5, 0.9-0.2 -> 3.5 / 4.
+    assert roc_auc(torch.tensor([0.5, 0.5, 0.2, 0.9]), torch.tensor([1, 0, 0, 1])) == pytest.approx(0.875, abs=1e-15)
+    # All scores equal: every pair is a tie.
+    assert roc_auc(torch.full((5,), 0.3), torch.tensor([1, 0, 1, 0, 0])) == pytest.approx(0.5, abs=1e-15)
+    # Perfectly inverted ranking.
+    assert roc_auc(torch.tensor([0.9, 0.8, 0.1]), torch.tensor([0, 0, 1])) == pytest.approx(0.0, abs=1e-15)
+
+
+def test_auc_one_class_is_nan():
+    assert math.isnan(roc_auc(torch.tensor([0.1, 0.2]), torch.tensor([1, 1])))
+
+
+def test_logloss_and_brier_hand():
+    p = torch.tensor([0.8, 0.3])
+    y = torch.tensor([1, 0])
+    assert log_loss(p, y) == pytest.approx(-(math.log(0.8) + math.log(0.7)) / 2, rel=1e-14)
+    assert brier_score(p, y) == pytest.approx((0.2**2 + 0.3**2) / 2, rel=1e-14)
+    # Clipping: certain and wrong costs -log(eps), certain and right costs -log(1 - eps).
+    eps = 1e-6
+    q = torch.tensor([0.0, 1.0])
+    yy = torch.tensor([1, 1])
+    assert log_loss(q, yy, eps=eps) == pytest.approx(-(math.log(eps) + math.log(1 - eps)) / 2, rel=1e-14)
+    assert brier_score(q, yy, eps=eps) == pytest.approx(((1 - eps) ** 2 + eps**2) / 2, rel=1e-14)
+
+
+def test_scores_bad_input():
+    with pytest.raises(ValueError, match="labels"):
+        roc_auc(torch.tensor([0.1, 0.2]), torch.tensor([0, 2]))
+    with pytest.raises(ValueError, match="same number"):
+        log_loss(torch.tensor([0.1, 0.2]), torch.tensor([0]))
+    with pytest.raises(ValueError, match="eps"):
+        brier_score(torch.tensor([0.1]), torch.tensor([0]), eps=0.0)
+
+
+# --------------------------------------------------------------------------------------
+# Scores: scikit-learn as the oracle
+# --------------------------------------------------------------------------------------
+def test_scores_match_sklearn_random(seed):
+    metrics = pytest.importorskip("sklearn.metrics")
+    rng = np.random.default_rng(seed)
+    for n in (7, 100, 5000):
+        y = rng.integers(0, 2, n)
+        y[0], y[1] = 0, 1  # both classes present
+        # Rounded scores make many ties; the labels depend on the scores so AUC != 0.5.
+        p = np.clip(np.round(0.3 * y + 0.7 * rng.random(n), 2), 0.0, 1.0)
+        p[2] = 0.0  # exercise the clipping
+        eps = 1e-6
+        pc = np.clip(p, eps, 1 - eps)
+        ours = score_predictions(torch.from_numpy(p), torch.from_numpy(y), eps=eps)
+        assert ours["n"] == n
+        assert ours["auc"] == pytest.approx(metrics.roc_auc_score(y, p), rel=1e-12, abs=1e-12)
+        assert ours["logloss"] == pytest.approx(metrics.log_loss(y, pc, labels=[0, 1]), rel=1e-10)
+        assert ours["brier"] == pytest.approx(metrics.brier_score_loss(y, pc), rel=1e-10)
+
+
+# --------------------------------------------------------------------------------------
+# Predictions
+# --------------------------------------------------------------------------------------
+def test_predict_static_is_sigmoid_of_past_sum():
+    L = torch.tensor([[[1.0]], [[-3.0]], [[0.5]], [[2.0]]])  # (T=4, 1, 1)
+    p = predict_static(L)
+    expect = torch.sigmoid(torch.tensor([0.0, 1.0, -2.0, -1.5])).reshape(4, 1, 1)
+    torch.testing.assert_close(p, expect, rtol=1e-14, atol=1e-15)
+
+
+def _brute_force_prediction(L, a11, a22, rho):
+    """p(m_t = occ | y_0..y_{t-1}) by summing over all state paths of length t + 1."""
+    T = len(L)
+    A = np.array([[a11, 1 - a11], [1 - a22, a22]])
+    e = np.stack([1 / (1 + np.exp(-L)), 1 / (1 + np.exp(L))], axis=-1)  # normalised emissions (T, 2)
+    init = np.array([rho, 1 - rho])
+    out = [rho]
+    for t in range(1, T):
+        num = 0.0
+        den = 0.0
+        for path in itertools.product((0, 1), repeat=t + 1):
+            w = init[path[0]]
+            for s in range(1, t + 1):
+                w *= A[path[s - 1], path[s]]
+            for s in range(t):  # emissions of the past windows only
+                w *= e[s, path[s]]
+            den += w
+            if path[t] == 0:
+                num += w
+        out.append(num / den)
+    return np.array(out)
+
+
+def test_predict_hmm_against_path_enumeration(seed):
+    g = torch.Generator().manual_seed(seed)
+    T, H, W = 5, 2, 3
+    L = torch.randn(T, H, W, generator=g, dtype=torch.float64) * 3.0
+    L[2, 0, 0] = 0.0  # an unobserved window
+    l11 = torch.randn(H, W, generator=g, dtype=torch.float64) * 2.0
+    l22 = torch.randn(H, W, generator=g, dtype=torch.float64) * 2.0
+    rho = torch.rand(H, W, generator=g, dtype=torch.float64)
+    p = predict_hmm(L, l11, l22, rho)
+    assert p.shape == (T, H, W)
+    for i in range(H):
+        for j in range(W):
+            ref = _brute_force_prediction(
+                L[:, i, j].numpy(), float(torch.sigmoid(l11[i, j])), float(torch.sigmoid(l22[i, j])), float(rho[i, j])
+            )
+            torch.testing.assert_close(p[:, i, j], torch.from_numpy(ref), rtol=1e-10, atol=1e-12)
+
+
+def test_predict_hmm_uses_only_the_past(seed):
+    g = torch.Generator().manual_seed(seed)
+    L = torch.randn(6, 2, 2, generator=g, dtype=torch.float64)
+    args = (torch.zeros(2, 2), torch.ones(2, 2), torch.full((2, 2), 0.3))
+    p = predict_hmm(L, *args)
+    L2 = L.clone()
+    L2[3:] = 50.0 * torch.randn(3, 2, 2, generator=g, dtype=torch.float64)  # change the future
+    p2 = predict_hmm(L2, *args)
+    torch.testing.assert_close(p[:4], p2[:4], rtol=0.0, atol=0.0)
+    with pytest.raises(ValueError, match="rho"):
+        predict_hmm(L, torch.zeros(2, 2), torch.zeros(2, 2), torch.zeros(3, 2))
+
+
+def test_plot_heldout_logloss_draws_three_lines():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots()
+    pw = {"t": [3, 4], "n": [10, 12], "static": [1.0, 2.0], "independent": [0.5, 0.6], "grf": [0.4, 0.5]}
+    plot_heldout_logloss(ax, pw, title="x")
+    assert len(ax.lines) == 3
+    np.testing.assert_allclose(ax.lines[2].get_ydata(), [0.4, 0.5], rtol=0, atol=0)
+    plt.close(fig)
+
+
+# --------------------------------------------------------------------------------------
+# End to end: synthetic scans -> window grids -> held-out table
+# --------------------------------------------------------------------------------------
+def _door_world_log_odds():
+    """A robot looking down a corridor at a door that opens and closes every window.
+
+    The robot sits at (1.0, 3.0) facing +x with 9 beams over +-0.2 rad. Even windows: the
+    door (a wall at x = 4) is closed; odd windows: it is open and the beams reach the end
+    wall at x = 8. Three scans per 10 s window, 10 windows.
+    """
+    from torchmap.beam import BeamModel
+    from torchmap.carmen import LaserScans, build_window_grids, window_indices
+    from torchmap.grid import Grid
+
+    angles = torch.linspace(-0.2, 0.2, 9, dtype=torch.float64)
+    T, per = 10, 3
+    t = (torch.arange(T * per, dtype=torch.float64) // per) * 10.0 + (torch.arange(T * per) % per) * 2.0
+    closed = ((t // 10.0) % 2 == 0)[:, None]
+    wall_x = torch.where(closed, torch.tensor(4.05), torch.tensor(8.05))  # (N, 1)
+    ranges = (wall_x - 1.0) / torch.cos(angles)[None, :]  # (N, 9)
+    pose = torch.tensor([1.0, 3.0, 0.0], dtype=torch.float64).expand(T * per, 3).clone()
+    scans = LaserScans(t=t, pose=pose, ranges=ranges, angles=angles, max_reading=50.0)
+    grid = Grid(origin=(0.0, 1.0), resolution=0.5, shape=(8, 20))
+    model = BeamModel(p_occ_hit=0.7, p_free_hit=0.3, p_occ_pass=0.4, p_free_pass=0.6, min_range=0.05, max_range=9.0)
+    L, _ = build_window_grids(scans, window_indices(t, 10.0), grid, model)
+    return L, grid
+
+
+def test_end_to_end_door_world():
+    pytest.importorskip("torchmap.estimate")
+    L, grid = _door_world_log_odds()
+    assert L.shape == (10, 8, 20)
+    res = heldout_evaluation(L, grid, n_train=5, threshold=1.0, fit_kwargs={"lengthscale": 1.0})
+    table = res["heldout"]
+    assert set(table) == {"static", "independent", "grf"}
+    n = table["static"]["n"]
+    assert n > 0 and all(table[m]["n"] == n for m in table)
+    for m in table:
+        for k in ("auc", "logloss", "brier"):
+            assert math.isfinite(table[m][k]), (m, k)
+    assert res["per_window"]["t"] == [5, 6, 7, 8, 9]
+    # The door flips every window: a static grid cannot predict it, a per-cell HMM learns
+    # a11, a22 near 0 on the door cells and predicts the flip.
+    assert table["independent"]["logloss"] < table["static"]["logloss"]
+    assert table["grf"]["logloss"] < table["static"]["logloss"]
+    # The evaluation is not fitted on the future: changing windows >= n_train leaves the
+    # fitted parameters unchanged.
+    L2 = L.clone()
+    L2[5:] = -L2[5:]
+    res2 = heldout_evaluation(L2, grid, n_train=5, threshold=1.0, fit_kwargs={"lengthscale": 1.0})
+    for m in ("independent", "grf"):
+        torch.testing.assert_close(res2["maps"][m].logit_a11, res["maps"][m].logit_a11, rtol=0, atol=0)
+
+
+def test_heldout_bad_arguments():
+    from torchmap.grid import Grid
+
+    grid = Grid(origin=(0.0, 0.0), resolution=1.0, shape=(2, 2))
+    with pytest.raises(ValueError, match="n_train"):
+        heldout_evaluation(torch.zeros(4, 2, 2), grid, n_train=4, models=("static",))
+    with pytest.raises(ValueError, match="grid.shape"):
+        heldout_evaluation(torch.zeros(4, 3, 2), grid, models=("static",))
+    with pytest.raises(ValueError, match="models"):
+        heldout_evaluation(torch.zeros(4, 2, 2), grid, models=("bogus",))
