@@ -1,0 +1,120 @@
+"""Held-out prediction on the shipped CARMEN lidar logs: static grid vs per-cell HMM vs GRF-HMM.
+
+Runs every log end to end (read -> 120 s windows -> per-window log-odds grids -> fit on the
+first half of the windows -> forward-filtered one-step predictions of the second half) and
+prints the held-out table and the timings. Writes ``heldout_<log>.json`` and
+``heldout_<log>.png`` (per-window log-loss) to ``--out``.
+
+Usage::
+
+    python scripts/carmen_heldout.py [--out runs/carmen] [--resolution 0.2] [--window 120] ...
+
+This script is a stand-in until ``python -m torchmap.fit --config configs/carmen.toml`` exists.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import torch
+
+from torchmap.carmen import build_window_grids, grid_for_scans, lidar_beam_model, read_carmen, window_indices
+from torchmap.heldout import MODELS, heldout_evaluation, plot_heldout_logloss
+
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "carmen"
+LOGS = ("aces-corrected.log.gz", "fhw-corrected.log.gz")
+
+
+def run_log(path: Path, args) -> dict:
+    t_start = time.perf_counter()
+    scans, counts = read_carmen(path)
+    t_read = time.perf_counter() - t_start
+    model = lidar_beam_model(
+        p_occ_hit=args.p_occ_hit,
+        p_free_hit=args.p_free_hit,
+        p_occ_pass=args.p_occ_pass,
+        p_free_pass=args.p_free_pass,
+        min_range=args.min_range,
+        max_range=args.max_range,
+    )
+    grid = grid_for_scans(scans, resolution=args.resolution, margin=args.max_range)
+    windows = window_indices(scans.t, args.window)
+    t0 = time.perf_counter()
+    L, stats = build_window_grids(scans, windows, grid, model, beam_step=args.beam_step)
+    t_grids = time.perf_counter() - t0
+    n_train = max(1, int(len(windows) * args.train_fraction))
+    fit_kwargs = {"lengthscale": args.lengthscale, "variance": args.variance}
+    res = heldout_evaluation(L, grid, n_train=n_train, threshold=args.threshold, eps=args.eps, fit_kwargs=fit_kwargs)
+    t_total = time.perf_counter() - t_start
+    res.pop("maps")
+    res.update(
+        log=path.name,
+        counts=counts,
+        grid=grid.to_dict(),
+        scans_per_window=stats["n_scans"],
+        timing_seconds={"read": t_read, "grids": t_grids, **{f"fit_{k}": v for k, v in res["fit_seconds"].items()},
+                        "total": t_total},
+    )
+    return res
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--logs", nargs="*", default=[str(DATA / f) for f in LOGS])
+    p.add_argument("--out", default="runs/carmen_heldout")
+    p.add_argument("--window", type=float, default=120.0, help="window length [s]")
+    p.add_argument("--resolution", type=float, default=0.2, help="cell side [m]")
+    p.add_argument("--max-range", type=float, default=15.0, help="modelling max range [m]")
+    p.add_argument("--min-range", type=float, default=0.05, help="min valid reading [m]")
+    p.add_argument("--p-occ-hit", type=float, default=0.7)
+    p.add_argument("--p-free-hit", type=float, default=0.3)
+    p.add_argument("--p-occ-pass", type=float, default=0.4)
+    p.add_argument("--p-free-pass", type=float, default=0.6)
+    p.add_argument("--beam-step", type=int, default=1)
+    p.add_argument("--train-fraction", type=float, default=0.5)
+    p.add_argument("--threshold", type=float, default=2.0, help="|L_t| above which a cell is a confident label")
+    p.add_argument("--eps", type=float, default=1e-6)
+    p.add_argument("--lengthscale", type=float, default=1.0, help="GRF OU length-scale [m]")
+    p.add_argument("--variance", type=float, default=25.0, help="GRF variance [logit^2]")
+    args = p.parse_args(argv)
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    torch.set_default_dtype(torch.float64)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for log in args.logs:
+        res = run_log(Path(log), args)
+        stem = Path(log).name.split(".")[0]
+        (out / f"heldout_{stem}.json").write_text(json.dumps(res, indent=2))
+        fig, ax = plt.subplots(figsize=(6, 3.5))
+        plot_heldout_logloss(ax, res["per_window"], title=stem)
+        fig.tight_layout()
+        fig.savefig(out / f"heldout_{stem}.png", dpi=120)
+        plt.close(fig)
+        rows.append((stem, res))
+
+    print(f"window {args.window:g} s, resolution {args.resolution:g} m, max range {args.max_range:g} m, "
+          f"threshold |L| > {args.threshold:g}, eps {args.eps:g}, GRF lengthscale {args.lengthscale:g} m")
+    print(f"{'log':<8} {'model':<12} {'AUC':>7} {'logloss':>9} {'Brier':>8} {'n':>8}")
+    for stem, res in rows:
+        for m in MODELS:
+            h = res["heldout"][m]
+            print(f"{stem:<8} {m:<12} {h['auc']:7.4f} {h['logloss']:9.4f} {h['brier']:8.4f} {h['n']:8d}")
+    print()
+    for stem, res in rows:
+        pr, ts = res["protocol"], res["timing_seconds"]
+        print(f"{stem}: {pr['n_windows']} windows, fitted on {pr['n_train']}, grid {tuple(res['grid']['shape'])}; "
+              f"times [s]: read {ts['read']:.1f}, grids {ts['grids']:.1f}, independent {ts['fit_independent']:.1f}, "
+              f"grf {ts['fit_grf']:.1f}, total {ts['total']:.1f}")
+
+
+if __name__ == "__main__":
+    main()
