@@ -82,11 +82,18 @@ class InputConfig:
 
 @dataclass
 class SimConfig:
+    # Mapped onto torchmap.sim.SimParams; robot.* and sensor.* supply its geometry and calibration.
     world: str = "worlds/paper.toml"  # world file (objects, track, mark), relative to the config file (ours: a replica of Fig. 4/5)
-    dt: float = 0.05  # sample period of the robot's telemetry  # [s] (ours; the paper does not give it)
-    speed: float = 10.0  # nominal forward speed on the track  # [cm/s] (ours)
-    motion_noise: bool = True  # true motion draws process noise from pose.motion_noise (ours)
-    ir_noise: float = 0.02  # std of the IR voltage noise at 4 cm, growing with distance  # [V] (ours)
+    dt: float = 0.05  # sample and control period  # [s] (ours; the paper does not give it)
+    speed: float = 12.0  # forward speed of the line follower  # [cm/s] (ours)
+    lookahead: float = 5.0  # pure-pursuit look-ahead  # [cm] (ours)
+    max_wheel_speed: float = 30.0  # commanded wheel speed limit  # [cm/s] (ours)
+    head_offset: float = 4.75  # centre to reflectance sensors, where the mark is detected  # [cm] (paper: the 4.75 of eq 89)
+    motion_noise: tuple[float, float, float] = (1e-5, 1e-5, 5e-5)  # diagonal of the TRUE process noise per step  # [cm^2, cm^2, rad^2] (paper's R)
+    ir_noise_volts: float = 0.01  # electrical noise std of the IR voltage  # [V] (ours)
+    ir_noise_rel: float = 0.02  # optical noise std as a fraction of the distance (ours)
+    ir_far_distance: float = 40.0  # what a ray with no object closer reads as  # [cm] (ours)
+    max_loop_factor: float = 3.0  # abort when a loop takes this many times the track length (ours)
 
 
 @dataclass
@@ -94,7 +101,7 @@ class RobotConfig:
     wheel_base: float = 8.2  # distance W between the wheels  # [cm] (paper)
     diameter: float = 9.5  # robot diameter  # [cm] (paper)
     ir_angle_deg: float = 30.0  # the two IR sensors look at +-this angle off the heading  # [deg] (paper)
-    ir_offset: tuple[float, float] = (0.0, 0.0)  # (forward, left) position of the IR sensors on the robot  # [cm] (ours)
+    ir_offset: tuple[float, float] = (0.0, 0.0)  # (forward, left) position of both IR sensors on the robot  # [cm] (ours: the centre)
 
 
 @dataclass
@@ -120,11 +127,13 @@ class PoseConfig:
     kappa: float = 0.0  # sigma-point secondary scaling (paper)
     mark: tuple[float, float, float] = (45.0, 25.0, -math.pi)  # pose observed at the mark (x, y, phi)  # [cm, cm, rad] (paper)
     mark_offset: tuple[float, float, float] = (-4.75, 0.0, 0.0)  # observation offset of eq 89  # [cm, cm, rad] (paper)
+    offset_frame: str = "world"  # mark_offset in the world frame (paper, constant) or "body" (rotated by the heading)
     pose_points: str = "merwe1"  # positive-weight point set of the beam mixture, eq 97 (ours; see DESIGN.md)
 
 
 @dataclass
 class GridConfig:
+    from_world: bool = True  # use the grid the world file suggests; the three keys below apply only when false (ours)
     origin: tuple[float, float] = (0.0, 0.0)  # lower-left corner of cell (0, 0)  # [cm] (ours)
     resolution: float = 1.0  # cell side  # [cm] (ours: 1 cm cells, the kernel's l = 3 is in cells)
     shape: tuple[int, int] = (70, 90)  # (H, W) rows along y, columns along x (ours: covers the replica world)
@@ -333,9 +342,12 @@ def validate(cfg: Config) -> Config:
     need(cfg.input.unit in ("cm", "m", "mm"), "input.unit", '"cm", "m" or "mm"')
     s = cfg.sim
     need(s.world != "", "sim.world", "a world file path")
-    need(s.dt > 0 and finite(s.dt), "sim.dt", "a positive number of seconds")
-    need(s.speed > 0 and finite(s.speed), "sim.speed", "a positive speed")
-    need(s.ir_noise >= 0 and finite(s.ir_noise), "sim.ir_noise", "a number >= 0")
+    for name in ("dt", "speed", "lookahead", "max_wheel_speed", "ir_far_distance", "max_loop_factor"):
+        need(getattr(s, name) > 0 and finite(getattr(s, name)), f"sim.{name}", "a positive finite number")
+    need(s.speed <= s.max_wheel_speed, "sim.speed", "at most sim.max_wheel_speed")
+    for name in ("head_offset", "ir_noise_volts", "ir_noise_rel"):
+        need(getattr(s, name) >= 0 and finite(getattr(s, name)), f"sim.{name}", "a finite number >= 0")
+    need(all(v >= 0 for v in s.motion_noise) and finite(s.motion_noise), "sim.motion_noise", "three variances >= 0")
     b = cfg.robot
     need(b.wheel_base > 0 and finite(b.wheel_base), "robot.wheel_base", "a positive length")
     need(b.diameter > 0 and finite(b.diameter), "robot.diameter", "a positive length")
@@ -357,6 +369,7 @@ def validate(cfg: Config) -> Config:
     need(p.beta >= 0, "pose.beta", "a number >= 0")
     need(finite(p.mark) and finite(p.mark_offset), "pose.mark", "three finite numbers")
     need(p.pose_points != "", "pose.pose_points", "the name of a point set")
+    need(p.offset_frame in ("world", "body"), "pose.offset_frame", '"world" or "body"')
     g = cfg.grid
     need(finite(g.origin), "grid.origin", "two finite numbers")
     need(g.resolution > 0 and finite(g.resolution), "grid.resolution", "a positive length")
