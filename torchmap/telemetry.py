@@ -275,26 +275,33 @@ class StreamParser:
 
     Sequence rules. Sequence numbers and times are unwrapped against the newest sample seen
     (signed difference modulo 65536 and 2**32). A sample ``d`` ahead with time moving
-    forward is new; ``d`` in ``[-reorder_window, 0]`` is old: a ``duplicate`` if that number
-    was already seen, ``late`` if it was already given up as lost, else ``reordered`` and
-    put back in place. Anything else (far behind, or ahead while time goes back or stands
+    forward is new; ``d`` in ``[-history, 0]`` is old: a ``duplicate`` if that number was
+    already seen, ``late`` if it was already released past (given up as lost), else
+    ``reordered`` and put back in place. Anything else (far behind, or ahead while time goes back or stands
     still, as after a robot reboot) is a ``resync``: the samples held are released, and the
     new sample is numbered right after the last one, one nominal period later, so the
     output stays strictly increasing in seq and t. Samples are released as soon as they are
     the next number; after a gap, up to ``reorder_window`` samples are held back waiting for
-    the missing ones, then released, and the missing ones count as ``lost``.
+    the missing ones, then released, and the missing ones count as ``lost``. Limitation: a
+    robot that reboots less than ``history`` samples after its previous start looks like a
+    run of late and duplicate lines until its numbers pass the old ones.
 
     Args:
         reorder_window: how many samples may be held back waiting for a missing one
+        history: how far back (in sequence numbers) a line is still recognised as old
+            (duplicate, late or reordered) rather than a resync; at least ``reorder_window``
         max_line: longest accepted line in bytes (without the terminator)
     """
 
-    def __init__(self, *, reorder_window: int = 4, max_line: int = MAX_LINE) -> None:
+    def __init__(self, *, reorder_window: int = 4, history: int = 64, max_line: int = MAX_LINE) -> None:
         if isinstance(reorder_window, bool) or not isinstance(reorder_window, int) or reorder_window < 0:
             raise ValueError(f"reorder_window must be an integer >= 0, got {reorder_window!r}")
+        if isinstance(history, bool) or not isinstance(history, int) or history < max(reorder_window, 1):
+            raise ValueError(f"history must be an integer >= max(reorder_window, 1), got {history!r}")
         if not isinstance(max_line, int) or max_line < 16:
             raise ValueError(f"max_line must be an integer >= 16 [bytes], got {max_line!r}")
         self.reorder_window = reorder_window
+        self.history = history
         self.max_line = max_line
         self.counts: dict[str, int] = {k: 0 for k in COUNT_KEYS}
         self.meta: dict = dict(DEFAULT_META, protocol=PROTOCOL, header_seen=False)
@@ -305,7 +312,7 @@ class StreamParser:
         self._held: dict[int, TelemetrySample] = {}
         self._last_released: int | None = None
         self._last_t: int | None = None
-        self._recent: deque[int] = deque(maxlen=max(4 * reorder_window, 16))
+        self._recent: deque[int] = deque(maxlen=history + 1)
         self._recent_set: set[int] = set()
         self._marks = 0
 
@@ -454,7 +461,7 @@ class StreamParser:
             if d > 0 and dt > 0:
                 seq, t_ms = rseq + d, rt + dt
                 self._ref = (wseq, wt, seq, t_ms)
-            elif -self.reorder_window <= d <= 0:
+            elif -self.history <= d <= 0:
                 seq, t_ms = rseq + d, rt + dt
                 if seq in self._held or seq in self._recent_set:
                     self.counts["duplicate"] += 1
