@@ -1,0 +1,281 @@
+"""Tests of the matrix-free FFT prior against dense oracles.
+
+Oracles: the OU kernel matrix from pairwise distances (``OUKernel`` via cdist), eigenvalues of an
+explicitly built dense circulant matrix (numpy ``eigvalsh``), ``DenseGRFPrior`` + ``grf.predict``
+(Cholesky), and ``torch.linalg.solve``.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from torchmap.fftprior import (
+    AUTO_DENSE_MAX_CELLS,
+    FFTGRFPrior,
+    conjugate_gradient,
+    make_prior,
+    next_fast_len,
+    sample_posterior_variance,
+)
+from torchmap.grf import DenseGRFPrior, OUKernel, predict
+from torchmap.grid import Grid
+
+DT = torch.float64
+
+
+def _dense_circulant_eigs(P: int, Q: int, resolution: float, kernel: OUKernel) -> np.ndarray:
+    """Eigenvalues of the P*Q x P*Q matrix of the kernel at wrapped torus distances (oracle)."""
+    a, b = np.meshgrid(np.arange(P), np.arange(Q), indexing="ij")
+    a, b = a.ravel(), b.ravel()
+    da = np.abs(a[:, None] - a[None, :])
+    db = np.abs(b[:, None] - b[None, :])
+    dy = np.minimum(da, P - da) * resolution
+    dx = np.minimum(db, Q - db) * resolution
+    C = kernel.variance * np.exp(-np.hypot(dy, dx) / kernel.lengthscale)
+    return np.linalg.eigvalsh(C)
+
+
+def _embedding_matrix(prior: FFTGRFPrior) -> torch.Tensor:
+    """A = restrict o C^(1/2) as an (n_cells, M) matrix, column by column through to_logit."""
+    eye = torch.eye(prior.n, dtype=DT)
+    return (prior.to_logit(eye) - prior.mean).T
+
+
+@pytest.mark.parametrize(
+    "shape,resolution,lengthscale,pad",
+    [((7, 9), 1.0, 3.0, None), ((6, 5), 2.5, 4.0, 0), ((1, 8), 1.0, 2.0, None), ((5, 4), 0.5, 0.3, 0)],
+)
+def test_embedding_reproduces_kernel_exactly(shape, resolution, lengthscale, pad):
+    grid = Grid((-3.0, 1.0), resolution, shape)
+    kernel = OUKernel(lengthscale, 25.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        prior = FFTGRFPrior(grid, kernel, 0.7, pad=pad)
+    P, Q = prior.torus_shape
+    H, W = shape
+    assert P >= 2 * H - 2 and Q >= 2 * W - 2
+    A = _embedding_matrix(prior)  # (n_cells, M)
+    K = kernel(grid.centers(), grid.centers())
+    torch.testing.assert_close(A @ A.T, K, rtol=0.0, atol=1e-11 * kernel.variance)
+
+
+def test_eigenvalues_match_dense_circulant_and_are_positive():
+    grid = Grid((0.0, 0.0), 1.0, (5, 6))
+    kernel = OUKernel(2.0, 25.0)
+    prior = FFTGRFPrior(grid, kernel, 0.0, pad=3)
+    P, Q = prior.torus_shape
+    oracle = _dense_circulant_eigs(P, Q, 1.0, kernel)
+    # The full spectrum is the half-spectrum plus its mirror: rebuild it by a full FFT.
+    first_row = torch.fft.irfft2(prior.eigenvalues, s=(P, Q))
+    full = torch.fft.fft2(first_row).real.reshape(-1).sort().values.numpy()
+    np.testing.assert_allclose(full, oracle, rtol=0.0, atol=1e-10 * kernel.variance * P * Q)
+    assert oracle.min() > 0
+    assert prior.min_eigenvalue_ratio == pytest.approx(oracle.min() / oracle.max(), rel=1e-8)
+
+
+def test_automatic_padding_fixes_a_non_positive_embedding():
+    grid = Grid((0.0, 0.0), 1.0, (7, 9))
+    kernel = OUKernel(10.0, 25.0)
+    P0, Q0 = next_fast_len(2 * 7 - 2), next_fast_len(2 * 9 - 2)
+    # The minimal embedding really is indefinite here (so the check has something to catch).
+    assert _dense_circulant_eigs(P0, Q0, 1.0, kernel).min() < 0
+    with pytest.warns(UserWarning, match="padded by"):
+        prior = FFTGRFPrior(grid, kernel, 0.0, pad=0)
+    assert prior.extra_pad[0] > 0 and prior.extra_pad[1] > 0
+    assert prior.torus_shape == (P0 + prior.extra_pad[0], Q0 + prior.extra_pad[1])
+    assert float(prior.eigenvalues.min()) > 0
+    A = _embedding_matrix(prior)
+    torch.testing.assert_close(A @ A.T, kernel(grid.centers(), grid.centers()), rtol=0.0, atol=1e-10)
+
+
+@pytest.mark.parametrize("lengthscale", [3.0, 10.0, 30.0])
+def test_default_padding_is_positive_for_design_lengthscales(lengthscale):
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the default pad must not need the automatic fix
+        prior = FFTGRFPrior(Grid((0.0, 0.0), 1.0, (40, 30)), OUKernel(lengthscale, 25.0), 0.0)
+    assert prior.extra_pad == (0, 0)
+    assert prior.min_eigenvalue_ratio > 1e-10
+
+
+def test_to_logit_batch_mean_and_autograd():
+    torch.manual_seed(0)
+    grid = Grid((0.0, 0.0), 1.0, (3, 4))
+    kernel = OUKernel(1.5, 4.0)
+    mean = torch.tensor([[math.log(9.0)], [math.log(99.0)]], dtype=DT)  # two fields, (2, 1)
+    prior = FFTGRFPrior(grid, kernel, mean, pad=1)
+    w = torch.randn(5, 2, prior.n, dtype=DT, requires_grad=True)
+    out = prior.to_logit(w)
+    assert out.shape == (5, 2, 12)
+    A = _embedding_matrix(FFTGRFPrior(grid, kernel, 0.0, pad=1))
+    torch.testing.assert_close(out, mean + w @ A.T, rtol=1e-12, atol=1e-12)
+    assert torch.autograd.gradcheck(lambda v: prior.to_logit(v).sin().sum(), (w[:1, :1].detach().requires_grad_(),))
+
+
+def _data_term(logit, xi11, xi12):
+    """EM M-step data term of one field: sum xi11 log a + xi12 log(1 - a), a = sigmoid(l)."""
+    return (xi11 * F.logsigmoid(logit) + xi12 * F.logsigmoid(-logit)).sum(dim=-1)
+
+
+def _maximise(objective, n):
+    w = torch.zeros(n, dtype=DT, requires_grad=True)
+    opt = torch.optim.LBFGS(
+        [w], lr=1.0, max_iter=2000, history_size=50, tolerance_grad=1e-13, tolerance_change=1e-16,
+        line_search_fn="strong_wolfe",
+    )
+
+    def closure():
+        opt.zero_grad()
+        loss = -objective(w)
+        loss.backward()
+        return loss
+
+    opt.step(closure)
+    return w.detach()
+
+
+def test_joint_map_equals_dense_map_plus_conditional_mean():
+    gen = torch.Generator().manual_seed(6)
+    grid = Grid((0.0, 0.0), 1.0, (8, 10))
+    kernel = OUKernel(3.0, 25.0)
+    mu = math.log(9.0)
+    observed = torch.rand(grid.n_cells, generator=gen, dtype=DT) < 0.45
+    obs = torch.nonzero(observed).squeeze(-1)
+    unobs = torch.nonzero(~observed).squeeze(-1)
+    xi11 = 30.0 * torch.rand(obs.numel(), generator=gen, dtype=DT)
+    xi12 = 5.0 * torch.rand(obs.numel(), generator=gen, dtype=DT)
+    centers = grid.centers()
+
+    dense = DenseGRFPrior(centers[obs], kernel, mu)
+    w_d = _maximise(lambda w: _data_term(dense.to_logit(w), xi11, xi12) - 0.5 * (w * w).sum(), dense.n)
+    l_d = dense.to_logit(w_d)
+    J_d = float(_data_term(l_d, xi11, xi12) - 0.5 * (w_d * w_d).sum())
+
+    fft = FFTGRFPrior(grid, kernel, mu)
+    w_f = _maximise(lambda w: _data_term(fft.to_logit(w)[obs], xi11, xi12) - 0.5 * (w * w).sum(), fft.n)
+    l_f = fft.to_logit(w_f)
+    J_f = float(_data_term(l_f[obs], xi11, xi12) - 0.5 * (w_f * w_f).sum())
+
+    assert J_f == pytest.approx(J_d, rel=1e-9)
+    torch.testing.assert_close(l_f[obs], l_d, rtol=0.0, atol=1e-6)
+    pred_mean, _ = predict(centers[obs], l_d, centers[unobs], kernel, mu, mu)
+    torch.testing.assert_close(l_f[unobs], pred_mean, rtol=0.0, atol=1e-6)
+    # The optimum w is the minimum-norm preimage of its logits.
+    torch.testing.assert_close(fft.whiten(l_f), w_f, rtol=0.0, atol=1e-6)
+
+
+def test_whiten_and_quad_against_dense():
+    gen = torch.Generator().manual_seed(1)
+    grid = Grid((0.0, 0.0), 2.0, (6, 7))
+    kernel = OUKernel(5.0, 9.0)
+    fft = FFTGRFPrior(grid, kernel, -0.3)
+    dense = DenseGRFPrior(grid.centers(), kernel, -0.3, jitter=0.0)
+    logit = torch.randn(3, grid.n_cells, generator=gen, dtype=DT) * 3.0
+    w = fft.whiten(logit)
+    torch.testing.assert_close(fft.to_logit(w), logit, rtol=0.0, atol=1e-8)
+    torch.testing.assert_close(fft.quad(logit), dense.quad(logit), rtol=1e-8, atol=0.0)
+    torch.testing.assert_close((w * w).sum(-1), dense.quad(logit), rtol=1e-8, atol=0.0)
+
+
+def test_cov_matvec_and_conjugate_gradient():
+    gen = torch.Generator().manual_seed(2)
+    grid = Grid((0.0, 0.0), 1.0, (5, 8))
+    kernel = OUKernel(2.0, 25.0)
+    fft = FFTGRFPrior(grid, kernel, 0.0)
+    K = kernel(grid.centers(), grid.centers())
+    v = torch.randn(4, grid.n_cells, generator=gen, dtype=DT)
+    torch.testing.assert_close(fft.cov_matvec(v), v @ K, rtol=1e-12, atol=1e-10)
+    sub_in, sub_out = torch.tensor([0, 3, 17, 39]), torch.tensor([5, 3, 22])
+    torch.testing.assert_close(
+        fft.cov_matvec(v[:, :4], sub_in, sub_out), v[:, :4] @ K[sub_out][:, sub_in].T, rtol=1e-12, atol=1e-10
+    )
+    b = torch.randn(3, grid.n_cells, generator=gen, dtype=DT)
+    b[1] = 0.0  # a zero right-hand side must stay finite
+    res = conjugate_gradient(fft.cov_matvec, b, tol=1e-12)
+    assert bool(res.converged.all())
+    torch.testing.assert_close(res.solution, torch.linalg.solve(K, b.T).T, rtol=0.0, atol=1e-8)
+
+
+def test_pathwise_variance_matches_dense_eq67_within_monte_carlo_error():
+    gen = torch.Generator().manual_seed(67)
+    grid = Grid((0.0, 0.0), 1.0, (10, 12))
+    kernel = OUKernel(3.0, 25.0)
+    fft = FFTGRFPrior(grid, kernel, math.log(9.0))
+    observed = torch.rand(grid.shape, generator=gen, dtype=DT) < 0.3
+    n_samples = 4000
+    est = sample_posterior_variance(fft, observed, n_samples=n_samples, batch_size=1000, generator=gen)
+    c = grid.centers()
+    obs = observed.reshape(-1)
+    _, exact = predict(c[obs], torch.zeros(int(obs.sum()), dtype=DT), c, kernel, 0.0, 0.0)
+    assert est.n_samples == n_samples and est.cg_max_relative_residual <= 1e-8
+    # Per cell, within 5 standard errors (120 cells: a false alarm has probability ~1e-4).
+    z = (est.variance - exact).abs() / (est.std_error + 1e-12)
+    assert float(z.max()) < 5.0, float(z.max())
+    # The standard error is honest: d ~ N(0, v) gives sd(d^2) = sqrt(2) v.
+    far = exact > 0.5 * kernel.variance
+    ratio = est.std_error[far] / (exact[far] * math.sqrt(2.0 / n_samples))
+    assert float(ratio.min()) > 0.85 and float(ratio.max()) < 1.15
+    # Observed cells have (jitter-level) zero variance.
+    assert float(est.variance[obs].max()) < 1e-6
+
+
+def test_pathwise_variance_without_observations_is_the_prior_variance():
+    gen = torch.Generator().manual_seed(3)
+    fft = FFTGRFPrior(Grid((0.0, 0.0), 1.0, (4, 5)), OUKernel(2.0, 4.0), 0.0)
+    est = sample_posterior_variance(fft, torch.zeros(20, dtype=torch.bool), n_samples=2000, generator=gen)
+    assert float(((est.variance - 4.0).abs() / est.std_error).max()) < 5.0
+
+
+def test_make_prior_kinds():
+    grid = Grid((0.0, 0.0), 1.0, (6, 6))
+    kernel = OUKernel(3.0, 25.0)
+    mask = torch.zeros(grid.shape, dtype=torch.bool)
+    mask[1:4, 2:5] = True
+    dense = make_prior("dense", grid, mask, kernel, 2.0)
+    assert isinstance(dense, DenseGRFPrior) and dense.n == 9
+    assert dense.cells.tolist() == torch.nonzero(mask.reshape(-1)).squeeze(-1).tolist()
+    torch.testing.assert_close(dense.points, grid.centers()[dense.cells], rtol=0.0, atol=0.0)
+    per_cell = torch.arange(36, dtype=DT)
+    torch.testing.assert_close(make_prior("dense", grid, mask, kernel, per_cell).mean, per_cell[dense.cells], rtol=0.0, atol=0.0)
+    fft = make_prior("fft", grid, mask, kernel, 2.0)
+    assert isinstance(fft, FFTGRFPrior) and fft.cells.tolist() == list(range(36))
+    assert isinstance(make_prior("auto", grid, mask, kernel, 2.0), DenseGRFPrior)
+    big = Grid((0.0, 0.0), 1.0, (50, 50))
+    big_mask = torch.ones(big.shape, dtype=torch.bool)
+    assert big.n_cells > AUTO_DENSE_MAX_CELLS
+    assert isinstance(make_prior("auto", big, big_mask, kernel, 2.0), FFTGRFPrior)
+
+
+def test_bad_arguments_raise_value_error():
+    grid = Grid((0.0, 0.0), 1.0, (4, 4))
+    kernel = OUKernel(2.0, 1.0)
+    with pytest.raises(ValueError, match="prior"):
+        make_prior("sparse", grid, torch.ones(4, 4, dtype=torch.bool), kernel, 0.0)
+    with pytest.raises(ValueError, match="observed_mask"):
+        make_prior("dense", grid, torch.ones(3, 3, dtype=torch.bool), kernel, 0.0)
+    with pytest.raises(ValueError, match="no observed cell"):
+        make_prior("dense", grid, torch.zeros(4, 4, dtype=torch.bool), kernel, 0.0)
+    with pytest.raises(ValueError, match="pad"):
+        FFTGRFPrior(grid, kernel, 0.0, pad=-1)
+    with pytest.raises(ValueError, match="pad"):
+        FFTGRFPrior(grid, kernel, 0.0, pad=(1, 2, 3))
+    with pytest.raises(ValueError, match="mean"):
+        FFTGRFPrior(grid, kernel, torch.zeros(5))
+    with pytest.raises(ValueError, match="kernel"):
+        FFTGRFPrior(grid, lambda a, b: a, 0.0)
+    prior = FFTGRFPrior(grid, kernel, 0.0)
+    with pytest.raises(ValueError, match="w must have shape"):
+        prior.to_logit(torch.zeros(16, dtype=DT))
+    with pytest.raises(ValueError, match="observed"):
+        sample_posterior_variance(prior, torch.ones(16))
+    with pytest.raises(ValueError, match="n_samples"):
+        sample_posterior_variance(prior, torch.ones(16, dtype=torch.bool), n_samples=1)
+
+
+def test_next_fast_len():
+    assert [next_fast_len(n) for n in (0, 1, 7, 11, 13, 17, 97, 1998)] == [1, 1, 8, 12, 15, 18, 100, 2000]

@@ -1,0 +1,510 @@
+"""Matrix-free GRF prior on a regular grid by circulant embedding (DESIGN.md, "Scale").
+
+The cell centres of a ``Grid`` form a regular lattice and the OU kernel is stationary, so the
+covariance K of the field over all H x W cells is block-Toeplitz. Wrapping the lattice onto a
+periodic P x Q torus (P >= 2H - 2, Q >= 2W - 2) gives a block-circulant matrix C whose
+restriction to the original cells is K *exactly*: for two in-grid cells the row offset
+d in [0, H - 1] has torus distance min(d, P - d) = d because P - d >= 2H - 2 - (H - 1) >= d,
+and likewise for columns, so every in-grid pair sees its true Euclidean distance. C is
+diagonalised by the 2-D FFT; its eigenvalues are the FFT of its first row (the kernel evaluated
+at wrapped distances). When every eigenvalue is positive, C^(1/2) = F^-1 diag(sqrt(lambda)) F
+is real and symmetric, and
+
+    f = restrict(C^(1/2) w),   w ~ N(0, I_M)   =>   f ~ N(0, K),
+
+with M = P Q. The whitened prior ``l = mean + restrict(C^(1/2) w)`` therefore costs two real
+FFTs, O(M log M) time and O(M) memory per evaluation, instead of an O(n^3) Cholesky.
+
+Why one optimisation over w in R^M gives the paper's two-step answer (eqs 66/71): write
+A = restrict o C^(1/2) (an n x M map with A A^T = K). For a logit vector l over the cells,
+min {|w|^2 : A w = l - mean} = (l - mean)^T K^-1 (l - mean) = U(l) (eq 43), attained by
+w = A^T K^-1 (l - mean). So maximising ``data(l_observed) - |w|^2 / 2`` over w is maximising
+``data(l_obs) - U(l) / 2`` over all cell logits, and minimising U over the unobserved logits for
+fixed observed ones gives the GP conditional mean (eq 66); what is left is the observed
+marginal's U. The MAP in w is unique (|w|^2 is strictly convex and the data term depends on w
+only through A w).
+
+The predictive variance (eq 67) at every cell is estimated by pathwise conditioning
+(Wilson et al., 2020, "Efficiently sampling functions from Gaussian process posteriors"), with
+K_II^-1 applied by batched conjugate gradients on FFT matrix-vector products.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from typing import Callable, NamedTuple
+
+import torch
+
+from torchmap.grf import DenseGRFPrior, OUKernel
+from torchmap.grid import Grid
+
+__all__ = [
+    "FFTGRFPrior",
+    "PosteriorVariance",
+    "sample_posterior_variance",
+    "conjugate_gradient",
+    "make_prior",
+    "PRIORS",
+    "AUTO_DENSE_MAX_CELLS",
+    "next_fast_len",
+]
+
+#: The prior kinds ``make_prior`` (and ``fit_map(prior=...)``) accept.
+PRIORS = ("dense", "fft", "auto")
+
+#: "auto" uses the dense Cholesky prior up to this many observed cells and the FFT prior above.
+#: Dense costs O(n^3) once and O(n^2) per evaluation in the n observed cells; FFT costs
+#: O(M log M) per evaluation in the M >= 4 H W torus cells. Near 2,000 observed cells the two
+#: cost about the same per objective evaluation on a 2-core CPU (``python -m torchmap.bench``).
+AUTO_DENSE_MAX_CELLS = 2000
+
+#: Default padding beyond the grid, in kernel length-scales (DESIGN.md: about 10 keeps every
+#: eigenvalue of the OU embedding positive for l = 3, 10, 30 cells).
+DEFAULT_PAD_LENGTHSCALES = 10.0
+
+
+def next_fast_len(n: int) -> int:
+    """Smallest integer >= n whose only prime factors are 2, 3 and 5 (fast FFT sizes)."""
+    if n <= 1:
+        return 1
+    m = n
+    while True:
+        k = m
+        for p in (2, 3, 5):
+            while k % p == 0:
+                k //= p
+        if k == 1:
+            return m
+        m += 1
+
+
+def _parse_pad(pad, kernel: OUKernel, resolution: float) -> tuple[int, int]:
+    if pad is None:
+        p = int(math.ceil(DEFAULT_PAD_LENGTHSCALES * kernel.lengthscale / resolution))
+        return p, p
+    if isinstance(pad, (int,)) and not isinstance(pad, bool):
+        pads = (pad, pad)
+    else:
+        try:
+            pads = tuple(pad)
+        except TypeError:
+            pads = ()
+    if len(pads) != 2 or any(isinstance(p, bool) or int(p) != p or p < 0 for p in pads):
+        raise ValueError(f"pad must be None, a non-negative int or (pad_rows, pad_cols) of them, got {pad!r}")
+    return int(pads[0]), int(pads[1])
+
+
+class FFTGRFPrior:
+    """GRF prior N(mean, K) over every cell of a grid, matrix-free by circulant embedding.
+
+    The whitened parameter lives on the padded torus: ``w`` has ``n = P * Q`` entries, and
+    ``to_logit(w)`` returns the logits of the ``H * W`` grid cells in flat order ``i * W + j``.
+
+    Args:
+        grid: the ``Grid`` whose cell centres carry the field
+        kernel: an ``OUKernel`` (length-scale in the grid's unit)
+        mean: prior mean of the logits, a scalar or a tensor broadcastable to (..., H*W)
+            (e.g. shape (2, 1) for the two fields a11, a22 optimised as one batch)
+        pad: cells added beyond the grid on each axis before rounding up to a fast FFT size:
+            None = ceil(10 length-scales / resolution); an int or (pad_rows, pad_cols). The torus
+            is never smaller than (2H - 2) x (2W - 2), the minimal exact embedding.
+        eig_rtol: every eigenvalue must exceed ``eig_rtol * max eigenvalue``; otherwise the
+            torus grows by about 1.5x per axis until it does (``extra_pad`` reports how much)
+        max_grow: at most this many growth steps before giving up with ``ValueError``
+        dtype, device: of the stored spectrum (float64 CPU by default)
+
+    Attributes:
+        n: number of whitened parameters M = P * Q
+        cells: (H*W,) int64 flat indices of the cells ``to_logit`` returns (all of them)
+        torus_shape: (P, Q)
+        pad: (P - H, Q - W) cells of padding actually used
+        extra_pad: (rows, cols) added by the automatic positivity fix (0, 0 when none)
+        eigenvalues: (P, Q // 2 + 1) eigenvalues of C (the real FFT half-spectrum)
+        min_eigenvalue_ratio: min / max eigenvalue of C
+    """
+
+    def __init__(
+        self,
+        grid: Grid,
+        kernel: OUKernel,
+        mean,
+        *,
+        pad=None,
+        eig_rtol: float = 1e-10,
+        max_grow: int = 12,
+        dtype: torch.dtype = torch.float64,
+        device=None,
+    ) -> None:
+        if not isinstance(grid, Grid):
+            raise ValueError(f"grid must be a torchmap.grid.Grid, got {type(grid).__name__}")
+        if not isinstance(kernel, OUKernel):
+            raise ValueError(f"kernel must be an OUKernel, got {type(kernel).__name__}")
+        if not (0.0 <= float(eig_rtol) < 1.0):
+            raise ValueError(f"eig_rtol must be in [0, 1), got {eig_rtol!r}")
+        self.grid = grid
+        self.kernel = kernel
+        self.dtype = dtype
+        self.device = torch.device(device) if device is not None else torch.device("cpu")
+        H, W = grid.shape
+        n_cells = H * W
+        pad_y, pad_x = _parse_pad(pad, kernel, grid.resolution)
+        P0 = next_fast_len(max(H + pad_y, 2 * H - 2, 1))
+        Q0 = next_fast_len(max(W + pad_x, 2 * W - 2, 1))
+        P, Q = P0, Q0
+        for step in range(max_grow + 1):
+            lam = self._spectrum(P, Q)
+            ratio = float(lam.min() / lam.max())
+            if ratio > eig_rtol:
+                break
+            if step == max_grow:
+                raise ValueError(
+                    f"no positive circulant embedding up to torus {P}x{Q} for lengthscale="
+                    f"{kernel.lengthscale} on a {H}x{W} grid of resolution {grid.resolution}; "
+                    "pass a larger pad"
+                )
+            P, Q = next_fast_len(int(math.ceil(1.5 * P))), next_fast_len(int(math.ceil(1.5 * Q)))
+        self.torus_shape = (P, Q)
+        self.n = P * Q
+        self.pad = (P - H, Q - W)
+        self.extra_pad = (P - P0, Q - Q0)
+        if self.extra_pad != (0, 0):
+            warnings.warn(
+                f"FFTGRFPrior: the {P0}x{Q0} embedding had a non-positive eigenvalue; "
+                f"padded by {self.extra_pad[0]} rows and {self.extra_pad[1]} columns more "
+                f"(torus {P}x{Q})",
+                stacklevel=2,
+            )
+        self.eigenvalues = lam  # (P, Q//2 + 1)
+        self.min_eigenvalue_ratio = ratio
+        self._sqrt_lam = lam.sqrt()
+        self.cells = torch.arange(n_cells, device=self.device)
+        self.mean = torch.as_tensor(mean, dtype=dtype, device=self.device)
+        if self.mean.ndim > 0 and self.mean.shape[-1] not in (1, n_cells):
+            raise ValueError(
+                f"mean must be a scalar or broadcastable to (..., {n_cells}), got {tuple(self.mean.shape)}"
+            )
+        if not torch.isfinite(self.mean).all():
+            raise ValueError("mean must be finite")
+
+    # --- spectrum ----------------------------------------------------------------------
+    def _spectrum(self, P: int, Q: int) -> torch.Tensor:
+        """Eigenvalues of the circulant embedding on a P x Q torus: (P, Q // 2 + 1)."""
+        r = self.grid.resolution
+        a = torch.arange(P, dtype=self.dtype, device=self.device)
+        b = torch.arange(Q, dtype=self.dtype, device=self.device)
+        dy = torch.minimum(a, P - a) * r  # (P,) wrapped row offsets  [unit]
+        dx = torch.minimum(b, Q - b) * r  # (Q,)
+        dist = torch.sqrt(dy[:, None] ** 2 + dx[None, :] ** 2)  # (P, Q)
+        first_row = self.kernel.variance * torch.exp(-dist / self.kernel.lengthscale)
+        # The first row is even in both axes, so its FFT is real; drop the round-off imaginary part.
+        return torch.fft.rfft2(first_row).real
+
+    # --- torus <-> grid ----------------------------------------------------------------
+    def _apply_spectrum(self, z: torch.Tensor, spectrum: torch.Tensor) -> torch.Tensor:
+        """Circulant multiply on the torus: z (..., P, Q) -> F^-1 diag(spectrum) F z."""
+        return torch.fft.irfft2(spectrum * torch.fft.rfft2(z), s=self.torus_shape)
+
+    def _restrict(self, z: torch.Tensor) -> torch.Tensor:
+        """(..., P, Q) torus field -> (..., H*W) grid cells."""
+        H, W = self.grid.shape
+        return z[..., :H, :W].reshape(*z.shape[:-2], H * W)
+
+    def _embed(self, v: torch.Tensor, cells: torch.Tensor | None = None) -> torch.Tensor:
+        """(..., k) values at flat grid cells (all cells when None) -> (..., P, Q), zero elsewhere."""
+        H, W = self.grid.shape
+        P, Q = self.torus_shape
+        z = v.new_zeros(*v.shape[:-1], P, Q)
+        if cells is None:
+            z[..., :H, :W] = v.reshape(*v.shape[:-1], H, W)
+        else:
+            flat = (cells // W) * Q + cells % W  # torus flat index of each grid cell
+            z = z.reshape(*v.shape[:-1], P * Q)
+            z[..., flat] = v
+            z = z.reshape(*v.shape[:-1], P, Q)
+        return z
+
+    # --- the prior interface (same as DenseGRFPrior) -----------------------------------
+    def to_logit(self, w: torch.Tensor) -> torch.Tensor:
+        """Logits of all grid cells from whitened torus parameters: l = mean + restrict(C^(1/2) w).
+
+        Args:
+            w: (..., M) whitened parameters, M = P * Q (``self.n``)
+        Returns:
+            (..., H*W) logits in flat cell order (differentiable in w)
+        """
+        if w.shape[-1:] != (self.n,):
+            raise ValueError(f"w must have shape (..., {self.n}), got {tuple(w.shape)}")
+        z = w.reshape(*w.shape[:-1], *self.torus_shape)
+        return self.mean + self._restrict(self._apply_spectrum(z, self._sqrt_lam.to(w.dtype)))
+
+    def sample_prior(self, n_samples: int, *, generator: torch.Generator | None = None) -> torch.Tensor:
+        """Zero-mean prior draws f ~ N(0, K) at all cells: (n_samples, H*W)."""
+        w = torch.randn(n_samples, self.n, dtype=self.dtype, device=self.device, generator=generator)
+        return self.to_logit(w) - self.mean
+
+    def cov_matvec(
+        self, v: torch.Tensor, cells_in: torch.Tensor | None = None, cells_out: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """K v between cell subsets, matrix-free: restrict_out(C embed_in(v)).
+
+        Args:
+            v: (..., k_in) values at ``cells_in`` (all H*W cells when None)
+            cells_in, cells_out: (k,) int64 flat grid indices, or None for all cells
+        Returns:
+            (..., k_out) = K[cells_out, cells_in] @ v
+        """
+        z = self._apply_spectrum(self._embed(v, cells_in), self.eigenvalues.to(v.dtype))
+        out = self._restrict(z)
+        return out if cells_out is None else out[..., cells_out]
+
+    def whiten(self, logit: torch.Tensor, *, tol: float = 1e-10, max_iter: int | None = None) -> torch.Tensor:
+        """Minimum-norm whitened parameters w with ``to_logit(w) == logit`` (warm starts).
+
+        w = C^(1/2) embed(K^-1 (l - mean)), with K^-1 by conjugate gradients; |w|^2 = ``quad(l)``.
+
+        Args:
+            logit: (..., H*W) logits of all cells
+            tol: relative residual of the CG solve
+        Returns:
+            (..., M)
+        """
+        r = torch.as_tensor(logit, dtype=self.dtype, device=self.device) - self.mean
+        u = conjugate_gradient(self.cov_matvec, r, tol=tol, max_iter=max_iter).solution
+        return self._apply_spectrum(self._embed(u), self._sqrt_lam).reshape(*u.shape[:-1], self.n)
+
+    def quad(self, logit: torch.Tensor, *, tol: float = 1e-10, max_iter: int | None = None) -> torch.Tensor:
+        """U = (l - mu)^T K^-1 (l - mu) over all cells (eq 43), by CG.  (..., H*W) -> (...)."""
+        r = torch.as_tensor(logit, dtype=self.dtype, device=self.device) - self.mean
+        r = r.expand(torch.broadcast_shapes(r.shape, self.mean.shape))
+        u = conjugate_gradient(self.cov_matvec, r, tol=tol, max_iter=max_iter).solution
+        return (r * u).sum(dim=-1)
+
+    def __repr__(self) -> str:
+        P, Q = self.torus_shape
+        return f"FFTGRFPrior(grid={self.grid.shape}, torus=({P}, {Q}), kernel={self.kernel!r})"
+
+
+class CGResult(NamedTuple):
+    """Result of :func:`conjugate_gradient`.
+
+    Attributes:
+        solution: (..., n)
+        iterations: number of matrix-vector products done
+        converged: (...) bool, relative residual <= tol
+        relative_residual: (...) |b - A x| / |b| as tracked by the recursion
+    """
+
+    solution: torch.Tensor
+    iterations: int
+    converged: torch.Tensor
+    relative_residual: torch.Tensor
+
+
+def conjugate_gradient(
+    matvec: Callable[[torch.Tensor], torch.Tensor],
+    b: torch.Tensor,
+    *,
+    tol: float = 1e-10,
+    max_iter: int | None = None,
+) -> CGResult:
+    """Solve A x = b for symmetric positive definite A, batched over the leading dims of b.
+
+    Args:
+        matvec: x (..., n) -> A x (..., n), applied to all systems at once
+        b: (..., n) right-hand sides
+        tol: stop when every system's relative residual |r| / |b| <= tol
+        max_iter: matrix-vector products at most (default 10 n, capped at 10,000)
+    Returns:
+        CGResult(solution (..., n), iterations, converged (...), relative_residual (...))
+    """
+    n = b.shape[-1]
+    if max_iter is None:
+        max_iter = min(10 * n, 10_000)
+    x = torch.zeros_like(b)
+    r = b.clone()
+    p = r.clone()
+    rs = (r * r).sum(dim=-1, keepdim=True)
+    b_norm = rs.sqrt().clamp_min(torch.finfo(b.dtype).tiny)
+    it = 0
+    for it in range(1, max_iter + 1):
+        if bool((rs.sqrt() <= tol * b_norm).all()):
+            it -= 1
+            break
+        Ap = matvec(p)
+        pAp = (p * Ap).sum(dim=-1, keepdim=True)
+        # Systems already solved (r = p = 0) would divide 0 by 0: freeze them.
+        alpha = torch.where(pAp > 0, rs / torch.where(pAp > 0, pAp, torch.ones_like(pAp)), torch.zeros_like(pAp))
+        x = x + alpha * p
+        r = r - alpha * Ap
+        rs_new = (r * r).sum(dim=-1, keepdim=True)
+        beta = torch.where(rs > 0, rs_new / torch.where(rs > 0, rs, torch.ones_like(rs)), torch.zeros_like(rs))
+        p = r + beta * p
+        rs = rs_new
+    rel = (rs.sqrt() / b_norm).squeeze(-1)
+    return CGResult(solution=x, iterations=it, converged=rel <= tol, relative_residual=rel)
+
+
+class PosteriorVariance(NamedTuple):
+    """Monte Carlo estimate of the noise-free GP predictive variance (eq 67) at every cell.
+
+    Attributes:
+        variance: (H*W,) unbiased estimate of diag(K_** - K_*I (K_II + jitter I)^-1 K_I*)  [logit^2]
+        std_error: (H*W,) its Monte Carlo standard error
+        n_samples: number of pathwise samples
+        cg_iterations: largest CG iteration count over the sample batches
+        cg_max_relative_residual: worst final CG relative residual
+    """
+
+    variance: torch.Tensor
+    std_error: torch.Tensor
+    n_samples: int
+    cg_iterations: int
+    cg_max_relative_residual: float
+
+
+def sample_posterior_variance(
+    prior: FFTGRFPrior,
+    observed: torch.Tensor,
+    *,
+    n_samples: int = 256,
+    batch_size: int = 64,
+    jitter: float = 1e-10,
+    cg_tol: float = 1e-8,
+    cg_max_iter: int | None = None,
+    generator: torch.Generator | None = None,
+) -> PosteriorVariance:
+    """Predictive variance of the field at all cells given noise-free values at observed cells.
+
+    Pathwise conditioning (Wilson et al. 2020): with f ~ N(0, K) over all cells and
+    e ~ N(0, jitter * sigma_f^2 I) at the observed cells I,
+
+        d = f - K_{:,I} (K_II + jitter sigma_f^2 I)^-1 (f_I + e)
+
+    is a zero-mean draw whose covariance is exactly K - K_{:,I} (K_II + jitter sigma_f^2 I)^-1 K_{I,:}
+    (the noise e makes the jittered formula exact, as in ``grf.predict``). Hence mean(d^2) over
+    samples is unbiased for eq 67, and its standard error is sd(d^2) / sqrt(n_samples). The
+    posterior mean (eq 66) is not needed: in the noise-free GP the variance does not depend on
+    the observed values. Cost per sample: O(M log M) per CG iteration.
+
+    Args:
+        prior: the ``FFTGRFPrior`` of the grid
+        observed: (H, W) or (H*W,) bool mask of the conditioned cells
+        n_samples: number of pathwise samples (relative standard error about sqrt(2 / n_samples))
+        batch_size: samples per batched CG solve (memory O(batch_size * M))
+        jitter: relative to the kernel variance, as ``grf.predict``'s
+        cg_tol: relative residual of the CG solves
+        generator: torch random generator (seed it for reproducible estimates)
+    Returns:
+        PosteriorVariance(variance (H*W,), std_error (H*W,), n_samples, cg_iterations, ...)
+    """
+    if not isinstance(prior, FFTGRFPrior):
+        raise ValueError(f"prior must be an FFTGRFPrior, got {type(prior).__name__}")
+    n_cells = prior.grid.n_cells
+    observed = torch.as_tensor(observed, device=prior.device)
+    if observed.dtype != torch.bool or observed.numel() != n_cells or observed.shape not in (
+        (n_cells,),
+        tuple(prior.grid.shape),
+    ):
+        raise ValueError(f"observed must be a bool mask of shape {tuple(prior.grid.shape)} or ({n_cells},)")
+    if int(n_samples) != n_samples or n_samples < 2:
+        raise ValueError(f"n_samples must be an int >= 2, got {n_samples!r}")
+    if int(batch_size) != batch_size or batch_size < 1:
+        raise ValueError(f"batch_size must be a positive int, got {batch_size!r}")
+    if not (float(jitter) >= 0.0):
+        raise ValueError(f"jitter must be >= 0, got {jitter!r}")
+    cells_I = torch.nonzero(observed.reshape(-1)).squeeze(-1)  # (n_I,)
+    noise_var = float(jitter) * prior.kernel.variance
+
+    def K_II(v):  # (..., n_I) -> (..., n_I)
+        return prior.cov_matvec(v, cells_I, cells_I) + noise_var * v
+
+    s1 = torch.zeros(n_cells, dtype=prior.dtype, device=prior.device)  # sum d^2
+    s2 = torch.zeros_like(s1)  # sum d^4
+    done, max_it, worst = 0, 0, 0.0
+    while done < n_samples:
+        s = min(batch_size, n_samples - done)
+        f = prior.sample_prior(s, generator=generator)  # (s, H*W)
+        if cells_I.numel() > 0:
+            e = math.sqrt(noise_var) * torch.randn(
+                s, cells_I.numel(), dtype=prior.dtype, device=prior.device, generator=generator
+            )
+            cg = conjugate_gradient(K_II, f[:, cells_I] + e, tol=cg_tol, max_iter=cg_max_iter)
+            max_it = max(max_it, cg.iterations)
+            worst = max(worst, float(cg.relative_residual.max()))
+            d = f - prior.cov_matvec(cg.solution, cells_I, None)
+        else:
+            d = f
+        d2 = d * d
+        s1 += d2.sum(dim=0)
+        s2 += (d2 * d2).sum(dim=0)
+        done += s
+    var = s1 / n_samples
+    # Unbiased sample variance of d^2, divided by n for the standard error of its mean.
+    var_of_d2 = (s2 / n_samples - var * var).clamp_min(0.0) * (n_samples / (n_samples - 1))
+    return PosteriorVariance(
+        variance=var,
+        std_error=torch.sqrt(var_of_d2 / n_samples),
+        n_samples=int(n_samples),
+        cg_iterations=max_it,
+        cg_max_relative_residual=worst,
+    )
+
+
+def make_prior(
+    kind: str,
+    grid: Grid,
+    observed_mask: torch.Tensor,
+    kernel: OUKernel,
+    mean,
+    *,
+    pad=None,
+    dtype: torch.dtype = torch.float64,
+    device=None,
+):
+    """Build the GRF prior ``fit_map`` optimises over, by name.
+
+    Every returned prior has ``.n`` (whitened parameters), ``.to_logit(w (..., n)) -> (..., k)``
+    and ``.cells`` ((k,) int64 flat grid indices of the k logits it returns):
+
+    - "dense": ``DenseGRFPrior`` over the observed cells only (k = number observed); the other
+      cells come from ``grf.predict`` afterwards.
+    - "fft": ``FFTGRFPrior`` over every cell (k = H*W); unobserved cells come out of the same
+      optimisation (their logits are the GP conditional mean, eq 66) and need no predict step.
+    - "auto": "dense" up to ``AUTO_DENSE_MAX_CELLS`` observed cells, "fft" above.
+
+    Args:
+        kind: "dense", "fft" or "auto"
+        grid: the map's ``Grid``
+        observed_mask: (H, W) or (H*W,) bool, cells observed in at least one loop
+        kernel: the ``OUKernel``
+        mean: scalar prior mean of the logits, or (H*W,) per cell (restricted for "dense")
+        pad: passed to ``FFTGRFPrior``
+    Returns:
+        a ``DenseGRFPrior`` (with ``.cells`` set) or an ``FFTGRFPrior``
+    """
+    if kind not in PRIORS:
+        raise ValueError(f"prior must be one of {PRIORS}, got {kind!r}")
+    n_cells = grid.n_cells
+    mask = torch.as_tensor(observed_mask)
+    if mask.dtype != torch.bool or mask.numel() != n_cells:
+        raise ValueError(f"observed_mask must be a bool tensor of shape {tuple(grid.shape)}, got {mask.dtype} {tuple(mask.shape)}")
+    mask = mask.reshape(-1)
+    n_obs = int(mask.sum())
+    if kind == "auto":
+        kind = "dense" if n_obs <= AUTO_DENSE_MAX_CELLS else "fft"
+    if kind == "fft":
+        return FFTGRFPrior(grid, kernel, mean, pad=pad, dtype=dtype, device=device)
+    if n_obs == 0:
+        raise ValueError("observed_mask has no observed cell: the dense prior needs at least one")
+    cells = torch.nonzero(mask).squeeze(-1)
+    m = torch.as_tensor(mean, dtype=dtype)
+    if m.ndim > 0:
+        if m.shape != (n_cells,):
+            raise ValueError(f"mean must be a scalar or ({n_cells},) for the dense prior, got {tuple(m.shape)}")
+        m = m[cells]
+    points = grid.centers(dtype=dtype)[cells]
+    prior = DenseGRFPrior(points.to(device) if device is not None else points, kernel, m.to(points.device))
+    prior.cells = cells.to(points.device)
+    return prior
