@@ -6,8 +6,13 @@ docs/interfaces.md). The rules, applied in this order:
 
 1. Double detection: a mark less than ``merge_steps`` sequence numbers after the mark that
    opened its cluster is the same physical mark seen again; it collapses to that first one.
-2. Samples before the first mark and after the last are dropped (no pose anchor).
-3. Each pair of consecutive marks is a candidate loop of ``span = seq_end - seq_start``
+2. Spurious mark: with ``median`` the median span (below) of the loops so far, a mark that
+   ends a loop shorter than ``(1 - spurious_tolerance) * median`` is removed when the
+   loop through it to the next mark is at most ``(1 + spurious_tolerance) * median`` long
+   (a false detection in mid-loop; the loop it splits is one genuine loop). Applied left
+   to right, so several false marks in one loop all go.
+3. Samples before the first mark and after the last are dropped (no pose anchor).
+4. Each pair of consecutive marks is a candidate loop of ``span = seq_end - seq_start``
    steps (lost samples included, so losses do not make a loop look short). With ``median``
    the median span of the candidates:
    - ``span > long_factor * median`` or ``span > max_steps``: dropped. It is reported as
@@ -15,7 +20,7 @@ docs/interfaces.md). The rules, applied in this order:
      at least 1, else ``too_long``. It is not split: without a pose estimate there is no
      sound place for the missing mark (the smoother needs the mark pose at both ends).
    - ``span < short_factor * median`` or ``span < min_steps``: dropped as ``too_short``
-     (typically a spurious mark in mid-loop, which also shortens the loop beside it).
+     (e.g. a false mark that rule 2 could not pair, at either end of the run).
    - more than ``max_lost_fraction * span`` lost samples: dropped as ``too_many_lost``.
    - a step with non-positive duration: dropped as ``bad_time``.
    - otherwise kept; lost samples are reported per loop.
@@ -100,8 +105,8 @@ def _check_int(name: str, value, *, allow_none: bool) -> None:
 
 
 def split_loops(samples: RobotSamples, *, min_steps: int | None = None, max_steps: int | None = None,
-                merge_steps: int = 10, short_factor: float = 0.5, long_factor: float = 1.5,
-                max_lost_fraction: float = 0.05) -> tuple[list[Loop], LoopReport]:
+                merge_steps: int = 10, spurious_tolerance: float = 0.2, short_factor: float = 0.5,
+                long_factor: float = 1.5, max_lost_fraction: float = 0.05) -> tuple[list[Loop], LoopReport]:
     """Split samples at mark detections into loops (rules in the module docstring).
 
     Args:
@@ -110,6 +115,7 @@ def split_loops(samples: RobotSamples, *, min_steps: int | None = None, max_step
         max_steps: loops spanning more steps are dropped (None: only the relative rule)
         merge_steps: marks closer than this to their cluster's first mark are merged into it
             # [samples]; 10 = 0.5 s at 20 Hz
+        spurious_tolerance: relative loop-length tolerance of the spurious-mark rule
         short_factor: loops under this fraction of the median span are dropped
         long_factor: loops over this multiple of the median span are dropped
         max_lost_fraction: loops with more lost samples than this fraction of their span
@@ -121,6 +127,8 @@ def split_loops(samples: RobotSamples, *, min_steps: int | None = None, max_step
     _check_int("min_steps", min_steps, allow_none=True)
     _check_int("max_steps", max_steps, allow_none=True)
     _check_int("merge_steps", merge_steps, allow_none=False)
+    if not (0.0 <= spurious_tolerance < 1.0):
+        raise ValueError(f"spurious_tolerance must be in [0, 1), got {spurious_tolerance!r}")
     if not (0.0 <= short_factor < 1.0):
         raise ValueError(f"short_factor must be in [0, 1), got {short_factor!r}")
     if not (long_factor > 1.0):
@@ -143,6 +151,18 @@ def split_loops(samples: RobotSamples, *, min_steps: int | None = None, max_step
         else:
             kept_marks.append(i)
     marks = np.asarray(kept_marks, dtype=np.int64)
+    if marks.size > 2:
+        median = float(np.median(np.diff(seq[marks])))
+        lo, hi = (1 - spurious_tolerance) * median, (1 + spurious_tolerance) * median
+        clean = [int(marks[0])]
+        for j in range(1, marks.size):  # loop over marks
+            short = seq[marks[j]] - seq[clean[-1]] < lo
+            if short and j + 1 < marks.size and seq[marks[j + 1]] - seq[clean[-1]] <= hi:
+                report.decisions.append({"action": "merged", "reason": "spurious_mark",
+                                         "seq": int(seq[marks[j]]), "into_seq": int(seq[clean[-1]])})
+            else:
+                clean.append(int(marks[j]))
+        marks = np.asarray(clean, dtype=np.int64)
     starts, ends = marks[:-1], marks[1:]
     span = seq[ends] - seq[starts]  # (L,) steps including lost samples
     n_rows = ends - starts  # (L,) steps actually received
