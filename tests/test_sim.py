@@ -368,3 +368,17 @@ def test_bad_parameters_are_named():
         SimParams(dt=0.0)
     with pytest.raises(ValueError, match="ir_mounts"):
         SimParams(ir_mounts=((0.0, 0.0),))
+
+
+def test_scalar_step_equals_the_motion_model(seed):
+    """The simulator's per-step scalar form against torchmap.motion on random controls."""
+    from torchmap.sim.run import _diff_drive_scalar
+
+    rng = np.random.default_rng(seed)
+    pose = rng.uniform([-50, -50, -7], [50, 50, 7], size=(200, 3))
+    wheel = rng.uniform(-30, 30, size=(200, 2))
+    wheel[:20, 1] = wheel[:20, 0]  # straight steps (eq 77)
+    wheel[20:40, 1] = wheel[20:40, 0] + 1e-9  # nearly straight
+    ref = diff_drive_step(torch.from_numpy(pose), torch.from_numpy(wheel), 0.05, 8.2)
+    got = torch.tensor([_diff_drive_scalar(*pp, *ww, 0.05, 8.2) for pp, ww in zip(pose.tolist(), wheel.tolist())])
+    torch.testing.assert_close(got, ref, rtol=0, atol=1e-12)

@@ -7,7 +7,7 @@ Time line of one run, sample k at ``t_k = k dt``:
 2. the controller computes the wheel speeds ``u_k`` from ``P_k`` (line following on the true
    pose) and commands them; they are held until ``t_{k+1}``;
 3. the robot moves: ``P_{k+1} = F(P_k, u_k) + w_k``, F the motion model of eqs 76-78
-   (``torchmap.motion.diff_drive_step``), ``w_k ~ N(0, R)`` (eq 79);
+   (``torchmap.motion.diff_drive_step``, evaluated in scalar form), ``w_k ~ N(0, R)`` (eq 79);
 4. sample k+1 has the mark flag when the head (``head_offset`` ahead of the centre, where the
    reflectance sensors are) crossed the mark line between ``P_k`` and ``P_{k+1}``.
 
@@ -32,7 +32,6 @@ import torch
 
 from torchmap.grid import Grid
 from torchmap.irsensor import SharpIR
-from torchmap.motion import diff_drive_step
 from torchmap.samples import RobotSamples
 from torchmap.sim.robot import PurePursuit, ir_adc
 from torchmap.sim.world import World
@@ -167,6 +166,21 @@ class SimRun:
     params: SimParams
 
 
+def _diff_drive_scalar(x: float, y: float, phi: float, vl: float, vr: float, dt: float,
+                       wheel_base: float) -> tuple[float, float, float]:
+    """Scalar form of :func:`torchmap.motion.diff_drive_step` (eqs 76-78, division-free).
+
+    Same formula, in Python floats: one torch call per step costs ~60 us, which is most of a
+    100-loop run. ``tests/test_sim.py`` checks that the true poses replay exactly through
+    ``torchmap.motion`` and that their one-step residuals against it have covariance R.
+    """
+    dphi = (vr - vl) * dt / wheel_base
+    half = 0.5 * dphi
+    sinc = math.sin(half) / half if half != 0.0 else 1.0
+    chord = 0.5 * (vl + vr) * dt * sinc
+    return x + chord * math.cos(phi + half), y + chord * math.sin(phi + half), phi + dphi
+
+
 def simulate(world: World, params: SimParams | None = None, **overrides) -> SimRun:
     """Simulate the paper's experiment on ``world``.
 
@@ -195,16 +209,18 @@ def simulate(world: World, params: SimParams | None = None, **overrides) -> SimR
                              max_wheel_speed=p.max_wheel_speed)
     heading0 = track.mark_heading
     head0 = track.mark
-    pose = torch.tensor([head0[0] - p.head_offset * math.cos(heading0),
-                         head0[1] - p.head_offset * math.sin(heading0), heading0], dtype=torch.float64)
+    x, y, phi = (float(head0[0]) - p.head_offset * math.cos(heading0),
+                 float(head0[1]) - p.head_offset * math.sin(heading0), heading0)
     controller.reset(0)
     r_std = np.sqrt(np.asarray(p.motion_noise, dtype=np.float64))
     steps_per_loop = track.length / (p.speed * p.dt)
     max_steps = int(math.ceil(p.max_loop_factor * steps_per_loop * p.loops)) + 10
     block = 4096  # process noise drawn in blocks: same stream for a seed, fewer calls
-    noise = np.empty((0, 3))
+    noise: list = []
+    mx, my = float(track.mark[0]), float(track.mark[1])
+    tx, ty = float(track.mark_tangent[0]), float(track.mark_tangent[1])
 
-    poses, commands, marks = [pose.numpy().copy()], [], [0]
+    poses, commands, marks = [(x, y, phi)], [], [0]
     prev_along = 0.0  # head position past the mark line at the last sample
     progress = 0.0  # arc length driven since the last mark, to ignore a mark not a loop away
     last_index = 0
@@ -216,24 +232,23 @@ def simulate(world: World, params: SimParams | None = None, **overrides) -> SimR
                 f"({len(marks) - 1} done): it lost the track or speed/dt do not fit"
             )
         if k % block == 0:
-            noise = rng.standard_normal((block, 3)) * r_std  # (block, 3) w_k ~ N(0, diag R)
-        vl, vr = controller.command(poses[-1])
-        step = (controller.index - last_index) % track.n_points
-        progress += step * track.spacing
+            noise = (rng.standard_normal((block, 3)) * r_std).tolist()  # w_k ~ N(0, diag R)
+        vl, vr = controller.command((x, y, phi))
+        progress += ((controller.index - last_index) % track.n_points) * track.spacing
         last_index = controller.index
         commands.append((vl, vr))
-        pose = diff_drive_step(pose, torch.tensor([vl, vr], dtype=torch.float64), p.dt, p.wheel_base)
-        pose = pose + torch.from_numpy(noise[k % block])
-        xy_phi = pose.numpy()
-        poses.append(xy_phi.copy())
+        w = noise[k % block]
+        x, y, phi = _diff_drive_scalar(x, y, phi, vl, vr, p.dt, p.wheel_base)
+        x, y, phi = x + w[0], y + w[1], phi + w[2]
+        poses.append((x, y, phi))
         k += 1
-        head = xy_phi[:2] + p.head_offset * np.array([math.cos(xy_phi[2]), math.sin(xy_phi[2])])
-        along, across = track.mark_coordinates(head)
-        crossed = prev_along < 0.0 <= along and abs(across) <= track.mark_half_width
-        if crossed and progress > 0.5 * track.length:
+        # Head (reflectance sensors) relative to the mark line.
+        hx, hy = x + p.head_offset * math.cos(phi) - mx, y + p.head_offset * math.sin(phi) - my
+        along, across = hx * tx + hy * ty, -hx * ty + hy * tx
+        if prev_along < 0.0 <= along and abs(across) <= track.mark_half_width and progress > 0.5 * track.length:
             marks.append(k)
             progress = 0.0
-        prev_along = float(along)
+        prev_along = along
     commands.append((0.0, 0.0))  # the robot stops at the last mark
     poses = np.asarray(poses)  # (N, 3)
     wheel = np.asarray(commands)  # (N, 2)
