@@ -3,8 +3,8 @@
 The protocol is documented for robot-side implementers in ``docs/telemetry.md``. In short,
 one ASCII line per sample, ``\\n`` terminated (``\\r\\n`` accepted)::
 
-    #TM1 rate_hz=20 unit=cm sensors=2 adc=u16 vref=3.3 vscale=10*6C1D      header
-    417,20850,123,-45,30512,4096,0*9A3F                                      sample
+    #TM1 rate_hz=20 unit=cm sensors=2 adc=u16 vref=3.3 vscale=10*9CD4      header
+    417,20850,123,-45,30512,4096,0*80C9                                      sample
 
 Sample fields: ``seq`` (uint16, wraps at 65536), ``t_ms`` (uint32 ms, wraps at 2**32),
 ``v_left``, ``v_right`` (signed integers, ``vscale`` per unit/s: mm/s for a cm run),
