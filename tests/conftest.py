@@ -1,5 +1,7 @@
 """Shared test set-up: float64 by default, explicit seeds printed on failure."""
 
+import zlib
+
 import numpy as np
 import pytest
 import torch
@@ -16,7 +18,7 @@ def _float64_default():
 @pytest.fixture
 def seed(request):
     """A fixed seed per test (printed, so a failure can be replayed)."""
-    s = 20221214 + (hash(request.node.name) % 1000)
+    s = 20221214 + zlib.crc32(request.node.name.encode()) % 1000  # stable across runs
     print(f"seed = {s}")
     torch.manual_seed(s)
     np.random.seed(s % (2**32))
