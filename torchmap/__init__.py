@@ -1,10 +1,35 @@
 """torchmap: HMM-based dynamic mapping with Gaussian random fields, in PyTorch.
 
 State index 0 = occupied, 1 = free everywhere. See README.md and docs/ for the data flow.
+
+The public names below are imported lazily, so that light command-line tools
+(``python -m torchmap.record``) do not pay for importing torch.
 """
 
-from torchmap.grid import Grid
-from torchmap.samples import RobotSamples
+from __future__ import annotations
 
-__all__ = ["Grid", "RobotSamples"]
+import importlib
+
 __version__ = "0.1.0"
+
+# public name -> module that defines it
+_EXPORTS = {
+    "Grid": "torchmap.grid",
+    "RobotSamples": "torchmap.samples",
+    "forward_backward": "torchmap.hmm",
+    "OUKernel": "torchmap.grf",
+    "fit_map": "torchmap.estimate",
+    "DynamicMap": "torchmap.dynmap",
+    "smooth_loop": "torchmap.smoother",
+    "loop_log_odds": "torchmap.loopgrid",
+    "BeamModel": "torchmap.beam",
+    "load_config": "torchmap.config",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    if name in _EXPORTS:
+        return getattr(importlib.import_module(_EXPORTS[name]), name)
+    raise AttributeError(f"module 'torchmap' has no attribute {name!r}")
