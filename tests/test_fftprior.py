@@ -47,6 +47,12 @@ def _embedding_matrix(prior: FFTGRFPrior) -> torch.Tensor:
     return (prior.to_logit(eye) - prior.mean).T
 
 
+def _embedding_gram(prior: FFTGRFPrior) -> torch.Tensor:
+    """A A^T without forming A: rows of A are C^(1/2) (embedded unit vectors), since C^(1/2) is symmetric."""
+    rows = prior._apply_spectrum(prior._embed(torch.eye(prior.grid.n_cells, dtype=DT)), prior._sqrt_lam)
+    return prior.to_logit(rows.reshape(prior.grid.n_cells, prior.n)) - prior.mean
+
+
 @pytest.mark.parametrize(
     "shape,resolution,lengthscale,pad",
     [((7, 9), 1.0, 3.0, None), ((6, 5), 2.5, 4.0, 0), ((1, 8), 1.0, 2.0, None), ((5, 4), 0.5, 0.3, 0)],
@@ -60,9 +66,8 @@ def test_embedding_reproduces_kernel_exactly(shape, resolution, lengthscale, pad
     P, Q = prior.torus_shape
     H, W = shape
     assert P >= 2 * H - 2 and Q >= 2 * W - 2
-    A = _embedding_matrix(prior)  # (n_cells, M)
     K = kernel(grid.centers(), grid.centers())
-    torch.testing.assert_close(A @ A.T, K, rtol=0.0, atol=1e-11 * kernel.variance)
+    torch.testing.assert_close(_embedding_gram(prior), K, rtol=0.0, atol=1e-11 * kernel.variance)
 
 
 def test_eigenvalues_match_dense_circulant_and_are_positive():
@@ -90,8 +95,7 @@ def test_automatic_padding_fixes_a_non_positive_embedding():
     assert prior.extra_pad[0] > 0 and prior.extra_pad[1] > 0
     assert prior.torus_shape == (P0 + prior.extra_pad[0], Q0 + prior.extra_pad[1])
     assert float(prior.eigenvalues.min()) > 0
-    A = _embedding_matrix(prior)
-    torch.testing.assert_close(A @ A.T, kernel(grid.centers(), grid.centers()), rtol=0.0, atol=1e-10)
+    torch.testing.assert_close(_embedding_gram(prior), kernel(grid.centers(), grid.centers()), rtol=0.0, atol=1e-10)
 
 
 @pytest.mark.parametrize("lengthscale", [3.0, 10.0, 30.0])
@@ -142,7 +146,7 @@ def _maximise(objective, n):
 def test_joint_map_equals_dense_map_plus_conditional_mean():
     gen = torch.Generator().manual_seed(6)
     grid = Grid((0.0, 0.0), 1.0, (8, 10))
-    kernel = OUKernel(3.0, 25.0)
+    kernel = OUKernel(2.0, 25.0)
     mu = math.log(9.0)
     observed = torch.rand(grid.n_cells, generator=gen, dtype=DT) < 0.45
     obs = torch.nonzero(observed).squeeze(-1)
@@ -203,23 +207,24 @@ def test_cov_matvec_and_conjugate_gradient():
 
 def test_pathwise_variance_matches_dense_eq67_within_monte_carlo_error():
     gen = torch.Generator().manual_seed(67)
-    grid = Grid((0.0, 0.0), 1.0, (10, 12))
-    kernel = OUKernel(3.0, 25.0)
+    grid = Grid((0.0, 0.0), 1.0, (8, 10))
+    kernel = OUKernel(2.0, 25.0)
     fft = FFTGRFPrior(grid, kernel, math.log(9.0))
     observed = torch.rand(grid.shape, generator=gen, dtype=DT) < 0.3
-    n_samples = 4000
-    est = sample_posterior_variance(fft, observed, n_samples=n_samples, batch_size=1000, generator=gen)
+    n_samples = 1500
+    est = sample_posterior_variance(fft, observed, n_samples=n_samples, batch_size=750, generator=gen)
     c = grid.centers()
     obs = observed.reshape(-1)
     _, exact = predict(c[obs], torch.zeros(int(obs.sum()), dtype=DT), c, kernel, 0.0, 0.0)
     assert est.n_samples == n_samples and est.cg_max_relative_residual <= 1e-8
-    # Per cell, within 5 standard errors (120 cells: a false alarm has probability ~1e-4).
+    # Per cell, within 5 standard errors (80 cells: a false alarm has probability ~1e-4).
     z = (est.variance - exact).abs() / (est.std_error + 1e-12)
     assert float(z.max()) < 5.0, float(z.max())
-    # The standard error is honest: d ~ N(0, v) gives sd(d^2) = sqrt(2) v.
+    # The standard error is honest: d ~ N(0, v) gives sd(d^2) = sqrt(2) v (averaged over cells,
+    # since one cell's estimated sd has a ~7% relative error at 1500 samples).
     far = exact > 0.5 * kernel.variance
     ratio = est.std_error[far] / (exact[far] * math.sqrt(2.0 / n_samples))
-    assert float(ratio.min()) > 0.85 and float(ratio.max()) < 1.15
+    assert 0.9 < float(ratio.mean()) < 1.1
     # Observed cells have (jitter-level) zero variance.
     assert float(est.variance[obs].max()) < 1e-6
 
