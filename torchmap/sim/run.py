@@ -4,8 +4,9 @@ Time line of one run, sample k at ``t_k = k dt``:
 
 1. the IR sensors read at the true pose ``P_k`` (against the objects present in the sample's
    loop);
-2. the controller computes the wheel speeds ``u_k`` from ``P_k`` (line following on the true
-   pose) and commands them; they are held until ``t_{k+1}``;
+2. the controller computes the wheel speeds from ``P_k`` (line following on the true pose),
+   rounds them to the wire's resolution (``1 / vscale``: whole mm/s for a cm run) and
+   commands those, ``u_k``; they are held until ``t_{k+1}``;
 3. the robot moves: ``P_{k+1} = F(P_k, u_k) + w_k``, F the motion model of eqs 76-78
    (``torchmap.motion.diff_drive_step``, evaluated in scalar form), ``w_k ~ N(0, R)`` (eq 79);
 4. sample k+1 has the mark flag when the head (``head_offset`` ahead of the centre, where the
@@ -16,6 +17,13 @@ paper), so sample 0 has the mark flag. The run ends at the sample where the mark
 detected for the ``loops``-th time; there are ``loops + 1`` flagged samples and the robot is
 told to stop (wheel speeds 0) at the last one. Nothing is snapped back: the true poses keep
 their drift and the controller re-aligns the robot with the line.
+
+Exact replay: the samples are on the TM1 wire grid (docs/telemetry.md), so that
+``decode_bytes(encode_samples(run.samples))`` gives back identical arrays. Timestamps are whole
+milliseconds built as ``(k * dt_ms) / 1000`` (``k * dt`` is off that grid for some k); the
+commanded speeds are rounded before the true motion uses them (the robot executes exactly
+what it sends, as the real 3pi executes the integer speeds the mbed sends it); the IR values
+are ``read_u16`` integers (uint16).
 
 World changes: loop t covers the samples from its start mark to the next mark. The objects
 take loop t's state when loop t starts, so a mark sample shared by loops t-1 and t reads the
@@ -46,7 +54,8 @@ class SimParams:
     Attributes:
         loops: number of complete loops T (paper: 100)
         seed: seed of the numpy Generator that draws all noise
-        dt: sample (and control) period  # [s]; ours: 0.05 s = 20 Hz, which the XBee link carries
+        dt: sample (and control) period  # [s], a whole number of milliseconds (the wire's
+            time resolution); ours: 0.05 s = 20 Hz, which the XBee link carries
         speed: forward speed of the line follower  # [cm/s]; ours: 12 cm/s (a slow 3pi)
         lookahead: pure-pursuit look-ahead  # [cm]; ours: 5 cm, about the head offset
         max_wheel_speed: commanded wheel speed limit  # [cm/s]; ours
@@ -63,6 +72,8 @@ class SimParams:
         ir_coef, ir_power: Sharp calibration ``d = coef V^power``  # [cm]; public fit
         adc_vref: ADC reference  # [V]; mbed LPC1768: 3.3
         max_loop_factor: abort when a loop takes more than this many times the track length
+        vscale: commanded wheel speeds are rounded to multiples of ``1 / vscale``  # [unit/s];
+            the TM1 wire's integers per unit/s, 10 = whole mm/s for a cm run
     """
 
     loops: int = 100
@@ -82,6 +93,7 @@ class SimParams:
     ir_power: float = -1.058
     adc_vref: float = 3.3
     max_loop_factor: float = 3.0
+    vscale: int = 10
 
     def __post_init__(self) -> None:
         if isinstance(self.loops, bool) or not isinstance(self.loops, int) or self.loops < 1:
@@ -97,6 +109,10 @@ class SimParams:
             val = getattr(self, name)
             if isinstance(val, bool) or not isinstance(val, (int, float)) or not (math.isfinite(val) and val >= 0):
                 raise ValueError(f"{name} must be a number >= 0, got {val!r}")
+        if abs(self.dt * 1000.0 - round(self.dt * 1000.0)) > 1e-9:
+            raise ValueError(f"dt must be a whole number of milliseconds (the wire's time resolution), got {self.dt!r}")
+        if isinstance(self.vscale, bool) or not isinstance(self.vscale, int) or self.vscale < 1:
+            raise ValueError(f"vscale must be a positive integer (wire units per unit/s), got {self.vscale!r}")
         if not (self.ir_power < 0):
             raise ValueError(f"ir_power must be negative, got {self.ir_power!r}")
         r = np.asarray(self.motion_noise, dtype=np.float64)
@@ -107,6 +123,16 @@ class SimParams:
             raise ValueError(f"ir_mounts must be a list of (x, y, angle) triples, got {self.ir_mounts!r}")
         if self.max_wheel_speed < self.speed:
             raise ValueError(f"max_wheel_speed ({self.max_wheel_speed}) must be >= speed ({self.speed})")
+
+
+def _quantize_speed(v: float, vscale: int) -> float:
+    """Scalar :func:`torchmap.telemetry.quantize_wheel_speed`: ``round_half_even(v * vscale) / vscale``.
+
+    Python's ``round`` rounds half to even like ``numpy.round``, and an integer divided by
+    ``vscale`` is one correctly rounded division either way, so both give the same float
+    (``tests/test_sim_stream.py`` checks it on every command of a run).
+    """
+    return round(v * vscale) / vscale
 
 
 @dataclass
@@ -234,6 +260,8 @@ def simulate(world: World, params: SimParams | None = None, **overrides) -> SimR
         if k % block == 0:
             noise = (rng.standard_normal((block, 3)) * r_std).tolist()  # w_k ~ N(0, diag R)
         vl, vr = controller.command((x, y, phi))
+        # The robot executes what it sends: the wire's integer speeds, not the controller's floats.
+        vl, vr = _quantize_speed(vl, p.vscale), _quantize_speed(vr, p.vscale)
         progress += ((controller.index - last_index) % track.n_points) * track.spacing
         last_index = controller.index
         commands.append((vl, vr))
@@ -279,10 +307,14 @@ def simulate(world: World, params: SimParams | None = None, **overrides) -> SimR
     adc, volts = ir_adc(ranges, rng, sensor=sensor, noise_volts=p.ir_noise_volts, noise_rel=p.ir_noise_rel,
                         far_distance=p.ir_far_distance, vref=p.adc_vref)
 
+    dt_ms = int(round(p.dt * 1000.0))  # whole milliseconds (checked by SimParams)
+    rate_hz = 1000 // dt_ms if 1000 % dt_ms == 0 else 1000.0 / dt_ms
     samples = RobotSamples(
-        seq=np.arange(n), t=p.dt * np.arange(n), wheel_speed=wheel, ir_adc=adc, mark=mark,
+        # Integers divided once: every t is exactly what the wire's t_ms decodes to.
+        seq=np.arange(n), t=(np.arange(n, dtype=np.int64) * dt_ms) / 1000.0, wheel_speed=wheel,
+        ir_adc=adc.astype(np.uint16), mark=mark,
         meta={"source": "torchmap.sim", "world": world.name, "unit": world.unit, "dt": p.dt,
-              "n_sensors": n_s},
+              "n_sensors": n_s, "rate_hz": rate_hz, "vscale": p.vscale},
     )
     truth = SimTruth(world=world, poses=poses, loop_index=loop_index, mark_index=mark_index,
                      presence=presence, ranges=ranges, hit_object=hit_object, volts=volts)
