@@ -25,6 +25,7 @@ from torchmap.grid import Grid
 
 __all__ = [
     "traverse",
+    "traverse_steps",
     "BeamModel",
     "BeamReadings",
     "ScanLayout",
@@ -38,7 +39,9 @@ __all__ = [
 # --------------------------------------------------------------------------------------
 # Exact grid traversal
 # --------------------------------------------------------------------------------------
-def _axis_crossings(g0: torch.Tensor, g1: torch.Tensor, n_lines: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def _axis_crossings(
+    g0: torch.Tensor, g1: torch.Tensor, n_lines: int
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Crossings of one axis' grid lines by segments, in grid units (cell side = 1).
 
     The start and end cells are ``floor(g0)`` and ``floor(g1)``. Both are clamped to
@@ -52,6 +55,7 @@ def _axis_crossings(g0: torch.Tensor, g1: torch.Tensor, n_lines: int) -> tuple[t
     Returns:
         c0: (B,) int64 clamped start cell index along the axis
         step: (B,) int64 +1 / -1 / 0, the direction of travel in cells
+        n: (B,) int64 number of crossings
         t: (B, K) float64 parameter in [0, 1] of the k-th crossing (sorted), +inf padding
     """
     c0 = torch.floor(g0).to(torch.int64).clamp(-1, n_lines)
@@ -67,7 +71,7 @@ def _axis_crossings(g0: torch.Tensor, g1: torch.Tensor, n_lines: int) -> tuple[t
     safe = torch.where(delta == 0, torch.ones_like(delta), delta)
     t = (line.to(g0.dtype) - g0[:, None]) / safe[:, None]  # (B, K)
     t = torch.where(k[None, :] <= n[:, None], t, torch.full_like(t, math.inf))
-    return c0, step, t
+    return c0, step, n, t
 
 
 def traverse(grid: Grid, start: torch.Tensor, end: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -111,6 +115,36 @@ def traverse(grid: Grid, start: torch.Tensor, end: torch.Tensor) -> tuple[torch.
         raise ValueError("start must hold finite numbers (found NaN or inf)")
     if not bool(torch.isfinite(end).all()):
         raise ValueError("end must hold finite numbers (found NaN or inf)")
+    flat, n_events = traverse_steps(grid, start, end)
+    keep = flat >= 0  # (B, E+1)
+
+    # Compact the kept cells to the left, preserving order.
+    counts = keep.sum(dim=1)
+    B = flat.shape[0]
+    S = int(counts.max()) if B else 0
+    slot = torch.where(keep, keep.cumsum(1) - 1, S)  # (B, E+1); S is a spare column
+    cells = torch.full((B, S + 1), -1, dtype=torch.int64, device=flat.device)
+    cells.scatter_(1, slot, flat)
+    return cells[:, :S], counts
+
+
+def traverse_steps(grid: Grid, start: torch.Tensor, end: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The traversal of :func:`traverse` before out-of-grid cells are squeezed out.
+
+    Slot s of row b holds the cell after the s-th grid-line crossing of segment b (slot 0 the
+    start cell, slot ``n_events[b]`` the end cell), or -1 where that cell lies outside the grid
+    or s > n_events[b]. The grid builder uses this form: the hit cell is slot ``n_events``.
+    Inputs must be finite float tensors of shape (B, 2) (checked by :func:`traverse`).
+
+    Args:
+        grid: the grid
+        start: (B, 2) world start points  # [unit]
+        end: (B, 2) world end points  # [unit]
+    Returns:
+        flat: (B, E+1) int64 flat cell indices or -1, E = max(n_events)
+        n_events: (B,) int64 number of grid-line crossings (after clipping to one cell
+            outside the grid on each side)
+    """
     B = start.shape[0]
     device = start.device
     H, W = grid.shape
@@ -121,40 +155,34 @@ def traverse(grid: Grid, start: torch.Tensor, end: torch.Tensor) -> tuple[torch.
     gx0, gy0 = (start[:, 0] - x0) / r, (start[:, 1] - y0) / r
     gx1, gy1 = (end[:, 0] - x0) / r, (end[:, 1] - y0) / r
 
-    j0, sj, tx = _axis_crossings(gx0, gx1, W)  # tx: (B, Kx)
-    i0, si, ty = _axis_crossings(gy0, gy1, H)  # ty: (B, Ky)
-    nx = torch.isfinite(tx).sum(dim=1)  # (B,)
-    ny = torch.isfinite(ty).sum(dim=1)
-    n_events = nx + ny
+    j0, sj, nx, tx = _axis_crossings(gx0, gx1, W)  # tx: (B, Kx)
+    i0, si, ny, ty = _axis_crossings(gy0, gy1, H)  # ty: (B, Ky)
+    n_events = nx + ny  # (B,)
     E = int(n_events.max()) if B else 0
+
+    # Cells are tracked as indices q = (i + 1) (W + 2) + (j + 1) of the grid padded by one
+    # cell on every side (where the clamped indices live), so one cumulative sum follows both
+    # axes and one table look-up maps q to the flat index (or -1 outside the grid).
+    Wp = W + 2
+    table = torch.full(((H + 2) * Wp,), -1, dtype=torch.int64, device=device)
+    table.view(H + 2, Wp)[1:-1, 1:-1] = torch.arange(H * W, device=device).view(H, W)
 
     # Merge the two sorted crossing lists. Position of the k-th x crossing in the merged order
     # = k + #(y crossings strictly before it); of the m-th y crossing = m + #(x crossings at or
-    # before it). Ties therefore go to x first (the documented corner rule).
-    kx = torch.arange(tx.shape[1], device=device)
-    ky = torch.arange(ty.shape[1], device=device)
-    pos_x = kx[None, :] + torch.searchsorted(ty.contiguous(), tx.contiguous(), right=False)  # (B, Kx)
-    pos_y = ky[None, :] + torch.searchsorted(tx.contiguous(), ty.contiguous(), right=True)  # (B, Ky)
-    di = torch.zeros(B, E + 1, dtype=torch.int64, device=device)  # row steps per event
-    dj = torch.zeros(B, E + 1, dtype=torch.int64, device=device)  # column steps per event
-    real_x = torch.isfinite(tx)
-    real_y = torch.isfinite(ty)
-    # Padding crossings are sent to the spare column E and dropped.
-    dj.scatter_(1, torch.where(real_x, pos_x, E), sj[:, None].expand_as(pos_x) * real_x)
-    di.scatter_(1, torch.where(real_y, pos_y, E), si[:, None].expand_as(pos_y) * real_y)
-    # Cell after each event; position 0 is the start cell.
-    ii = i0[:, None] + torch.cat([torch.zeros_like(di[:, :1]), di[:, :E].cumsum(1)], dim=1)  # (B, E+1)
-    jj = j0[:, None] + torch.cat([torch.zeros_like(dj[:, :1]), dj[:, :E].cumsum(1)], dim=1)
-    pos = torch.arange(E + 1, device=device)
-    keep = (pos[None, :] <= n_events[:, None]) & grid.contains_ij(ii, jj)  # (B, E+1)
-
-    # Compact the kept cells to the left, preserving order.
-    counts = keep.sum(dim=1)
-    S = int(counts.max()) if B else 0
-    slot = torch.where(keep, keep.cumsum(1) - 1, S)  # (B, E+1); S is a spare column
-    cells = torch.full((B, S + 1), -1, dtype=torch.int64, device=device)
-    cells.scatter_(1, slot, torch.where(keep, ii * W + jj, -1))
-    return cells[:, :S], counts
+    # before it). Ties therefore go to x first (the documented corner rule). Positions are
+    # 1-based (slot 0 holds the start cell); padding crossings go to the spare slot E + 1.
+    kx = torch.arange(1, tx.shape[1] + 1, device=device)
+    ky = torch.arange(1, ty.shape[1] + 1, device=device)
+    pos_x = kx + torch.searchsorted(ty, tx, right=False)  # (B, Kx)
+    pos_y = ky + torch.searchsorted(tx, ty, right=True)  # (B, Ky)
+    dq = torch.zeros(B, E + 2, dtype=torch.int64, device=device)  # q step of each event
+    dq[:, 0] = (i0 + 1) * Wp + (j0 + 1)  # the start cell
+    dq.scatter_(1, torch.where(kx <= nx[:, None], pos_x, E + 1), sj[:, None].expand_as(pos_x))
+    dq.scatter_(1, torch.where(ky <= ny[:, None], pos_y, E + 1), (si * Wp)[:, None].expand_as(pos_y))
+    q = dq[:, : E + 1].cumsum_(1)  # (B, E+1) padded-grid index after each event
+    flat = table[q]  # (B, E+1), -1 outside the grid
+    flat.masked_fill_(torch.arange(E + 1, device=device) > n_events[:, None], -1)  # past the end cell
+    return flat, n_events
 
 
 # --------------------------------------------------------------------------------------

@@ -27,7 +27,7 @@ from typing import Sequence
 
 import torch
 
-from torchmap.beam import BeamModel, compose_poses, ray_segments, traverse
+from torchmap.beam import BeamModel, compose_poses, ray_segments, traverse_steps
 from torchmap.grid import Grid
 from torchmap.sigma import MerweSigmaPoints, check_covariance
 
@@ -199,42 +199,56 @@ def loop_log_odds(
     ray_hit = readings.hit[rp, rb]
     sensor = compose_poses(pts[rp, rk], m[rb])  # (R, 3)
     start, end = ray_segments(sensor, angles[rb], readings.length[rp, rb])  # (R, 2) each
-    end_in_grid = grid.cell_of(end) >= 0  # then the last traversed cell is the end (hit) cell
     all_unit = bool((ray_w == 1.0).all())  # one ray per reading: no mixing needed
 
-    # Chunk over whole readings so each (reading, cell) mixture is complete in one chunk.
-    # A ray of length max_range crosses at most sqrt(2) max_range / r + 1 lines per axis sum.
-    cells_per_ray = min(int(math.sqrt(2.0) * model.max_range / grid.resolution) + 3, grid.H + grid.W + 3)
-    rays_per_chunk = max(K, max_chunk_entries // cells_per_ray)
+    # Traversal work per ray: 1 + |di| + |dj| cells (at most H + W + 3 after clipping).
+    i0, j0 = grid.ij_of(start)
+    i1, j1 = grid.ij_of(end)
+    width = ((i1 - i0).abs() + (j1 - j0).abs() + 1).clamp_max(grid.H + grid.W + 3)  # (R,)
+    # Order readings by their longest ray (rays of one reading stay together) so that each
+    # chunk pads its rays to a similar length: lidar scans mix 1 m returns and 50 m free rays.
+    n_readings = P * B
+    reading_width = torch.zeros(n_readings, dtype=torch.int64).scatter_reduce_(0, reading_id, width, "amax")
+    order = torch.argsort(reading_width[reading_id] * n_readings + reading_id)
+    reading_id, ray_w, ray_hit = reading_id[order], ray_w[order], ray_hit[order]
+    start, end = start[order], end[order]
+
+    # Chunk over whole readings so each (reading, cell) mixture is complete in one chunk,
+    # with (rays in the chunk) x (widest ray) <= max_chunk_entries.
     boundaries = torch.nonzero(reading_id[1:] != reading_id[:-1]).flatten() + 1  # ray index of each new reading
     starts = torch.cat([torch.zeros(1, dtype=torch.int64), boundaries, torch.tensor([R])])  # (Q+1,)
+    width_q = reading_width[reading_id[starts[:-1]]]  # (Q,) non-decreasing
+    n_q = starts.numel() - 1
     lo_q = 0
     p_lo, p_hi = math.inf, -math.inf
     # (pass, hit) probabilities as float64 tensors (python floats would give float32 in where).
     po = torch.tensor([model.p_occ_pass, model.p_occ_hit], dtype=torch.float64)
     pf = torch.tensor([model.p_free_pass, model.p_free_hit], dtype=torch.float64)
-    while lo_q < starts.numel() - 1:
+    lr_table = torch.log(po) - torch.log(pf)
+    while lo_q < n_q:
         a = int(starts[lo_q])
-        # the last reading boundary that keeps the chunk within rays_per_chunk rays (>= 1 reading)
-        hi_q = int(torch.searchsorted(starts, torch.tensor(a + rays_per_chunk), right=True)) - 1
-        hi_q = max(hi_q, lo_q + 1)
+        # the most readings from lo_q on whose padded size fits (cost grows with hi_q)
+        cost = (starts[lo_q + 1 :] - a) * width_q[lo_q:]  # (Q - lo_q,)
+        hi_q = lo_q + max(1, int((cost <= max_chunk_entries).sum()))
         b = int(starts[hi_q])
-        cells, counts = traverse(grid, start[a:b], end[a:b])  # (r, S), (r,)
+        # Slot n_events of a row is its end cell (-1 if outside the grid): the hit cell.
+        flat, n_events = traverse_steps(grid, start[a:b], end[a:b])  # (r, E+1), (r,)
         lo_q = hi_q
-        if cells.shape[1] == 0:
+        slot = torch.arange(flat.shape[1])
+        inside = flat >= 0  # (r, E+1)
+        is_hit = (slot[None, :] == n_events[:, None]) & ray_hit[a:b, None]
+        cell = flat[inside]  # (n,) entries in row-major order
+        hit_e = is_hit[inside]
+        if cell.numel() == 0:
             continue
-        slot = torch.arange(cells.shape[1])
-        inside = slot[None, :] < counts[:, None]  # (r, S)
-        is_hit = (slot[None, :] == (counts - 1)[:, None]) & (ray_hit[a:b] & end_in_grid[a:b])[:, None]
-        rows, cols = inside.nonzero(as_tuple=True)  # (E,) entries, row-major
-        cell = cells[rows, cols]
-        hit_e = is_hit[rows, cols]
-        p_occ = po[hit_e.long()]  # (E,)
+        p_occ = po[hit_e.long()]  # (n,)
         p_free = pf[hit_e.long()]
         if all_unit:
             # Each (reading, cell) pair occurs once: the mixture is the plain model.
             mix_occ, mix_free, cell_u = p_occ, p_free, cell
+            log_ratio = lr_table[hit_e.long()]
         else:
+            rows = inside.nonzero()[:, 0]  # ray of each entry
             key = reading_id[a:b][rows] * n_cells + cell
             ukey, inv = torch.unique(key, return_inverse=True)
             we = ray_w[a:b][rows]
@@ -244,7 +258,8 @@ def loop_log_odds(
             # Points whose ray missed the cell count 0.5 / 0.5 with their weight.
             rest = 0.5 * (1.0 - s_w).clamp_min(0.0)
             mix_occ, mix_free, cell_u = s_occ + rest, s_free + rest, ukey % n_cells
-        L.index_add_(0, cell_u, torch.log(mix_occ) - torch.log(mix_free))
+            log_ratio = torch.log(mix_occ) - torch.log(mix_free)
+        L.index_add_(0, cell_u, log_ratio)
         obs.index_add_(0, cell_u, torch.ones_like(cell_u))
         stats["entries"] += int(cell_u.numel())
         p_lo = min(p_lo, float(torch.minimum(mix_occ, mix_free).min()))
