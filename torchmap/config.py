@@ -71,6 +71,7 @@ class RunConfig:
     progress: bool = True  # tqdm bars over loops and fit iterations (ours)
     figures: bool = True  # write figures/*.png (ours)
     checkpoint_every: int = 10  # fit iterations between checkpoints for --resume (ours)
+    threads: int = 0  # torch CPU threads; 0 = torch's default. 1 is far faster on a loaded machine (ours)
 
 
 @dataclass
@@ -151,11 +152,14 @@ class PriorConfig:
 
 @dataclass
 class FitConfig:
+    # Mapped onto torchmap.estimate.fit_map(solver, max_iter, tol, options).
     solver: str = "em"  # "em", "map", "paper" or "independent" (ours: "em"; "paper" reproduces the paper's optimiser)
-    max_iter: int = 200  # outer iterations (EM steps or LBFGS iterations) (ours)
-    tol: float = 1e-8  # relative change of the objective to stop (ours)
-    paper_max_iter_a11: int = 800  # iteration cap of the paper's a-space line search for a11 (paper: 800)
-    paper_max_iter_a22: int = 1500  # iteration cap of the paper's a-space line search for a22 (paper: up to 1500)
+    max_iter: int = 0  # iteration cap; 0 = the solver's default (em 200, map 1000, paper 800 (paper), independent 200)
+    tol: float = -1.0  # relative objective change to stop; < 0 = the solver's default (em 1e-10, map 1e-12, paper 0)
+    em_mstep_max_iter: int = 50  # LBFGS iterations per M-step of "em" (ours)
+    paper_halt_at: float = 0.995  # "paper": a cell stops being searched when its a reaches this (paper)
+    paper_fake_more_than: int = 95  # "paper": cells with more free observations than this ... (paper)
+    paper_fake_n: int = 45  # ... get this many of them replaced by 'unknown' (paper)
 
 
 @dataclass
@@ -337,6 +341,7 @@ def validate(cfg: Config) -> Config:
     need(r.dtype in ("float64", "float32"), "run.dtype", '"float64" or "float32"')
     need(r.out != "", "run.out", "a non-empty directory path")
     need(r.checkpoint_every >= 1, "run.checkpoint_every", "an integer >= 1")
+    need(r.threads >= 0, "run.threads", "an integer >= 0 (0 = torch's default)")
     need(cfg.input.source in ("sim", "telemetry", "carmen"), "input.source", '"sim", "telemetry" or "carmen"')
     need(cfg.input.source == "sim" or cfg.input.path != "", "input.path", "a file path when input.source is not \"sim\"")
     need(cfg.input.unit in ("cm", "m", "mm"), "input.unit", '"cm", "m" or "mm"')
@@ -382,10 +387,12 @@ def validate(cfg: Config) -> Config:
     need(q.kind in ("dense", "fft", "auto"), "prior.kind", '"dense", "fft" or "auto"')
     f = cfg.fit
     need(f.solver in ("em", "map", "paper", "independent"), "fit.solver", '"em", "map", "paper" or "independent"')
-    need(f.max_iter >= 1, "fit.max_iter", "an integer >= 1")
-    need(f.tol >= 0 and finite(f.tol), "fit.tol", "a number >= 0")
-    need(f.paper_max_iter_a11 >= 1, "fit.paper_max_iter_a11", "an integer >= 1")
-    need(f.paper_max_iter_a22 >= 1, "fit.paper_max_iter_a22", "an integer >= 1")
+    need(f.max_iter >= 0, "fit.max_iter", "an integer >= 1, or 0 for the solver's default")
+    need(finite(f.tol), "fit.tol", "a finite number (>= 0, or < 0 for the solver's default)")
+    need(f.em_mstep_max_iter >= 1, "fit.em_mstep_max_iter", "an integer >= 1")
+    need(0.5 < f.paper_halt_at <= 1, "fit.paper_halt_at", "a probability in (0.5, 1]")
+    need(f.paper_fake_more_than >= 0, "fit.paper_fake_more_than", "a count >= 0")
+    need(f.paper_fake_n >= 0, "fit.paper_fake_n", "a count >= 0")
     c = cfg.classify
     for name in dataclasses.fields(c):
         need(0 <= getattr(c, name.name) <= 1, f"classify.{name.name}", "a probability in [0, 1]")

@@ -1,0 +1,444 @@
+"""``python -m torchmap.fit``: the paper's experiment end to end, one stage per module.
+
+Stages (each timed into the report)::
+
+    simulate (or read a telemetry recording)  -> torchmap.sim / torchmap.telemetry
+    split loops at the marks                  -> torchmap.loops.split_loops
+    smooth poses + per-loop log-odds grids    -> torchmap.smoother.smooth_loop, torchmap.loopgrid.loop_log_odds
+    fit, predict                              -> torchmap.estimate.fit_map (GP prediction included)
+    classify, evaluate                        -> DynamicMap.classify, torchmap.evaluate
+    write                                     -> map.npz, report.json/.md, figures/*.png, config.toml
+
+Everything about the config (unknown keys, wrong types, bad values, missing files) is checked
+before any work; the exit status is 2 and the message names the key. ``--resume`` reuses the
+checkpoints in ``OUT/checkpoint/``: the per-loop grids (saved every few loops and at the end)
+and the fit state (saved every ``run.checkpoint_every`` iterations through ``fit_map``'s
+callback); a checkpoint written under a different config is refused, not mixed in.
+
+Example::
+
+    python -m torchmap.fit --out runs/paper
+    python -m torchmap.fit --config torchmap/configs/small.toml --set run.loops=5 --solver paper
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import hashlib
+import io
+import json
+import math
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from torchmap.config import Config, ConfigError, config_to_dict, config_to_toml, load_config
+from torchmap.io import atomic_savez, atomic_write_bytes, atomic_write_text
+
+__all__ = ["main", "run"]
+
+_CHECKPOINT_LOOPS_EVERY = 10  # per-loop grids checkpointed every this many loops
+
+
+# --------------------------------------------------------------------------------------
+# Command line
+# --------------------------------------------------------------------------------------
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m torchmap.fit",
+        description="Fit an HMM dynamic map with a GRF prior to the paper's experiment (or a recording).",
+    )
+    p.add_argument("--config", metavar="FILE", default=None, help="TOML run config (default: the packaged paper.toml)")
+    p.add_argument("--out", metavar="DIR", default=None, help="output directory (overrides run.out)")
+    p.add_argument("--set", metavar="SECTION.KEY=VALUE", action="append", default=[], dest="overrides",
+                   help="override one config value (TOML literal; repeatable)")
+    p.add_argument("--solver", default=None, help='fit.solver: "em", "map", "paper" or "independent"')
+    p.add_argument("--device", default=None, help='run.device: "cpu" or "cuda"')
+    p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint/ if present")
+    p.add_argument("--telemetry", metavar="FILE", default=None,
+                   help="read a telemetry recording instead of simulating (input.source = telemetry)")
+    p.add_argument("--quiet", action="store_true", help="no progress bars (run.progress = false)")
+    return p
+
+
+def _resolve_config(args: argparse.Namespace) -> Config:
+    overrides = list(args.overrides)
+    # Dedicated flags are shorthands for --set and go last, so they win.
+    if args.solver is not None:
+        overrides.append(f"fit.solver={json.dumps(args.solver)}")
+    if args.device is not None:
+        overrides.append(f"run.device={json.dumps(args.device)}")
+    if args.out is not None:
+        overrides.append(f"run.out={json.dumps(str(args.out))}")
+    if args.telemetry is not None:
+        overrides += ["input.source=\"telemetry\"", f"input.path={json.dumps(str(args.telemetry))}"]
+    if args.quiet:
+        overrides.append("run.progress=false")
+    cfg = load_config(args.config, overrides)
+    _check_runnable(cfg)
+    return cfg
+
+
+def _check_runnable(cfg: Config) -> None:
+    """Checks that need the file system or this CLI's scope; still before any work."""
+    if cfg.input.source == "sim" and not Path(cfg.sim.world).is_file():
+        raise ConfigError(f"sim.world: world file {cfg.sim.world!r} does not exist")
+    if cfg.input.source == "telemetry" and not Path(cfg.input.path).is_file():
+        raise ConfigError(f"input.path: recording {cfg.input.path!r} does not exist")
+    if cfg.input.source == "carmen":
+        raise ConfigError('input.source: "carmen" logs are fitted by scripts/carmen_heldout.py, not by torchmap.fit')
+    if cfg.run.device.startswith("cuda") and not torch.cuda.is_available():
+        raise ConfigError(f"run.device: {cfg.run.device!r} requested but CUDA is not available")
+    if cfg.fit.solver == "paper" and cfg.prior.kind != "dense" and cfg.prior.kind != "auto":
+        raise ConfigError('prior.kind: the "paper" solver needs the dense prior ("dense" or "auto")')
+    _prior_name(cfg)
+    pp = cfg.pose.pose_points
+    if not (pp in ("merwe1", "mean") or (pp.isdigit() and int(pp) >= 1)):
+        raise ConfigError(f'pose.pose_points must be "merwe1", "mean" or a positive sample count such as "16", got {pp!r}')
+
+
+def _prior_name(cfg: Config) -> str:
+    """The prior name to pass to fit_map: ``prior.kind`` if the estimator knows it.
+
+    "auto" falls back to "dense" when no FFT prior is registered with the estimator (and
+    always for the "paper" solver, which is dense only); "fft" without one is a config error.
+    """
+    from torchmap import estimate
+
+    try:
+        import torchmap.fftprior  # noqa: F401  (may register "fft" / "auto" with the estimator)
+    except ImportError:
+        pass
+    kind = cfg.prior.kind
+    if cfg.fit.solver == "paper" or cfg.fit.solver == "independent":
+        return "dense"
+    if kind in estimate.PRIORS:
+        return kind
+    if kind == "auto":
+        return "dense"
+    raise ConfigError(f"prior.kind: {kind!r} is not available in torchmap.estimate (known: {sorted(estimate.PRIORS)})")
+
+
+def _fingerprint(cfg: Config) -> str:
+    """Hash of everything that changes the per-loop grids or the fit (not output paths or bars)."""
+    d = config_to_dict(cfg)
+    d["run"] = {k: v for k, v in d["run"].items() if k not in ("out", "progress", "figures", "name")}
+    return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
+
+
+# --------------------------------------------------------------------------------------
+# Stages
+# --------------------------------------------------------------------------------------
+def _simulate(cfg: Config):
+    import torchmap.sim as sim
+
+    world = sim.World.from_toml(cfg.sim.world)
+    angle = math.radians(cfg.robot.ir_angle_deg)
+    fx, fy = cfg.robot.ir_offset
+    s = cfg.sim
+    run = sim.simulate(
+        world, loops=cfg.run.loops, seed=cfg.run.seed, dt=s.dt, speed=s.speed, lookahead=s.lookahead,
+        max_wheel_speed=s.max_wheel_speed, wheel_base=cfg.robot.wheel_base, head_offset=s.head_offset,
+        motion_noise=tuple(s.motion_noise), ir_mounts=((fx, fy, angle), (fx, fy, -angle)),
+        ir_noise_volts=s.ir_noise_volts, ir_noise_rel=s.ir_noise_rel, ir_far_distance=s.ir_far_distance,
+        ir_coef=cfg.sensor.sharp_coef, ir_power=cfg.sensor.sharp_power, adc_vref=cfg.sensor.adc_vref,
+        max_loop_factor=s.max_loop_factor,
+    )
+    return world, run
+
+
+def _grid(cfg: Config, world):
+    from torchmap.grid import Grid
+
+    if cfg.grid.from_world and world is not None and world.grid is not None:
+        return world.grid
+    return Grid(origin=cfg.grid.origin, resolution=cfg.grid.resolution, shape=cfg.grid.shape)
+
+
+class _LoopMapper:
+    """Smoothed poses and the log-odds grid of one loop, with the config's parameters."""
+
+    def __init__(self, cfg: Config, grid):
+        from torchmap.beam import BeamModel, ScanLayout
+        from torchmap.irsensor import SharpIR
+
+        e, p = cfg.sensor, cfg.pose
+        self.cfg, self.grid = cfg, grid
+        self.model = BeamModel(p_occ_hit=e.p_occ_hit, p_free_hit=e.p_free_hit, p_occ_pass=e.p_occ_pass,
+                               p_free_pass=e.p_free_pass, min_range=e.min_range, max_range=e.max_range)
+        self.layout = ScanLayout.ir_pair(angle=math.radians(cfg.robot.ir_angle_deg), offset=cfg.robot.ir_offset)
+        self.sharp = SharpIR(coef=e.sharp_coef, power=e.sharp_power)
+        f64 = torch.float64
+        self.mark = torch.tensor(p.mark, dtype=f64)
+        self.kw = dict(motion_noise=torch.diag(torch.tensor(p.motion_noise, dtype=f64)),
+                       mark_noise=torch.diag(torch.tensor(p.mark_noise, dtype=f64)),
+                       wheel_base=cfg.robot.wheel_base, mark_offset=torch.tensor(p.mark_offset, dtype=f64),
+                       alpha=p.alpha, beta=p.beta, kappa=p.kappa, offset_frame=p.offset_frame)
+        self.pose_points = int(p.pose_points) if p.pose_points.isdigit() else p.pose_points
+
+    def ranges(self, loop) -> torch.Tensor:
+        """(K+1, S) distances [cm] from the loop's raw read_u16 values through the calibration."""
+        from torchmap.irsensor import adc_u16_to_volts
+
+        volts = adc_u16_to_volts(loop.readings, vref=self.cfg.sensor.adc_vref, bits=self.cfg.sensor.adc_bits)
+        with np.errstate(divide="ignore"):
+            return torch.as_tensor(self.sharp.distance(volts), dtype=torch.float64)
+
+    def poses(self, loop, smooth: bool = True):
+        from torchmap.smoother import predict_loop, smooth_loop
+
+        u = torch.as_tensor(loop.controls, dtype=torch.float64)
+        dt = torch.as_tensor(loop.dt, dtype=torch.float64)
+        if smooth:
+            return smooth_loop(u, dt, self.mark, self.mark, **self.kw)
+        return predict_loop(u, dt, self.mark, **self.kw)
+
+    def log_odds(self, loop, seed: int):
+        from torchmap.loopgrid import loop_log_odds
+
+        mean, cov = self.poses(loop)
+        gen = torch.Generator().manual_seed(seed)  # only used by a sampled pose point set
+        L, stats = loop_log_odds(self.grid, mean, cov, self.ranges(loop), self.layout.beam_angles,
+                                 self.layout.mounts, self.model, pose_points=self.pose_points, generator=gen)
+        return L, stats
+
+
+def _bar(iterable, total: int, desc: str, enabled: bool):
+    if not enabled:
+        return iterable
+    from tqdm.auto import tqdm
+
+    return tqdm(iterable, total=total, desc=desc, leave=False)
+
+
+def _per_loop_grids(cfg, grid, loops, ckpt_dir: Path, fingerprint: str, resume: bool):
+    """(T, H, W) log-odds and summed reading counts, resuming from a partial checkpoint."""
+    path = ckpt_dir / "grids.npz"
+    T = len(loops)
+    H, W = grid.shape
+    L = np.zeros((T, H, W), dtype=np.float64)
+    counts: dict[str, int] = {}
+    done = 0
+    if resume and path.is_file():
+        with np.load(path, allow_pickle=False) as z:
+            if str(z["fingerprint"]) == fingerprint and z["log_odds"].shape[1:] == (H, W):
+                done = min(int(z["done"]), T)
+                L[:done] = z["log_odds"][:done]
+                counts = json.loads(str(z["counts"]))
+    mapper = _LoopMapper(cfg, grid)
+    for t in _bar(range(done, T), T - done, "loops", cfg.run.progress):
+        Lt, stats = mapper.log_odds(loops[t], seed=cfg.run.seed * 100003 + t)
+        L[t] = Lt.numpy()
+        for k in ("readings", "valid", "hits", "no_return", "nan", "negative", "below_min"):
+            counts[k] = counts.get(k, 0) + int(stats.get(k, 0))
+        if (t + 1) % _CHECKPOINT_LOOPS_EVERY == 0 or t + 1 == T:
+            atomic_savez(path, log_odds=L[: t + 1], done=np.int64(t + 1), fingerprint=np.array(fingerprint),
+                         counts=np.array(json.dumps(counts)))
+    return torch.from_numpy(L), counts, done
+
+
+def _fit(cfg, grid, L, ckpt_dir: Path, fingerprint: str, resume: bool):
+    from torchmap.estimate import fit_map
+
+    f = cfg.fit
+    options: dict = {}
+    if f.solver == "em":
+        options["mstep_max_iter"] = f.em_mstep_max_iter
+    elif f.solver == "paper":
+        options.update(halt_at=f.paper_halt_at, fake_more_than=f.paper_fake_more_than, fake_n=f.paper_fake_n)
+    resumable = f.solver in ("em", "map")
+    state_path = ckpt_dir / "fit_state.pt"
+    state = None
+    if resume and resumable and state_path.is_file():
+        saved = torch.load(state_path, weights_only=True)
+        if saved.get("fingerprint") == fingerprint:
+            state = saved["state"]
+
+    def callback(st: dict) -> None:
+        if resumable and int(st.get("iteration", 0)) % cfg.run.checkpoint_every == 0:
+            buf = io.BytesIO()
+            torch.save({"fingerprint": fingerprint, "state": st}, buf)
+            atomic_write_bytes(state_path, buf.getvalue())
+
+    dtype = {"float64": torch.float64, "float32": torch.float32}[cfg.run.dtype]
+    q = cfg.prior
+    dynmap = fit_map(
+        L, grid, solver=f.solver, lengthscale=q.lengthscale, variance=q.variance, mean_a11=q.mean_a11,
+        mean_a22=q.mean_a22, init_a=q.init_a, max_iter=f.max_iter or None, tol=None if f.tol < 0 else f.tol,
+        device=cfg.run.device, dtype=dtype, progress=cfg.run.progress, prior=_prior_name(cfg), callback=callback,
+        state=state, options=options,
+    )
+    return dynmap, state is not None
+
+
+def _history(dynmap) -> tuple[dict, list]:
+    """The main convergence history (a ConvergenceMonitor dict) and its values."""
+    for value in dynmap.history.values():
+        if isinstance(value, dict) and isinstance(value.get("history"), list):
+            return value, value["history"]
+    return {}, []
+
+
+def _save_map(path: Path, dynmap, **extra) -> None:
+    """map.npz: the DynamicMap's own file format (DynamicMap.load reads it) plus extra arrays."""
+    with tempfile.TemporaryDirectory(dir=path.parent) as tmp:
+        dm_path = Path(tmp) / "map.npz"
+        dynmap.save(dm_path)
+        with np.load(dm_path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    clash = set(arrays) & set(extra)
+    if clash:
+        raise ValueError(f"extra arrays {sorted(clash)} would overwrite DynamicMap fields")
+    atomic_savez(path, **arrays, **extra)
+
+
+# --------------------------------------------------------------------------------------
+# The run
+# --------------------------------------------------------------------------------------
+def run(cfg: Config, *, resume: bool = False) -> dict:
+    """Run every stage with a resolved config; returns the report dict (also written to disk).
+
+    Args:
+        cfg: a config from :func:`torchmap.config.load_config` (already validated)
+        resume: reuse ``OUT/checkpoint/`` when it was written under the same config
+    Returns:
+        the content of ``report.json``
+    """
+    from torchmap.dynmap import FREE, ClassThresholds
+    from torchmap.evaluate import evaluate_map, free_point_traces, observation_counts, table1_free_points
+    from torchmap.loops import split_loops
+    from torchmap.plots import render_all
+    from torchmap.report import write_report
+
+    if cfg.run.threads > 0:
+        # Many tiny ops (3x3 sigma-point algebra per step): extra threads only add hand-offs.
+        torch.set_num_threads(cfg.run.threads)
+    out = Path(cfg.run.out)
+    ckpt = out / "checkpoint"
+    ckpt.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out / "config.toml", config_to_toml(cfg))
+    fingerprint = _fingerprint(cfg)
+    timings: dict[str, float] = {}
+    clock = time.perf_counter()
+
+    def lap(stage: str) -> None:
+        nonlocal clock
+        now = time.perf_counter()
+        timings[stage] = now - clock
+        clock = now
+
+    # --- input -------------------------------------------------------------------------
+    world, sim_run, telemetry_counts = None, None, None
+    if cfg.input.source == "sim":
+        world, sim_run = _simulate(cfg)
+        samples = sim_run.samples
+        lap("simulate")
+    else:
+        from torchmap.telemetry import read_recording
+
+        samples, telemetry_counts = read_recording(cfg.input.path)
+        lap("read_telemetry")
+    grid = _grid(cfg, world)
+
+    loops, loop_report = split_loops(samples)
+    if len(loops) > cfg.run.loops:
+        loops = loops[: cfg.run.loops]
+    if len(loops) < 2:
+        raise RuntimeError(f"only {len(loops)} loop(s) found between marks; an HMM needs at least 2")
+    lap("split_loops")
+
+    # --- per-loop grids ----------------------------------------------------------------
+    L, reading_counts, loops_resumed = _per_loop_grids(cfg, grid, loops, ckpt, fingerprint, resume)
+    lap("poses_and_grids")
+
+    # --- fit + predict -----------------------------------------------------------------
+    dynmap, fit_resumed = _fit(cfg, grid, L, ckpt, fingerprint, resume)
+    lap("fit")
+
+    # --- classify + evaluate -----------------------------------------------------------
+    thresholds = ClassThresholds(**dataclasses.asdict(cfg.classify))
+    pred = dynmap.classify(thresholds).cpu()
+    counts_free, counts_occ = observation_counts(L)
+    truth = sim_run.truth.labels(grid).cpu() if sim_run is not None else None
+    evaluation = evaluate_map(dynmap, truth, thresholds) if truth is not None else {}
+    observed = dynmap.observed.cpu()
+    candidates = observed & (truth == FREE) if truth is not None else observed
+    table1 = table1_free_points(counts_free, counts_occ, cfg.evaluate.table1_targets,
+                                candidates=candidates if cfg.evaluate.table1_observed_only else None)
+    traces = None
+    if table1:
+        flat = torch.tensor([p["flat"] for p in table1])
+        traces = free_point_traces(L.reshape(L.shape[0], -1)[:, flat], init_a=cfg.prior.init_a, iterations=100)
+        a11, a22 = dynmap.a11.reshape(-1).cpu(), dynmap.a22.reshape(-1).cpu()
+        for k, p in enumerate(table1):
+            p.update(a11=float(a11[p["flat"]]), a22=float(a22[p["flat"]]),
+                     a11_independent=float(traces["a11"][-1, k]), a22_independent=float(traces["a22"][-1, k]))
+    lap("classify_evaluate")
+
+    # --- write -------------------------------------------------------------------------
+    extra_arrays = {"counts_free": counts_free.numpy(), "counts_occ": counts_occ.numpy(), "labels": pred.numpy()}
+    if truth is not None:
+        extra_arrays["truth_labels"] = truth.numpy()
+    _save_map(out / "map.npz", dynmap, **extra_arrays)
+    figures = []
+    if cfg.run.figures:
+        mapper = _LoopMapper(cfg, grid)
+        true_xy = None
+        if sim_run is not None:
+            s0 = loops[0].samples.seq  # sample indices of loop 0 (seq counts samples from 0 in the simulator)
+            true_xy = sim_run.truth.poses[s0.astype(np.int64), :2]
+        history_dict, values = _history(dynmap)
+        figures = render_all(
+            out / "figures", grid=grid, dynmap=dynmap,
+            counts_free=counts_free, counts_occ=counts_occ, truth_labels=truth,
+            predicted_poses=mapper.poses(loops[0], smooth=False), smoothed_poses=mapper.poses(loops[0]),
+            true_xy=true_xy, traces=traces, table1=table1, history_values=values,
+            history_name=history_dict.get("name", "objective"), world=world, mark=cfg.pose.mark[:2],
+        )
+    lap("write_outputs")
+    history_dict, _ = _history(dynmap)
+    meta = dynmap.meta
+    iterations = {"total": meta.get("iterations"), "converged": meta.get("converged"),
+                  "n_observed": meta.get("n_observed"), "T": meta.get("T")}
+    extra = {
+        "solver": meta.get("solver"), "prior": meta.get("prior"), "grid": grid.to_dict(),
+        "reading_counts": reading_counts, "loops_resumed_from_checkpoint": loops_resumed,
+        "fit_resumed_from_checkpoint": fit_resumed, "fit_timings": meta.get("timings"),
+        "figures": [str(p.relative_to(out)) for p in figures], "n_faked_cells": meta.get("n_faked_cells"),
+    }
+    extra["solver_history"] = dynmap.history  # every monitor and trace the solver kept
+    if traces is not None:
+        extra["table1_traces"] = {k: v.tolist() for k, v in traces.items()}
+    timings["total"] = sum(timings.values())
+    write_report(out, evaluation=evaluation, timings=timings, config_dict=config_to_dict(cfg), table1=table1,
+                 iterations=iterations, history=history_dict, telemetry_counts=telemetry_counts,
+                 loop_report=loop_report.summary, extra=extra)
+    return json.loads((out / "report.json").read_text())
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``python -m torchmap.fit`` and ``torchmap-fit``; returns the exit status."""
+    args = _parser().parse_args(argv)
+    try:
+        cfg = _resolve_config(args)
+    except ConfigError as err:
+        print(f"torchmap.fit: config error: {err}", file=sys.stderr)
+        return 2
+    report = run(cfg, resume=args.resume)
+    block = report.get("observed")
+    if block:
+        print(f"observed accuracy {100 * block['accuracy']:.1f} % over {block['cells']} cells; "
+              f"all cells {100 * report['all']['accuracy']:.1f} %; outputs in {cfg.run.out}")
+    else:
+        print(f"outputs in {cfg.run.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
