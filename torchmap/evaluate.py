@@ -205,9 +205,8 @@ def free_point_traces(log_odds, *, init_a: float = 0.5, iterations: int = 100) -
         init_a: initial a11 and a22 (the paper's 0.5)
         iterations: number of EM iterations K (fixed, so that traces have one length)
     Returns:
-        dict of float64 numpy arrays ``a11``, ``a22``, ``dq_da11``, ``dq_da22`` of shape
-        (K + 1, P) for the first four (row k = theta^(k); derivatives at the last row come from
-        one more E-step) and ``log_likelihood`` (K + 1, P).
+        dict of float64 numpy arrays ``a11``, ``a22``, ``dq_da11``, ``dq_da22`` and
+        ``log_likelihood``, each (K + 1, P): row k holds theta^(k) and the E-step at it.
     """
     L = torch.as_tensor(log_odds, dtype=torch.float64)
     if L.ndim != 2 or L.shape[0] < 2:
