@@ -1,6 +1,7 @@
 """Time the per-loop grid builder on the paper's IR experiment and on lidar-sized scan sets.
 
-Usage: python scripts/bench_beam.py [--repeats 3]
+Usage: python scripts/bench_beam.py [--repeats 3] [--scans 400]
+(on a shared machine set OMP_NUM_THREADS=1: oversubscribed intra-op threads cost 10-50x)
 
 Synthetic inputs of the right sizes (poses along a closed track, random ranges); prints the
 best wall time of a few repeats and the peak traced entries. CPU, float64.
@@ -10,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import resource
 import time
 
 import torch
@@ -73,7 +75,7 @@ def lidar(repeats: int, n_scans: int, pose_cov: bool) -> None:
 def traverse_only(repeats: int) -> None:
     g = torch.Generator().manual_seed(2)
     grid = Grid(origin=(0.0, 0.0), resolution=0.1, shape=(1000, 1000))
-    B = 20000
+    B = 5000  # one call, no chunking: (B, ~2000) work arrays
     s = 100 * torch.rand(B, 2, generator=g, dtype=torch.float64)
     e = 100 * torch.rand(B, 2, generator=g, dtype=torch.float64)
     t, (cells, counts) = _best(lambda: traverse(grid, s, e), repeats)
@@ -86,13 +88,14 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--scans", type=int, default=400)
     args = ap.parse_args()
-    torch.set_num_threads(max(1, torch.get_num_threads()))
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")
     paper_loop(args.repeats, "merwe1")
     paper_loop(args.repeats, "mean")
     traverse_only(args.repeats)
     lidar(1, args.scans, pose_cov=False)
     lidar(1, args.scans, pose_cov=True)
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux: KiB
+    print(f"peak resident memory of this process: {peak:.0f} MiB")
 
 
 if __name__ == "__main__":

@@ -231,35 +231,44 @@ def loop_log_odds(
         cost = (starts[lo_q + 1 :] - a) * width_q[lo_q:]  # (Q - lo_q,)
         hi_q = lo_q + max(1, int((cost <= max_chunk_entries).sum()))
         b = int(starts[hi_q])
-        # Slot n_events of a row is its end cell (-1 if outside the grid): the hit cell.
+        # Slot n_events of a row is its end cell (-1 if outside the grid).
         flat, n_events = traverse_steps(grid, start[a:b], end[a:b])  # (r, E+1), (r,)
         lo_q = hi_q
-        slot = torch.arange(flat.shape[1])
         inside = flat >= 0  # (r, E+1)
-        is_hit = (slot[None, :] == n_events[:, None]) & ray_hit[a:b, None]
         cell = flat[inside]  # (n,) entries in row-major order
-        hit_e = is_hit[inside]
         if cell.numel() == 0:
             continue
+        if all_unit:
+            # One ray per reading, so each (reading, cell) pair occurs once and the mixture is
+            # the plain model: L = n_pass log-odds_pass + n_hit log-odds_hit per cell.
+            end_cell = flat.gather(1, n_events[:, None])[:, 0]  # (r,) -1 outside the grid
+            hit_cell = end_cell[ray_hit[a:b] & (end_cell >= 0)]
+            n_touch = torch.bincount(cell, minlength=n_cells)
+            n_hit = torch.bincount(hit_cell, minlength=n_cells)
+            L += (n_touch - n_hit) * lr_table[0] + n_hit * lr_table[1]
+            obs += n_touch
+            stats["entries"] += int(cell.numel())
+            used = ([1] if hit_cell.numel() else []) + ([0] if hit_cell.numel() < cell.numel() else [])
+            p_lo = min([p_lo] + [min(float(po[u]), float(pf[u])) for u in used])
+            p_hi = max([p_hi] + [max(float(po[u]), float(pf[u])) for u in used])
+            continue
+        # Slot n_events of a row is its end cell: the hit cell of a ray with a hit.
+        slot = torch.arange(flat.shape[1])
+        is_hit = (slot[None, :] == n_events[:, None]) & ray_hit[a:b, None]
+        hit_e = is_hit[inside]
         p_occ = po[hit_e.long()]  # (n,)
         p_free = pf[hit_e.long()]
-        if all_unit:
-            # Each (reading, cell) pair occurs once: the mixture is the plain model.
-            mix_occ, mix_free, cell_u = p_occ, p_free, cell
-            log_ratio = lr_table[hit_e.long()]
-        else:
-            rows = inside.nonzero()[:, 0]  # ray of each entry
-            key = reading_id[a:b][rows] * n_cells + cell
-            ukey, inv = torch.unique(key, return_inverse=True)
-            we = ray_w[a:b][rows]
-            s_w = torch.zeros(ukey.numel(), dtype=torch.float64).index_add_(0, inv, we)
-            s_occ = torch.zeros_like(s_w).index_add_(0, inv, we * p_occ)
-            s_free = torch.zeros_like(s_w).index_add_(0, inv, we * p_free)
-            # Points whose ray missed the cell count 0.5 / 0.5 with their weight.
-            rest = 0.5 * (1.0 - s_w).clamp_min(0.0)
-            mix_occ, mix_free, cell_u = s_occ + rest, s_free + rest, ukey % n_cells
-            log_ratio = torch.log(mix_occ) - torch.log(mix_free)
-        L.index_add_(0, cell_u, log_ratio)
+        rows = inside.nonzero()[:, 0]  # ray of each entry
+        key = reading_id[a:b][rows] * n_cells + cell
+        ukey, inv = torch.unique(key, return_inverse=True)
+        we = ray_w[a:b][rows]
+        s_w = torch.zeros(ukey.numel(), dtype=torch.float64).index_add_(0, inv, we)
+        s_occ = torch.zeros_like(s_w).index_add_(0, inv, we * p_occ)
+        s_free = torch.zeros_like(s_w).index_add_(0, inv, we * p_free)
+        # Points whose ray missed the cell count 0.5 / 0.5 with their weight.
+        rest = 0.5 * (1.0 - s_w).clamp_min(0.0)
+        mix_occ, mix_free, cell_u = s_occ + rest, s_free + rest, ukey % n_cells
+        L.index_add_(0, cell_u, torch.log(mix_occ) - torch.log(mix_free))
         obs.index_add_(0, cell_u, torch.ones_like(cell_u))
         stats["entries"] += int(cell_u.numel())
         p_lo = min(p_lo, float(torch.minimum(mix_occ, mix_free).min()))
