@@ -151,7 +151,7 @@ def test_traverse_hand_made_cases():
         ((2.0, 3.5), (2.0, 0.2), [f(3, 2), f(2, 2), f(1, 2), f(0, 2)]),
         # through corners (1, 1) and (2, 2): x first at each corner
         ((0.5, 0.5), (2.5, 2.5), [f(0, 0), f(0, 1), f(1, 1), f(1, 2), f(2, 2)]),
-        # through the corner (2, 1) going up-left: x first -> column 1 of row 1... then row 2
+        # up-left through the corner (2, 1): x first -> (row 0, col 1), then (row 1, col 1)
         ((2.5, 0.5), (1.5, 1.5), [f(0, 2), f(0, 1), f(1, 1)]),
         # down-left through corner (2, 2)
         ((2.5, 2.5), (1.5, 1.5), [f(2, 2), f(2, 1), f(1, 1)]),
