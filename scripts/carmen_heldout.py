@@ -46,7 +46,7 @@ def run_log(path: Path, args) -> dict:
     L, stats = build_window_grids(scans, windows, grid, model, beam_step=args.beam_step)
     t_grids = time.perf_counter() - t0
     n_train = max(1, int(len(windows) * args.train_fraction))
-    fit_kwargs = {"lengthscale": args.lengthscale, "variance": args.variance}
+    fit_kwargs = {"lengthscale": args.lengthscale, "variance": args.variance, "max_iter": args.max_iter, "tol": args.tol}
     res = heldout_evaluation(L, grid, n_train=n_train, threshold=args.threshold, eps=args.eps, fit_kwargs=fit_kwargs)
     t_total = time.perf_counter() - t_start
     res.pop("maps")
@@ -79,6 +79,9 @@ def main(argv=None) -> None:
     p.add_argument("--eps", type=float, default=1e-6)
     p.add_argument("--lengthscale", type=float, default=1.0, help="GRF OU length-scale [m]")
     p.add_argument("--variance", type=float, default=25.0, help="GRF variance [logit^2]")
+    p.add_argument("--max-iter", type=int, default=None, help="EM iterations cap (None: fit_map's default)")
+    p.add_argument("--tol", type=float, default=None, help="EM relative tolerance (None: fit_map's default)")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (None: torch's default)")
     args = p.parse_args(argv)
 
     import matplotlib
@@ -87,6 +90,8 @@ def main(argv=None) -> None:
     import matplotlib.pyplot as plt
 
     torch.set_default_dtype(torch.float64)
+    if args.threads:
+        torch.set_num_threads(args.threads)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     rows = []

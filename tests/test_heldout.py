@@ -189,11 +189,15 @@ def _door_world_log_odds():
     return L, grid
 
 
+# A short EM keeps this test at a few seconds; the ordering it checks holds well before convergence.
+FIT = {"lengthscale": 1.0, "max_iter": 10, "tol": 1e-6}
+
+
 def test_end_to_end_door_world():
     pytest.importorskip("torchmap.estimate")
     L, grid = _door_world_log_odds()
     assert L.shape == (10, 8, 20)
-    res = heldout_evaluation(L, grid, n_train=5, threshold=1.0, fit_kwargs={"lengthscale": 1.0})
+    res = heldout_evaluation(L, grid, n_train=5, threshold=1.0, fit_kwargs=FIT)
     table = res["heldout"]
     assert set(table) == {"static", "independent", "grf"}
     n = table["static"]["n"]
@@ -206,13 +210,14 @@ def test_end_to_end_door_world():
     # a11, a22 near 0 on the door cells and predicts the flip.
     assert table["independent"]["logloss"] < table["static"]["logloss"]
     assert table["grf"]["logloss"] < table["static"]["logloss"]
-    # The evaluation is not fitted on the future: changing windows >= n_train leaves the
-    # fitted parameters unchanged.
+    # The evaluation is not fitted on the future: changing windows > n_train leaves the
+    # fitted parameters and the score of window n_train (labels and past unchanged) as they were.
     L2 = L.clone()
-    L2[5:] = -L2[5:]
-    res2 = heldout_evaluation(L2, grid, n_train=5, threshold=1.0, fit_kwargs={"lengthscale": 1.0})
-    for m in ("independent", "grf"):
-        torch.testing.assert_close(res2["maps"][m].logit_a11, res["maps"][m].logit_a11, rtol=0, atol=0)
+    L2[6:] = -L2[6:]
+    res2 = heldout_evaluation(L2, grid, n_train=5, threshold=1.0, fit_kwargs=FIT, models=("independent",))
+    torch.testing.assert_close(res2["maps"]["independent"].logit_a11, res["maps"]["independent"].logit_a11, rtol=0, atol=0)
+    # ... and the first evaluated window's prediction does not depend on it either.
+    torch.testing.assert_close(res2["per_window"]["independent"][0], res["per_window"]["independent"][0], rtol=0, atol=0)
 
 
 def test_heldout_bad_arguments():

@@ -217,6 +217,25 @@ def predict_hmm(
 # --------------------------------------------------------------------------------------
 # The evaluation
 # --------------------------------------------------------------------------------------
+def _default_grf_prior(log_odds_train: torch.Tensor, grid: Grid, fit_kwargs: dict):
+    """The dense Cholesky prior for small maps, the matrix-free FFT prior for lidar-sized ones.
+
+    Uses ``estimate``'s registered "auto" prior when ``torchmap.fftprior`` registers it, and
+    otherwise makes the same choice here (a zero-mean ``FFTGRFPrior`` object, as ``fit_map``'s
+    ``prior=`` accepts), so that a 100k-cell lidar map never builds a dense covariance.
+    """
+    from torchmap import estimate, fftprior
+    from torchmap.grf import OUKernel
+
+    if "auto" in estimate.PRIORS:
+        return "auto"
+    n_obs = int((log_odds_train != 0).any(dim=0).sum())
+    if n_obs <= fftprior.AUTO_DENSE_MAX_CELLS:
+        return "dense"
+    kernel = OUKernel(lengthscale=fit_kwargs.get("lengthscale", 3.0), variance=fit_kwargs.get("variance", 25.0))
+    return fftprior.FFTGRFPrior(grid, kernel, 0.0)
+
+
 def heldout_evaluation(
     log_odds: torch.Tensor,
     grid: Grid,
@@ -238,7 +257,9 @@ def heldout_evaluation(
         eps: predictions are clipped to [eps, 1 - eps] before scoring
         models: which of :data:`MODELS` to run
         fit_kwargs: extra keyword arguments for ``estimate.fit_map`` (lengthscale [m],
-            variance, mean_a11, mean_a22, max_iter, tol, ...), shared by both HMM models
+            variance, mean_a11, mean_a22, max_iter, tol, prior, ...), shared by both HMM models
+            (``prior`` is given to the GRF model only; by default dense up to
+            ``fftprior.AUTO_DENSE_MAX_CELLS`` observed cells, FFT above)
     Returns:
         dict: ``{"heldout": {model: {"auc", "logloss", "brier", "n"}}, "per_window": {"t": [...],
         "n": [...], model: [log-loss per window]}, "fit_seconds": {model: s}, "protocol": {...}}``
@@ -274,7 +295,13 @@ def heldout_evaluation(
             from torchmap.estimate import fit_map  # imported here: the static model needs no fit
 
             solver = "independent" if name == "independent" else "em"
-            dm = fit_map(L[:n_train], grid, solver=solver, **fit_kwargs)
+            kwargs = dict(fit_kwargs)
+            if solver == "em":
+                if "prior" not in kwargs:
+                    kwargs["prior"] = _default_grf_prior(L[:n_train], grid, kwargs)
+            else:
+                kwargs.pop("prior", None)  # the independent solver has no prior
+            dm = fit_map(L[:n_train], grid, solver=solver, **kwargs)
             maps[name] = dm
             preds[name] = predict_hmm(L, dm.logit_a11, dm.logit_a22, dm.rho)
         fit_seconds[name] = time.perf_counter() - t0
