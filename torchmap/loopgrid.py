@@ -115,7 +115,7 @@ def loop_log_odds(
     *,
     pose_points: str | int = "merwe1",
     generator: torch.Generator | None = None,
-    max_chunk_entries: int = 2_000_000,
+    max_chunk_entries: int = 1_000_000,
 ) -> tuple[torch.Tensor, dict]:
     """One loop's log-odds grid with pose uncertainty mixed in (eq 74/75/97).
 
@@ -136,7 +136,8 @@ def loop_log_odds(
         pose_points: the pose point set, see :func:`pose_point_set`
         generator: random generator for a sampled point set
         max_chunk_entries: bound on (rays x cells per ray) handled at once; sets the memory
-            (about 100 bytes per entry at the peak)
+            (measured: about 250 bytes per entry at the peak with pose points, so the
+            default adds about 0.3 GB)
     Returns:
         L: (H, W) float64 log-odds, exactly 0 where no beam reached
         stats: dict with the reading counts of :meth:`BeamModel.readings` (``readings``,
