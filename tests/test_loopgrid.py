@@ -94,10 +94,14 @@ def _segment_meets_cell(s, e, x0, y0, r):
 
 
 def _brute_force_log_odds(grid, points, weights, ranges, angles, mounts, model):
-    """Cell-by-cell, reading-by-reading, point-by-point reference (plain Python loops)."""
+    """Cell-by-cell, reading-by-reading, point-by-point reference (plain Python loops).
+
+    Returns L (H, W); the number of readings touching each cell is left in
+    ``_brute_force_log_odds.last_obs``."""
     H, W = grid.shape
     r = grid.resolution
     L = np.zeros((H, W))
+    obs = np.zeros((H, W), dtype=np.int64)
     P, B = ranges.shape
     for p in range(P):
         for b in range(B):
@@ -123,20 +127,25 @@ def _brute_force_log_odds(grid, points, weights, ranges, angles, mounts, model):
                 for j in range(W):
                     cx, cy = grid.origin[0] + j * r, grid.origin[1] + i * r
                     p_occ = p_free = 0.0
+                    touched = False
                     for w, s, e in rays:
                         end_here = (math.floor((e[0] - grid.origin[0]) / r) == j
                                     and math.floor((e[1] - grid.origin[1]) / r) == i)
                         if hit and end_here:
                             p_occ += w * model.p_occ_hit
                             p_free += w * model.p_free_hit
+                            touched = True
                         elif end_here or _segment_meets_cell(s, e, cx, cy, r):
                             p_occ += w * model.p_occ_pass
                             p_free += w * model.p_free_pass
+                            touched = True
                         else:
                             p_occ += w * 0.5
                             p_free += w * 0.5
                     assert 0.0 <= p_occ <= 1.0 and 0.0 <= p_free <= 1.0
                     L[i, j] += math.log(p_occ) - math.log(p_free)
+                    obs[i, j] += touched
+    _brute_force_log_odds.last_obs = torch.from_numpy(obs)
     return torch.from_numpy(L)
 
 
@@ -167,6 +176,7 @@ def test_mixture_equals_brute_force_reference(seed):
     pts, w = pose_point_set(mean, cov, "merwe1")
     ref = _brute_force_log_odds(grid, pts, w, ranges, angles, mounts, model)
     torch.testing.assert_close(L, ref, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(stats["observations"], _brute_force_log_odds.last_obs, rtol=0, atol=0)
     assert stats["rays"] == 6 * 4 * 3  # centre (weight 0) skipped
     assert 0.0 <= stats["mixed_p_min"] and stats["mixed_p_max"] <= 1.0
     # The mixture is a genuine one: some cells get a probability no single point gives.
@@ -205,9 +215,12 @@ def test_zero_covariance_is_exactly_the_plain_model(pose_points):
                              pose_points=pose_points, generator=torch.Generator().manual_seed(0))
     assert torch.equal(zero, plain)
     assert st["zero_cov_poses"] == 4 and st["rays"] == 4 * 3
-    # Known poses by the brute-force reference too.
+    # Known poses by the brute-force reference too; chunking changes nothing.
     ref = _brute_force_log_odds(grid, mean[:, None, :], torch.ones(4, 1), ranges, angles, mounts, model)
     torch.testing.assert_close(plain, ref, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(st["observations"], _brute_force_log_odds.last_obs, rtol=0, atol=0)
+    chunked, _ = loop_log_odds(grid, mean, None, ranges, angles, mounts, model, max_chunk_entries=10)
+    torch.testing.assert_close(chunked, plain, rtol=1e-13, atol=1e-13)
 
 
 def test_mixed_probabilities_in_unit_interval_and_chunking_invariant():
