@@ -238,19 +238,19 @@ def survivors_from_log(clean_body: bytes, seqs: np.ndarray, log: dict) -> list[i
     Line i spans bytes [start_i, end_i) of the clean stream, its ``\\n`` at end_i - 1. It
     survives when none of its bytes was flipped or dropped, no burst went in before one of its
     bytes, and the previous line's ``\\n`` is intact (else the two lines splice into one).
+    (A burst that ends in ``\\n`` just before a line would leave it readable; the seeds here
+    have none, and the byte-level oracle, which compares with it, would catch one.)
     """
-    ends = np.cumsum([len(x) for x in clean_body.splitlines(keepends=True)])
-    starts = np.concatenate([[0], ends[:-1]])
+    ends = np.cumsum([len(x) for x in clean_body.splitlines(keepends=True)])  # (N,) end_i
     inj = log["injected"]
     touched = np.array([f["offset"] for f in inj["bit_flips"]] + inj["dropped_bytes"], dtype=np.int64)
     bursts = np.array([b["offset"] for b in inj["garbage_bursts"]], dtype=np.int64)
-    line_of = lambda offsets: np.searchsorted(ends, offsets, side="right")  # noqa: E731  (line holding byte o)
+    bursts = bursts[bursts < ends[-1]]  # a burst after the last byte corrupts no line
     bad = np.zeros(len(ends), dtype=bool)
-    bad[line_of(touched)] = True
-    bad[line_of(bursts[bursts < ends[-1]])] = True  # a burst at the very end corrupts no line
-    newline_broken = np.isin(ends - 1, touched)  # the line's own '\n' flipped or dropped
+    bad[np.searchsorted(ends, touched, side="right")] = True  # the line holding each byte
+    bad[np.searchsorted(ends, bursts, side="right")] = True
+    newline_broken = np.isin(ends - 1, touched)  # line i's own '\n' flipped or dropped
     bad[1:] |= newline_broken[:-1]
-    assert np.array_equal(starts, np.concatenate([[0], ends[:-1]]))
     return seqs[~bad].tolist()
 
 
@@ -352,3 +352,74 @@ def test_stream_record_read_back(tmp_path, transport, faults, loops, seed, fault
     assert len(hit) == 1 and hit[0]["action"] == "dropped" and hit[0]["missed_marks"] == 1
     assert report.summary["dropped_by_reason"]["missed_mark"] >= 1
     assert len(loops_kept) <= loops - 2  # the joined pair is gone (byte faults may cost more)
+
+
+# --------------------------------------------------------------------------------------
+# torchmap.fit from a recording
+# --------------------------------------------------------------------------------------
+# small.toml cut down to seconds: 2 loops, a 3 cm grid (720 cells), 2 short EM iterations.
+# The sim CLI and the fit CLI take the same overrides, so they describe the same run.
+FIT_SETS = ["--set", "run.loops=2", "--set", "run.threads=1", "--set", "fit.max_iter=2",
+            "--set", "fit.em_mstep_max_iter=5", "--set", "grid.from_world=false",
+            "--set", "grid.resolution=3.0", "--set", "grid.shape=[24, 30]"]
+
+
+def fit(out: Path, *extra: str) -> dict:
+    from torchmap.fit import main as fit_main
+
+    assert fit_main(["--config", str(SMALL), "--out", str(out), "--quiet", "--set", "run.figures=false",
+                     *FIT_SETS, *extra]) == 0
+    return json.loads((out / "report.json").read_text())
+
+
+def without_timings(obj):
+    """A JSON value with every key that holds a timing removed (they differ run to run)."""
+    if isinstance(obj, dict):
+        return {k: without_timings(v) for k, v in obj.items() if "timing" not in k}
+    if isinstance(obj, list):
+        return [without_timings(v) for v in obj]
+    return obj
+
+
+@pytest.fixture(scope="module")
+def direct_fit(tmp_path_factory):
+    out = tmp_path_factory.mktemp("direct")
+    return out, fit(out)
+
+
+def test_fit_from_a_clean_recording_equals_the_direct_run(tmp_path, direct_fit):
+    direct_out, direct_report = direct_fit
+    rec = tmp_path / "clean.tm1"
+    assert sim_main(["--write", str(rec), "--config", str(SMALL), *FIT_SETS]) == 0
+    report = fit(tmp_path / "replay", "--telemetry", str(rec))
+    with np.load(direct_out / "map.npz") as a, np.load(tmp_path / "replay" / "map.npz") as b:
+        assert set(a.files) - set(b.files) == {"truth_labels"}  # no truth without the simulator
+        assert set(b.files) <= set(a.files)
+        for key in b.files:
+            if key in ("meta", "history"):  # JSON text holding timings
+                assert without_timings(json.loads(str(a[key]))) == without_timings(json.loads(str(b[key]))), key
+            else:
+                assert a[key].dtype == b[key].dtype and np.array_equal(a[key], b[key]), key
+        assert b["observed"].any() and np.isfinite(b["logit_a11"]).all()
+    counts = report["telemetry_counts"]
+    assert counts["samples"] == read_recording(rec)[1]["samples"] > 500
+    assert counts["lost"] == 0 and sum(counts[k] for k in BAD_LINE_KEYS) == 0
+    assert report["loop_report"] == direct_report["loop_report"]
+    assert report["extra"]["reading_counts"] == direct_report["extra"]["reading_counts"]
+
+
+def test_fit_from_a_faulty_recording_reports_the_loss(tmp_path, direct_fit):
+    direct_out, direct_report = direct_fit
+    rec = tmp_path / "faulty.tm1"
+    assert sim_main(["--write", str(rec), "--config", str(SMALL), *FIT_SETS, "--faults",
+                     "bit_flips=3,dropped_bytes=2,garbage_bursts=1", "--fault-seed", "4"]) == 0
+    report = fit(tmp_path / "faulty", "--telemetry", str(rec))
+    counts = report["telemetry_counts"]
+    assert counts == read_recording(rec)[1]  # the parser's counts, unchanged, in the report
+    assert sum(counts[k] for k in BAD_LINE_KEYS) > 0 and counts["lost"] > 0
+    n_sent = len(simulate(World.paper(), loops=2, seed=1).samples)  # small.toml: seed 1
+    assert counts["samples"] + counts["lost"] == n_sent  # (first and last lines survived this seed)
+    loops = report["loop_report"]
+    assert loops["kept"] == 2 and loops["lost_in_kept_loops"] == counts["lost"]
+    with np.load(direct_out / "map.npz") as a, np.load(tmp_path / "faulty" / "map.npz") as b:
+        assert not np.array_equal(a["logit_a11"], b["logit_a11"])  # the lost samples changed the poses
