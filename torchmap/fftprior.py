@@ -113,6 +113,10 @@ class FFTGRFPrior:
         eig_rtol: every eigenvalue must exceed ``eig_rtol * max eigenvalue``; otherwise the
             torus grows by about 1.5x per axis until it does (``extra_pad`` reports how much)
         max_grow: at most this many growth steps before giving up with ``ValueError``
+        variance_samples: pathwise samples ``predictive_variance`` uses (0 = return NaN, for
+            runs where the variance is not wanted: at 10^6 cells each sample costs ~ 30 CG
+            iterations of O(M log M))
+        variance_seed: seed of ``predictive_variance``'s generator (reproducible maps)
         dtype, device: of the stored spectrum (float64 CPU by default)
 
     Attributes:
@@ -134,9 +138,16 @@ class FFTGRFPrior:
         pad=None,
         eig_rtol: float = 1e-10,
         max_grow: int = 12,
+        variance_samples: int = 64,
+        variance_seed: int = 0,
         dtype: torch.dtype = torch.float64,
         device=None,
     ) -> None:
+        if int(variance_samples) != variance_samples or variance_samples < 0 or variance_samples == 1:
+            raise ValueError(f"variance_samples must be 0 (no variance) or an int >= 2, got {variance_samples!r}")
+        self.variance_samples = int(variance_samples)
+        self.variance_seed = int(variance_seed)
+        self.last_variance: PosteriorVariance | None = None
         if not isinstance(grid, Grid):
             raise ValueError(f"grid must be a torchmap.grid.Grid, got {type(grid).__name__}")
         if not isinstance(kernel, OUKernel):
@@ -280,6 +291,26 @@ class FFTGRFPrior:
         r = r.expand(torch.broadcast_shapes(r.shape, self.mean.shape))
         u = conjugate_gradient(self.cov_matvec, r, tol=tol, max_iter=max_iter).solution
         return (r * u).sum(dim=-1)
+
+    def predictive_variance(self, observed: torch.Tensor) -> torch.Tensor:
+        """Noise-free GP variance (eq 67) of every cell given the observed ones, by sampling.
+
+        The hook ``estimate.fit_map`` calls for covered, unobserved cells. Uses
+        ``variance_samples`` pathwise samples (relative standard error ~ sqrt(2 / samples));
+        the full estimate with its standard error is kept in ``self.last_variance``.
+
+        Args:
+            observed: (H*W,) bool mask of the observed cells
+        Returns:
+            (H*W,) variance [logit^2]; all NaN when ``variance_samples == 0``
+        """
+        if self.variance_samples == 0:
+            return torch.full((self.grid.n_cells,), math.nan, dtype=self.dtype, device=self.device)
+        gen = torch.Generator(device=self.device).manual_seed(self.variance_seed)
+        self.last_variance = sample_posterior_variance(
+            self, observed, n_samples=self.variance_samples, batch_size=min(64, self.variance_samples), generator=gen
+        )
+        return self.last_variance.variance
 
     def __repr__(self) -> str:
         P, Q = self.torus_shape
@@ -452,6 +483,32 @@ def sample_posterior_variance(
     )
 
 
+def _build_fft(grid: Grid, observed_cells: torch.Tensor, kernel: OUKernel, dtype, device) -> FFTGRFPrior:
+    """``estimate.PRIORS`` builder: a zero-mean FFT prior over every cell (the solver adds the mean)."""
+    return FFTGRFPrior(grid, kernel, 0.0, dtype=dtype, device=device)
+
+
+def _build_auto(grid: Grid, observed_cells: torch.Tensor, kernel: OUKernel, dtype, device):
+    """``estimate.PRIORS`` builder: dense up to ``AUTO_DENSE_MAX_CELLS`` observed cells, FFT above."""
+    if observed_cells.numel() <= AUTO_DENSE_MAX_CELLS:
+        from torchmap import estimate
+
+        return estimate.PRIORS["dense"](grid, observed_cells, kernel, dtype, device)
+    return _build_fft(grid, observed_cells, kernel, dtype, device)
+
+
+def _register() -> None:
+    """Register "fft" and "auto" with ``estimate.fit_map`` (no-op while estimate is absent)."""
+    try:
+        from torchmap import estimate
+    except ImportError:  # estimate not written yet: make_prior still works on its own
+        return
+    register = getattr(estimate, "register_prior", None)
+    if register is not None:
+        register("fft", _build_fft)
+        register("auto", _build_auto)
+
+
 def make_prior(
     kind: str,
     grid: Grid,
@@ -508,3 +565,6 @@ def make_prior(
     prior = DenseGRFPrior(points.to(device) if device is not None else points, kernel, m.to(points.device))
     prior.cells = cells.to(points.device)
     return prior
+
+
+_register()
