@@ -159,7 +159,8 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--seed", type=int, default=None, metavar="S", help="simulator noise seed (run.seed)")
     ap.add_argument("--rate-factor", type=float, default=1.0, metavar="X",
                     help="send X times faster than the sample rate (default 1: real time; 0: as fast as "
-                         "possible)")
+                         "possible). A real serial link caps it: 9600 baud carries about 1.3x the 20 Hz "
+                         "stream (docs/telemetry.md); pseudo-terminals and sockets have no such limit")
     ap.add_argument("--baud", type=int, default=9600, metavar="B",
                     help="serial baud rate (default 9600; ignored by sockets)")
     ap.add_argument("--header-every", type=float, default=10.0, metavar="SECONDS",
@@ -168,7 +169,7 @@ def _parser() -> argparse.ArgumentParser:
                     help="faults to inject, comma-separated key=count: bit_flips (bytes with one bit "
                          "inverted), dropped_bytes (bytes removed), garbage_bursts (runs of 1-16 random "
                          "bytes inserted), missed_marks (mark flags cleared before encoding). Byte faults "
-                         "hit only sample lines, never the first header")
+                         "hit only sample lines, never header lines")
     ap.add_argument("--fault-seed", type=int, default=0, metavar="S",
                     help="seed of the fault positions and contents (default 0)")
     ap.add_argument("--fault-log", metavar="FILE", default=None,
@@ -235,7 +236,7 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         run = simulate_config(cfg)
-    except ValueError as exc:  # a SimParams value the config check does not cover (e.g. dt)
+    except (ValueError, RuntimeError) as exc:  # a SimParams value the config check misses (dt), a lost robot
         return _error(f"simulator: {exc}")
     samples = run.samples
     samples.meta = _wire_meta(samples.meta)
