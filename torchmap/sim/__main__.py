@@ -29,6 +29,7 @@ import argparse
 import json
 import math
 import os
+import queue
 import re
 import sys
 import time
@@ -147,7 +148,8 @@ def _parser() -> argparse.ArgumentParser:
     dest = ap.add_mutually_exclusive_group(required=True)
     dest.add_argument("--port", metavar="PORT",
                       help="where to send: a device path (/dev/ttyUSB0, /dev/pts/N) or any pyserial URL "
-                           "(loop://, socket://HOST:PORT, spy://...)")
+                           "(socket://HOST:PORT, spy://..., loop://; loop:// is read by nobody outside "
+                           "this process, so it fills up after 4 KiB)")
     dest.add_argument("--write", metavar="FILE",
                       help="write the byte stream (header, sample lines, faults) to FILE instead of a port, "
                            "as fast as possible; it is what a recorder on the port would have recorded")
@@ -271,10 +273,12 @@ def main(argv: list[str] | None = None) -> int:
     try:
         byte_log = stream_samples(samples, target, rate_factor=rate_factor, faults=spec, seed=args.fault_seed,
                                   baudrate=args.baud, header_every_s=args.header_every, open_port=open_port)
-    except (serial.SerialException, OSError) as exc:
+    except (serial.SerialException, OSError, queue.Full) as exc:
         if "port" not in counter:
             return _error(f"cannot open {target}: {exc}")
-        return _error(f"sending to {target} failed after {counter['port'].bytes} bytes: {exc}")
+        # A write timeout (SerialTimeoutException; queue.Full from loop://) means nobody is reading.
+        reason = str(exc) or "the port accepted no data for 5 s; is anything reading it?"
+        return _error(f"sending to {target} failed after {counter['port'].bytes} bytes: {reason}")
     except KeyboardInterrupt:
         sent = counter["port"].bytes if "port" in counter else 0
         print(f"\n{_PROG}: interrupted after {sent} bytes", file=sys.stderr, flush=True)
