@@ -251,3 +251,22 @@ def test_bad_log_odds():
 
 def test_registry_names():
     assert set(SOLVERS) >= {"em", "map", "paper", "independent"}
+
+
+def test_prior_over_all_cells_gives_the_two_step_answer():
+    """Joint MAP over every cell = MAP of the observed cells + GP conditional mean of the rest."""
+    from torchmap import grf
+    from torchmap.estimate import DensePrior
+
+    pr = make_reference_problem(5, 5, T=20, seed=4)
+    kw = pr.fit_kwargs()
+    assert 0 < int(pr.observed.sum()) < 25
+    two_step = fit_map(pr.log_odds, pr.grid, solver="map", max_iter=500, tol=1e-10, **kw)
+    everywhere = DensePrior(pr.grid, torch.arange(25), grf.OUKernel(kw["lengthscale"], kw["variance"]),
+                            torch.float64, torch.device("cpu"))
+    joint = fit_map(pr.log_odds, pr.grid, solver="map", max_iter=500, tol=1e-10, prior=everywhere, **kw)
+    torch.testing.assert_close(joint.logit_a11, two_step.logit_a11, rtol=0.0, atol=1e-4)
+    torch.testing.assert_close(joint.logit_a22, two_step.logit_a22, rtol=0.0, atol=1e-4)
+    # this prior object has no predictive_variance: covered unobserved cells say NaN, not 0
+    assert bool(torch.isnan(joint.logit_variance[:, ~pr.observed]).all())
+    assert float(joint.logit_variance[:, pr.observed].abs().max()) == 0.0

@@ -123,6 +123,14 @@ def _build_dense(grid: Grid, observed_cells: torch.Tensor, kernel: grf.OUKernel,
 PRIORS: dict[str, Callable] = {"dense": _build_dense}
 
 
+def _try_import_fftprior() -> None:
+    """Import torchmap.fftprior if it exists: importing it registers "fft" and "auto"."""
+    import importlib.util
+
+    if importlib.util.find_spec("torchmap.fftprior") is not None:
+        importlib.import_module("torchmap.fftprior")
+
+
 def register_prior(name: str, builder: Callable) -> None:
     """Register a prior builder under ``name`` (``torchmap.fftprior`` registers "fft", "auto")."""
     PRIORS[name] = builder
@@ -790,6 +798,8 @@ def fit_map(
     prior_obj, obs_pos, prior_name = None, None, None
     if solver != "independent":
         if isinstance(prior, str):
+            if prior not in PRIORS and prior in ("fft", "auto"):
+                _try_import_fftprior()
             if prior not in PRIORS:
                 raise ValueError(
                     f"prior must be one of {sorted(PRIORS)} (\"fft\"/\"auto\" need torchmap.fftprior) or a "
