@@ -162,7 +162,10 @@ def forward_backward(log_emission, log_transition, log_initial, *, full_gamma: b
     gammas = [None] * T if full_gamma else None
     xi = torch.zeros_like(log_transition)
     for t in range(T - 1, -1, -1):
-        g = torch.exp(alpha[..., t, :] + b - loglik.unsqueeze(-1))
+        # Normalise per t rather than dividing by the likelihood: the same value in exact
+        # arithmetic, but the two states then sum to one to the last ulp (so log(1 - gamma)
+        # never meets a gamma that round-off pushed above 1).
+        g = torch.softmax(alpha[..., t, :] + b, dim=-1)
         if full_gamma:
             gammas[t] = g
         if t == 0:
