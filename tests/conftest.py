@@ -7,6 +7,11 @@ import pytest
 import torch
 
 
+# The tests run many small tensor operations, for which intra-op threads only add
+# spin-wait overhead (up to 100x on a loaded 2-core machine); one thread keeps them fast.
+torch.set_num_threads(1)
+
+
 @pytest.fixture(autouse=True)
 def _float64_default():
     old = torch.get_default_dtype()
