@@ -158,19 +158,35 @@ def bench_estep(n_cells: int, T: int, n_baseline: int, *, seed: int = 0) -> dict
 # --------------------------------------------------------------------------------------
 # 2. Solvers to the same objective
 # --------------------------------------------------------------------------------------
-def _timed_fit(log_odds, grid, kw, **fit_kw) -> dict:
-    """fit_map with a callback that timestamps every iteration's objective."""
+class _TargetReached(Exception):
+    """Raised from the fit callback to stop a run once it has reached the target objective."""
+
+
+def _timed_fit(log_odds, grid, kw, *, stop_at: float | None = None, **fit_kw) -> dict:
+    """fit_map with a callback that timestamps every iteration's objective.
+
+    With ``stop_at``, the run is cut as soon as its objective is within OBJECTIVE_RTOL of it
+    (then ``map`` is None and ``history`` is the timestamped objectives).
+    """
     from torchmap.estimate import fit_map
 
     stamps: list[tuple[float, float]] = []
     t0 = time.perf_counter()
+    thresh = None if stop_at is None else stop_at - OBJECTIVE_RTOL * abs(stop_at)
 
     def cb(state):
         hist = state["history"]["history"] if isinstance(state.get("history"), dict) else None
         if hist:
             stamps.append((time.perf_counter() - t0, float(hist[-1])))
+            if thresh is not None and stamps[-1][1] >= thresh:
+                raise _TargetReached
 
-    m = fit_map(log_odds, grid, callback=cb, **kw, **fit_kw)
+    try:
+        m = fit_map(log_odds, grid, callback=cb, **kw, **fit_kw)
+    except _TargetReached:
+        total = time.perf_counter() - t0
+        return {"map": None, "total_s": total, "stamps": stamps, "history": [v for _, v in stamps],
+                "iterations": len(stamps)}
     total = time.perf_counter() - t0
     solver = fit_kw.get("solver", "em")
     history = [float(v) for v in m.history[solver]["history"]]
@@ -189,8 +205,13 @@ def _time_to_reach(run: dict, target: float) -> tuple[float | None, int | None]:
 
 
 def bench_solvers(H: int, W: int, T: int, *, paper_max_iter: int, seed: int = 0,
-                  compare_hw: tuple[int, int] | None = None) -> dict:
-    """Time/iterations of em, map (dense) and em (FFT) to the paper solver's objective."""
+                  compare_hw: tuple[int, int] | None = None, compare_iter: int = 30) -> dict:
+    """Time/iterations of em, map (dense) and em (FFT) to the paper solver's objective.
+
+    Each run stops once it reaches the paper objective (max_iter caps it otherwise). The dense
+    against FFT comparison runs dense EM for ``compare_iter`` iterations, then FFT EM until it
+    reaches dense's objective (within 1e-6 relative, at most 3 x compare_iter iterations).
+    """
     if importlib.util.find_spec("torchmap.estimate") is None:
         return {"skipped": "torchmap.estimate is not present yet"}
     grid, log_odds, kw = synthetic_problem(H, W, T, seed=seed)
@@ -202,27 +223,27 @@ def bench_solvers(H: int, W: int, T: int, *, paper_max_iter: int, seed: int = 0,
     for name, fit_kw in [("em_dense", {"solver": "em", "prior": "dense"}),
                          ("map_dense", {"solver": "map", "prior": "dense"}),
                          ("em_fft", {"solver": "em", "prior": "fft"})]:
-        run = _timed_fit(log_odds, grid, kw, **fit_kw)
+        run = _timed_fit(log_odds, grid, kw, stop_at=target, **fit_kw)
         t_hit, it_hit = _time_to_reach(run, target)
         out[name] = {
             "time_to_paper_objective_s": t_hit, "iterations_to_paper_objective": it_hit,
             "speedup_vs_paper": (paper["total_s"] / t_hit) if t_hit else None,
-            "converged_time_s": run["total_s"], "converged_iterations": run["iterations"],
-            "final_objective": run["history"][-1],
-            "final_minus_paper_relative": (run["history"][-1] - target) / abs(target),
+            "time_s": run["total_s"], "iterations": run["iterations"],
+            "last_objective": run["history"][-1],
+            "last_minus_paper_relative": (run["history"][-1] - target) / abs(target),
         }
     if compare_hw is not None:
         g2, lo2, kw2 = synthetic_problem(*compare_hw, T, seed=seed + 1)
-        dense = _timed_fit(lo2, g2, kw2, solver="em", prior="dense")
-        fft = _timed_fit(lo2, g2, kw2, solver="em", prior="fft")
-        fd, ff = dense["history"][-1], fft["history"][-1]
+        dense = _timed_fit(lo2, g2, kw2, solver="em", prior="dense", max_iter=compare_iter)
+        fd = dense["history"][-1]
+        fft = _timed_fit(lo2, g2, kw2, solver="em", prior="fft", max_iter=3 * compare_iter, stop_at=fd)
+        t_hit, it_hit = _time_to_reach(fft, fd)
+        ff = fft["history"][-1]
         out["dense_vs_fft"] = {
-            "cells": compare_hw[0] * compare_hw[1], "dense_time_s": dense["total_s"], "fft_time_s": fft["total_s"],
-            "fft_speedup": dense["total_s"] / fft["total_s"],
-            "dense_iterations": dense["iterations"], "fft_iterations": fft["iterations"],
+            "cells": compare_hw[0] * compare_hw[1], "dense_time_s": dense["total_s"], "dense_iterations": dense["iterations"],
+            "fft_time_to_dense_objective_s": t_hit, "fft_iterations": it_hit,
+            "fft_speedup": (dense["total_s"] / t_hit) if t_hit else None,
             "objective_relative_difference": abs(ff - fd) / abs(fd),
-            "max_abs_logit_difference_observed": float(
-                (dense["map"].logit_a11 - fft["map"].logit_a11)[dense["map"].observed].abs().max()),
         }
     return out
 
@@ -324,12 +345,12 @@ def _report(results: dict) -> None:
             r = s[k]
             rows.append((f"{k}: speedup to paper objective", r["speedup_vs_paper"]))
             rows.append((f"{k}: iterations to paper objective", r["iterations_to_paper_objective"]))
-            rows.append((f"{k}: final - paper objective (rel)", r["final_minus_paper_relative"]))
+            rows.append((f"{k}: last - paper objective (rel)", r["last_minus_paper_relative"]))
         if "dense_vs_fft" in s:
             d = s["dense_vs_fft"]
-            rows += [(f"FFT vs dense at {d['cells']} cells: speedup", d["fft_speedup"]),
-                     ("  objective relative difference", d["objective_relative_difference"]),
-                     ("  max |logit a11 difference| observed", d["max_abs_logit_difference_observed"])]
+            rows += [(f"FFT vs dense EM at {d['cells']} cells: speedup", d["fft_speedup"]),
+                     ("  iterations dense / FFT", f"{d['dense_iterations']} / {d['fft_iterations']}"),
+                     ("  objective relative difference", d["objective_relative_difference"])]
         _print_table("solvers to the paper solver's objective (ratios in the same run)", rows)
     sc = results["scaling"]
     if "skipped" in sc:
@@ -357,7 +378,13 @@ def main(argv: list[str] | None = None) -> dict:
                     help="comma-separated subset of estep,solvers,scaling,pipeline")
     ap.add_argument("--sizes", default=None, help="comma-separated cell counts for the scaling section")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=None,
+                    help="torch intra-op threads (default: torch's); 1 avoids oversubscription on a shared machine")
     args = ap.parse_args(argv)
+    if args.threads is not None:
+        if args.threads < 1:
+            ap.error("--threads must be >= 1")
+        torch.set_num_threads(args.threads)
     sections = {s.strip() for s in args.sections.split(",") if s.strip()}
     unknown = sections - {"estep", "solvers", "scaling", "pipeline"}
     if unknown:
@@ -368,7 +395,7 @@ def main(argv: list[str] | None = None) -> dict:
         except ValueError:
             ap.error("--sizes must be comma-separated integers, e.g. 1000,10000")
     else:
-        sizes = [1_000, 10_000] if args.quick else [1_000, 10_000, 100_000, 1_000_000]
+        sizes = [1_000, 4_000] if args.quick else [1_000, 10_000, 100_000, 1_000_000]
 
     t0 = time.perf_counter()
     import torchmap.fftprior  # noqa: F401  registers prior="fft" / "auto" with fit_map
@@ -381,18 +408,21 @@ def main(argv: list[str] | None = None) -> dict:
         "quick": args.quick,
     }
     if "estep" in sections:
-        results["estep"] = bench_estep(20_000 if args.quick else 200_000, 100, 200 if args.quick else 1000,
+        results["estep"] = bench_estep(5_000 if args.quick else 100_000, 100, 200 if args.quick else 1000,
                                        seed=args.seed)
     else:
         results["estep"] = skipped
     if "solvers" in sections:
         if args.quick:
-            results["solvers"] = bench_solvers(24, 30, 100, paper_max_iter=150, seed=args.seed, compare_hw=(40, 50))
+            results["solvers"] = bench_solvers(16, 20, 100, paper_max_iter=100, seed=args.seed, compare_hw=(40, 50),
+                                               compare_iter=5)
         else:
             results["solvers"] = bench_solvers(70, 100, 100, paper_max_iter=800, seed=args.seed, compare_hw=(100, 100))
     else:
         results["solvers"] = skipped
-    results["scaling"] = bench_scaling(sizes, 100, max_iter=None, seed=args.seed) if "scaling" in sections else skipped
+    scaling_iter = 5 if args.quick else None
+    results["scaling"] = (bench_scaling(sizes, 100, max_iter=scaling_iter, seed=args.seed)
+                          if "scaling" in sections else skipped)
     results["pipeline"] = bench_pipeline() if "pipeline" in sections else skipped
     results["wall_s"] = time.perf_counter() - t0
     _report(results)
