@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 
 import pytest
 import torch
@@ -40,12 +41,20 @@ def test_time_to_reach_uses_the_relative_tolerance():
 
 def test_solvers_section_tiny():
     pytest.importorskip("torchmap.estimate")
-    r = bench.bench_solvers(6, 8, 8, paper_max_iter=3, seed=0, compare_hw=(6, 7), compare_iter=2)
+    r = bench.bench_solvers(6, 8, 8, paper_max_iter=3, seed=0)
     assert r["paper"]["iterations"] >= 1
     for k in ("em_dense", "map_dense", "em_fft"):
         assert r[k]["time_to_paper_objective_s"] is not None, k  # 3 paper steps are easy to beat
         assert r[k]["last_minus_paper_relative"] >= -bench.OBJECTIVE_RTOL
-    assert r["dense_vs_fft"]["objective_relative_difference"] <= 1e-6
+
+
+def test_dense_vs_fft_section_tiny():
+    pytest.importorskip("torchmap.estimate")
+    r = bench.bench_dense_vs_fft(5, 6, 8, n_iter=2, seed=0)
+    assert r["iterations"] == 2 and r["fft_speedup"] > 0
+    # The same function of the same data after the same iterations: close, not yet equal.
+    assert abs(r["objective_relative_difference"]) < 1e-2
+    assert math.isfinite(r["max_abs_logit_a11_difference_observed"])
 
 
 def test_main_writes_json(tmp_path, capsys):

@@ -284,3 +284,16 @@ def test_bad_arguments_raise_value_error():
 
 def test_next_fast_len():
     assert [next_fast_len(n) for n in (0, 1, 7, 11, 13, 17, 97, 1998)] == [1, 1, 8, 12, 15, 18, 100, 2000]
+
+
+def test_float32_prior_matches_float64():
+    gen = torch.Generator().manual_seed(32)
+    grid = Grid((0.0, 0.0), 1.0, (9, 7))
+    kernel = OUKernel(30.0, 25.0)  # long length-scale: smallest eigenvalue ~2e-6 of the largest
+    p64 = FFTGRFPrior(grid, kernel, 1.5)
+    p32 = FFTGRFPrior(grid, kernel, 1.5, dtype=torch.float32)
+    assert p32.torus_shape == p64.torus_shape
+    w = torch.randn(2, p64.n, generator=gen, dtype=DT)
+    out32 = p32.to_logit(w.to(torch.float32))
+    assert out32.dtype == torch.float32
+    torch.testing.assert_close(out32.to(DT), p64.to_logit(w), rtol=0.0, atol=1e-4 * math.sqrt(kernel.variance) * 10)

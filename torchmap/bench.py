@@ -204,13 +204,10 @@ def _time_to_reach(run: dict, target: float) -> tuple[float | None, int | None]:
     return None, None
 
 
-def bench_solvers(H: int, W: int, T: int, *, paper_max_iter: int, seed: int = 0,
-                  compare_hw: tuple[int, int] | None = None, compare_iter: int = 30) -> dict:
+def bench_solvers(H: int, W: int, T: int, *, paper_max_iter: int, seed: int = 0) -> dict:
     """Time/iterations of em, map (dense) and em (FFT) to the paper solver's objective.
 
-    Each run stops once it reaches the paper objective (max_iter caps it otherwise). The dense
-    against FFT comparison runs dense EM for ``compare_iter`` iterations, then FFT EM until it
-    reaches dense's objective (within 1e-6 relative, at most 3 x compare_iter iterations).
+    Each run stops once it reaches the paper objective (max_iter caps it otherwise).
     """
     if importlib.util.find_spec("torchmap.estimate") is None:
         return {"skipped": "torchmap.estimate is not present yet"}
@@ -232,20 +229,30 @@ def bench_solvers(H: int, W: int, T: int, *, paper_max_iter: int, seed: int = 0,
             "last_objective": run["history"][-1],
             "last_minus_paper_relative": (run["history"][-1] - target) / abs(target),
         }
-    if compare_hw is not None:
-        g2, lo2, kw2 = synthetic_problem(*compare_hw, T, seed=seed + 1)
-        dense = _timed_fit(lo2, g2, kw2, solver="em", prior="dense", max_iter=compare_iter)
-        fd = dense["history"][-1]
-        fft = _timed_fit(lo2, g2, kw2, solver="em", prior="fft", max_iter=3 * compare_iter, stop_at=fd)
-        t_hit, it_hit = _time_to_reach(fft, fd)
-        ff = fft["history"][-1]
-        out["dense_vs_fft"] = {
-            "cells": compare_hw[0] * compare_hw[1], "dense_time_s": dense["total_s"], "dense_iterations": dense["iterations"],
-            "fft_time_to_dense_objective_s": t_hit, "fft_iterations": it_hit,
-            "fft_speedup": (dense["total_s"] / t_hit) if t_hit else None,
-            "objective_relative_difference": abs(ff - fd) / abs(fd),
-        }
     return out
+
+
+def bench_dense_vs_fft(H: int, W: int, T: int, *, n_iter: int, seed: int = 0) -> dict:
+    """Dense against FFT prior, both ``fit_map(solver="em")`` for the same ``n_iter`` EM iterations.
+
+    Same iteration count, so the time ratio is the cost ratio (setup + per-iteration). The
+    objectives differ before convergence because the FFT start also puts the unobserved cells
+    at ``init_a`` (a larger |w|^2 than their conditional mean); the difference is reported
+    and shrinks to 0 at the joint optimum (tests/test_fftprior.py checks equality there).
+    """
+    if importlib.util.find_spec("torchmap.estimate") is None:
+        return {"skipped": "torchmap.estimate is not present yet"}
+    grid, log_odds, kw = synthetic_problem(H, W, T, seed=seed + 1)
+    dense = _timed_fit(log_odds, grid, kw, solver="em", prior="dense", max_iter=n_iter, tol=0.0)
+    fft = _timed_fit(log_odds, grid, kw, solver="em", prior="fft", max_iter=n_iter, tol=0.0)
+    fd, ff = dense["history"][-1], fft["history"][-1]
+    obs = dense["map"].observed
+    return {
+        "cells": H * W, "observed_cells": int(obs.sum()), "T": T, "iterations": n_iter,
+        "dense_time_s": dense["total_s"], "fft_time_s": fft["total_s"], "fft_speedup": dense["total_s"] / fft["total_s"],
+        "dense_objective": fd, "fft_objective": ff, "objective_relative_difference": (ff - fd) / abs(fd),
+        "max_abs_logit_a11_difference_observed": float((dense["map"].logit_a11 - fft["map"].logit_a11)[obs].abs().max()),
+    }
 
 
 # --------------------------------------------------------------------------------------
@@ -346,12 +353,16 @@ def _report(results: dict) -> None:
             rows.append((f"{k}: speedup to paper objective", r["speedup_vs_paper"]))
             rows.append((f"{k}: iterations to paper objective", r["iterations_to_paper_objective"]))
             rows.append((f"{k}: last - paper objective (rel)", r["last_minus_paper_relative"]))
-        if "dense_vs_fft" in s:
-            d = s["dense_vs_fft"]
-            rows += [(f"FFT vs dense EM at {d['cells']} cells: speedup", d["fft_speedup"]),
-                     ("  iterations dense / FFT", f"{d['dense_iterations']} / {d['fft_iterations']}"),
-                     ("  objective relative difference", d["objective_relative_difference"])]
         _print_table("solvers to the paper solver's objective (ratios in the same run)", rows)
+    d = results["dense_vs_fft"]
+    if "skipped" in d:
+        _print_table("dense vs FFT prior", [("skipped", d["skipped"])])
+    else:
+        _print_table(f"dense vs FFT prior, EM, {d['cells']} cells ({d['observed_cells']} observed), {d['iterations']} iterations each", [
+            ("FFT speedup (dense time / FFT time)", d["fft_speedup"]),
+            ("dense / FFT time [s]", f"{d['dense_time_s']:.4g} / {d['fft_time_s']:.4g}"),
+            ("(FFT - dense objective) / |dense|", d["objective_relative_difference"]),
+            ("max |logit a11 difference| observed", d["max_abs_logit_a11_difference_observed"])])
     sc = results["scaling"]
     if "skipped" in sc:
         _print_table("scaling", [("skipped", sc["skipped"])])
@@ -374,8 +385,8 @@ def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(prog="python -m torchmap.bench", description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="small sizes, about a minute")
     ap.add_argument("--json", metavar="FILE", help="write the results as JSON")
-    ap.add_argument("--sections", default="estep,solvers,scaling,pipeline",
-                    help="comma-separated subset of estep,solvers,scaling,pipeline")
+    ap.add_argument("--sections", default="estep,solvers,dense_vs_fft,scaling,pipeline",
+                    help="comma-separated subset of estep,solvers,dense_vs_fft,scaling,pipeline")
     ap.add_argument("--sizes", default=None, help="comma-separated cell counts for the scaling section")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=None,
@@ -386,7 +397,7 @@ def main(argv: list[str] | None = None) -> dict:
             ap.error("--threads must be >= 1")
         torch.set_num_threads(args.threads)
     sections = {s.strip() for s in args.sections.split(",") if s.strip()}
-    unknown = sections - {"estep", "solvers", "scaling", "pipeline"}
+    unknown = sections - {"estep", "solvers", "dense_vs_fft", "scaling", "pipeline"}
     if unknown:
         ap.error(f"--sections: unknown {sorted(unknown)}")
     if args.sizes is not None:
@@ -414,13 +425,19 @@ def main(argv: list[str] | None = None) -> dict:
         results["estep"] = skipped
     if "solvers" in sections:
         if args.quick:
-            results["solvers"] = bench_solvers(16, 20, 100, paper_max_iter=100, seed=args.seed, compare_hw=(40, 50),
-                                               compare_iter=5)
+            results["solvers"] = bench_solvers(16, 20, 100, paper_max_iter=100, seed=args.seed)
         else:
-            results["solvers"] = bench_solvers(70, 100, 100, paper_max_iter=800, seed=args.seed, compare_hw=(100, 100))
+            results["solvers"] = bench_solvers(70, 100, 100, paper_max_iter=800, seed=args.seed)
     else:
         results["solvers"] = skipped
-    scaling_iter = 5 if args.quick else None
+    if "dense_vs_fft" in sections:
+        hw, n_it = ((40, 50), 3) if args.quick else ((100, 100), 5)
+        results["dense_vs_fft"] = bench_dense_vs_fft(*hw, 100, n_iter=n_it, seed=args.seed)
+    else:
+        results["dense_vs_fft"] = skipped
+    # EM iterations per size are capped (quick 3, full 10): the figure is time per iteration x
+    # cap, and the cap is printed with each row.
+    scaling_iter = 3 if args.quick else 10
     results["scaling"] = (bench_scaling(sizes, 100, max_iter=scaling_iter, seed=args.seed)
                           if "scaling" in sections else skipped)
     results["pipeline"] = bench_pipeline() if "pipeline" in sections else skipped

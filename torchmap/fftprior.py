@@ -187,9 +187,9 @@ class FFTGRFPrior:
                 f"(torus {P}x{Q})",
                 stacklevel=2,
             )
-        self.eigenvalues = lam  # (P, Q//2 + 1)
+        self.eigenvalues = lam.to(dtype)  # (P, Q//2 + 1)
         self.min_eigenvalue_ratio = ratio
-        self._sqrt_lam = lam.sqrt()
+        self._sqrt_lam = lam.sqrt().to(dtype)
         self.cells = torch.arange(n_cells, device=self.device)
         self.mean = torch.as_tensor(mean, dtype=dtype, device=self.device)
         if self.mean.ndim > 0 and self.mean.shape[-1] not in (1, n_cells):
@@ -203,8 +203,10 @@ class FFTGRFPrior:
     def _spectrum(self, P: int, Q: int) -> torch.Tensor:
         """Eigenvalues of the circulant embedding on a P x Q torus: (P, Q // 2 + 1)."""
         r = self.grid.resolution
-        a = torch.arange(P, dtype=self.dtype, device=self.device)
-        b = torch.arange(Q, dtype=self.dtype, device=self.device)
+        # Always float64: in float32 the FFT's round-off (~1e-7 of the largest eigenvalue) would
+        # swamp the smallest eigenvalues of a long length-scale and fail the positivity check.
+        a = torch.arange(P, dtype=torch.float64, device=self.device)
+        b = torch.arange(Q, dtype=torch.float64, device=self.device)
         dy = torch.minimum(a, P - a) * r  # (P,) wrapped row offsets  [unit]
         dx = torch.minimum(b, Q - b) * r  # (Q,)
         dist = torch.sqrt(dy[:, None] ** 2 + dx[None, :] ** 2)  # (P, Q)
