@@ -157,3 +157,16 @@ def test_baum_welch_update_is_the_constrained_maximiser():
 def test_bad_shapes_raise_naming_the_argument(args, match):
     with pytest.raises(ValueError, match=match):
         forward_backward(*args)
+
+
+def test_log_likelihood_analytic_gradient_for_every_input_including_broadcast():
+    # the custom backward (gamma, xi from one forward-backward pass) against finite differences
+    gen = torch.Generator().manual_seed(13)
+    log_e = (torch.randn(3, 7, 2, generator=gen)).requires_grad_(True)
+    log_A = torch.randn(3, 2, 2, generator=gen).requires_grad_(True)
+    log_p = torch.randn(2, generator=gen).requires_grad_(True)  # broadcast over the 3 chains
+    assert torch.autograd.gradcheck(lambda e, a, p: log_likelihood(e, a, p), (log_e, log_A, log_p),
+                                    eps=1e-6, atol=1e-7, rtol=1e-6)
+    # and the value equals the forward-backward likelihood
+    fb = forward_backward(log_e.detach(), log_A.detach(), log_p.detach())
+    torch.testing.assert_close(log_likelihood(log_e, log_A, log_p).detach(), fb.log_likelihood, rtol=1e-12, atol=1e-12)

@@ -100,20 +100,101 @@ def _check(log_emission, log_transition, log_initial):
     return log_emission, log_transition, log_initial
 
 
+def _split(log_emission, log_transition, log_initial):
+    """Time-major emission columns and the four transition entries, as contiguous tensors.
+
+    Two states make every logsumexp a single ``logaddexp`` of two terms; writing the
+    recursions on (...)-shaped tensors instead of (..., 2, 2) blocks runs several times faster
+    (fewer, larger, contiguous operations per time step).
+    """
+    e = log_emission.movedim(-2, 0)  # (T, ..., 2)
+    e0, e1 = e[..., 0].contiguous(), e[..., 1].contiguous()  # (T, ...) occupied / free
+    A = log_transition
+    return e0, e1, A[..., 0, 0], A[..., 0, 1], A[..., 1, 0], A[..., 1, 1], log_initial[..., 0], log_initial[..., 1]
+
+
 def _forward(log_emission, log_transition, log_initial):
-    """Log forward messages alpha_t(j) = log p(y_0..y_t, m_t = j): (..., T, 2)."""
-    T = log_emission.shape[-2]
-    a = log_initial + log_emission[..., 0, :]
-    alphas = [a]
+    """Log forward messages alpha_t(j) = log p(y_0..y_t, m_t = j): two (T, ...) tensors."""
+    e0, e1, A00, A01, A10, A11, p0, p1 = _split(log_emission, log_transition, log_initial)
+    T = e0.shape[0]
+    f0, f1 = [p0 + e0[0]], [p1 + e1[0]]
     for t in range(1, T):
         # alpha_t(j) = logsumexp_i alpha_{t-1}(i) + log A(i, j), then the emission of t (eq 21)
-        a = torch.logsumexp(a.unsqueeze(-1) + log_transition, dim=-2) + log_emission[..., t, :]
-        alphas.append(a)
-    return torch.stack(alphas, dim=-2)
+        a0, a1 = f0[-1], f1[-1]
+        f0.append(torch.logaddexp(a0 + A00, a1 + A10) + e0[t])
+        f1.append(torch.logaddexp(a0 + A01, a1 + A11) + e1[t])
+    return torch.stack(f0), torch.stack(f1)
+
+
+def _forward_backward(log_emission, log_transition, log_initial, full_gamma: bool):
+    """The two passes; returns (gamma (..., T or 1, 2), xi (..., 2, 2), loglik (...))."""
+    e0, e1, A00, A01, A10, A11, _, _ = _split(log_emission, log_transition, log_initial)
+    f0, f1 = _forward(log_emission, log_transition, log_initial)  # (T, ...) each
+    T = f0.shape[0]
+    loglik = torch.logaddexp(f0[-1], f1[-1])  # (...)
+    # Backward pass (eq 23) with gamma and xi accumulated on the fly; beta is never stored.
+    b0 = torch.zeros_like(loglik)
+    b1 = torch.zeros_like(loglik)
+    x00 = torch.zeros_like(loglik)
+    x01, x10, x11 = x00.clone(), x00.clone(), x00.clone()
+    g_occ = [None] * T if full_gamma else None
+    for t in range(T - 1, -1, -1):
+        # Normalise per t rather than dividing by the likelihood: the same value in exact
+        # arithmetic, but the two states then sum to one to the last ulp (so log(1 - gamma)
+        # never meets a gamma that round-off pushed above 1).
+        g0 = torch.sigmoid((f0[t] + b0) - (f1[t] + b1))  # gamma_occ(t)
+        if full_gamma:
+            g_occ[t] = g0
+        if t == 0:
+            break
+        # log xi_{t-1}(i, j) = alpha_{t-1}(i) + log A(i,j) + e_t(j) + beta_t(j) - log L (eq 25)
+        eb0, eb1 = e0[t] + b0, e1[t] + b1
+        fa0, fa1 = f0[t - 1] - loglik, f1[t - 1] - loglik
+        x00 = x00 + torch.exp(fa0 + A00 + eb0)
+        x01 = x01 + torch.exp(fa0 + A01 + eb1)
+        x10 = x10 + torch.exp(fa1 + A10 + eb0)
+        x11 = x11 + torch.exp(fa1 + A11 + eb1)
+        b0, b1 = torch.logaddexp(A00 + eb0, A01 + eb1), torch.logaddexp(A10 + eb0, A11 + eb1)
+    if full_gamma:
+        occ = torch.stack(g_occ, dim=-1)  # (..., T)
+    else:
+        occ = g0.unsqueeze(-1)  # (..., 1)
+    gamma = torch.stack([occ, 1.0 - occ], dim=-1)
+    xi = torch.stack([torch.stack([x00, x01], -1), torch.stack([x10, x11], -1)], -2)
+    return gamma, xi, loglik
+
+
+class _LogLikelihood(torch.autograd.Function):
+    """log p(y) with its exact gradient from one forward-backward pass.
+
+    For log-space inputs, d log p / d log_emission[t, i] = gamma_i(t),
+    d log p / d log_transition[i, j] = xi_ij and d log p / d log_initial[i] = gamma_i(0)
+    (the path sum is a sum of exponentials of those entries). Using them avoids recording an
+    autograd tape over T time steps: one backward costs one backward pass of the recursion.
+    """
+
+    @staticmethod
+    def forward(ctx, log_emission, log_transition, log_initial):
+        need_e = ctx.needs_input_grad[0]
+        gamma, xi, loglik = _forward_backward(log_emission, log_transition, log_initial, full_gamma=need_e)
+        ctx.save_for_backward(gamma, xi)
+        return loglik
+
+    @staticmethod
+    def backward(ctx, grad):
+        gamma, xi = ctx.saved_tensors
+        g_e = grad[..., None, None] * gamma if ctx.needs_input_grad[0] else None
+        g_a = grad[..., None, None] * xi if ctx.needs_input_grad[1] else None
+        g_p = grad[..., None] * gamma[..., 0, :] if ctx.needs_input_grad[2] else None
+        return g_e, g_a, g_p
 
 
 def log_likelihood(log_emission, log_transition, log_initial) -> torch.Tensor:
-    """Log-likelihood of the emissions by the forward pass alone (differentiable).
+    """Log-likelihood of the emissions, differentiable with an exact, cheap gradient.
+
+    The value is the forward algorithm's; the gradient comes from the posterior (gamma, xi)
+    of one forward-backward pass (Fisher's identity), not from a tape over time steps.
+    Double backward is not supported.
 
     Args:
         log_emission: (..., T, 2); log_transition: (..., 2, 2) rows = from-state;
@@ -122,11 +203,12 @@ def log_likelihood(log_emission, log_transition, log_initial) -> torch.Tensor:
         (...) log p(y_0..y_{T-1})
     """
     log_emission, log_transition, log_initial = _check(log_emission, log_transition, log_initial)
-    T = log_emission.shape[-2]
-    a = log_initial + log_emission[..., 0, :]
-    for t in range(1, T):
-        a = torch.logsumexp(a.unsqueeze(-1) + log_transition, dim=-2) + log_emission[..., t, :]
-    return torch.logsumexp(a, dim=-1)
+    if not torch.is_grad_enabled() or not any(x.requires_grad for x in (log_emission, log_transition, log_initial)):
+        f0, f1 = _forward(log_emission, log_transition, log_initial)
+        return torch.logaddexp(f0[-1], f1[-1])
+    # _check's expand() views are ordinary autograd ops: the (broadcast-shaped) gradients of
+    # _LogLikelihood are summed back to each input's own shape by them.
+    return _LogLikelihood.apply(log_emission, log_transition, log_initial)
 
 
 def forward_filter(log_emission, log_transition, log_initial) -> torch.Tensor:
@@ -136,7 +218,8 @@ def forward_filter(log_emission, log_transition, log_initial) -> torch.Tensor:
         (..., T, 2)
     """
     log_emission, log_transition, log_initial = _check(log_emission, log_transition, log_initial)
-    alpha = _forward(log_emission, log_transition, log_initial)
+    f0, f1 = _forward(log_emission, log_transition, log_initial)
+    alpha = torch.stack([f0, f1], dim=-1).movedim(0, -2)  # (..., T, 2)
     return alpha - torch.logsumexp(alpha, dim=-1, keepdim=True)
 
 
@@ -150,33 +233,11 @@ def forward_backward(log_emission, log_transition, log_initial, *, full_gamma: b
         full_gamma: return gamma for every t (True) or for t = 0 only (False, saves the
             (..., T, 2) output when only rho = gamma(0) is needed)
     Returns:
-        FBResult(gamma, xi, log_likelihood); see its docstring for shapes.
+        FBResult(gamma, xi, log_likelihood); see its docstring for shapes. Differentiable
+        by autograd (through the recursions).
     """
     log_emission, log_transition, log_initial = _check(log_emission, log_transition, log_initial)
-    T = log_emission.shape[-2]
-    alpha = _forward(log_emission, log_transition, log_initial)  # (..., T, 2)
-    loglik = torch.logsumexp(alpha[..., -1, :], dim=-1)  # (...)
-
-    # Backward pass (eq 23) with gamma and xi accumulated on the fly, so beta is never stored.
-    b = torch.zeros_like(alpha[..., -1, :])  # beta_{T-1} = log 1
-    gammas = [None] * T if full_gamma else None
-    xi = torch.zeros_like(log_transition)
-    for t in range(T - 1, -1, -1):
-        # Normalise per t rather than dividing by the likelihood: the same value in exact
-        # arithmetic, but the two states then sum to one to the last ulp (so log(1 - gamma)
-        # never meets a gamma that round-off pushed above 1).
-        g = torch.softmax(alpha[..., t, :] + b, dim=-1)
-        if full_gamma:
-            gammas[t] = g
-        if t == 0:
-            gamma0 = g
-            break
-        # log xi_{t-1}(i, j) = alpha_{t-1}(i) + log A(i,j) + e_t(j) + beta_t(j) - log L (eq 25)
-        eb = log_emission[..., t, :] + b  # (..., 2) over j
-        log_xi = alpha[..., t - 1, :].unsqueeze(-1) + log_transition + eb.unsqueeze(-2)
-        xi = xi + torch.exp(log_xi - loglik[..., None, None])
-        b = torch.logsumexp(log_transition + eb.unsqueeze(-2), dim=-1)
-    gamma = torch.stack(gammas, dim=-2) if full_gamma else gamma0.unsqueeze(-2)
+    gamma, xi, loglik = _forward_backward(log_emission, log_transition, log_initial, full_gamma)
     return FBResult(gamma=gamma, xi=xi, log_likelihood=loglik)
 
 
