@@ -45,9 +45,13 @@ def run_log(path: Path, args) -> dict:
     t0 = time.perf_counter()
     L, stats = build_window_grids(scans, windows, grid, model, beam_step=args.beam_step)
     t_grids = time.perf_counter() - t0
+    print(f"{path.name}: {scans.n_scans} scans, {len(windows)} windows, grid {grid.shape}, "
+          f"grids built in {t_grids:.1f} s; fitting ...", flush=True)
     n_train = max(1, int(len(windows) * args.train_fraction))
-    fit_kwargs = {"lengthscale": args.lengthscale, "variance": args.variance, "max_iter": args.max_iter, "tol": args.tol}
-    res = heldout_evaluation(L, grid, n_train=n_train, threshold=args.threshold, eps=args.eps, fit_kwargs=fit_kwargs)
+    fit_kwargs = {"lengthscale": args.lengthscale, "variance": args.variance, "max_iter": args.max_iter or None, "tol": args.tol}
+    grf_options = {"mstep_max_iter": args.mstep_max_iter}
+    res = heldout_evaluation(L, grid, n_train=n_train, threshold=args.threshold, eps=args.eps,
+                             fit_kwargs=fit_kwargs, grf_options=grf_options)
     t_total = time.perf_counter() - t_start
     res.pop("maps")
     res.update(
@@ -66,7 +70,7 @@ def main(argv=None) -> None:
     p.add_argument("--logs", nargs="*", default=[str(DATA / f) for f in LOGS])
     p.add_argument("--out", default="runs/carmen_heldout")
     p.add_argument("--window", type=float, default=120.0, help="window length [s]")
-    p.add_argument("--resolution", type=float, default=0.2, help="cell side [m]")
+    p.add_argument("--resolution", type=float, default=0.25, help="cell side [m]")
     p.add_argument("--max-range", type=float, default=15.0, help="modelling max range [m]")
     p.add_argument("--min-range", type=float, default=0.05, help="min valid reading [m]")
     p.add_argument("--p-occ-hit", type=float, default=0.7)
@@ -79,9 +83,10 @@ def main(argv=None) -> None:
     p.add_argument("--eps", type=float, default=1e-6)
     p.add_argument("--lengthscale", type=float, default=1.0, help="GRF OU length-scale [m]")
     p.add_argument("--variance", type=float, default=25.0, help="GRF variance [logit^2]")
-    p.add_argument("--max-iter", type=int, default=None, help="EM iterations cap (None: fit_map's default)")
+    p.add_argument("--max-iter", type=int, default=10, help="EM iterations cap of both HMM fits (0: fit_map's default)")
+    p.add_argument("--mstep-max-iter", type=int, default=20, help="LBFGS iterations per GRF M-step")
     p.add_argument("--tol", type=float, default=None, help="EM relative tolerance (None: fit_map's default)")
-    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (None: torch's default)")
+    p.add_argument("--threads", type=int, default=1, help="torch CPU threads (0: torch's default; 1 is fastest on a loaded machine)")
     args = p.parse_args(argv)
 
     import matplotlib

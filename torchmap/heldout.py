@@ -220,20 +220,19 @@ def predict_hmm(
 def _default_grf_prior(log_odds_train: torch.Tensor, grid: Grid, fit_kwargs: dict):
     """The dense Cholesky prior for small maps, the matrix-free FFT prior for lidar-sized ones.
 
-    Uses ``estimate``'s registered "auto" prior when ``torchmap.fftprior`` registers it, and
-    otherwise makes the same choice here (a zero-mean ``FFTGRFPrior`` object, as ``fit_map``'s
-    ``prior=`` accepts), so that a 100k-cell lidar map never builds a dense covariance.
+    Dense up to ``fftprior.AUTO_DENSE_MAX_CELLS`` observed cells (the same rule as "auto"),
+    otherwise a zero-mean ``FFTGRFPrior`` object (``fit_map``'s ``prior=`` accepts one) built
+    with ``variance_samples=0``: held-out prediction needs only the MAP logits, and the
+    pathwise predictive variance of a 100k-cell lidar map costs far more than the fit itself.
     """
-    from torchmap import estimate, fftprior
+    from torchmap import fftprior
     from torchmap.grf import OUKernel
 
-    if "auto" in estimate.PRIORS:
-        return "auto"
     n_obs = int((log_odds_train != 0).any(dim=0).sum())
     if n_obs <= fftprior.AUTO_DENSE_MAX_CELLS:
         return "dense"
     kernel = OUKernel(lengthscale=fit_kwargs.get("lengthscale", 3.0), variance=fit_kwargs.get("variance", 25.0))
-    return fftprior.FFTGRFPrior(grid, kernel, 0.0)
+    return fftprior.FFTGRFPrior(grid, kernel, 0.0, variance_samples=0)
 
 
 def heldout_evaluation(
@@ -245,6 +244,7 @@ def heldout_evaluation(
     eps: float = 1e-6,
     models: tuple[str, ...] = MODELS,
     fit_kwargs: dict | None = None,
+    grf_options: dict | None = None,
 ) -> dict:
     """Fit on the training windows, predict every later window from its past, score all models.
 
@@ -256,6 +256,7 @@ def heldout_evaluation(
         threshold: a cell is a confident observation of window t when ``|L_t| > threshold``
         eps: predictions are clipped to [eps, 1 - eps] before scoring
         models: which of :data:`MODELS` to run
+        grf_options: ``options`` for the GRF fit only, e.g. ``{"mstep_max_iter": 20}``
         fit_kwargs: extra keyword arguments for ``estimate.fit_map`` (lengthscale [m],
             variance, mean_a11, mean_a22, max_iter, tol, prior, ...), shared by both HMM models
             (``prior`` is given to the GRF model only; by default dense up to
@@ -299,6 +300,8 @@ def heldout_evaluation(
             if solver == "em":
                 if "prior" not in kwargs:
                     kwargs["prior"] = _default_grf_prior(L[:n_train], grid, kwargs)
+                if grf_options:
+                    kwargs["options"] = dict(grf_options)
             else:
                 kwargs.pop("prior", None)  # the independent solver has no prior
             dm = fit_map(L[:n_train], grid, solver=solver, **kwargs)
