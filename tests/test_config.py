@@ -28,7 +28,7 @@ def test_packaged_default_is_the_paper_config():
     assert cfg.pose.mark == (45.0, 25.0, -math.pi)
     assert cfg.pose.mark_offset == (-4.75, 0.0, 0.0)
     assert (cfg.prior.lengthscale, cfg.prior.variance) == (3.0, 25.0)
-    assert (cfg.prior.mean_a11, cfg.prior.mean_a22, cfg.prior.init_a) == (0.9, 0.99, 0.5)
+    assert (cfg.prior.mean_a11, cfg.prior.mean_a22, cfg.prior.init_a) == (0.5, 0.5, 0.5)  # ours; paper 0.9/0.99
     assert (cfg.robot.wheel_base, cfg.robot.diameter, cfg.robot.ir_angle_deg) == (8.2, 9.5, 30.0)
     # The world path is relative to the config file and comes back absolute.
     assert cfg.sim.world == str((default_config_path().parent / "worlds" / "paper.toml").resolve())

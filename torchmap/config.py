@@ -144,8 +144,15 @@ class GridConfig:
 class PriorConfig:
     lengthscale: float = 3.0  # OU kernel length-scale l  # [cm] (paper)
     variance: float = 25.0  # OU kernel signal variance sigma_f^2 (paper)
-    mean_a11: float = 0.9  # prior mean of a11, logit mu1 = log 9 (paper)
-    mean_a22: float = 0.99  # prior mean of a22, logit mu2 = log 99 (paper)
+    # Prior means (ours: 0.5, logit 0; the paper's are 0.9 = log 9 and 0.99 = log 99). A cell
+    # that is never seen occupied carries almost no information on a11 (and one never seen
+    # free none on a22), so a converged MAP puts those parameters at the prior mean: with the
+    # paper's 0.9 every free cell ends up "low dynamic" (a11 > 0.85 and a22 > 0.85) and every
+    # static face "low dynamic" through a22 = 0.99. The paper's own figures come from stopping
+    # its optimiser near the initial 0.5. With 0.5, an uninformed parameter sits at Table 2's
+    # "unknown" value, which is what Table 2 means by unknown. README "Prior means" has the numbers.
+    mean_a11: float = 0.5  # prior mean of a11 (ours; paper 0.9)
+    mean_a22: float = 0.5  # prior mean of a22 (ours; paper 0.99)
     init_a: float = 0.5  # initial a11 and a22 of the optimisation (paper)
     kind: str = "auto"  # "dense" (Cholesky), "fft" (circulant embedding) or "auto" by size (ours)
 
@@ -153,10 +160,16 @@ class PriorConfig:
 @dataclass
 class FitConfig:
     # Mapped onto torchmap.estimate.fit_map(solver, max_iter, tol, options).
-    solver: str = "em"  # "em", "map", "paper" or "independent" (ours: "em"; "paper" reproduces the paper's optimiser)
+    # "map" (ours) maximises the same posterior as "em" (tests show the same optimum) but by
+    # LBFGS on all parameters at once, which converges in far fewer passes over the data than
+    # EM, whose rate is slow for the nearly uninformed a11 of free cells. "paper" reproduces
+    # the paper's optimiser.
+    solver: str = "map"  # "em", "map", "paper" or "independent"
     max_iter: int = 0  # iteration cap; 0 = the solver's default (em 200, map 1000, paper 800 (paper), independent 200)
     tol: float = -1.0  # relative objective change to stop; < 0 = the solver's default (em 1e-10, map 1e-12, paper 0)
     em_mstep_max_iter: int = 50  # LBFGS iterations per M-step of "em" (ours)
+    map_max_iter: int = 150  # "map" with max_iter = 0: LBFGS iterations (ours; the classes settle well before)
+    map_tol: float = 1e-8  # "map" with tol < 0: relative change of the log posterior to stop (ours)
     paper_halt_at: float = 0.995  # "paper": a cell stops being searched when its a reaches this (paper)
     paper_fake_more_than: int = 95  # "paper": cells with more free observations than this ... (paper)
     paper_fake_n: int = 45  # ... get this many of them replaced by 'unknown' (paper)
@@ -390,6 +403,8 @@ def validate(cfg: Config) -> Config:
     need(f.max_iter >= 0, "fit.max_iter", "an integer >= 1, or 0 for the solver's default")
     need(finite(f.tol), "fit.tol", "a finite number (>= 0, or < 0 for the solver's default)")
     need(f.em_mstep_max_iter >= 1, "fit.em_mstep_max_iter", "an integer >= 1")
+    need(f.map_max_iter >= 1, "fit.map_max_iter", "an integer >= 1")
+    need(finite(f.map_tol) and f.map_tol >= 0, "fit.map_tol", "a finite number >= 0")
     need(0.5 < f.paper_halt_at <= 1, "fit.paper_halt_at", "a probability in (0.5, 1]")
     need(f.paper_fake_more_than >= 0, "fit.paper_fake_more_than", "a count >= 0")
     need(f.paper_fake_n >= 0, "fit.paper_fake_n", "a count >= 0")

@@ -252,6 +252,8 @@ def _fit(cfg, grid, L, ckpt_dir: Path, fingerprint: str, resume: bool):
         options["mstep_max_iter"] = f.em_mstep_max_iter
     elif f.solver == "paper":
         options.update(halt_at=f.paper_halt_at, fake_more_than=f.paper_fake_more_than, fake_n=f.paper_fake_n)
+    max_iter = f.max_iter or (f.map_max_iter if f.solver == "map" else None)  # None: the solver's default
+    tol = f.tol if f.tol >= 0 else (f.map_tol if f.solver == "map" else None)
     resumable = f.solver in ("em", "map")
     state_path = ckpt_dir / "fit_state.pt"
     state = None
@@ -270,7 +272,7 @@ def _fit(cfg, grid, L, ckpt_dir: Path, fingerprint: str, resume: bool):
     q = cfg.prior
     dynmap = fit_map(
         L, grid, solver=f.solver, lengthscale=q.lengthscale, variance=q.variance, mean_a11=q.mean_a11,
-        mean_a22=q.mean_a22, init_a=q.init_a, max_iter=f.max_iter or None, tol=None if f.tol < 0 else f.tol,
+        mean_a22=q.mean_a22, init_a=q.init_a, max_iter=max_iter, tol=tol,
         device=cfg.run.device, dtype=dtype, progress=cfg.run.progress, prior=_prior_name(cfg), callback=callback,
         state=state, options=options,
     )
