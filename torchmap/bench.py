@@ -14,8 +14,8 @@ Sections (issue 6, item 4):
    solver runs with ``fake_n = 0`` so that all solvers maximise the same function of the same
    data (the fake 'unknown' observations change the data). Then dense against FFT at 10^4
    cells: time to convergence and the relative difference of the final objectives.
-3. ``scaling``: wall time and peak resident memory (``ru_maxrss`` of a fresh subprocess per
-   size, since tracemalloc does not see torch's allocations) of ``fit_map(solver="em",
+3. ``scaling``: wall time and peak resident memory (VmHWM of a fresh subprocess per size,
+   since tracemalloc does not see torch's allocations) of ``fit_map(solver="em",
    prior="fft")`` as N grows at T = 100 loops; ratios to the smallest size.
 4. ``pipeline``: the share of the fit in a whole ``torchmap.fit`` run (skipped with a note
    while ``torchmap.fit`` does not exist).
@@ -268,8 +268,14 @@ grid, lo, kw = synthetic_problem({H}, {W}, {T}, seed={seed})
 t0 = time.perf_counter()
 m = fit_map(lo, grid, solver="em", prior="fft", max_iter={max_iter}, **kw)
 dt = time.perf_counter() - t0
+# VmHWM is this process's own peak RSS since exec; ru_maxrss would also count the parent's
+# peak, inherited through fork.
+try:
+    hwm = [int(l.split()[1]) for l in open("/proc/self/status") if l.startswith("VmHWM:")][0]
+except (OSError, IndexError):
+    hwm = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 print(json.dumps({{"fit_s": dt, "iterations": m.meta["iterations"], "converged": m.meta["converged"],
-    "timings": m.meta["timings"], "maxrss_kib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss}}))
+    "timings": m.meta["timings"], "maxrss_kib": hwm}}))
 """
 
 
@@ -389,6 +395,8 @@ def main(argv: list[str] | None = None) -> dict:
                     help="comma-separated subset of estep,solvers,dense_vs_fft,scaling,pipeline")
     ap.add_argument("--sizes", default=None, help="comma-separated cell counts for the scaling section")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--paper-max-iter", type=int, default=None,
+                    help="iterations of the paper solver (default: quick 100, full 800 as the paper)")
     ap.add_argument("--threads", type=int, default=None,
                     help="torch intra-op threads (default: torch's); 1 avoids oversubscription on a shared machine")
     args = ap.parse_args(argv)
@@ -425,9 +433,9 @@ def main(argv: list[str] | None = None) -> dict:
         results["estep"] = skipped
     if "solvers" in sections:
         if args.quick:
-            results["solvers"] = bench_solvers(16, 20, 100, paper_max_iter=100, seed=args.seed)
+            results["solvers"] = bench_solvers(16, 20, 100, paper_max_iter=args.paper_max_iter or 100, seed=args.seed)
         else:
-            results["solvers"] = bench_solvers(70, 100, 100, paper_max_iter=800, seed=args.seed)
+            results["solvers"] = bench_solvers(70, 100, 100, paper_max_iter=args.paper_max_iter or 800, seed=args.seed)
     else:
         results["solvers"] = skipped
     if "dense_vs_fft" in sections:
