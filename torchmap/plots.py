@@ -18,16 +18,14 @@ import os
 from pathlib import Path
 from typing import Sequence
 
-import matplotlib
+# No matplotlib.use(): a bare Figure renders PNGs without any backend, and switching the
+# backend here would break inline figures of a notebook that imports this module.
+import numpy as np
+from matplotlib.colors import BoundaryNorm, ListedColormap
+from matplotlib.figure import Figure
+from matplotlib.patches import Circle, Ellipse, Patch, Polygon
 
-matplotlib.use("Agg", force=False)  # only takes effect if no backend was chosen yet
-
-import numpy as np  # noqa: E402
-from matplotlib.colors import BoundaryNorm, ListedColormap  # noqa: E402
-from matplotlib.figure import Figure  # noqa: E402
-from matplotlib.patches import Circle, Ellipse, Patch, Polygon  # noqa: E402
-
-from torchmap.io import save_figure  # noqa: E402
+from torchmap.io import save_figure
 
 __all__ = [
     "CLASS_NAMES",
@@ -353,6 +351,7 @@ def render_all(
     counts_free=None,
     counts_occ=None,
     truth_labels=None,
+    labels=None,
     predicted_poses=None,
     smoothed_poses=None,
     true_xy=None,
@@ -372,6 +371,8 @@ def render_all(
         dynmap: the fitted :class:`torchmap.dynmap.DynamicMap` (Figures 14/15, 20-26)
         counts_free, counts_occ: (H, W) observation counts (Figures 12-13)
         truth_labels: (H, W) truth codes (Figure 24's right panel, the world figure)
+        labels: (H, W) predicted class codes to draw in Figure 24 (the run's own thresholds);
+            None classifies ``dynmap`` with the default Table 2 thresholds
         predicted_poses: (mean (K+1, 3), cov (K+1, 3, 3)) of one loop's prediction (Figure 10)
         smoothed_poses: (mean, cov) of the same loop after smoothing (Figure 11)
         true_xy: (K+1, 2) true positions of that loop, or None
@@ -421,7 +422,8 @@ def render_all(
             plot_probability_map(ax, values, grid, hide=observed, label=name,
                                  title=f"{name}, unobserved (predicted) space; observed hatched")
             save(fig, f"fig{fig_no}_{name}_unobserved")
-        pred = _np(dynmap.classify())
+        # the run's classes (its own Table 2 thresholds) when given, else the default thresholds
+        pred = _np(labels) if labels is not None else _np(dynmap.classify())
         fig, axes = _figure(ncols=2 if truth_labels is not None else 1, width=5.5)
         plot_class_map(axes[0], pred, grid, title="Classification", legend=truth_labels is None)
         if truth_labels is not None:
