@@ -44,6 +44,7 @@ __all__ = [
     "FitConfig",
     "ClassifyConfig",
     "EvaluateConfig",
+    "HeldoutConfig",
     "load_config",
     "apply_overrides",
     "validate",
@@ -79,6 +80,10 @@ class InputConfig:
     source: str = "sim"  # "sim" (simulate the experiment), "telemetry" (a recording), "carmen" (a lidar log) (ours)
     path: str = ""  # recording or log file for source != "sim", relative to the config file (ours)
     unit: str = "cm"  # length unit of poses, ranges and the grid; cm for the paper's experiment (paper)
+    # The three keys below apply to source = "carmen" only (torchmap.carmen).
+    window: float = 120.0  # length of one time window = one step of every cell's chain  # [s] (ours)
+    keep_empty_windows: bool = True  # an empty window stays a step with no observation (ours; see carmen.window_indices)
+    beam_step: int = 1  # use every beam_step-th beam of a scan (ours: all)
 
 
 @dataclass
@@ -138,6 +143,7 @@ class GridConfig:
     origin: tuple[float, float] = (0.0, 0.0)  # lower-left corner of cell (0, 0)  # [cm] (ours)
     resolution: float = 1.0  # cell side  # [cm] (ours: 1 cm cells, the kernel's l = 3 is in cells)
     shape: tuple[int, int] = (70, 90)  # (H, W) rows along y, columns along x (ours: covers the replica world)
+    margin: float = 15.0  # source = "carmen": the grid covers the laser poses plus this border, normally sensor.max_range  # [unit] (ours)
 
 
 @dataclass
@@ -194,6 +200,16 @@ class EvaluateConfig:
 
 
 @dataclass
+class HeldoutConfig:
+    # Held-out prediction without ground truth (torchmap.heldout), run for source = "carmen".
+    enabled: bool = True  # score static / independent / GRF-HMM one-step predictions (ours)
+    train_fraction: float = 0.5  # parameters are fitted on the first this fraction of the windows (ours)
+    threshold: float = 2.0  # a cell is a confident label of window t where |L_t| > threshold (ours)
+    eps: float = 1e-6  # predictions are clipped to [eps, 1 - eps] before log-loss and Brier (ours)
+    predictor: str = "hmm"  # HMM models' prediction: "hmm" (one-step filter) or "bma" (averaged with the static grid) (ours)
+
+
+@dataclass
 class Config:
     run: RunConfig = field(default_factory=RunConfig)
     input: InputConfig = field(default_factory=InputConfig)
@@ -206,6 +222,7 @@ class Config:
     fit: FitConfig = field(default_factory=FitConfig)
     classify: ClassifyConfig = field(default_factory=ClassifyConfig)
     evaluate: EvaluateConfig = field(default_factory=EvaluateConfig)
+    heldout: HeldoutConfig = field(default_factory=HeldoutConfig)
 
 
 # Fields holding paths that a config file states relative to its own directory.
@@ -356,8 +373,13 @@ def validate(cfg: Config) -> Config:
     need(r.checkpoint_every >= 1, "run.checkpoint_every", "an integer >= 1")
     need(r.threads >= 0, "run.threads", "an integer >= 0 (0 = torch's default)")
     need(cfg.input.source in ("sim", "telemetry", "carmen"), "input.source", '"sim", "telemetry" or "carmen"')
-    need(cfg.input.source == "sim" or cfg.input.path != "", "input.path", "a file path when input.source is not \"sim\"")
+    need(cfg.input.source != "telemetry" or cfg.input.path != "", "input.path",
+         'a recording file when input.source is "telemetry" (set it with --set input.path=FILE)')
+    need(cfg.input.source != "carmen" or cfg.input.path != "", "input.path",
+         'a CARMEN log file when input.source is "carmen" (set it with --set input.path=LOG)')
     need(cfg.input.unit in ("cm", "m", "mm"), "input.unit", '"cm", "m" or "mm"')
+    need(cfg.input.window > 0 and finite(cfg.input.window), "input.window", "a positive number of seconds")
+    need(cfg.input.beam_step >= 1, "input.beam_step", "an integer >= 1")
     s = cfg.sim
     need(s.world != "", "sim.world", "a world file path")
     for name in ("dt", "speed", "lookahead", "max_wheel_speed", "ir_far_distance", "max_loop_factor"):
@@ -392,6 +414,7 @@ def validate(cfg: Config) -> Config:
     need(finite(g.origin), "grid.origin", "two finite numbers")
     need(g.resolution > 0 and finite(g.resolution), "grid.resolution", "a positive length")
     need(all(n >= 1 for n in g.shape), "grid.shape", "two positive integers (H, W)")
+    need(g.margin >= 0 and finite(g.margin), "grid.margin", "a finite length >= 0")
     q = cfg.prior
     need(q.lengthscale > 0 and finite(q.lengthscale), "prior.lengthscale", "a positive length")
     need(q.variance > 0 and finite(q.variance), "prior.variance", "a positive number")
@@ -413,6 +436,11 @@ def validate(cfg: Config) -> Config:
         need(0 <= getattr(c, name.name) <= 1, f"classify.{name.name}", "a probability in [0, 1]")
     need(c.unknown_low < c.unknown_high, "classify.unknown_low", "below classify.unknown_high")
     need(all(t >= 0 for t in cfg.evaluate.table1_targets), "evaluate.table1_targets", "four counts >= 0")
+    h = cfg.heldout
+    need(0 < h.train_fraction < 1, "heldout.train_fraction", "a fraction in the open interval (0, 1)")
+    need(h.threshold >= 0 and finite(h.threshold), "heldout.threshold", "a finite log-odds >= 0")
+    need(0 < h.eps < 0.5, "heldout.eps", "a number in (0, 0.5)")
+    need(h.predictor in ("hmm", "bma"), "heldout.predictor", '"hmm" or "bma"')
     return cfg
 
 

@@ -39,7 +39,7 @@ import numpy as np
 import torch
 
 from torchmap.config import Config, ConfigError, config_to_dict, config_to_toml, load_config
-from torchmap.io import atomic_savez, atomic_write_bytes, atomic_write_text
+from torchmap.io import atomic_savez, atomic_write_bytes, atomic_write_json, atomic_write_text
 
 __all__ = ["main", "run"]
 
@@ -91,8 +91,8 @@ def _check_runnable(cfg: Config) -> None:
         raise ConfigError(f"sim.world: world file {cfg.sim.world!r} does not exist")
     if cfg.input.source == "telemetry" and not Path(cfg.input.path).is_file():
         raise ConfigError(f"input.path: recording {cfg.input.path!r} does not exist")
-    if cfg.input.source == "carmen":
-        raise ConfigError('input.source: "carmen" logs are fitted by scripts/carmen_heldout.py, not by torchmap.fit')
+    if cfg.input.source == "carmen" and not Path(cfg.input.path).is_file():
+        raise ConfigError(f"input.path: CARMEN log {cfg.input.path!r} does not exist")
     if cfg.run.device.startswith("cuda") and not torch.cuda.is_available():
         raise ConfigError(f"run.device: {cfg.run.device!r} requested but CUDA is not available")
     if cfg.fit.solver == "paper" and cfg.prior.kind != "dense" and cfg.prior.kind != "auto":
@@ -243,7 +243,7 @@ def _per_loop_grids(cfg, grid, loops, ckpt_dir: Path, fingerprint: str, resume: 
     return torch.from_numpy(L), counts, done
 
 
-def _fit(cfg, grid, L, ckpt_dir: Path, fingerprint: str, resume: bool):
+def _fit(cfg, grid, L, ckpt_dir: Path, fingerprint: str, resume: bool, prior=None):
     from torchmap.estimate import fit_map
 
     f = cfg.fit
@@ -273,7 +273,8 @@ def _fit(cfg, grid, L, ckpt_dir: Path, fingerprint: str, resume: bool):
     dynmap = fit_map(
         L, grid, solver=f.solver, lengthscale=q.lengthscale, variance=q.variance, mean_a11=q.mean_a11,
         mean_a22=q.mean_a22, init_a=q.init_a, max_iter=max_iter, tol=tol,
-        device=cfg.run.device, dtype=dtype, progress=cfg.run.progress, prior=_prior_name(cfg), callback=callback,
+        device=cfg.run.device, dtype=dtype, progress=cfg.run.progress,
+        prior=_prior_name(cfg) if prior is None else prior, callback=callback,
         state=state, options=options,
     )
     return dynmap, state is not None
@@ -321,6 +322,8 @@ def run(cfg: Config, *, resume: bool = False) -> dict:
     if cfg.run.threads > 0:
         # Many tiny ops (3x3 sigma-point algebra per step): extra threads only add hand-offs.
         torch.set_num_threads(cfg.run.threads)
+    if cfg.input.source == "carmen":
+        return _run_carmen(cfg, resume=resume)
     out = Path(cfg.run.out)
     ckpt = out / "checkpoint"
     ckpt.mkdir(parents=True, exist_ok=True)
@@ -424,6 +427,187 @@ def run(cfg: Config, *, resume: bool = False) -> dict:
     return json.loads((out / "report.json").read_text())
 
 
+# --------------------------------------------------------------------------------------
+# A CARMEN lidar log: windows instead of loops, held-out prediction instead of truth
+# --------------------------------------------------------------------------------------
+def _carmen_prior(cfg: Config, L: torch.Tensor, grid):
+    """``fit_map``'s prior for a lidar map: the configured one, but never the pathwise variance.
+
+    With "auto" / "fft" on a lidar-sized map (tens of thousands of observed cells) the FFT
+    prior's pathwise predictive variance (64 posterior samples) costs several times the fit;
+    the map's variance layer is then NaN, which no output of this run uses.
+    """
+    name = _prior_name(cfg)
+    if name not in ("auto", "fft"):
+        return name
+    from torchmap import fftprior
+    from torchmap.grf import OUKernel
+
+    n_obs = int((L != 0).any(dim=0).sum())
+    if name == "auto" and n_obs <= fftprior.AUTO_DENSE_MAX_CELLS:
+        return "dense"
+    kernel = OUKernel(lengthscale=cfg.prior.lengthscale, variance=cfg.prior.variance)
+    return fftprior.FFTGRFPrior(grid, kernel, 0.0, variance_samples=0)
+
+
+def _carmen_window_grids(cfg: Config, scans, grid):
+    """(T, H, W) log-odds of the windows, one tqdm step per window; stats of build_window_grids."""
+    from torchmap.carmen import build_window_grids, lidar_beam_model, window_indices
+
+    e = cfg.sensor
+    model = lidar_beam_model(p_occ_hit=e.p_occ_hit, p_free_hit=e.p_free_hit, p_occ_pass=e.p_occ_pass,
+                             p_free_pass=e.p_free_pass, min_range=e.min_range, max_range=e.max_range)
+    windows = window_indices(scans.t, cfg.input.window, keep_empty=cfg.input.keep_empty_windows)
+    if len(windows) < 2:
+        raise RuntimeError(f"the log spans {len(windows)} window(s) of {cfg.input.window:g} s; an HMM needs at least 2")
+    H, W = grid.shape
+    L = torch.zeros(len(windows), H, W, dtype=torch.float64)
+    observations = torch.zeros(H, W, dtype=torch.int64)
+    readings: dict[str, int] = {}
+    n_scans, n_beams = [], 0
+    for k in _bar(range(len(windows)), len(windows), "windows", cfg.run.progress):
+        Lk, st = build_window_grids(scans, [windows[k]], grid, model, beam_step=cfg.input.beam_step)
+        L[k] = Lk[0]
+        observations += st["observations"][0]
+        for key, v in st["readings"].items():
+            readings[key] = readings.get(key, 0) + v
+        n_scans += st["n_scans"]
+        n_beams = st["n_beams"]
+    return L, {"n_scans": n_scans, "n_beams": n_beams, "readings": readings, "observations": observations}
+
+
+def _heldout_markdown(heldout: dict, protocol: dict) -> str:
+    lines = [
+        "",
+        "## Held-out prediction",
+        "",
+        f"Fitted on windows 0..{protocol['n_train'] - 1} of {protocol['n_windows']}; every later window t is "
+        f"predicted from windows < t ({protocol['predictor']} predictor) and scored on its cells with "
+        f"|L_t| > {protocol['threshold']:g}; predictions clipped to [{protocol['eps']:g}, 1 - {protocol['eps']:g}].",
+        "",
+        "| model | AUC | log-loss [nats] | Brier | n |",
+        "| --- | --- | --- | --- | --- |",
+    ]
+    for name, h in heldout.items():
+        lines.append(f"| {name} | {h['auc']:.4f} | {h['logloss']:.4f} | {h['brier']:.4f} | {h['n']} |")
+    return "\n".join(lines) + "\n"
+
+
+def _run_carmen(cfg: Config, *, resume: bool = False) -> dict:
+    """The lidar path: read -> windows -> per-window grids -> fit (all windows) -> held-out -> write.
+
+    The map written is fitted on every window; the held-out scores come from separate fits on
+    the first ``heldout.train_fraction`` of the windows only (torchmap.heldout), so no
+    parameter behind a score has seen the window it predicts. ``--resume`` reuses a fit
+    checkpoint of the full map; the window grids take about a second and are always rebuilt.
+    """
+    from torchmap.carmen import grid_for_scans, read_carmen
+    from torchmap.dynmap import ClassThresholds
+    from torchmap.evaluate import observation_counts
+    from torchmap.heldout import heldout_evaluation, plot_heldout_logloss
+    from torchmap.plots import render_all, save_figure
+    from torchmap.report import write_report
+
+    out = Path(cfg.run.out)
+    ckpt = out / "checkpoint"
+    ckpt.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out / "config.toml", config_to_toml(cfg))
+    fingerprint = _fingerprint(cfg)
+    timings: dict[str, float] = {}
+    clock = time.perf_counter()
+
+    def lap(stage: str) -> None:
+        nonlocal clock
+        now = time.perf_counter()
+        timings[stage] = now - clock
+        clock = now
+
+    scans, reader_counts = read_carmen(cfg.input.path)
+    if scans.n_scans == 0:
+        raise RuntimeError(f"no valid FLASER scan in {cfg.input.path!r} (reader counts: {reader_counts})")
+    grid = grid_for_scans(scans, resolution=cfg.grid.resolution, margin=cfg.grid.margin)
+    lap("read_carmen")
+    L, grid_stats = _carmen_window_grids(cfg, scans, grid)
+    lap("window_grids")
+
+    dynmap, fit_resumed = _fit(cfg, grid, L, ckpt, fingerprint, resume, prior=_carmen_prior(cfg, L, grid))
+    lap("fit")
+
+    heldout = None
+    if cfg.heldout.enabled:
+        T = L.shape[0]
+        n_train = min(T - 1, max(1, int(T * cfg.heldout.train_fraction)))
+        f, q = cfg.fit, cfg.prior
+        grf_solver = f.solver if f.solver in ("em", "map") else "map"
+        grf_kwargs = {"max_iter": f.max_iter or (f.map_max_iter if grf_solver == "map" else None),
+                      "tol": f.tol if f.tol >= 0 else (f.map_tol if grf_solver == "map" else None),
+                      "prior": _carmen_prior(cfg, L[:n_train], grid)}
+        heldout = heldout_evaluation(
+            L, grid, n_train=n_train, threshold=cfg.heldout.threshold, eps=cfg.heldout.eps,
+            fit_kwargs={"lengthscale": q.lengthscale, "variance": q.variance, "mean_a11": q.mean_a11,
+                        "mean_a22": q.mean_a22, "init_a": q.init_a},
+            grf_solver=grf_solver, model_kwargs={"grf": grf_kwargs},
+            grf_options={"mstep_max_iter": f.em_mstep_max_iter} if grf_solver == "em" else None,
+            predictor=cfg.heldout.predictor, progress=cfg.run.progress,
+        )
+        heldout.pop("maps")
+    lap("heldout")
+
+    thresholds = ClassThresholds(**dataclasses.asdict(cfg.classify))
+    pred = dynmap.classify(thresholds).cpu()
+    counts_free, counts_occ = observation_counts(L)
+    _save_map(out / "map.npz", dynmap, counts_free=counts_free.numpy(), counts_occ=counts_occ.numpy(),
+              labels=pred.numpy(), observations=grid_stats["observations"].numpy())
+    figures = []
+    history_dict, values = _history(dynmap)
+    if cfg.run.figures:
+        figures = render_all(out / "figures", grid=grid, dynmap=dynmap, labels=pred, counts_free=counts_free,
+                             counts_occ=counts_occ, history_values=values,
+                             history_name=history_dict.get("name", "objective"))
+        from matplotlib.figure import Figure
+
+        from torchmap.plots import plot_probability_map
+
+        # Not in render_all: the simulated run's figures follow the paper, which has no stationary map.
+        fig = Figure(figsize=(6.0, 4.5))
+        plot_probability_map(fig.add_subplot(1, 1, 1), dynmap.stationary().cpu(), grid, hide=~dynmap.observed.cpu(),
+                             label="P(occupied)", title="stationary occupancy (eq 6), observed space")
+        figures.append(save_figure(fig, out / "figures" / "stationary_occupancy.png"))
+        if heldout is not None:
+            fig = Figure(figsize=(6.0, 3.5))
+            plot_heldout_logloss(fig.add_subplot(1, 1, 1), heldout["per_window"], title="held-out log-loss per window")
+            figures.append(save_figure(fig, out / "figures" / "heldout_logloss.png"))
+    lap("write_outputs")
+
+    meta = dynmap.meta
+    iterations = {"total": meta.get("iterations"), "converged": meta.get("converged"),
+                  "n_observed": meta.get("n_observed"), "T": meta.get("T")}
+    extra = {
+        "solver": meta.get("solver"), "prior": meta.get("prior"), "grid": grid.to_dict(),
+        "reading_counts": grid_stats["readings"], "scans_per_window": grid_stats["n_scans"],
+        "beams_per_scan": grid_stats["n_beams"], "fit_resumed_from_checkpoint": fit_resumed,
+        "fit_timings": meta.get("timings"), "figures": [str(p.relative_to(out)) for p in figures],
+        "solver_history": dynmap.history,
+    }
+    if heldout is not None:
+        extra["heldout_per_window"] = heldout["per_window"]
+        extra["heldout_protocol"] = heldout["protocol"]
+        extra["heldout_fit_seconds"] = heldout["fit_seconds"]
+    timings["total"] = sum(timings.values())
+    write_report(out, evaluation={}, timings=timings, config_dict=config_to_dict(cfg), table1=[],
+                 iterations=iterations, history=history_dict, extra=extra)
+    # The report writer knows the simulated run's blocks; the reader counts and the held-out
+    # scores are this path's own top-level entries, and the held-out table ends report.md.
+    report = json.loads((out / "report.json").read_text())
+    report["carmen_counts"] = reader_counts
+    if heldout is not None:
+        report["heldout"] = heldout["heldout"]
+        atomic_write_text(out / "report.md", (out / "report.md").read_text()
+                          + _heldout_markdown(heldout["heldout"], heldout["protocol"]))
+    atomic_write_json(out / "report.json", report)
+    return report
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``python -m torchmap.fit`` and ``torchmap-fit``; returns the exit status."""
     args = _parser().parse_args(argv)
@@ -434,7 +618,11 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     report = run(cfg, resume=args.resume)
     block = report.get("observed")
-    if block:
+    if report.get("heldout"):
+        h = report["heldout"]
+        print("held-out log-loss: " + ", ".join(f"{m} {v['logloss']:.4f}" for m, v in h.items())
+              + f"; outputs in {cfg.run.out}")
+    elif block:
         print(f"observed accuracy {100 * block['accuracy']:.1f} % over {block['cells']} cells; "
               f"all cells {100 * report['all']['accuracy']:.1f} %; outputs in {cfg.run.out}")
     else:

@@ -16,7 +16,20 @@ Three models:
 * ``static``: the classical occupancy grid of all earlier windows, ``p = sigmoid(sum_{s<t} L_s)``;
 * ``independent``: per-cell HMM without prior (closed-form per-cell EM, eqs 18-19), via
   ``estimate.fit_map(solver="independent")``;
-* ``grf``: torchmap's GRF-HMM, ``estimate.fit_map(solver="em")``.
+* ``grf``: torchmap's GRF-HMM, ``estimate.fit_map(solver=grf_solver)`` ("em" by default here,
+  "map" in the CLI: the same optimum).
+
+Two predictors for the HMM models (``predictor=``):
+
+* ``"hmm"``: the one-step filter prediction above;
+* ``"bma"``: Bayesian model averaging, per cell, of the fitted HMM with the static occupancy grid,
+  which is itself an HMM (identity transitions, rho = 1/2; its filter is exactly
+  ``sigmoid(sum L)``). With prior weight 1/2 each, the weight of a model after windows ``< t`` is
+  proportional to its evidence ``prod_{s<t} p(y_s | y_<s)``, accumulated from the same
+  one-step predictions (:func:`predict_bma`). It answers the fitted HMM's blind spot: a cell
+  never observed in the training windows gets the prior mean for a11 and a22 (0.5 / 0.5 forgets
+  everything in one step), so its prediction stays near 0.5 however often it is seen later,
+  while the static grid keeps learning from the evaluation windows' past.
 
 Scores are pooled over all (cell, window) pairs of the evaluation windows: ROC AUC (ties by
 average ranks), log-loss and Brier score, with every prediction clipped to ``[eps, 1 - eps]``
@@ -45,12 +58,17 @@ __all__ = [
     "score_predictions",
     "predict_static",
     "predict_hmm",
+    "predict_bma",
+    "PREDICTORS",
     "heldout_evaluation",
     "plot_heldout_logloss",
 ]
 
 #: The models compared, in report order.
 MODELS = ("static", "independent", "grf")
+
+#: How the HMM models predict: the plain one-step filter or its average with the static grid.
+PREDICTORS = ("hmm", "bma")
 
 
 # --------------------------------------------------------------------------------------
@@ -214,6 +232,44 @@ def predict_hmm(
     return pred.permute(2, 0, 1).contiguous()
 
 
+def _log_one_step_evidence(p: torch.Tensor, L: torch.Tensor) -> torch.Tensor:
+    """log p(y_t | y_<t) up to a factor common to all models, from the predictions ``p``.
+
+    With normalised emissions p(y_t | m) proportional to sigmoid(+-L_t) (the proportionality
+    factor depends on y_t only, so it cancels in any ratio of two models' evidence), the
+    one-step predictive is ``p_t sigmoid(L_t) + (1 - p_t) sigmoid(-L_t)``; 1 (log 0) where the
+    window did not observe the cell (L_t = 0 gives 1/2 for every model; the constant cancels).
+    """
+    F = torch.nn.functional
+    q = p.clamp(1e-12, 1.0 - 1e-12)  # a prediction of exactly 0 or 1 would give log 0 = -inf
+    return torch.logaddexp(torch.log(q) + F.logsigmoid(L), torch.log1p(-q) + F.logsigmoid(-L))
+
+
+def predict_bma(log_odds: torch.Tensor, p_model: torch.Tensor, p_static: torch.Tensor) -> torch.Tensor:
+    """Per-cell Bayesian model average of an HMM's and the static grid's one-step predictions.
+
+    ``w_t = P(model | y_<t) = sigmoid(E_model(t) - E_static(t))`` with prior odds 1 and
+    ``E(t) = sum_{s<t} log p(y_s | y_<s)`` each model's log evidence of the windows before t
+    (:func:`_log_one_step_evidence`); the prediction is ``w_t p_model[t] + (1 - w_t) p_static[t]``.
+    Only windows before t enter, like the two predictions themselves.
+
+    Args:
+        log_odds: (T, H, W) per-window log-odds
+        p_model: (T, H, W) the HMM's one-step predictions (:func:`predict_hmm`)
+        p_static: (T, H, W) the static predictions (:func:`predict_static`)
+    Returns:
+        (T, H, W) averaged P(occupied in window t | windows < t)
+    """
+    L = _check_log_odds(log_odds)
+    if p_model.shape != L.shape or p_static.shape != L.shape:
+        raise ValueError(f"p_model and p_static must be {tuple(L.shape)}, got {tuple(p_model.shape)}, {tuple(p_static.shape)}")
+    e_model = _log_one_step_evidence(p_model, L)
+    e_static = _log_one_step_evidence(p_static, L)
+    log_ratio = torch.cumsum(e_model - e_static, dim=0) - (e_model - e_static)  # windows s < t only
+    w = torch.sigmoid(log_ratio)
+    return w * p_model + (1.0 - w) * p_static
+
+
 # --------------------------------------------------------------------------------------
 # The evaluation
 # --------------------------------------------------------------------------------------
@@ -245,6 +301,10 @@ def heldout_evaluation(
     models: tuple[str, ...] = MODELS,
     fit_kwargs: dict | None = None,
     grf_options: dict | None = None,
+    grf_solver: str = "em",
+    model_kwargs: dict | None = None,
+    predictor: str = "hmm",
+    progress: bool = False,
 ) -> dict:
     """Fit on the training windows, predict every later window from its past, score all models.
 
@@ -257,6 +317,12 @@ def heldout_evaluation(
         eps: predictions are clipped to [eps, 1 - eps] before scoring
         models: which of :data:`MODELS` to run
         grf_options: ``options`` for the GRF fit only, e.g. ``{"mstep_max_iter": 20}``
+        grf_solver: ``fit_map`` solver of the GRF model, "em" or "map" (same optimum)
+        model_kwargs: ``{"independent": {...}, "grf": {...}}`` keyword arguments for one
+            model's ``fit_map`` only, applied over ``fit_kwargs`` (e.g. a different max_iter)
+        predictor: "hmm" (one-step filter) or "bma" (average with the static grid, see
+            :func:`predict_bma`) for the HMM models
+        progress: tqdm bars of the fits
         fit_kwargs: extra keyword arguments for ``estimate.fit_map`` (lengthscale [m],
             variance, mean_a11, mean_a22, max_iter, tol, prior, ...), shared by both HMM models
             (``prior`` is given to the GRF model only; by default dense up to
@@ -283,7 +349,15 @@ def heldout_evaluation(
     unknown = [m for m in models if m not in MODELS]
     if unknown or not models:
         raise ValueError(f"models must be a non-empty subset of {MODELS}, got {models!r}")
+    if grf_solver not in ("em", "map"):
+        raise ValueError(f'grf_solver must be "em" or "map", got {grf_solver!r}')
+    if predictor not in PREDICTORS:
+        raise ValueError(f"predictor must be one of {PREDICTORS}, got {predictor!r}")
+    model_kwargs = dict(model_kwargs or {})
+    if set(model_kwargs) - {"independent", "grf"}:
+        raise ValueError(f'model_kwargs keys must be "independent" / "grf", got {sorted(model_kwargs)}')
     fit_kwargs = dict(fit_kwargs or {})
+    p_static = predict_static(L)
 
     preds: dict[str, torch.Tensor] = {}
     fit_seconds: dict[str, float] = {}
@@ -291,13 +365,13 @@ def heldout_evaluation(
     for name in models:
         t0 = time.perf_counter()
         if name == "static":
-            preds[name] = predict_static(L)
+            preds[name] = p_static
         else:
             from torchmap.estimate import fit_map  # imported here: the static model needs no fit
 
-            solver = "independent" if name == "independent" else "em"
-            kwargs = dict(fit_kwargs)
-            if solver == "em":
+            solver = "independent" if name == "independent" else grf_solver
+            kwargs = {**fit_kwargs, **model_kwargs.get(name, {}), "progress": progress}
+            if solver != "independent":
                 if "prior" not in kwargs:
                     kwargs["prior"] = _default_grf_prior(L[:n_train], grid, kwargs)
                 if grf_options:
@@ -307,6 +381,8 @@ def heldout_evaluation(
             dm = fit_map(L[:n_train], grid, solver=solver, **kwargs)
             maps[name] = dm
             preds[name] = predict_hmm(L, dm.logit_a11, dm.logit_a22, dm.rho)
+            if predictor == "bma":
+                preds[name] = predict_bma(L, preds[name], p_static)
         fit_seconds[name] = time.perf_counter() - t0
 
     eval_t = list(range(int(n_train), T))
@@ -322,7 +398,8 @@ def heldout_evaluation(
         "heldout": heldout,
         "per_window": per_window,
         "fit_seconds": fit_seconds,
-        "protocol": {"n_windows": T, "n_train": int(n_train), "threshold": float(threshold), "eps": float(eps)},
+        "protocol": {"n_windows": T, "n_train": int(n_train), "threshold": float(threshold), "eps": float(eps),
+                     "predictor": predictor, "grf_solver": grf_solver},
         "maps": maps,
     }
 
