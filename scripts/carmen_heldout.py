@@ -9,7 +9,8 @@ Usage::
 
     python scripts/carmen_heldout.py [--out runs/carmen] [--resolution 0.2] [--window 120] ...
 
-This script is a stand-in until ``python -m torchmap.fit --config configs/carmen.toml`` exists.
+``python -m torchmap.fit --config configs/carmen.toml --set input.path=LOG`` runs the same
+evaluation and writes the full map outputs; this script is for comparing variants quickly.
 """
 
 from __future__ import annotations
@@ -48,10 +49,13 @@ def run_log(path: Path, args) -> dict:
     print(f"{path.name}: {scans.n_scans} scans, {len(windows)} windows, grid {grid.shape}, "
           f"grids built in {t_grids:.1f} s; fitting ...", flush=True)
     n_train = max(1, int(len(windows) * args.train_fraction))
-    fit_kwargs = {"lengthscale": args.lengthscale, "variance": args.variance, "max_iter": args.max_iter or None, "tol": args.tol}
-    grf_options = {"mstep_max_iter": args.mstep_max_iter}
+    fit_kwargs = {"lengthscale": args.lengthscale, "variance": args.variance, "mean_a11": args.mean_a11,
+                  "mean_a22": args.mean_a22, "max_iter": args.max_iter or None, "tol": args.tol}
+    grf_options = {"mstep_max_iter": args.mstep_max_iter} if args.grf_solver == "em" else None
+    model_kwargs = {"independent": {"max_iter": args.independent_max_iter or None}}
     res = heldout_evaluation(L, grid, n_train=n_train, threshold=args.threshold, eps=args.eps,
-                             fit_kwargs=fit_kwargs, grf_options=grf_options)
+                             fit_kwargs=fit_kwargs, grf_options=grf_options, grf_solver=args.grf_solver,
+                             model_kwargs=model_kwargs, predictor=args.predictor)
     t_total = time.perf_counter() - t_start
     res.pop("maps")
     res.update(
@@ -83,9 +87,14 @@ def main(argv=None) -> None:
     p.add_argument("--eps", type=float, default=1e-6)
     p.add_argument("--lengthscale", type=float, default=1.0, help="GRF OU length-scale [m]")
     p.add_argument("--variance", type=float, default=25.0, help="GRF variance [logit^2]")
-    p.add_argument("--max-iter", type=int, default=10, help="EM iterations cap of both HMM fits (0: fit_map's default)")
+    p.add_argument("--max-iter", type=int, default=150, help="iteration cap of the GRF fit (0: fit_map's default)")
+    p.add_argument("--independent-max-iter", type=int, default=0, help="EM iterations of the per-cell HMM (0: fit_map's default, 200)")
+    p.add_argument("--grf-solver", choices=("em", "map"), default="map")
+    p.add_argument("--predictor", choices=("hmm", "bma"), default="bma", help="one-step filter or its average with the static grid")
+    p.add_argument("--mean-a11", type=float, default=0.5, help="GRF prior mean of a11")
+    p.add_argument("--mean-a22", type=float, default=0.5, help="GRF prior mean of a22")
     p.add_argument("--mstep-max-iter", type=int, default=20, help="LBFGS iterations per GRF M-step")
-    p.add_argument("--tol", type=float, default=None, help="EM relative tolerance (None: fit_map's default)")
+    p.add_argument("--tol", type=float, default=1e-8, help="relative tolerance of the GRF fit (the CLI's fit.map_tol)")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads (0: torch's default; 1 is fastest on a loaded machine)")
     args = p.parse_args(argv)
 
