@@ -114,3 +114,29 @@ def test_missing_log_is_a_config_error(tmp_path, capsys):
                    f"input.path={json.dumps(str(tmp_path / 'nope.log'))}"])
     assert status == 2
     assert "input.path" in capsys.readouterr().err
+
+
+def test_predict_bma_against_a_hand_computed_model_average():
+    # (torchmap.heldout.predict_bma; kept here with the CLI that uses it.) One cell, three windows.
+    from torchmap.heldout import predict_bma, predict_static
+
+    L = torch.tensor([2.0, -1.0, 0.5], dtype=torch.float64).reshape(3, 1, 1)
+    p_model = torch.tensor([0.5, 0.8, 0.3], dtype=torch.float64).reshape(3, 1, 1)
+    p_static = predict_static(L)
+    sig = lambda x: 1.0 / (1.0 + math.exp(-x))  # noqa: E731
+
+    def evidence(p, t):  # prod_{s<t} [p_s sig(L_s) + (1 - p_s) sig(-L_s)]
+        out = 1.0
+        for s in range(t):
+            ls, ps = float(L[s]), float(p[s])
+            out *= ps * sig(ls) + (1 - ps) * sig(-ls)
+        return out
+
+    want = []
+    for t in range(3):
+        em, es = evidence(p_model, t), evidence(p_static, t)
+        w = em / (em + es)  # prior odds 1
+        want.append(w * float(p_model[t]) + (1 - w) * float(p_static[t]))
+    got = predict_bma(L, p_model, p_static).reshape(-1)
+    torch.testing.assert_close(got, torch.tensor(want, dtype=torch.float64), rtol=1e-12, atol=1e-12)
+    assert abs(float(got[0]) - 0.5) < 1e-15  # no past: both models weigh 1/2 and both say 1/2
