@@ -304,6 +304,30 @@ def _save_map(path: Path, dynmap, **extra) -> None:
 # --------------------------------------------------------------------------------------
 # The run
 # --------------------------------------------------------------------------------------
+class _StageClock:
+    """Seconds per pipeline stage: ``lap(name)`` closes the stage that ran since the last lap."""
+
+    def __init__(self, timings: dict[str, float]) -> None:
+        self.timings = timings
+        self.clock = time.perf_counter()
+
+    def __call__(self, stage: str) -> None:
+        now = time.perf_counter()
+        self.timings[stage] = now - self.clock
+        self.clock = now
+
+
+def _start_run(cfg: Config):
+    """Output folder, checkpoint folder, the resolved config written next to the outputs, the
+    config fingerprint that checkpoints are matched against, and the stage clock."""
+    out = Path(cfg.run.out)
+    ckpt = out / "checkpoint"
+    ckpt.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out / "config.toml", config_to_toml(cfg))
+    timings: dict[str, float] = {}
+    return out, ckpt, _fingerprint(cfg), timings, _StageClock(timings)
+
+
 def run(cfg: Config, *, resume: bool = False) -> dict:
     """Run every stage with a resolved config; returns the report dict (also written to disk).
 
@@ -324,19 +348,7 @@ def run(cfg: Config, *, resume: bool = False) -> dict:
         torch.set_num_threads(cfg.run.threads)
     if cfg.input.source == "carmen":
         return _run_carmen(cfg, resume=resume)
-    out = Path(cfg.run.out)
-    ckpt = out / "checkpoint"
-    ckpt.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out / "config.toml", config_to_toml(cfg))
-    fingerprint = _fingerprint(cfg)
-    timings: dict[str, float] = {}
-    clock = time.perf_counter()
-
-    def lap(stage: str) -> None:
-        nonlocal clock
-        now = time.perf_counter()
-        timings[stage] = now - clock
-        clock = now
+    out, ckpt, fingerprint, timings, lap = _start_run(cfg)
 
     # --- input -------------------------------------------------------------------------
     world, sim_run, telemetry_counts = None, None, None
@@ -508,19 +520,7 @@ def _run_carmen(cfg: Config, *, resume: bool = False) -> dict:
     from torchmap.plots import render_all, save_figure
     from torchmap.report import write_report
 
-    out = Path(cfg.run.out)
-    ckpt = out / "checkpoint"
-    ckpt.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out / "config.toml", config_to_toml(cfg))
-    fingerprint = _fingerprint(cfg)
-    timings: dict[str, float] = {}
-    clock = time.perf_counter()
-
-    def lap(stage: str) -> None:
-        nonlocal clock
-        now = time.perf_counter()
-        timings[stage] = now - clock
-        clock = now
+    out, ckpt, fingerprint, timings, lap = _start_run(cfg)
 
     scans, reader_counts = read_carmen(cfg.input.path)
     if scans.n_scans == 0:
