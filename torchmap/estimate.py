@@ -711,7 +711,10 @@ def fit_map(
         lengthscale: OU kernel length-scale l [grid unit], > 0 (the paper: 3 cells).
         variance: OU kernel signal variance sigma_f^2 [logit^2], > 0 (the paper: 25).
         mean_a11, mean_a22: prior mean of a11, a22 as probabilities in (0, 1); the GRF mean is
-            their logit (the paper: 0.9 -> log 9, 0.99 -> log 99).
+            their logit. The defaults are the paper's (0.9 -> log 9, 0.99 -> log 99); at a
+            converged optimum they turn never-occupied free cells into "low dynamic", because
+            such cells carry no information on a11 (see README "What we found"). The config
+            (``torchmap.config``) and the CLI use 0.5 / 0.5; pass those for Table 2 classes.
         init_a: initial a11 = a22 in (0, 1) (the paper: 0.5).
         max_iter: iteration cap; None = the solver's default (em 200, map 1000 LBFGS
             iterations, paper 800, independent 200).
