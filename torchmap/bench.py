@@ -17,8 +17,8 @@ Sections (issue 6, item 4):
 3. ``scaling``: wall time and peak resident memory (VmHWM of a fresh subprocess per size,
    since tracemalloc does not see torch's allocations) of ``fit_map(solver="em",
    prior="fft")`` as N grows at T = 100 loops; ratios to the smallest size.
-4. ``pipeline``: the share of the fit in a whole ``torchmap.fit`` run (skipped with a note
-   while ``torchmap.fit`` does not exist).
+4. ``pipeline``: stage timings of a whole ``torchmap.fit`` run of the paper config (``--quick``:
+   10 loops, no figures) and the fit's share of the total.
 
 Synthetic problems are drawn from the model itself: a GRF of logits (sampled matrix-free with
 ``FFTGRFPrior``), one Markov chain per cell, noisy log-odds +-(2..6) with the uneven coverage of
@@ -314,11 +314,26 @@ def bench_scaling(sizes: list[int], T: int, *, max_iter: int | None, seed: int =
 # --------------------------------------------------------------------------------------
 # 4. Share of the fit in a whole pipeline run
 # --------------------------------------------------------------------------------------
-def bench_pipeline() -> dict:
-    if importlib.util.find_spec("torchmap.fit") is None:
-        return {"skipped": "torchmap.fit is not present yet; no whole-pipeline run to time"}
-    return {"skipped": "torchmap.fit exists but exposes no timing hook this benchmark knows; "
-                       "read the fit's share from its report's meta['timings']"}
+def bench_pipeline(quick: bool) -> dict:
+    """Stage timings of a whole ``torchmap.fit`` run of the paper config (quick: 10 loops,
+    no figures) and the fit's share of the total."""
+    import tempfile
+
+    from torchmap.config import load_config
+    from torchmap.fit import run
+
+    overrides = ["run.progress=false"] + (["run.loops=10", "run.figures=false"] if quick else [])
+    with tempfile.TemporaryDirectory() as tmp:
+        cfg = load_config(None, overrides + [f"run.out={json.dumps(tmp)}"])
+        report = run(cfg)
+    t = report["timings"]
+    return {
+        "config": "paper" + (" (10 loops, no figures)" if quick else ""),
+        "total [s]": t["total"],
+        "fit [s]": t["fit"],
+        "poses_and_grids [s]": t.get("poses_and_grids"),
+        "fit share of total": t["fit"] / t["total"],
+    }
 
 
 # --------------------------------------------------------------------------------------
@@ -448,7 +463,7 @@ def main(argv: list[str] | None = None) -> dict:
     scaling_iter = 3 if args.quick else 10
     results["scaling"] = (bench_scaling(sizes, 100, max_iter=scaling_iter, seed=args.seed)
                           if "scaling" in sections else skipped)
-    results["pipeline"] = bench_pipeline() if "pipeline" in sections else skipped
+    results["pipeline"] = bench_pipeline(args.quick) if "pipeline" in sections else skipped
     results["wall_s"] = time.perf_counter() - t0
     _report(results)
     if args.json:
