@@ -205,7 +205,7 @@ def _time_to_reach(run: dict, target: float) -> tuple[float | None, int | None]:
 
 
 def bench_solvers(H: int, W: int, T: int, *, paper_max_iter: int, seed: int = 0) -> dict:
-    """Time/iterations of em, map (dense) and em (FFT) to the paper solver's objective.
+    """Time/iterations of em, map (dense) and em, map (FFT) to the paper solver's objective.
 
     Each run stops once it reaches the paper objective (max_iter caps it otherwise).
     """
@@ -219,7 +219,8 @@ def bench_solvers(H: int, W: int, T: int, *, paper_max_iter: int, seed: int = 0)
     out["paper"] = {"time_s": paper["total_s"], "iterations": paper["iterations"], "objective": target}
     for name, fit_kw in [("em_dense", {"solver": "em", "prior": "dense"}),
                          ("map_dense", {"solver": "map", "prior": "dense"}),
-                         ("em_fft", {"solver": "em", "prior": "fft"})]:
+                         ("em_fft", {"solver": "em", "prior": "fft"}),
+                         ("map_fft", {"solver": "map", "prior": "fft"})]:  # the CLI's default
         run = _timed_fit(log_odds, grid, kw, stop_at=target, **fit_kw)
         t_hit, it_hit = _time_to_reach(run, target)
         out[name] = {
