@@ -370,7 +370,7 @@ def _report(results: dict) -> None:
     else:
         rows = [("problem", f"{s['cells']} cells ({s['observed_cells']} observed) x {s['T']} loops"),
                 ("paper: time [s] / iterations", f"{s['paper']['time_s']:.4g} / {s['paper']['iterations']}")]
-        for k in ("em_dense", "map_dense", "em_fft"):
+        for k in ("em_dense", "map_dense", "em_fft", "map_fft"):
             r = s[k]
             rows.append((f"{k}: speedup to paper objective", r["speedup_vs_paper"]))
             rows.append((f"{k}: iterations to paper objective", r["iterations_to_paper_objective"]))
