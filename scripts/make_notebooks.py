@@ -312,6 +312,76 @@ print("observed cells have variance 0:", bool((with_prior.logit_variance[0].nump
 print("bound holds:", bool(np.all(var <= 25.0 * (1 - np.exp(-2 * d / 3.0)) + 1e-9)))'''),
 ]
 
+LIDAR = [
+    ("md", """\
+# 03: a dynamic map from a real lidar log
+
+A CARMEN log (`data/carmen/fhw-corrected.log.gz`, the FHW museum from the Radish data set, 488
+scans of 180 beams with SLAM-corrected poses) through the same estimator: one log-odds grid per
+120 s window (`torchmap.carmen`, the beam model of `torchmap.beam`), the GRF-HMM fit
+(`torchmap.estimate`), and the held-out test of `torchmap.heldout`: every later window is
+predicted from the windows before it only and scored on its own confident cells, against a static
+occupancy grid and the per-cell HMM. Coarse settings (0.5 m cells, every 4th beam, short fits)
+keep it under a minute; `python -m torchmap.fit --config configs/carmen.toml` runs the full one."""),
+    ("code", SETUP + '''
+from pathlib import Path
+
+from torchmap import plots
+from torchmap.carmen import build_window_grids, grid_for_scans, lidar_beam_model, read_carmen, window_indices
+from torchmap.estimate import fit_map
+from torchmap.heldout import heldout_evaluation, plot_heldout_logloss
+
+log = Path("..") / "data" / "carmen" / "fhw-corrected.log.gz"
+scans, counts = read_carmen(log)
+print(f"{scans.pose.shape[0]} scans of {scans.ranges.shape[1]} beams; malformed lines: {counts}")
+fig, ax = plt.subplots(figsize=(4, 6))
+ax.plot(scans.pose[:, 0], scans.pose[:, 1], lw=0.8)
+ax.set_aspect("equal"); ax.set_xlabel("x [m]"); ax.set_ylabel("y [m]"); ax.set_title("corrected laser poses");'''),
+    ("md", """\
+## One log-odds grid per window
+
+Readings at or beyond the 15 m modelling range are free rays with no hit. Each window is one
+time step of every cell's Markov chain; a window that does not see a cell leaves L = 0."""),
+    ("code", '''\
+windows = window_indices(scans.t, window=120.0)
+grid = grid_for_scans(scans, resolution=0.5, margin=15.0)
+model = lidar_beam_model()
+L, stats = build_window_grids(scans, windows, grid, model, beam_step=4)
+print(f"{L.shape[0]} windows on a {grid.shape} grid of {grid.resolution} m; "
+      f"cells observed at least once: {int((L != 0).any(0).sum())}")
+fig, axes = plt.subplots(1, 2, figsize=(8, 5))
+for ax, t in zip(axes, (0, L.shape[0] // 2)):
+    lim = float(L[t].abs().max()) or 1.0
+    ax.imshow(L[t].numpy(), origin="lower", extent=grid.extent, cmap="RdBu_r", vmin=-lim, vmax=lim)
+    ax.set_title(f"window {t}: log-odds")'''),
+    ("md", """\
+## The map of dynamics
+
+The GRF prior has a 1 m length-scale; prior means 0.5 / 0.5 (see the README on why not the
+paper's 0.9 / 0.99)."""),
+    ("code", '''\
+dm = fit_map(L, grid, solver="map", lengthscale=1.0, variance=25.0, mean_a11=0.5, mean_a22=0.5, max_iter=40)
+observed = dm.observed.numpy()
+fig, axes = plt.subplots(1, 3, figsize=(13, 5))
+plots.plot_probability_map(axes[0], dm.stationary().numpy(), grid, hide=~observed, title="stationary occupancy", label="P(occupied)")
+plots.plot_class_map(axes[1], dm.classify().numpy(), grid, title="classes")
+plots.plot_expected_duration(axes[2], dm.expected_duration().numpy(), grid, log=True)
+print(f"{dm.meta['iterations']} LBFGS iterations; {int(observed.sum())} observed cells")'''),
+    ("md", """\
+## Held-out prediction
+
+Parameters are fitted on the first half of the windows; each later window is predicted from
+the windows before it (forward filtering, one transition) and scored on its cells with
+|L| > 2. Lower log-loss is better."""),
+    ("code", '''\
+res = heldout_evaluation(L, grid, fit_kwargs={"lengthscale": 1.0, "mean_a11": 0.5, "mean_a22": 0.5, "max_iter": 30},
+                         grf_solver="map", predictor="bma")
+for name, score in res["heldout"].items():
+    print(f"{name:12s} AUC {score['auc']:.3f}  log-loss {score['logloss']:.3f}  Brier {score['brier']:.3f}  n {score['n']}")
+fig, ax = plt.subplots(figsize=(7, 4))
+plot_heldout_logloss(ax, res["per_window"]);'''),
+]
+
 
 def build(cells) -> nbformat.NotebookNode:
     nb = new_notebook()
@@ -323,7 +393,7 @@ def build(cells) -> nbformat.NotebookNode:
     return nb
 
 
-NOTEBOOKS = {"01_pipeline.ipynb": PIPELINE, "02_prior.ipynb": PRIOR}
+NOTEBOOKS = {"01_pipeline.ipynb": PIPELINE, "02_prior.ipynb": PRIOR, "03_lidar.ipynb": LIDAR}
 
 
 def main() -> None:
