@@ -402,19 +402,27 @@ def run(cfg: Config, *, resume: bool = False) -> dict:
     extra_arrays = {"counts_free": counts_free.numpy(), "counts_occ": counts_occ.numpy(), "labels": pred.numpy()}
     if truth is not None:
         extra_arrays["truth_labels"] = truth.numpy()
+    # Loop 0's poses before and after the loop closure (Figures 10-11), saved so that
+    # `python -m torchmap.plot` can redraw them without re-running anything.
+    mapper = _LoopMapper(cfg, grid)
+    predicted, smoothed = mapper.poses(loops[0], smooth=False), mapper.poses(loops[0])
+    extra_arrays.update(
+        pose_predicted_mean=np.asarray(predicted[0]), pose_predicted_cov=np.asarray(predicted[1]),
+        pose_smoothed_mean=np.asarray(smoothed[0]), pose_smoothed_cov=np.asarray(smoothed[1]),
+    )
+    true_xy = None
+    if sim_run is not None:
+        s0 = loops[0].samples.seq  # sample indices of loop 0 (seq counts samples from 0 in the simulator)
+        true_xy = sim_run.truth.poses[s0.astype(np.int64), :2]
+        extra_arrays["pose_true_xy"] = np.asarray(true_xy)
     _save_map(out / "map.npz", dynmap, **extra_arrays)
     figures = []
     if cfg.run.figures:
-        mapper = _LoopMapper(cfg, grid)
-        true_xy = None
-        if sim_run is not None:
-            s0 = loops[0].samples.seq  # sample indices of loop 0 (seq counts samples from 0 in the simulator)
-            true_xy = sim_run.truth.poses[s0.astype(np.int64), :2]
         history_dict, values = _history(dynmap)
         figures = render_all(
             out / "figures", grid=grid, dynmap=dynmap,
-            counts_free=counts_free, counts_occ=counts_occ, truth_labels=truth,
-            predicted_poses=mapper.poses(loops[0], smooth=False), smoothed_poses=mapper.poses(loops[0]),
+            counts_free=counts_free, counts_occ=counts_occ, truth_labels=truth, labels=pred,
+            predicted_poses=predicted, smoothed_poses=smoothed,
             true_xy=true_xy, traces=traces, table1=table1, history_values=values,
             history_name=history_dict.get("name", "objective"), world=world, mark=cfg.pose.mark[:2],
         )

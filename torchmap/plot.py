@@ -145,6 +145,8 @@ def load_inputs(run_dir: str | os.PathLike, needed: Sequence[str] = tuple(GROUPS
     truth = arrays.get("truth_labels")
     if "dynmap" in needed:
         kw["dynmap"] = dynmap
+        if "labels" in arrays:  # the run's classes, with its own Table 2 thresholds
+            kw["labels"] = arrays["labels"]
     for key in ("counts_free", "counts_occ"):
         if key in needed:
             if key in arrays:
