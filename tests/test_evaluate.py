@@ -178,3 +178,16 @@ def test_free_point_traces_all_free_cell_goes_to_one():
     assert tr["dq_da22"][-1, 0] > 0
     with pytest.raises(ValueError, match="log_odds"):
         free_point_traces(torch.zeros(5))
+
+
+def test_identifiable_cells_hand_case():
+    from torchmap.evaluate import identifiable_cells
+
+    # 1 x 3 cells over 3 loops: a free cell seen once, an object cell seen only while its
+    # object is absent, an object cell seen once while present
+    L = torch.tensor([[[-2.0, -3.0, 0.0]], [[0.0, 0.0, 4.0]], [[0.0, -1.0, 0.0]]])
+    occ = torch.tensor([[[False, False, True]], [[False, True, True]], [[False, False, False]]])
+    truth = torch.tensor([[0, 3, 3]])
+    assert identifiable_cells(L, occ, truth).tolist() == [[True, False, True]]
+    with pytest.raises(ValueError, match="same"):
+        identifiable_cells(L[:2], occ, truth)

@@ -105,7 +105,7 @@ def confusion(pred, truth, mask=None) -> dict:
     return out
 
 
-def evaluate_map(dynmap, truth_labels, thresholds: ClassThresholds | None = None) -> dict:
+def evaluate_map(dynmap, truth_labels, thresholds: ClassThresholds | None = None, *, identifiable=None) -> dict:
     """Confusion blocks of a fitted map: observed cells, unobserved cells and all cells.
 
     Args:
@@ -113,16 +113,45 @@ def evaluate_map(dynmap, truth_labels, thresholds: ClassThresholds | None = None
             loop had L != 0 there (``dynmap.observed``)
         truth_labels: (H, W) int true labels in 0..3
         thresholds: Table 2 thresholds; the paper's by default
+        identifiable: optional (H, W) bool, the observed cells whose true class the data can
+            reveal at all (see :func:`identifiable_cells`); adds the block "identifiable"
     Returns:
-        {"observed": confusion, "unobserved": confusion, "all": confusion}
+        {"observed": confusion, "unobserved": confusion, "all": confusion} (+ "identifiable")
     """
     pred = dynmap.classify(thresholds).cpu()
     observed = torch.as_tensor(dynmap.observed).cpu().to(torch.bool)
-    return {
+    blocks = {
         "observed": confusion(pred, truth_labels, observed),
         "unobserved": confusion(pred, truth_labels, ~observed),
         "all": confusion(pred, truth_labels, None),
     }
+    if identifiable is not None:
+        blocks["identifiable"] = confusion(pred, truth_labels, torch.as_tensor(identifiable).cpu().to(torch.bool) & observed)
+    return blocks
+
+
+def identifiable_cells(log_odds, true_occupancy, truth_labels) -> torch.Tensor:
+    """Observed cells whose true class the observations can reveal at all.
+
+    A cell of an object (truth label != free) that is observed only in loops where its object
+    is absent (typically: behind the object's face, which stops the beam whenever the object is
+    there) looks exactly like free space to any estimator. This mask keeps free cells observed
+    at least once and object cells observed at least once *while occupied*.
+
+    Args:
+        log_odds: (T, H, W) per-loop log-odds (0 = not observed)
+        true_occupancy: (T, H, W) bool true occupancy per loop (the simulator's truth)
+        truth_labels: (H, W) int true labels (0 = free)
+    Returns:
+        (H, W) bool
+    """
+    L = torch.as_tensor(log_odds)
+    occ = torch.as_tensor(true_occupancy).to(torch.bool)
+    if L.shape != occ.shape:
+        raise ValueError(f"log_odds and true_occupancy must have the same (T, H, W) shape, got {tuple(L.shape)} and {tuple(occ.shape)}")
+    seen = L != 0
+    truth = torch.as_tensor(truth_labels)
+    return torch.where(truth == 0, seen.any(0), (seen & occ).any(0))
 
 
 def observation_counts(log_odds) -> tuple[torch.Tensor, torch.Tensor]:

@@ -338,7 +338,7 @@ def run(cfg: Config, *, resume: bool = False) -> dict:
         the content of ``report.json``
     """
     from torchmap.dynmap import FREE, ClassThresholds
-    from torchmap.evaluate import evaluate_map, free_point_traces, observation_counts, table1_free_points
+    from torchmap.evaluate import evaluate_map, free_point_traces, identifiable_cells, observation_counts, table1_free_points
     from torchmap.loops import split_loops
     from torchmap.plots import render_all
     from torchmap.report import write_report
@@ -383,7 +383,12 @@ def run(cfg: Config, *, resume: bool = False) -> dict:
     pred = dynmap.classify(thresholds).cpu()
     counts_free, counts_occ = observation_counts(L)
     truth = sim_run.truth.labels(grid).cpu() if sim_run is not None else None
-    evaluation = evaluate_map(dynmap, truth, thresholds) if truth is not None else {}
+    evaluation = {}
+    if truth is not None:
+        occupancy = sim_run.truth.occupancy(grid).cpu()
+        # the "identifiable" block needs the truth of exactly the loops that were fitted
+        identifiable = identifiable_cells(L, occupancy, truth) if occupancy.shape == L.shape else None
+        evaluation = evaluate_map(dynmap, truth, thresholds, identifiable=identifiable)
     observed = dynmap.observed.cpu()
     candidates = observed & (truth == FREE) if truth is not None else observed
     table1 = table1_free_points(counts_free, counts_occ, cfg.evaluate.table1_targets,

@@ -17,7 +17,7 @@ from torchmap.io import atomic_write_json, atomic_write_text
 
 __all__ = ["write_report", "render_markdown"]
 
-_BLOCKS = ("observed", "unobserved", "all")
+_BLOCKS = ("observed", "unobserved", "all", "identifiable")  # the last one is optional
 
 
 def _fmt(x: Any, digits: int = 3) -> str:
@@ -49,7 +49,9 @@ def render_markdown(report: dict) -> str:
     lines += ["## Classification (the paper's Table 3)", ""]
     lines += [
         "Letter pair = predicted class; T when the truth is the same class, F when not; UN = predicted unknown. "
-        "Accuracy = (TF + TO + TLD + THD) / cells. The paper's row is its whole experiment grid.",
+        "Accuracy = (TF + TO + TLD + THD) / cells. The paper's row is its whole experiment grid. "
+        "'identifiable' (simulated runs) = the observed cells whose class the data can reveal at all: "
+        "free cells, and object cells observed at least once while their object was there.",
         "",
     ]
     header = ["block", *TABLE3_KEYS, "cells", "accuracy"]
