@@ -233,6 +233,12 @@ def bench_solvers(H: int, W: int, T: int, *, paper_max_iter: int, seed: int = 0)
     return out
 
 
+def _fit_only(dynmap) -> float:
+    """Seconds of a fit's prior set-up and optimisation, without its predictive-variance step."""
+    t = dynmap.meta["timings"]
+    return t["setup_s"] + t["solve_s"]
+
+
 def bench_dense_vs_fft(H: int, W: int, T: int, *, n_iter: int, seed: int = 0) -> dict:
     """Dense against FFT prior, both ``fit_map(solver="em")`` for the same ``n_iter`` EM iterations.
 
@@ -251,6 +257,11 @@ def bench_dense_vs_fft(H: int, W: int, T: int, *, n_iter: int, seed: int = 0) ->
     return {
         "cells": H * W, "observed_cells": int(obs.sum()), "T": T, "iterations": n_iter,
         "dense_time_s": dense["total_s"], "fft_time_s": fft["total_s"], "fft_speedup": dense["total_s"] / fft["total_s"],
+        # without the last step (predictive variance: dense eq 67 vs pathwise samples with CG),
+        # i.e. the prior set-up plus the optimisation itself
+        "fft_speedup_fit_only": _fit_only(dense["map"]) / _fit_only(fft["map"]),
+        "dense_variance_s": dense["map"].meta["timings"]["assemble_s"],
+        "fft_variance_s": fft["map"].meta["timings"]["assemble_s"],
         "dense_objective": fd, "fft_objective": ff, "objective_relative_difference": (ff - fd) / abs(fd),
         "max_abs_logit_a11_difference_observed": float((dense["map"].logit_a11 - fft["map"].logit_a11)[obs].abs().max()),
     }
@@ -383,6 +394,8 @@ def _report(results: dict) -> None:
         _print_table(f"dense vs FFT prior, EM, {d['cells']} cells ({d['observed_cells']} observed), {d['iterations']} iterations each", [
             ("FFT speedup (dense time / FFT time)", d["fft_speedup"]),
             ("dense / FFT time [s]", f"{d['dense_time_s']:.4g} / {d['fft_time_s']:.4g}"),
+            ("FFT speedup, set-up + optimisation only", d["fft_speedup_fit_only"]),
+            ("predictive variance, dense / FFT [s]", f"{d['dense_variance_s']:.4g} / {d['fft_variance_s']:.4g}"),
             ("(FFT - dense objective) / |dense|", d["objective_relative_difference"]),
             ("max |logit a11 difference| observed", d["max_abs_logit_a11_difference_observed"])])
     sc = results["scaling"]
