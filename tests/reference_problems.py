@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import torch
 
+from torchmap.bench import coverage_pattern  # noqa: F401  (used below and re-exported)
 from torchmap.grid import Grid
 
 
@@ -58,17 +59,6 @@ class ReferenceProblem:
                 "mean_a11": self.mean_a11, "mean_a22": self.mean_a22}
 
 
-def coverage_pattern(H: int, W: int) -> torch.Tensor:
-    """(H, W) per-loop observation probability: dense left, sparse middle, rare, never right."""
-    cov = torch.zeros(H, W, dtype=torch.float64)
-    c1, c2, c3 = int(0.35 * W), int(0.55 * W), int(0.75 * W)
-    cov[:, :c1] = 0.9
-    cov[:, c1:c2] = 0.12
-    cov[:, c2:c3] = 0.04
-    # an interior hole in the dense block: never observed but surrounded by observed cells
-    r0, r1 = int(0.4 * H), int(0.6 * H)
-    cov[r0:r1, 1 : max(2, c1 - 2)] = 0.0
-    return cov  # columns c3.. are never observed
 
 
 def make_reference_problem(

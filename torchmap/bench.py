@@ -46,14 +46,16 @@ from torchmap.fftprior import FFTGRFPrior
 from torchmap.grf import OUKernel
 from torchmap.grid import Grid
 
-__all__ = ["main", "synthetic_problem", "bench_estep", "bench_solvers", "bench_scaling", "bench_pipeline"]
+__all__ = ["main", "synthetic_problem", "coverage_pattern", "bench_estep", "bench_solvers", "bench_scaling", "bench_pipeline"]
 
 #: Relative tolerance for "reached the same objective".
 OBJECTIVE_RTOL = 1e-6
 
 
-def _coverage(H: int, W: int) -> torch.Tensor:
-    """(H, W) per-loop observation probability: dense left, sparse, rare, never (right), a hole."""
+def coverage_pattern(H: int, W: int) -> torch.Tensor:
+    """(H, W) per-loop observation probability of the synthetic problems: dense on the left
+    (0.9), sparse (0.12), rare (0.04), never on the right quarter, and an interior hole in the
+    dense block (never observed but surrounded by observed cells)."""
     cov = torch.zeros(H, W, dtype=torch.float64)
     c1, c2, c3 = int(0.35 * W), int(0.55 * W), int(0.75 * W)
     cov[:, :c1] = 0.9
@@ -61,7 +63,7 @@ def _coverage(H: int, W: int) -> torch.Tensor:
     cov[:, c2:c3] = 0.04
     r0, r1 = int(0.4 * H), int(0.6 * H)
     cov[r0:r1, 1 : max(2, c1 - 2)] = 0.0
-    return cov
+    return cov  # columns c3.. are never observed
 
 
 def synthetic_problem(
@@ -95,7 +97,7 @@ def synthetic_problem(
     logits = prior.to_logit(torch.randn(2, prior.n, generator=g, dtype=torch.float64))  # (2, n)
     a11, a22 = torch.sigmoid(logits[0]), torch.sigmoid(logits[1])
     occ = torch.rand(n, generator=g, dtype=torch.float64) < (1 - a22) / (2 - a11 - a22)  # stationary start
-    cov = _coverage(H, W).reshape(-1)
+    cov = coverage_pattern(H, W).reshape(-1)
     log_odds = torch.empty(T, n, dtype=torch.float64)
     for t in range(T):  # loop over time, vectorised over cells
         if t > 0:
