@@ -117,7 +117,10 @@ def synthetic_problem(
 # --------------------------------------------------------------------------------------
 def bench_estep(n_cells: int, T: int, n_baseline: int, *, seed: int = 0) -> dict:
     """forward_backward on n_cells chains against a per-cell hmmlearn loop on n_baseline of them."""
-    from hmmlearn import _hmmc
+    try:
+        from hmmlearn import _hmmc
+    except ImportError:  # hmmlearn is a test extra: pip install -e ".[test]"
+        return {"skipped": 'the baseline needs hmmlearn (pip install -e ".[test]")'}
 
     gen = torch.Generator().manual_seed(seed)
     H = max(1, int(math.sqrt(n_cells)))
