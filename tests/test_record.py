@@ -17,6 +17,8 @@ from torchmap.record import RecorderError, main, record
 from torchmap.samples import RobotSamples
 from torchmap.telemetry import encode_samples, quantize_wheel_speed
 
+import waiting  # tests/waiting.py
+
 
 def telemetry(n, seed):
     rng = np.random.default_rng(seed)
@@ -29,12 +31,7 @@ def telemetry(n, seed):
 
 
 def wait_for(predicate, timeout=10.0, what="condition"):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if predicate():
-            return
-        time.sleep(0.02)
-    raise AssertionError(f"timed out waiting for {what}")
+    waiting.wait_for(predicate, timeout, what)
 
 
 def size(path):

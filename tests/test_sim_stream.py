@@ -34,6 +34,8 @@ from torchmap.sim.__main__ import FAULT_KEYS, main as sim_main, parse_faults
 from torchmap.telemetry import (BAD_LINE_KEYS, decode_bytes, encode_samples, quantize_time,
                                 quantize_wheel_speed, read_recording)
 
+import waiting  # tests/waiting.py
+
 SMALL = Path(torchmap.__file__).parent / "configs" / "small.toml"  # paper world, seed 1, sim defaults
 RATE = 200.0  # stream 200x faster than real time: 3 loops of ~13 s each take ~0.2 s
 
@@ -196,12 +198,7 @@ class SocketRelay:
 
 
 def wait_for(predicate, timeout=15.0, what="condition"):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if predicate():
-            return
-        time.sleep(0.02)
-    raise AssertionError(f"timed out waiting for {what}")
+    waiting.wait_for(predicate, timeout, what)
 
 
 def size(path: Path) -> int:
