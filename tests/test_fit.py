@@ -90,3 +90,57 @@ def test_config_typo_fails_before_work(tmp_path, capsys):
     assert main(["--config", str(bad), "--out", str(out)]) == 2
     assert "run.lops" in capsys.readouterr().err
     assert not out.exists()
+
+
+def _world_with_mark(tmp_path, mark, min_straight=10.0):
+    """The paper's world file with its mark moved (written to tmp_path)."""
+    import tomllib
+
+    from torchmap.sim import PAPER_WORLD
+
+    text = Path(PAPER_WORLD).read_text()
+    tree = tomllib.loads(text)
+    old = "mark = [45.0, 25.0]"
+    assert old in text and tree["track"]["mark"] == [45.0, 25.0]
+    text = text.replace(old, f"mark = [{mark[0]}, {mark[1]}]").replace(
+        "min_straight_before_mark = 10.0", f"min_straight_before_mark = {min_straight}")
+    path = tmp_path / f"mark_{mark[0]:g}_{mark[1]:g}.toml"
+    path.write_text(text)
+    return path
+
+
+def test_mark_comes_from_the_world(tmp_path):
+    # A world whose mark is not the config's (45, 25): the smoother must use the world's mark,
+    # and a world-frame mark offset must follow the heading there (issue: a moved mark used to
+    # shift every pose silently).
+    import math
+
+    import torchmap.sim as sim
+    from torchmap.config import ConfigError, load_config
+    from torchmap.fit import _mark_geometry
+
+    moved = _world_with_mark(tmp_path, (50.0, 25.0))
+    cfg = load_config(None, [f"sim.world={json.dumps(str(moved))}"])
+    mark, offset = _mark_geometry(cfg, sim.World.from_toml(moved))
+    assert mark[:2] == (50.0, 25.0) and mark[2] == pytest.approx(-math.pi)
+    assert offset == pytest.approx((-4.75, 0.0, 0.0), abs=1e-12)
+    # On the left side the robot drives up (+y): the head is 4.75 cm ahead, so the offset
+    # is (0, +4.75) in the world frame.
+    up = _world_with_mark(tmp_path, (15.0, 40.0), min_straight=5.0)
+    mark, offset = _mark_geometry(cfg, sim.World.from_toml(up))
+    assert mark == pytest.approx((15.0, 40.0, math.pi / 2), abs=1e-9)
+    assert offset == pytest.approx((0.0, 4.75, 0.0), abs=1e-9)
+    # Without mark_from_world the config's mark must match the world's: an error naming both.
+    cfg = load_config(None, [f"sim.world={json.dumps(str(moved))}", "pose.mark_from_world=false"])
+    with pytest.raises(ConfigError, match=r"pose.mark \[45.0, 25.0.*50.0, 25.0"):
+        _mark_geometry(cfg, sim.World.from_toml(moved))
+
+
+def test_moved_mark_is_a_config_error_before_work(tmp_path, capsys):
+    moved = _world_with_mark(tmp_path, (50.0, 25.0))
+    out = tmp_path / "out"
+    code = main(["--out", str(out), "--quiet", "--set", f"sim.world={json.dumps(str(moved))}",
+                 "--set", "pose.mark_from_world=false"])
+    assert code == 2
+    assert "pose.mark" in capsys.readouterr().err
+    assert not out.exists()

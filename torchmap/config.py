@@ -132,6 +132,11 @@ class PoseConfig:
     beta: float = 2.0  # sigma-point prior knowledge term (paper)
     kappa: float = 0.0  # sigma-point secondary scaling (paper)
     mark: tuple[float, float, float] = (45.0, 25.0, -math.pi)  # pose observed at the mark (x, y, phi)  # [cm, cm, rad] (paper)
+    # Simulated runs take the mark (and the heading there) from the world file, so a world
+    # with its mark elsewhere is mapped with the right poses; pose.mark and a world-frame
+    # pose.mark_offset are then read as stated for pose.mark's heading and rotated to the world's.
+    # false: pose.mark is used and must match the world's mark (a mismatch is a config error).
+    mark_from_world: bool = True  # (ours)
     mark_offset: tuple[float, float, float] = (-4.75, 0.0, 0.0)  # observation offset of eq 89  # [cm, cm, rad] (paper)
     offset_frame: str = "world"  # mark_offset in the world frame (paper, constant) or "body" (rotated by the heading)
     pose_points: str = "merwe1"  # positive-weight point set of the beam mixture, eq 97 (ours; see DESIGN.md)

@@ -89,6 +89,14 @@ def _check_runnable(cfg: Config) -> None:
     """Checks that need the file system or this CLI's scope; still before any work."""
     if cfg.input.source == "sim" and not Path(cfg.sim.world).is_file():
         raise ConfigError(f"sim.world: world file {cfg.sim.world!r} does not exist")
+    if cfg.input.source == "sim":
+        import torchmap.sim as sim
+
+        try:
+            world = sim.World.from_toml(cfg.sim.world)
+        except (ValueError, OSError) as err:
+            raise ConfigError(f"sim.world: {err}") from None
+        _mark_geometry(cfg, world)  # a pose.mark that contradicts the world is an error now
     if cfg.input.source == "telemetry" and not Path(cfg.input.path).is_file():
         raise ConfigError(f"input.path: recording {cfg.input.path!r} does not exist")
     if cfg.input.source == "carmen" and not Path(cfg.input.path).is_file():
@@ -101,6 +109,40 @@ def _check_runnable(cfg: Config) -> None:
     pp = cfg.pose.pose_points
     if not (pp in ("merwe1", "mean") or (pp.isdigit() and int(pp) >= 1)):
         raise ConfigError(f'pose.pose_points must be "merwe1", "mean" or a positive sample count such as "16", got {pp!r}')
+
+
+def _mark_geometry(cfg: Config, world=None) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+    """The pose observed at the mark and the observation offset of eq 80, in the world frame.
+
+    For a simulated run with ``pose.mark_from_world`` (the default) the mark position and the
+    driving direction there come from the world file, and a world-frame ``pose.mark_offset``
+    (stated for the heading of ``pose.mark``: the paper's (-4.75, 0, 0) at -pi) is rotated to
+    the world's heading. Otherwise ``pose.mark`` is used as given; in a simulated run it must
+    then agree with the world (1e-6 cm, 1e-6 rad), or this raises naming both.
+
+    Returns:
+        (mark (x, y, phi), mark_offset (dx, dy, dphi))  # [unit, unit, rad]
+    Raises:
+        ConfigError: ``pose.mark_from_world = false`` and a pose.mark that is not the world's.
+    """
+    mark, offset = tuple(cfg.pose.mark), tuple(cfg.pose.mark_offset)
+    if world is None:
+        return mark, offset
+    wx, wy = (float(v) for v in world.track.mark)
+    wphi = float(world.track.mark_heading)
+    if cfg.pose.mark_from_world:
+        if cfg.pose.offset_frame == "world":
+            turn = wphi - mark[2]
+            c, s = math.cos(turn), math.sin(turn)
+            offset = (c * offset[0] - s * offset[1], s * offset[0] + c * offset[1], offset[2])
+        return (wx, wy, wphi), offset
+    dphi = math.remainder(mark[2] - wphi, 2.0 * math.pi)
+    if abs(mark[0] - wx) > 1e-6 or abs(mark[1] - wy) > 1e-6 or abs(dphi) > 1e-6:
+        raise ConfigError(
+            f"pose.mark {list(mark)} is not the mark of the world {cfg.sim.world!r} ({[wx, wy, wphi]}); "
+            "set pose.mark_from_world = true or give the world's mark"
+        )
+    return mark, offset
 
 
 def _prior_name(cfg: Config) -> str:
@@ -164,7 +206,7 @@ def _grid(cfg: Config, world):
 class _LoopMapper:
     """Smoothed poses and the log-odds grid of one loop, with the config's parameters."""
 
-    def __init__(self, cfg: Config, grid):
+    def __init__(self, cfg: Config, grid, world=None):
         from torchmap.beam import BeamModel, ScanLayout
         from torchmap.irsensor import SharpIR
 
@@ -175,10 +217,11 @@ class _LoopMapper:
         self.layout = ScanLayout.ir_pair(angle=math.radians(cfg.robot.ir_angle_deg), offset=cfg.robot.ir_offset)
         self.sharp = SharpIR(coef=e.sharp_coef, power=e.sharp_power)
         f64 = torch.float64
-        self.mark = torch.tensor(p.mark, dtype=f64)
+        mark, offset = _mark_geometry(cfg, world)
+        self.mark = torch.tensor(mark, dtype=f64)
         self.kw = dict(motion_noise=torch.diag(torch.tensor(p.motion_noise, dtype=f64)),
                        mark_noise=torch.diag(torch.tensor(p.mark_noise, dtype=f64)),
-                       wheel_base=cfg.robot.wheel_base, mark_offset=torch.tensor(p.mark_offset, dtype=f64),
+                       wheel_base=cfg.robot.wheel_base, mark_offset=torch.tensor(offset, dtype=f64),
                        alpha=p.alpha, beta=p.beta, kappa=p.kappa, offset_frame=p.offset_frame)
         self.pose_points = int(p.pose_points) if p.pose_points.isdigit() else p.pose_points
 
@@ -217,7 +260,7 @@ def _bar(iterable, total: int, desc: str, enabled: bool):
     return tqdm(iterable, total=total, desc=desc, leave=False)
 
 
-def _per_loop_grids(cfg, grid, loops, ckpt_dir: Path, fingerprint: str, resume: bool):
+def _per_loop_grids(cfg, grid, loops, ckpt_dir: Path, fingerprint: str, resume: bool, world=None):
     """(T, H, W) log-odds and summed reading counts, resuming from a partial checkpoint."""
     path = ckpt_dir / "grids.npz"
     T = len(loops)
@@ -231,7 +274,7 @@ def _per_loop_grids(cfg, grid, loops, ckpt_dir: Path, fingerprint: str, resume: 
                 done = min(int(z["done"]), T)
                 L[:done] = z["log_odds"][:done]
                 counts = json.loads(str(z["counts"]))
-    mapper = _LoopMapper(cfg, grid)
+    mapper = _LoopMapper(cfg, grid, world)
     for t in _bar(range(done, T), T - done, "loops", cfg.run.progress):
         Lt, stats = mapper.log_odds(loops[t], seed=cfg.run.seed * 100003 + t)
         L[t] = Lt.numpy()
@@ -371,7 +414,7 @@ def run(cfg: Config, *, resume: bool = False) -> dict:
     lap("split_loops")
 
     # --- per-loop grids ----------------------------------------------------------------
-    L, reading_counts, loops_resumed = _per_loop_grids(cfg, grid, loops, ckpt, fingerprint, resume)
+    L, reading_counts, loops_resumed = _per_loop_grids(cfg, grid, loops, ckpt, fingerprint, resume, world)
     lap("poses_and_grids")
 
     # --- fit + predict -----------------------------------------------------------------
@@ -409,7 +452,7 @@ def run(cfg: Config, *, resume: bool = False) -> dict:
         extra_arrays["truth_labels"] = truth.numpy()
     # Loop 0's poses before and after the loop closure (Figures 10-11), saved so that
     # `python -m torchmap.plot` can redraw them without re-running anything.
-    mapper = _LoopMapper(cfg, grid)
+    mapper = _LoopMapper(cfg, grid, world)
     predicted, smoothed = mapper.poses(loops[0], smooth=False), mapper.poses(loops[0])
     extra_arrays.update(
         pose_predicted_mean=np.asarray(predicted[0]), pose_predicted_cov=np.asarray(predicted[1]),
@@ -429,7 +472,7 @@ def run(cfg: Config, *, resume: bool = False) -> dict:
             counts_free=counts_free, counts_occ=counts_occ, truth_labels=truth, labels=pred,
             predicted_poses=predicted, smoothed_poses=smoothed,
             true_xy=true_xy, traces=traces, table1=table1, history_values=values,
-            history_name=history_dict.get("name", "objective"), world=world, mark=cfg.pose.mark[:2],
+            history_name=history_dict.get("name", "objective"), world=world, mark=mapper.mark[:2].tolist(),
         )
     lap("write_outputs")
     history_dict, _ = _history(dynmap)

@@ -106,7 +106,7 @@ def _recompute_poses(run_dir: Path) -> tuple[dict, str | None]:
     loops, _ = split_loops(sim_run.samples)
     if not loops:
         return {}, "the re-simulated run has no loop"
-    mapper = _LoopMapper(cfg, _grid(cfg, world))
+    mapper = _LoopMapper(cfg, _grid(cfg, world), world)
     seq = loops[0].samples.seq.astype(np.int64)  # sample indices of loop 0 (from 0 in the simulator)
     return {
         "predicted_poses": mapper.poses(loops[0], smooth=False),
