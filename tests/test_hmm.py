@@ -170,3 +170,64 @@ def test_log_likelihood_analytic_gradient_for_every_input_including_broadcast():
     # and the value equals the forward-backward likelihood
     fb = forward_backward(log_e.detach(), log_A.detach(), log_p.detach())
     torch.testing.assert_close(log_likelihood(log_e, log_A, log_p).detach(), fb.log_likelihood, rtol=1e-12, atol=1e-12)
+
+
+# --------------------------------------------------------------------------------------
+# baum_welch_update: every output against brute-force enumeration (issue 15)
+# --------------------------------------------------------------------------------------
+def _bw_from_brute_force(log_e, log_A, log_init):
+    """(a11, a22, rho1) of eqs 18-19/62 from the enumerated posterior, with the 0.5 fallback
+    for a state that has no outgoing transition at all in any path of positive probability."""
+    gamma, xi, _ = brute_force(log_e, log_A, log_init)
+    rows = xi.sum(axis=1)
+    a11 = xi[0, 0] / rows[0] if rows[0] > 0 else 0.5
+    a22 = xi[1, 1] / rows[1] if rows[1] > 0 else 0.5
+    return a11, a22, gamma[0, 0]
+
+
+@pytest.mark.parametrize("T", [2, 4, 9])
+def test_baum_welch_update_a11_a22_rho_equal_brute_force(T):
+    gen = torch.Generator().manual_seed(300 + T)
+    log_e, log_A, log_init = random_problem(gen, (6,), T)
+    a11, a22, rho1 = baum_welch_update(forward_backward(log_e, log_A, log_init))
+    for c in range(6):
+        e11, e22, er = _bw_from_brute_force(log_e[c], log_A[c], log_init[c])
+        # a11 and a22 differ from their complements here, so a swapped entry cannot pass
+        assert abs(e22 - 0.5) > 1e-3 and abs(e11 - 0.5) > 1e-3
+        torch.testing.assert_close(a11[c], torch.tensor(e11, dtype=torch.float64), rtol=1e-10, atol=1e-12)
+        torch.testing.assert_close(a22[c], torch.tensor(e22, dtype=torch.float64), rtol=1e-10, atol=1e-12)
+        torch.testing.assert_close(rho1[c], torch.tensor(er, dtype=torch.float64), rtol=1e-10, atol=1e-12)
+
+
+def test_baum_welch_update_zero_row_fallback_equals_brute_force():
+    """A state with no expected outgoing transition gets 0.5; the other row keeps its ratio.
+
+    Cells (T = 3 unless said): 0 never occupied (occupied emission -inf at every t): row 0 is
+    empty, a22 = 1; 1 never free: row 1 empty, a11 = 1; 2 free at t = 0, 1 and free or occupied
+    at t = 2 (occupied only at the last step, which has no outgoing transition): row 0 empty,
+    a22 = xi_11 / (xi_10 + xi_11) strictly between 0 and 1; 3 T = 1: both rows empty.
+    """
+    ninf = float("-inf")
+    A = log_transition_from_logits(torch.tensor(0.7), torch.tensor(-0.4))
+    init = torch.log(torch.tensor([0.35, 0.65]))
+    cases = [
+        (torch.tensor([[ninf, 0.0]] * 3), (0.5, 1.0)),
+        (torch.tensor([[0.0, ninf]] * 3), (1.0, 0.5)),
+        (torch.tensor([[ninf, 0.0], [ninf, 0.0], [-0.3, -1.2]]), None),
+        (torch.tensor([[-0.2, -1.7]]), (0.5, 0.5)),
+    ]
+    for k, (log_e, hand) in enumerate(cases):
+        a11, a22, rho1 = baum_welch_update(forward_backward(log_e, A, init))
+        e11, e22, er = _bw_from_brute_force(log_e, A, init)
+        if hand is not None:
+            assert (e11, e22) == pytest.approx(hand, abs=1e-15), k
+        else:
+            assert e11 == 0.5 and 0.05 < e22 < 0.95, k
+        torch.testing.assert_close(a11, torch.tensor(e11, dtype=torch.float64), rtol=1e-12, atol=1e-14, msg=f"case {k}")
+        torch.testing.assert_close(a22, torch.tensor(e22, dtype=torch.float64), rtol=1e-12, atol=1e-14, msg=f"case {k}")
+        torch.testing.assert_close(rho1, torch.tensor(er, dtype=torch.float64), rtol=1e-12, atol=1e-14, msg=f"case {k}")
+    # batched: the fallback is chosen per cell, not for the whole batch
+    stacked = torch.stack([c[0] for c in cases[:3]])
+    a11, a22, _ = baum_welch_update(forward_backward(stacked, A, init))
+    torch.testing.assert_close(a11[:2], torch.tensor([0.5, 1.0], dtype=torch.float64), rtol=0, atol=1e-14)
+    torch.testing.assert_close(a22[:2], torch.tensor([1.0, 0.5], dtype=torch.float64), rtol=0, atol=1e-14)
