@@ -309,3 +309,51 @@ def test_stack_loops():
         stack_loops([])
     with pytest.raises(ValueError, match="loop 1"):
         stack_loops([a, torch.zeros(4, 3)])
+
+
+def test_sampled_points_spread_as_their_covariance():
+    """n Gaussian pose samples: their mean and spread about the pose mean are the pose's own,
+    entry by entry within 5 Monte Carlo standard errors (issue 15: a wrong square root of the
+    covariance, e.g. ``z @ root`` for ``z @ root^T``, gives diag(eigenvalues) instead)."""
+    g = torch.Generator().manual_seed(15)
+    P, n = 3, 20000
+    mean = torch.tensor([[45.0, 25.0, 0.3], [-3.0, 7.5, -2.0], [0.0, 0.0, 3.1]], dtype=torch.float64)
+    # strongly correlated covariances with eigenvalues far from 1 [cm^2, cm^2, rad^2]
+    A = torch.randn(P, 3, 3, generator=g, dtype=torch.float64)
+    scale = torch.tensor([1.5, 0.8, 0.05], dtype=torch.float64)
+    cov = scale[:, None] * (A @ A.transpose(1, 2)) * scale[None, :]
+    cov = cov.clone()
+    cov[2] = cov[2] * 40.0
+    pts, w = pose_point_set(mean, cov, n, generator=torch.Generator().manual_seed(5))
+    assert pts.shape == (P, n, 3) and pts.dtype == torch.float64
+    torch.testing.assert_close(w, torch.full((P, n), 1.0 / n, dtype=torch.float64), rtol=0, atol=0)
+    d = pts - mean[:, None, :]  # (P, n, 3)
+    emp_mean = d.mean(dim=1)
+    emp_cov = torch.einsum("pki,pkj->pij", d, d) / n  # about the true mean: unbiased for cov
+    var = torch.diagonal(cov, dim1=-2, dim2=-1)  # (P, 3)
+    se_mean = (var / n).sqrt()
+    se_cov = ((var[:, :, None] * var[:, None, :] + cov**2) / n).sqrt()  # sd of one d_i d_j, / sqrt(n)
+    assert float((emp_mean.abs() / se_mean).max()) < 5.0
+    z = (emp_cov - cov).abs() / se_cov
+    assert float(z.max()) < 5.0, float(z.max())
+    # the test can see a wrong root: the off-diagonal entries are many standard errors from 0
+    off = ~torch.eye(3, dtype=torch.bool).expand(P, 3, 3)
+    assert float((cov.abs() / se_cov)[off].max()) > 50.0
+    # seeded: the same generator state gives the same points
+    again, _ = pose_point_set(mean, cov, n, generator=torch.Generator().manual_seed(5))
+    assert torch.equal(again, pts)
+
+
+def test_merwe1_point_set_carries_a_singular_covariance_exactly():
+    """The merwe1 set's weighted mean and covariance equal the input for a rank-1 and a rank-2
+    covariance too (the square root falls back from Cholesky to the eigendecomposition)."""
+    mean = torch.tensor([[1.0, 2.0, 0.5], [-4.0, 0.25, -1.0]], dtype=torch.float64)
+    u = torch.tensor([0.6, -0.3, 0.05], dtype=torch.float64)
+    v = torch.tensor([0.1, 0.4, -0.02], dtype=torch.float64)
+    cov = torch.stack([torch.outer(u, u), torch.outer(u, u) + 2.0 * torch.outer(v, v)])
+    pts, w = pose_point_set(mean, cov, "merwe1")
+    m = (w[..., None] * pts).sum(1)
+    d = pts - mean[:, None, :]
+    c = torch.einsum("pk,pki,pkj->pij", w, d, d)
+    torch.testing.assert_close(m, mean, rtol=0, atol=1e-14)
+    torch.testing.assert_close(c, cov, rtol=0, atol=1e-14)
