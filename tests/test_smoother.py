@@ -214,3 +214,50 @@ def test_bad_input(change, match):
         smooth_loop(
             args.pop("controls"), args.pop("dt"), args.pop("z_start"), args.pop("z_end"), **args
         )
+
+
+def test_start_noise_default_is_mark_noise_and_enters_only_the_prior(seed):
+    """start_noise=None is bit-identical to passing mark_noise; a given start_noise is the prior's covariance."""
+    controls = _circle_controls(50, 0.05, 12.0)
+    z = torch.tensor([45.0, 25.0, -math.pi])
+    kw = dict(motion_noise=PAPER_R, mark_noise=PAPER_Q, wheel_base=W, mark_offset=OFFSET)
+    a = smooth_loop_full(controls, 0.05, z, z, **kw)
+    b = smooth_loop_full(controls, 0.05, z, z, start_noise=PAPER_Q, **kw)
+    for name in ("mean", "cov", "prior_mean", "prior_cov", "gain", "predicted_mark", "predicted_mark_cov"):
+        torch.testing.assert_close(getattr(a, name), getattr(b, name), rtol=0.0, atol=0.0)
+    s0 = torch.diag(torch.tensor([0.03, 1e-3, 1e-4]))
+    pm, pc = predict_loop(controls, 0.05, z, start_noise=s0, **kw)
+    torch.testing.assert_close(pc[0], s0, rtol=0.0, atol=0.0)
+    full = smooth_loop_full(controls, 0.05, z, z, start_noise=s0, **kw)
+    torch.testing.assert_close(full.prior_cov, pc, rtol=0.0, atol=0.0)
+    # The end observation's noise is still mark_noise: P_z = propagated spread + Q.
+    spread = full.predicted_mark_cov - PAPER_Q
+    assert bool((torch.linalg.eigvalsh(spread) > 0).all())
+
+
+def test_start_noise_on_a_linear_model_equals_exact_gaussian_conditioning(seed):
+    """Different start and end noise (two detections at two speeds) against dense conditioning."""
+    K, dt, heading = 30, 0.05, -math.pi
+    v = torch.rand(K) * 7 + 8
+    controls = torch.stack([v, v], dim=-1)
+    R = torch.diag(torch.tensor([3e-3, 1e-3, 0.0]))
+    Q0 = torch.diag(torch.tensor([0.03, 0.001, 0.0]))  # start detection
+    Q1 = torch.diag(torch.tensor([0.01, 0.002, 0.0]))  # end detection
+    z_start = torch.tensor([44.7, 25.0, heading])
+    z_end = torch.tensor([44.7 - float(v.sum()) * dt * math.cos(heading) + 0.2, 25.1, heading])
+    mean, cov = smooth_loop(controls, dt, z_start, z_end, motion_noise=R, mark_noise=Q1, start_noise=Q0,
+                            wheel_base=W, mark_offset=OFFSET)
+    dirs = np.array([math.cos(heading), math.sin(heading)])
+    incr = (v.numpy() * dt)[:, None] * dirs[None, :]
+    ref_mean, ref_cov = _joint_gaussian_posterior(
+        (z_start - OFFSET).numpy()[:2], Q0.numpy()[:2, :2], incr, R.numpy()[:2, :2], Q1.numpy()[:2, :2],
+        (z_end - OFFSET).numpy()[:2],
+    )
+    torch.testing.assert_close(mean[:, :2], torch.from_numpy(ref_mean), rtol=0.0, atol=1e-8)
+    torch.testing.assert_close(cov[:, :2, :2], torch.from_numpy(ref_cov), rtol=0.0, atol=1e-8)
+
+
+def test_bad_start_noise():
+    with pytest.raises(ValueError, match="start_noise"):
+        smooth_loop(torch.ones(5, 2), 0.05, torch.zeros(3), torch.zeros(3), motion_noise=PAPER_R, mark_noise=PAPER_Q,
+                    start_noise=-torch.eye(3), wheel_base=W, mark_offset=OFFSET)

@@ -38,6 +38,39 @@ def _table(header: list[str], rows: list[list[str]]) -> list[str]:
     return out
 
 
+def _pose_consistency_lines(pc: dict | None) -> list[str]:
+    """The "Pose consistency" section from ``extra.pose_consistency`` (torchmap.consistency)."""
+    if not pc:
+        return []
+    lines = ["## Pose consistency", "",
+             f"Mark model `{pc.get('mark_model', '?')}`. An honest covariance has mean NEES 3 (2 for the position), "
+             "95 % / 99 % of the true poses inside the 95 % / 99 % ellipses, and mean loop-closure NIS 3.", ""]
+    pooled = pc.get("pooled")
+    if pooled:
+        per = pc.get("per_loop", {})
+        mean3 = per.get("mean_nees3") or []
+        rows = [["steps (all loops)", str(pooled["n"])],
+                ["mean NEES, pose (3-D)", _fmt(pooled["mean_nees3"])],
+                ["mean NEES, position (2-D)", _fmt(pooled["mean_nees2"])],
+                ["inside the 95 % ellipse, position / pose", f"{_pct(pooled['coverage95_2d'])} / {_pct(pooled['coverage95_3d'])}"],
+                ["inside the 99 % ellipse, position / pose", f"{_pct(pooled['coverage99_2d'])} / {_pct(pooled['coverage99_3d'])}"],
+                ["median position error [unit]", _fmt(pooled["median_position_error"])]]
+        if mean3:
+            rows.append(["per-loop mean NEES (3-D): min / median / max",
+                         f"{_fmt(min(mean3))} / {_fmt(sorted(mean3)[len(mean3) // 2])} / {_fmt(max(mean3))}"])
+        lines += _table(["quantity", "value"], rows) + [""]
+    closure = pc.get("closure")
+    if closure:
+        rows = [["loops", str(closure["loops"])], ["mean NIS (3 when consistent)", _fmt(closure["mean_nis"])],
+                ["fraction above the chi2(3) 95 % quantile", _pct(closure["fraction_above_chi2_95"])]]
+        for key, label in (("innovation_mean", "innovation mean (x, y, phi)"), ("innovation_sd", "innovation sd"),
+                           ("innovation_sd_predicted", "predicted innovation sd")):
+            if key in closure:
+                rows.append([label, ", ".join(f"{v:.4g}" for v in closure[key])])
+        lines += ["Loop closure (no truth needed):", ""] + _table(["quantity", "value"], rows) + [""]
+    return lines
+
+
 def render_markdown(report: dict) -> str:
     """``report.md`` text from the report dict that :func:`write_report` writes as JSON."""
     cfg = report.get("config", {})
@@ -116,6 +149,7 @@ def render_markdown(report: dict) -> str:
             lines += [f"## {title}", ""]
             lines += _table(["quantity", "value"], [[k, _fmt(v)] for k, v in report[key].items() if not isinstance(v, (list, dict))])
             lines += [""]
+    lines += _pose_consistency_lines((report.get("extra") or {}).get("pose_consistency"))
     if report.get("extra"):
         lines += ["## Other", ""]
         lines += _table(["quantity", "value"], [[k, _fmt(v)] for k, v in report["extra"].items() if not isinstance(v, (list, dict))])

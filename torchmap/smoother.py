@@ -11,7 +11,8 @@ and the robot moves by the differential-drive model with additive noise (eq 79)
 The smoother returns ``p(P_k | Z_0, Z_zeta)`` for every pose k = 0..K of the loop as a
 Gaussian, in two passes:
 
-Forward (eqs 82-87). ``P_0 ~ N(z_start - mark_offset, Q)``; each step propagates the 2n + 1
+Forward (eqs 82-87). ``P_0 ~ N(z_start - mark_offset, Q)`` (or ``Q_0 = start_noise`` where
+the start observation has its own noise); each step propagates the 2n + 1
 scaled sigma points of ``N(mean_k, P_k^-)`` through F and adds R to the predicted covariance.
 Adding R is the additive-noise form of the unscented Kalman filter: the noise enters
 linearly, so its exact contribution to the predicted mean is zero and to the covariance is
@@ -226,17 +227,19 @@ def _solve_gain(P_kz: torch.Tensor, P_z: torch.Tensor) -> torch.Tensor:  # noqa:
     return P_kz @ torch.linalg.pinv(P_z, hermitian=True, rtol=PSD_TOL)
 
 
-def _setup(controls, dt, z_start, motion_noise, mark_noise, wheel_base, mark_offset, alpha, beta, kappa, offset_frame):
+def _setup(controls, dt, z_start, motion_noise, mark_noise, wheel_base, mark_offset, alpha, beta, kappa, offset_frame,
+           start_noise=None):
     u, dt_t = _controls_and_dt(controls, dt)
     z0 = _vector3(z_start, "z_start")
     R = _noise(motion_noise, "motion_noise")  # noqa: N806
     Q = _noise(mark_noise, "mark_noise")  # noqa: N806
+    Q0 = Q if start_noise is None else _noise(start_noise, "start_noise")  # noqa: N806
     wb = _wheel_base(wheel_base)
     offset = _vector3(mark_offset, "mark_offset")
     if offset_frame not in OFFSET_FRAMES:
         raise ValueError(f"offset_frame must be one of {OFFSET_FRAMES}, got {offset_frame!r}")
     sp = MerweSigmaPoints(3, alpha, beta, kappa)
-    return u, dt_t, z0, R, Q, wb, offset, sp
+    return u, dt_t, z0, R, Q, Q0, wb, offset, sp
 
 
 def predict_loop(
@@ -252,6 +255,7 @@ def predict_loop(
     beta: float = 2.0,
     kappa: float = 0.0,
     offset_frame: str = "world",
+    start_noise: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Forward prediction only, ``p(P_k | Z_0)`` (eqs 82-87; the paper's Figure 10).
 
@@ -267,6 +271,8 @@ def predict_loop(
         alpha, beta, kappa: sigma-point parameters (eq 84)
         offset_frame: ``"world"`` (paper, constant offset) or ``"body"`` (rotated by the
             heading); see the module docstring.
+        start_noise: optional (3, 3) noise covariance of ``z_start`` (the prior's
+            covariance); None (default) uses ``mark_noise``.
 
     Returns:
         ``(mean (K+1, 3), cov (K+1, 3, 3))`` float64.
@@ -274,10 +280,11 @@ def predict_loop(
     Raises:
         ValueError: no steps, non-finite controls, bad shapes, non-PSD noise covariances.
     """
-    u, dt_t, z0, R, Q, wb, offset, sp = _setup(  # noqa: N806
-        controls, dt, z_start, motion_noise, mark_noise, wheel_base, mark_offset, alpha, beta, kappa, offset_frame
+    u, dt_t, z0, R, Q, Q0, wb, offset, sp = _setup(  # noqa: N806
+        controls, dt, z_start, motion_noise, mark_noise, wheel_base, mark_offset, alpha, beta, kappa, offset_frame,
+        start_noise,
     )
-    return _forward(u, dt_t, _prior_mean(z0, offset, offset_frame), Q, R, wb, sp)
+    return _forward(u, dt_t, _prior_mean(z0, offset, offset_frame), Q0, R, wb, sp)
 
 
 def smooth_loop_full(
@@ -294,19 +301,21 @@ def smooth_loop_full(
     beta: float = 2.0,
     kappa: float = 0.0,
     offset_frame: str = "world",
+    start_noise: torch.Tensor | None = None,
 ) -> SmoothedLoop:
     """Smooth one loop and return every intermediate (see :class:`SmoothedLoop`).
 
     Arguments as :func:`smooth_loop`.
     """
-    u, dt_t, z0, R, Q, wb, offset, sp = _setup(  # noqa: N806
-        controls, dt, z_start, motion_noise, mark_noise, wheel_base, mark_offset, alpha, beta, kappa, offset_frame
+    u, dt_t, z0, R, Q, Q0, wb, offset, sp = _setup(  # noqa: N806
+        controls, dt, z_start, motion_noise, mark_noise, wheel_base, mark_offset, alpha, beta, kappa, offset_frame,
+        start_noise,
     )
     z1 = _vector3(z_end, "z_end")
     n_steps = u.shape[0]
     Wm, Wc = sp.Wm, sp.Wc  # noqa: N806
 
-    prior_mean, prior_cov = _forward(u, dt_t, _prior_mean(z0, offset, offset_frame), Q, R, wb, sp)
+    prior_mean, prior_cov = _forward(u, dt_t, _prior_mean(z0, offset, offset_frame), Q0, R, wb, sp)
 
     # Backward: the sigma points of every P_k^- (k = 0..K), as offsets from their centre,
     # driven noise-free to the loop end. Rows k <= j take control j at time j.
@@ -368,6 +377,7 @@ def smooth_loop(
     beta: float = 2.0,
     kappa: float = 0.0,
     offset_frame: str = "world",
+    start_noise: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Smoothed poses of one loop, ``p(P_k | Z_0, Z_zeta)`` for k = 0..K (eqs 80-96).
 
@@ -378,11 +388,15 @@ def smooth_loop(
         z_start: (3,) mark observation at pose 0 (paper: (45, 25, -pi))  # [unit, unit, rad]
         z_end: (3,) mark observation at pose K
         motion_noise: (3, 3) R per step (paper: diag(1e-5, 1e-5, 5e-5))
-        mark_noise: (3, 3) Q (paper: 8e-6 I); also the covariance of the prior on pose 0
+        mark_noise: (3, 3) Q of the end observation (paper: 8e-6 I); also the covariance
+            of the prior on pose 0 unless ``start_noise`` is given
         wheel_base: W (paper: 8.2 cm)  # [unit]
         mark_offset: (3,) offset of eq 80 (paper: (-4.75, 0, 0))
         alpha, beta, kappa: sigma-point parameters (paper: 1e-5, 2, 0)
         offset_frame: ``"world"`` (paper) or ``"body"``; see the module docstring.
+        start_noise: optional (3, 3) noise covariance of ``z_start``, when the two mark
+            detections differ (e.g. :func:`torchmap.markmodel.mark_observation` at two
+            speeds); None (default) uses ``mark_noise`` for both, as the paper.
 
     Returns:
         ``(mean (K+1, 3), cov (K+1, 3, 3))`` float64; headings continuous, not wrapped.
@@ -404,5 +418,6 @@ def smooth_loop(
         beta=beta,
         kappa=kappa,
         offset_frame=offset_frame,
+        start_noise=start_noise,
     )
     return res.mean, res.cov
