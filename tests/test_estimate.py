@@ -194,7 +194,7 @@ def test_callback_and_resume_equal_an_uninterrupted_run():
                                torch.tensor(straight.history["em"]["history"]), rtol=1e-12, atol=0.0)
     torch.testing.assert_close(resumed.logit_a11, straight.logit_a11, rtol=1e-12, atol=1e-12)
     s = states[-1]
-    assert set(s) == {"solver", "iteration", "w", "rho", "log_rho", "history"} and s["w"].shape[0] == 2
+    assert set(s) == {"solver", "iteration", "w", "rho", "log_rho", "history", "emission"} and s["w"].shape[0] == 2
 
 
 def test_progress_bar_and_meta():
@@ -270,3 +270,58 @@ def test_prior_over_all_cells_gives_the_two_step_answer():
     # this prior object has no predictive_variance: covered unobserved cells say NaN, not 0
     assert bool(torch.isnan(joint.logit_variance[:, ~pr.observed]).all())
     assert float(joint.logit_variance[:, pr.observed].abs().max()) == 0.0
+
+
+def test_paper_solver_halt_at_freezes_the_cells_that_reach_it():
+    """options["halt_at"]: a cell's a11 (a22) stops being searched once it reaches halt_at.
+
+    Oracles: the traces (the value after the iteration that reaches halt_at never changes),
+    the meta counts (the observed cells whose final estimate is >= halt_at), and the same run
+    with halt_at = 1 (never reached, a <= 1 - a_min), in which those cells keep moving.
+    """
+    H, W, T = 4, 4, 30
+    grid = Grid((0.0, 0.0), 1.0, (H, W))
+    L = torch.zeros(T, H, W)
+    L[:, :, :2] = -4.0  # always seen free
+    L[:, :, 2] = 4.0  # always seen occupied (static)
+    L[::3, 1, 1] = 4.0  # cell 5: occupied one loop in three (dynamic)
+    traced = [0, 2, 5]
+    halt = 0.9
+    runs = {h: fit_map(L, grid, solver="paper", max_iter=40, options={"trace_cells": traced, "halt_at": h})
+            for h in (halt, 1.0)}
+    m, free_run = runs[halt], runs[1.0]
+    tr, tr_free = m.history["paper_trace"], free_run.history["paper_trace"]
+    reached = {}
+    for field in ("a11", "a22"):
+        for k, cell in enumerate(traced):
+            seq = tr[field][k]
+            first = next((i for i, a in enumerate(seq) if a >= halt), None)
+            reached[field, cell] = first
+            if first is not None:
+                assert all(a == seq[first] for a in seq[first:]), (field, cell)
+                assert len(set(tr_free[field][k][first:])) > 1, (field, cell)  # the free run moves on
+    assert reached["a22", 0] is not None and reached["a11", 2] is not None  # free and static cells halt
+    assert reached["a11", 5] is None and reached["a22", 5] is None  # the dynamic cell is searched to the end
+    assert m.meta["iterations"] == 40
+    obs = m.observed
+    assert m.meta["n_halted_a11"] == int((m.a11[obs] >= halt).sum()) > 0
+    assert m.meta["n_halted_a22"] == int((m.a22[obs] >= halt).sum()) > 0
+    assert free_run.meta["n_halted_a11"] == free_run.meta["n_halted_a22"] == 0
+    assert float(free_run.a22[obs].max()) >= halt  # it is halting, not the data, that freezes them
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_fit_map_on_cuda_matches_cpu(dtype):
+    """The same fit on a CUDA device against float64 on the CPU (tolerances: float64 1e-6 in a
+    logit, the float32 ones of tests/test_fftprior.py)."""
+    pr = _small_problem()
+    kw = pr.fit_kwargs()
+    cpu = fit_map(pr.log_odds, pr.grid, solver="map", max_iter=2000, tol=1e-14, **kw)
+    for prior in ("dense", "fft"):
+        gpu = fit_map(pr.log_odds.cuda(), pr.grid, solver="map", prior=prior, device="cuda", dtype=dtype,
+                      max_iter=2000, tol=1e-14 if dtype == torch.float64 else None, **kw)
+        assert gpu.logit_a11.device.type == "cuda" and gpu.logit_a11.dtype == dtype
+        atol = 1e-5 if dtype == torch.float64 else 1e-2
+        torch.testing.assert_close(gpu.logit_a11.cpu().double(), cpu.logit_a11, rtol=0, atol=atol, msg=prior)
+        torch.testing.assert_close(gpu.logit_a22.cpu().double(), cpu.logit_a22, rtol=0, atol=atol, msg=prior)

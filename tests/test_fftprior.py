@@ -297,3 +297,113 @@ def test_float32_prior_matches_float64():
     out32 = p32.to_logit(w.to(torch.float32))
     assert out32.dtype == torch.float32
     torch.testing.assert_close(out32.to(DT), p64.to_logit(w), rtol=0.0, atol=1e-4 * math.sqrt(kernel.variance) * 10)
+
+
+# --------------------------------------------------------------------------------------
+# fit_map with the FFT prior against the dense prior's map, float32 against float64 (issue 15)
+# --------------------------------------------------------------------------------------
+# Measured on this problem (6 x 8 cells, 27 observed, 25 loops, solver "map", tol 1e-14): the
+# converged FFT and dense maps differ by at most 5.7e-7 in a logit (observed and predicted cells)
+# and by 4.7e-12 relative in the log posterior. Errors that matter are far larger: a 1 %
+# change of the kernel's length-scale or variance moves the map by 4e-3..6e-3 in a logit, a
+# 2e-4 relative error in the FFT spectrum by 1.8e-4..2.6e-4. LOGIT_ATOL = 1e-5 sits 17x above the
+# measured difference and 18x below the smallest of those.
+LOGIT_ATOL = 1e-5
+
+
+@pytest.fixture(scope="module")
+def converged_pair():
+    """(problem, dense map, FFT map) of one small problem, both solved to convergence in float64."""
+    from reference_problems import make_reference_problem
+    from torchmap.estimate import fit_map
+
+    old = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)  # module fixtures run before the per-test default
+    try:
+        pr = make_reference_problem(6, 8, T=25, seed=1)
+        kw = pr.fit_kwargs()
+        dense = fit_map(pr.log_odds, pr.grid, solver="map", prior="dense", max_iter=3000, tol=1e-14, **kw)
+        fft = fit_map(pr.log_odds, pr.grid, solver="map", prior="fft", max_iter=3000, tol=1e-14, **kw)
+    finally:
+        torch.set_default_dtype(old)
+    return pr, dense, fft
+
+
+def test_fit_map_fft_prior_equals_the_dense_map_at_convergence(converged_pair):
+    pr, dense, fft = converged_pair
+    obs = pr.observed
+    assert 0 < int(obs.sum()) < obs.numel()  # some cells are predicted, not estimated
+    assert dense.meta["converged"] and fft.meta["converged"] and fft.meta["prior"] == "fft"
+    # estimated (observed) and predicted (unobserved) cells alike: the joint MAP is the two-step answer
+    for name in ("logit_a11", "logit_a22"):
+        torch.testing.assert_close(getattr(fft, name), getattr(dense, name), rtol=0.0, atol=LOGIT_ATOL, msg=name)
+    # the maps really are fitted: far from the prior mean and from each other's complement
+    assert float((dense.logit_a11 - fft.meta["mean_logit_a11"]).abs().max()) > 0.5
+    f_d, f_f = dense.history["map"]["history"][-1], fft.history["map"]["history"][-1]
+    assert abs(f_f - f_d) / abs(f_d) < 1e-10, (f_f, f_d)
+    torch.testing.assert_close(fft.classify(), dense.classify(), rtol=0, atol=0)
+    # variance: 0 where estimated; elsewhere the prior's own pathwise estimate (same seed), which
+    # lies within 5 Monte Carlo standard errors of the dense eq 67 (measured: 2.6 at most)
+    assert float(fft.logit_variance[:, obs].abs().max()) == 0.0
+    prior = FFTGRFPrior(pr.grid, OUKernel(pr.lengthscale, pr.variance), 0.0)  # what prior="fft" builds
+    v = prior.predictive_variance(obs.reshape(-1)).reshape(pr.grid.shape)
+    torch.testing.assert_close(fft.logit_variance[0][~obs], v[~obs], rtol=0, atol=0)
+    torch.testing.assert_close(fft.logit_variance[1], fft.logit_variance[0], rtol=0, atol=0)
+    se = prior.last_variance.std_error.reshape(pr.grid.shape)
+    z = (fft.logit_variance[0] - dense.logit_variance[0]).abs()[~obs] / se[~obs]
+    assert float(z.max()) < 5.0, float(z.max())
+
+
+# float32 against float64 on the same problem, same solver: measured at most 2.0e-3 (dense) and
+# 1.4e-3 (FFT) in a logit, 4.4e-4 / 3.0e-4 in a11 or a22, 8e-7 relative in the log posterior, and
+# (dense) 2.3e-7 in the predictive variance. Tolerances: 5x the measured error.
+F32_LOGIT_ATOL, F32_PROB_ATOL, F32_OBJECTIVE_RTOL, F32_VARIANCE_ATOL = 1e-2, 2e-3, 5e-6, 1.2e-6
+
+
+@pytest.mark.parametrize("prior", ["dense", "fft"])
+def test_fit_map_float32_matches_float64(converged_pair, prior):
+    from torchmap.estimate import fit_map
+
+    pr, dense, fft = converged_pair
+    ref = {"dense": dense, "fft": fft}[prior]
+    m32 = fit_map(pr.log_odds, pr.grid, solver="map", prior=prior, dtype=torch.float32, max_iter=3000,
+                  **pr.fit_kwargs())
+    assert m32.meta["dtype"] == "float32" and m32.meta["converged"]
+    for name in ("logit_a11", "logit_a22", "rho", "logit_variance"):
+        assert getattr(m32, name).dtype == torch.float32, name
+    for name in ("logit_a11", "logit_a22"):
+        torch.testing.assert_close(getattr(m32, name).double(), getattr(ref, name), rtol=0, atol=F32_LOGIT_ATOL, msg=name)
+    torch.testing.assert_close(m32.a11.double(), ref.a11, rtol=0, atol=F32_PROB_ATOL)
+    torch.testing.assert_close(m32.a22.double(), ref.a22, rtol=0, atol=F32_PROB_ATOL)
+    f64, f32 = ref.history["map"]["history"][-1], m32.history["map"]["history"][-1]
+    assert abs(f32 - f64) / abs(f64) < F32_OBJECTIVE_RTOL, (f32, f64)
+    if prior == "dense":  # (the FFT variance is a Monte Carlo estimate whose draws depend on the dtype)
+        torch.testing.assert_close(m32.logit_variance.double(), ref.logit_variance, rtol=0, atol=F32_VARIANCE_ATOL)
+
+
+def test_float32_spectrum_is_float64_to_float32_round_off():
+    """The float32 prior's spectrum and its two products (to_logit, cov_matvec) against float64.
+
+    Measured: 1.7e-6 absolute in to_logit (1.9e-7 of the largest |field|), 1.9e-7 relative in
+    cov_matvec, for l = 30 and l = 3 cells. Tolerance 2e-6 relative (10x): an error of 2e-4 in the
+    spectrum (issue 15) fails it by a factor 100.
+    """
+    rtol = 2e-6
+    gen = torch.Generator().manual_seed(33)
+    grid = Grid((0.0, 0.0), 1.0, (9, 7))
+    for lengthscale in (30.0, 3.0):
+        kernel = OUKernel(lengthscale, 25.0)
+        p64 = FFTGRFPrior(grid, kernel, 1.5)
+        p32 = FFTGRFPrior(grid, kernel, 1.5, dtype=torch.float32)
+        assert p32.torus_shape == p64.torus_shape and p32.eigenvalues.dtype == torch.float32
+        lam = p64.eigenvalues
+        torch.testing.assert_close(p32.eigenvalues.double(), lam, rtol=0, atol=1.2e-7 * float(lam.abs().max()))
+        torch.testing.assert_close(p32._sqrt_lam.double(), lam.sqrt(), rtol=0, atol=1.2e-7 * float(lam.sqrt().max()))
+        w = torch.randn(2, p64.n, generator=gen, dtype=DT)
+        f64 = p64.to_logit(w) - 1.5
+        out32 = p32.to_logit(w.to(torch.float32))
+        assert out32.dtype == torch.float32
+        torch.testing.assert_close(out32.double() - 1.5, f64, rtol=0, atol=rtol * float(f64.abs().max()))
+        v = torch.randn(3, grid.n_cells, generator=gen, dtype=DT)
+        c64 = p64.cov_matvec(v)
+        torch.testing.assert_close(p32.cov_matvec(v.float()).double(), c64, rtol=0, atol=rtol * float(c64.abs().max()))
