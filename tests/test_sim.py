@@ -384,3 +384,57 @@ def test_scalar_step_equals_the_motion_model(seed):
     ref = diff_drive_step(torch.from_numpy(pose), torch.from_numpy(wheel), 0.05, 8.2)
     got = torch.tensor([_diff_drive_scalar(*pp, *ww, 0.05, 8.2) for pp, ww in zip(pose.tolist(), wheel.tolist())])
     torch.testing.assert_close(got, ref, rtol=0, atol=1e-12)
+
+
+# --- every shipped world -------------------------------------------------------------------
+WORLD_FILES = sorted(PAPER_WORLD.parent.glob("*.toml"))
+
+
+@pytest.mark.parametrize("path", WORLD_FILES, ids=[p.stem for p in WORLD_FILES])
+def test_every_world_file_runs_and_every_object_is_seen(path):
+    """Each world in configs/worlds/: it loads, its grid holds every object, the robot keeps to
+    the track (within 2 cm) for 3 loops, and every object is hit by an IR beam within the
+    paper's 20 cm range in every loop in which it is present (and never while absent). Objects
+    absent from loops 0-2 (slow periods starting absent) are checked in a second run of the
+    same world with every start state flipped."""
+    max_range = 20.0  # [cm] the paper's IR range (configs/paper.toml sensor.max_range)
+    world = World.from_toml(path)
+    assert world.n_objects > 0 and world.grid is not None
+    g = world.grid
+    x0, y0 = g.origin
+    x1, y1 = x0 + g.shape[1] * g.resolution, y0 + g.shape[0] * g.resolution
+    for o in world.objects:
+        if o.shape == "circle":
+            lo, hi = np.asarray(o.center) - o.radius, np.asarray(o.center) + o.radius
+        else:
+            lo, hi = np.min(o.vertices, axis=0), np.max(o.vertices, axis=0)
+        assert x0 <= lo[0] and hi[0] <= x1 and y0 <= lo[1] and hi[1] <= y1, f"object {o.id} leaves the grid"
+    assert not world.inside(world.track.points).any(), "an object covers the track"
+    flipped = World([WorldObject(id=o.id, shape=o.shape, period=o.period, start_present=not o.start_present,
+                                 vertices=o.vertices, center=o.center, radius=o.radius) for o in world.objects],
+                    world.track, grid=world.grid, high_dynamic_max_period=world.high_dynamic_max_period)
+    ever_present = np.zeros(world.n_objects, dtype=bool)
+    for w in (world, flipped):
+        tr = simulate(w, loops=3, seed=0).truth
+        assert world.track.distance(tr.poses[:, :2]).max() < 2.0, "the robot left the track"
+        for k, o in enumerate(w.objects):
+            hit = ((tr.hit_object == o.id) & (tr.ranges < max_range)).any(axis=1)  # (N,) either sensor
+            loops_hit = np.unique(tr.loop_index[hit])
+            present = np.flatnonzero(tr.presence[:, k])
+            np.testing.assert_array_equal(loops_hit, present, err_msg=f"{path.name}: object {o.id} (hit loops vs present loops)")
+            ever_present[k] |= present.size > 0
+    assert ever_present.all()
+
+
+@pytest.mark.parametrize("path", [p for p in WORLD_FILES if p != PAPER_WORLD], ids=lambda p: p.stem)
+def test_world_truth_classes_agree_with_table2(path):
+    """A chain switching every p loops has a11 = a22 = 1 - 1/p; Table 2 calls both > 0.85 low
+    dynamic. Our worlds (not the paper's replica, whose classes are the paper's) label a period
+    high dynamic exactly when 1 - 1/p < 0.85, and avoid periods 6-10 where that is too close
+    to call."""
+    world = World.from_toml(path)
+    for o, code in zip(world.objects, world.truth_classes()):
+        if o.period == 0:
+            continue
+        assert not 6 <= o.period <= 10, f"object {o.id}: period {o.period} is too close to Table 2's 0.85"
+        assert (code == 3) == (1.0 - 1.0 / o.period < 0.85), f"object {o.id}: period {o.period}, class {code}"
