@@ -26,6 +26,7 @@ from torchmap.grid import Grid
 __all__ = [
     "traverse",
     "traverse_steps",
+    "traverse_entries",
     "BeamModel",
     "BeamReadings",
     "ScanLayout",
@@ -183,6 +184,43 @@ def traverse_steps(grid: Grid, start: torch.Tensor, end: torch.Tensor) -> tuple[
     flat = table[q]  # (B, E+1), -1 outside the grid
     flat.masked_fill_(torch.arange(E + 1, device=device) > n_events[:, None], -1)  # past the end cell
     return flat, n_events
+
+
+def traverse_entries(grid: Grid, start: torch.Tensor, end: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`traverse_steps` plus where the segment enters each slot's cell.
+
+    The entry parameter of slot s is the parameter in [0, 1] along the segment of the s-th
+    grid-line crossing (0 for the start cell), so ``entry * length`` is the distance from the
+    start at which the segment enters that cell. A forward sensor model compares a range
+    reading with these distances: the reading of an obstacle is the distance to the *entry*
+    of the first occupied cell, not a point inside it (see ``HIT_RULES`` in torchmap.loopgrid).
+
+    Args:
+        grid: the grid
+        start: (B, 2) world start points  # [unit]
+        end: (B, 2) world end points  # [unit]
+    Returns:
+        flat: (B, E+1) int64 as :func:`traverse_steps`
+        n_events: (B,) int64 as :func:`traverse_steps`
+        entry: (B, E+1) float entry parameter of each slot; +inf past ``n_events``
+    """
+    flat, n_events = traverse_steps(grid, start, end)
+    x0, y0 = grid.origin
+    r = grid.resolution
+    gx0, gy0 = (start[:, 0] - x0) / r, (start[:, 1] - y0) / r
+    gx1, gy1 = (end[:, 0] - x0) / r, (end[:, 1] - y0) / r
+    _, _, _, tx = _axis_crossings(gx0, gx1, grid.W)
+    _, _, _, ty = _axis_crossings(gy0, gy1, grid.H)
+    # Both lists are sorted with +inf padding, so the first n_events of their merged sort are
+    # the crossings in traversal order (ties: equal parameters, whatever the corner rule).
+    merged = torch.sort(torch.cat([tx, ty], dim=1), dim=1).values  # (B, Kx + Ky)
+    E = flat.shape[1] - 1
+    entry = torch.full(flat.shape, math.inf, dtype=start.dtype, device=start.device)
+    entry[:, 0] = 0.0
+    k = min(E, merged.shape[1])
+    entry[:, 1 : k + 1] = merged[:, :k]
+    entry.masked_fill_(torch.arange(E + 1, device=start.device) > n_events[:, None], math.inf)
+    return flat, n_events, entry
 
 
 # --------------------------------------------------------------------------------------

@@ -302,8 +302,9 @@ def build_window_grids(
     *,
     beam_step: int = 1,
     scan_chunk: int = 256,
+    hit_rule: str = "end",
 ) -> tuple[torch.Tensor, dict]:
-    """One log-odds grid per time window, with the corrected poses taken as exact.
+    """One log-odds grid (and hit / pass counts) per time window, corrected poses taken as exact.
 
     Every scan of window k is traced through ``model`` by :func:`torchmap.loopgrid.loop_log_odds`
     with no pose covariance (``pose_points="mean"``) and the laser at the pose itself (mount
@@ -318,17 +319,19 @@ def build_window_grids(
         model: the beam model (metres)
         beam_step: use every ``beam_step``-th beam (1 = all)
         scan_chunk: scans traced at once
+        hit_rule: which cell a hit is attributed to (:data:`torchmap.loopgrid.HIT_RULES`)
     Returns:
         log_odds: (T, H, W) float64, 0 where a window did not observe a cell
         stats: dict: ``n_scans`` list of T scan counts, ``n_beams`` beams per scan used,
             ``readings`` beam-reading counts summed over the log (``readings``, ``valid``,
             ``hits``, ``no_return``, ``nan``, ``negative``, ``below_min``, see
             :meth:`BeamModel.readings`), ``observations`` (T, H, W) int64 number of readings
-            whose rays touched each cell in each window
+            whose rays touched each cell in each window, ``hits`` and ``passes`` (T, H, W)
+            float64 counts (the evidence of :class:`torchmap.evidence.Evidence`)
     Raises:
         ValueError: on a bad ``beam_step`` / ``scan_chunk`` or an index outside the scans.
     """
-    from torchmap.loopgrid import loop_log_odds
+    from torchmap.loopgrid import loop_evidence
 
     if int(beam_step) != beam_step or beam_step < 1:
         raise ValueError(f"beam_step must be a positive integer, got {beam_step!r}")
@@ -340,16 +343,20 @@ def build_window_grids(
     H, W = grid.shape
     out = torch.zeros(len(windows), H, W, dtype=torch.float64)
     observations = torch.zeros(len(windows), H, W, dtype=torch.int64)
+    hits = torch.zeros(len(windows), H, W, dtype=torch.float64)
+    passes = torch.zeros(len(windows), H, W, dtype=torch.float64)
     readings: Counter = Counter()
     for k, idx in enumerate(windows):
         idx = torch.as_tensor(idx, dtype=torch.int64)
         if idx.numel() and (int(idx.min()) < 0 or int(idx.max()) >= scans.n_scans):
             raise ValueError(f"windows[{k}] holds indices outside [0, {scans.n_scans})")
         for chunk in torch.split(idx, int(scan_chunk)):
-            L, st = loop_log_odds(
-                grid, scans.pose[chunk], None, ranges_all[chunk], angles, mounts, model, pose_points="mean"
-            )
-            out[k] += L
+            ev = loop_evidence(grid, scans.pose[chunk], None, ranges_all[chunk], angles, mounts, model,
+                               pose_points="mean", hit_rule=hit_rule)
+            st = ev.stats
+            out[k] += ev.log_odds
+            hits[k] += ev.hits
+            passes[k] += ev.passes
             observations[k] += st["observations"].reshape(H, W)
             for key in _READING_KEYS:
                 readings[key] += int(st[key])
@@ -358,5 +365,7 @@ def build_window_grids(
         "n_beams": int(angles.shape[0]),
         "readings": {key: int(readings[key]) for key in _READING_KEYS},
         "observations": observations,
+        "hits": hits,
+        "passes": passes,
     }
     return out, stats

@@ -39,6 +39,7 @@ __all__ = [
     "RobotConfig",
     "SensorConfig",
     "PoseConfig",
+    "EmissionConfig",
     "GridConfig",
     "PriorConfig",
     "FitConfig",
@@ -122,6 +123,28 @@ class SensorConfig:
     sharp_power: float = -1.058  # exponent of the power law (public datasheet fit)
     adc_vref: float = 3.3  # mbed LPC1768 ADC reference  # [V] (hardware)
     adc_bits: int = 12  # mbed LPC1768 ADC resolution  # [bit] (hardware)
+    # Which cell a hit reading is attributed to: "end" (paper: the cell holding the end point)
+    # or "entry" (ours: the cell whose entry along the ray is nearest the reading, the first
+    # occupied cell of a forward model; removes the half-cell bias towards the sensor).
+    hit_rule: str = "end"
+    # The closing mark sample of a loop is also the first sample of the next loop, read in the
+    # next loop's world (sim/run.py): false (ours) uses it in the next loop only; true counts it
+    # in both (the project's behaviour before, which lets a loop see the next loop's objects).
+    use_closing_sample: bool = False
+
+
+@dataclass
+class EmissionConfig:
+    # The observation model (torchmap.emission) mapped onto fit_map(emission=..., emission_options=...).
+    # "paper": the fixed log-odds of sensor.p_* (eqs 26-31). "learned" (ours): per-step hit and
+    # pass counts with hit rates q_occ, q_free learned in the same objective as the chains.
+    # "counts_fixed": the same counts model with the rates held at init_q_*.
+    model: str = "paper"
+    init_q_occ: float = 0.5  # starting p(a reading that reaches an occupied cell stops there) (ours)
+    init_q_free: float = 0.01  # starting p(... a free cell) (ours)
+    prior_occ: tuple[float, float] = (1.0, 1.0)  # Beta (a, b) prior of q_occ; (1, 1) is flat (ours)
+    prior_free: tuple[float, float] = (1.0, 1.0)  # Beta (a, b) prior of q_free (ours)
+    every: int = 10  # "map" solver: LBFGS iterations between emission updates (ours)
 
 
 @dataclass
@@ -137,9 +160,29 @@ class PoseConfig:
     # pose.mark_offset are then read as stated for pose.mark's heading and rotated to the world's.
     # false: pose.mark is used and must match the world's mark (a mismatch is a config error).
     mark_from_world: bool = True  # (ours)
+    # Diagnostic (simulated runs only): map with the simulator's true poses and zero covariance,
+    # to measure how much of the map's error the poses cause (README ablation "oracle poses").
+    oracle_poses: bool = False  # (ours)
     mark_offset: tuple[float, float, float] = (-4.75, 0.0, 0.0)  # observation offset of eq 89  # [cm, cm, rad] (paper)
     offset_frame: str = "world"  # mark_offset in the world frame (paper, constant) or "body" (rotated by the heading)
     pose_points: str = "merwe1"  # positive-weight point set of the beam mixture, eq 97 (ours; see DESIGN.md)
+    # The mark observation (torchmap.markmodel). "fixed" is the paper: z = pose.mark and
+    # Q = pose.mark_noise at both loop ends. "detection" (ours) models how the mark is seen:
+    # the flag comes at the first sample after the sensors cross the line, so the pose lies
+    # past the mark by U[0, v dt] along the heading (v, dt from the loop's commands and
+    # timestamps: bias v dt / 2, variance (v dt)^2 / 12), plus the line follower's spread
+    # across the track and in heading below; pose.mark_noise is then unused.
+    mark_model: str = "detection"  # "detection" or "fixed" (paper) (ours)
+    # Defaults measured on the simulator's line follower: RMS about the nominal mark pose of the
+    # wheel-axis centre over 1000 detections (10 seeds x 100 loops, paper world, 12 cm/s, 20 Hz):
+    # across 0.0342 cm (sd 0.0322 +- 0.0007 around a mean of -0.011), heading 0.0113 rad (sd
+    # 0.0112 +- 0.0003). With offset_frame = "body" give the sensors' spread instead (~0.066 cm).
+    mark_cross_sd: float = 0.034  # cross-track sd at the mark  # [cm] (ours, measured in the simulator)
+    mark_heading_sd: float = 0.0113  # heading sd at the mark  # [rad] (ours, measured in the simulator)
+    # A loop starting at sequence number 0 (the recording's first sample: the robot was put
+    # down on the mark, as the simulator does) has no detection lag at its start: z = pose.mark,
+    # Q = diag(cross_sd^2, cross_sd^2, heading_sd^2). Detection model only.
+    mark_start_placed: bool = True  # (ours)
 
 
 @dataclass
@@ -222,6 +265,7 @@ class Config:
     robot: RobotConfig = field(default_factory=RobotConfig)
     sensor: SensorConfig = field(default_factory=SensorConfig)
     pose: PoseConfig = field(default_factory=PoseConfig)
+    emission: EmissionConfig = field(default_factory=EmissionConfig)
     grid: GridConfig = field(default_factory=GridConfig)
     prior: PriorConfig = field(default_factory=PriorConfig)
     fit: FitConfig = field(default_factory=FitConfig)
@@ -407,6 +451,15 @@ def validate(cfg: Config) -> Config:
     need(e.sharp_power < 0, "sensor.sharp_power", "a negative exponent")
     need(e.adc_vref > 0, "sensor.adc_vref", "a positive voltage")
     need(1 <= e.adc_bits <= 16, "sensor.adc_bits", "an integer in [1, 16]")
+    need(e.hit_rule in ("end", "entry"), "sensor.hit_rule", '"end" or "entry"')
+    need(not cfg.pose.oracle_poses or cfg.input.source == "sim", "pose.oracle_poses", "false unless input.source is \"sim\"")
+    em = cfg.emission
+    need(em.model in ("paper", "learned", "counts_fixed"), "emission.model", '"paper", "learned" or "counts_fixed"')
+    need(0 < em.init_q_free < em.init_q_occ < 1, "emission.init_q_free", "a probability below emission.init_q_occ (0 < q_free < q_occ < 1)")
+    for name in ("prior_occ", "prior_free"):
+        need(all(v >= 1 and finite(v) for v in getattr(em, name)), f"emission.{name}", "Beta parameters (a, b) >= 1")
+    need(em.every >= 1, "emission.every", "an integer >= 1")
+    need(em.model == "paper" or cfg.fit.solver != "paper", "emission.model", '"paper" when fit.solver is "paper"')
     p = cfg.pose
     need(all(v > 0 for v in p.motion_noise) and finite(p.motion_noise), "pose.motion_noise", "three positive variances")
     need(all(v > 0 for v in p.mark_noise) and finite(p.mark_noise), "pose.mark_noise", "three positive variances")
@@ -415,6 +468,9 @@ def validate(cfg: Config) -> Config:
     need(finite(p.mark) and finite(p.mark_offset), "pose.mark", "three finite numbers")
     need(p.pose_points != "", "pose.pose_points", "the name of a point set")
     need(p.offset_frame in ("world", "body"), "pose.offset_frame", '"world" or "body"')
+    need(p.mark_model in ("detection", "fixed"), "pose.mark_model", '"detection" or "fixed" (the paper)')
+    need(p.mark_cross_sd >= 0 and finite(p.mark_cross_sd), "pose.mark_cross_sd", "a finite length >= 0")
+    need(p.mark_heading_sd >= 0 and finite(p.mark_heading_sd), "pose.mark_heading_sd", "a finite angle >= 0 [rad]")
     g = cfg.grid
     need(finite(g.origin), "grid.origin", "two finite numbers")
     need(g.resolution > 0 and finite(g.resolution), "grid.resolution", "a positive length")

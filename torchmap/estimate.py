@@ -40,6 +40,8 @@ from torch.nn.functional import logsigmoid
 
 from torchmap import grf, hmm
 from torchmap.dynmap import DynamicMap
+from torchmap.emission import EMISSIONS, FixedLogOdds, LearnedHitRate
+from torchmap.evidence import Evidence
 from torchmap.grid import Grid
 from torchmap.monitor import ConvergenceMonitor
 
@@ -142,7 +144,7 @@ def register_prior(name: str, builder: Callable) -> None:
 @dataclass
 class _Problem:
     grid: Grid
-    log_emission: torch.Tensor  # (n_obs, T, 2) normalised log emissions of the observed cells
+    emission: object  # torchmap.emission model over the observed cells (log_emission() -> (n_obs, T, 2))
     obs_cells: torch.Tensor  # (n_obs,) int64 flat indices of the observed cells
     mean_logit: torch.Tensor  # (2,) prior mean logits of a11, a22
     init_logit: float  # logit(init_a)
@@ -253,15 +255,17 @@ def _solve_independent(p: _Problem) -> _Solution:
     _pop_options(p.options, {}, "independent")
     max_iter = 200 if p.max_iter is None else p.max_iter
     tol = 1e-9 if p.tol is None else p.tol
-    n = p.log_emission.shape[0]
+    n = p.obs_cells.numel()
+    em = p.emission
     l11 = torch.full((n,), p.init_logit, dtype=p.dtype, device=p.device)
     l22 = l11.clone()
     log_rho = torch.full((n, 2), math.log(0.5), dtype=p.dtype, device=p.device)
     monitor = ConvergenceMonitor(tol=tol, max_iter=max_iter, name="log_likelihood", roundoff_rtol=_roundoff(p))
     bar = _bar(p, max_iter, "independent EM")
     while True:
-        fb = hmm.forward_backward(p.log_emission, hmm.log_transition_from_logits(l11, l22), log_rho, full_gamma=False)
-        converged = monitor.report(fb.log_likelihood.sum())
+        fb = hmm.forward_backward(em.log_emission(), hmm.log_transition_from_logits(l11, l22), log_rho,
+                                  full_gamma=em.learned)
+        converged = monitor.report(fb.log_likelihood.sum() + em.log_prior())
         if bar is not None:
             bar.update(1)
             bar.set_postfix(objective=monitor.history[-1])
@@ -274,6 +278,7 @@ def _solve_independent(p: _Problem) -> _Solution:
         l11 = _logit_from_counts(fb.xi[:, 0, 0], fb.xi[:, 0, 1])
         l22 = _logit_from_counts(fb.xi[:, 1, 1], fb.xi[:, 1, 0])
         log_rho = _log_rho_from_gamma(fb.gamma)
+        em.update(fb.gamma[..., 0])  # closed-form emission M-step (no-op for the paper's model)
         rho1 = torch.exp(log_rho[:, 0])
         if p.callback is not None:
             p.callback({"solver": "independent", "iteration": monitor.iter, "logit": torch.stack([l11, l22]),
@@ -331,6 +336,10 @@ def _check_state(p: _Problem, solver: str, n_rho: int) -> tuple[torch.Tensor, to
             raise ValueError(f"state['log_rho'] must have shape ({n_rho}, 2), got {tuple(log_rho.shape)}")
     else:
         log_rho = torch.log(torch.stack([rho, 1.0 - rho], dim=-1))
+    if isinstance(s.get("emission"), dict) and p.emission.learned:
+        if s["emission"].get("name") != p.emission.state()["name"]:
+            raise ValueError(f"state['emission'] is a {s['emission'].get('name')!r} model, the fit uses {p.emission.state()['name']!r}")
+        p.emission.load_state(s["emission"])
     return w.clone(), log_rho.clone(), ConvergenceMonitor.from_dict(s["history"])
 
 
@@ -364,7 +373,8 @@ def _solve_em(p: _Problem) -> _Solution:
     opts = _pop_options(p.options, {"mstep_max_iter": 50}, "em")
     max_iter = 200 if p.max_iter is None else p.max_iter
     tol = 1e-10 if p.tol is None else p.tol
-    n_obs = p.log_emission.shape[0]
+    n_obs = p.obs_cells.numel()
+    em = p.emission
     resumed = _check_state(p, "em", n_obs)
     if resumed is None:
         w = _initial_w(p)
@@ -382,9 +392,9 @@ def _solve_em(p: _Problem) -> _Solution:
         with torch.no_grad():
             l_obs = _field_logits(p, w)[:, p.obs_pos]  # (2, n_obs)
             fb = hmm.forward_backward(
-                p.log_emission, hmm.log_transition_from_logits(l_obs[0], l_obs[1]), log_rho, full_gamma=False
+                em.log_emission(), hmm.log_transition_from_logits(l_obs[0], l_obs[1]), log_rho, full_gamma=em.learned
             )
-            objective = fb.log_likelihood.sum() - 0.5 * (w * w).sum()
+            objective = fb.log_likelihood.sum() + em.log_prior() - 0.5 * (w * w).sum()
         converged = monitor.report(objective)
         if bar is not None:
             bar.update(1)
@@ -394,6 +404,7 @@ def _solve_em(p: _Problem) -> _Solution:
         # M-step. rho has a closed form (eq 62); the fields maximise eqs 57-58 jointly (they are
         # independent, so one LBFGS run on the concatenated w is the same as two).
         log_rho = _log_rho_from_gamma(fb.gamma)
+        em.update(fb.gamma[..., 0])  # emission M-step (closed form; exact, so F cannot drop)
         xi = fb.xi
 
         def q_fn(w_):
@@ -412,7 +423,7 @@ def _solve_em(p: _Problem) -> _Solution:
         else:
             n_rejected += 1
         if p.callback is not None:
-            p.callback(_em_state("em", w, log_rho, monitor))
+            p.callback(_em_state("em", w, log_rho, monitor, em))
     if bar is not None:
         bar.close()
     l = _field_logits(p, w).detach()
@@ -422,7 +433,7 @@ def _solve_em(p: _Problem) -> _Solution:
     )
 
 
-def _em_state(solver: str, w: torch.Tensor, log_rho: torch.Tensor, monitor: ConvergenceMonitor) -> dict:
+def _em_state(solver: str, w: torch.Tensor, log_rho: torch.Tensor, monitor: ConvergenceMonitor, emission) -> dict:
     """Checkpoint: plain tensors and lists (torch.save-, npz- and, via .tolist(), JSON-able)."""
     return {
         "solver": solver,
@@ -431,6 +442,7 @@ def _em_state(solver: str, w: torch.Tensor, log_rho: torch.Tensor, monitor: Conv
         "rho": torch.exp(log_rho[:, 0]).detach().cpu().clone(),
         "log_rho": log_rho.detach().cpu().clone(),  # exact resume (rho alone loses ulps)
         "history": monitor.to_dict(),
+        "emission": emission.state(),
     }
 
 
@@ -442,12 +454,24 @@ def _solve_map(p: _Problem) -> _Solution:
 
     rho is free (no prior), so this maximises the same F as "em" (whose eq 62 update is rho's
     exact maximiser given the posterior). One monitor entry per LBFGS iteration.
+
+    With a learned emission the emission parameters are updated in blocks: every
+    ``emission_every`` LBFGS iterations one forward-backward pass gives the state posteriors
+    and the emission takes its closed-form M-step (an exact EM step in those parameters, so
+    F cannot drop), after which LBFGS restarts its curvature history (the function changed).
+
+    Options:
+        emission_every (int, 10): LBFGS iterations between emission updates.
     """
-    _pop_options(p.options, {}, "map")
+    opts = _pop_options(p.options, {"emission_every": 10}, "map")
+    every = int(opts["emission_every"])
+    if every < 1:
+        raise ValueError(f"options['emission_every'] must be >= 1, got {every}")
     max_iter = 1000 if p.max_iter is None else p.max_iter
     tol = 1e-12 if p.tol is None else p.tol
-    n_obs = p.log_emission.shape[0]
+    n_obs = p.obs_cells.numel()
     n_w = p.prior.n
+    em = p.emission
     resumed = _check_state(p, "map", n_obs)
     if resumed is None:
         w = _initial_w(p)
@@ -459,16 +483,24 @@ def _solve_map(p: _Problem) -> _Solution:
         monitor.tol, monitor.max_iter = tol, max_iter
 
     x = torch.cat([w.reshape(-1), logit_rho]).detach().requires_grad_(True)
+    log_em = em.log_emission()
 
-    def objective(x_):
+    def parts(x_):
         w_ = x_[: 2 * n_w].reshape(2, n_w)
         l_ = _field_logits(p, w_)[:, p.obs_pos]
-        return map_objective(p.log_emission, l_[0], l_[1], x_[2 * n_w :], w_)
+        return w_, l_, x_[2 * n_w :]
 
-    opt = torch.optim.LBFGS(
-        [x], lr=1.0, max_iter=1, max_eval=30, history_size=30, line_search_fn="strong_wolfe",
-        tolerance_grad=1e-12, tolerance_change=1e-15,
-    )
+    def objective(x_):
+        w_, l_, lr_ = parts(x_)
+        return map_objective(log_em, l_[0], l_[1], lr_, w_) + em.log_prior()
+
+    def new_optimiser():
+        return torch.optim.LBFGS(
+            [x], lr=1.0, max_iter=1, max_eval=30, history_size=30, line_search_fn="strong_wolfe",
+            tolerance_grad=1e-12, tolerance_change=1e-15,
+        )
+
+    opt = new_optimiser()
 
     def closure():
         opt.zero_grad()
@@ -481,8 +513,19 @@ def _solve_map(p: _Problem) -> _Solution:
     if monitor.iter == 0:
         with torch.no_grad():
             converged = monitor.report(objective(x))
+    since_update = 0
     while not monitor.stop:
+        if em.learned and since_update == every:
+            with torch.no_grad():
+                _, l_, lr_ = parts(x)
+                log_init = _log_initial(logsigmoid(lr_), logsigmoid(-lr_))
+                fb = hmm.forward_backward(log_em, hmm.log_transition_from_logits(l_[0], l_[1]), log_init)
+            em.update(fb.gamma[..., 0])
+            log_em = em.log_emission()
+            opt = new_optimiser()
+            since_update = 0
         opt.step(closure)  # one LBFGS iteration (direction + strong-Wolfe line search)
+        since_update += 1
         with torch.no_grad():
             converged = monitor.report(objective(x))
         if bar is not None:
@@ -491,7 +534,8 @@ def _solve_map(p: _Problem) -> _Solution:
         if p.callback is not None:
             xd = x.detach()
             lr = xd[2 * n_w :]
-            p.callback(_em_state("map", xd[: 2 * n_w].reshape(2, n_w), _log_initial(logsigmoid(lr), logsigmoid(-lr)), monitor))
+            p.callback(_em_state("map", xd[: 2 * n_w].reshape(2, n_w), _log_initial(logsigmoid(lr), logsigmoid(-lr)),
+                                 monitor, em))
     if bar is not None:
         bar.close()
     xd = x.detach()
@@ -552,7 +596,10 @@ def _solve_paper(p: _Problem) -> _Solution:
         raise ValueError('prior: the "paper" solver needs the dense prior (prior="dense")')
     max_iter = 800 if p.max_iter is None else p.max_iter
     tol = 0.0 if p.tol is None else p.tol
-    n_obs = p.log_emission.shape[0]
+    if p.emission.learned:
+        raise ValueError('emission: the "paper" solver uses the paper\'s fixed emission (emission="paper")')
+    n_obs = p.obs_cells.numel()
+    log_emission = p.emission.log_emission()
     halt_at, a_min = float(opts["halt_at"]), float(opts["a_min"])
     trace_cells = [int(c) for c in opts["trace_cells"]]
     if len(trace_cells) > 4:
@@ -598,7 +645,7 @@ def _solve_paper(p: _Problem) -> _Solution:
     while True:
         with torch.no_grad():
             la = logit(a)
-            fb = hmm.forward_backward(p.log_emission, hmm.log_transition_from_logits(la[0], la[1]), log_rho, full_gamma=False)
+            fb = hmm.forward_backward(log_emission, hmm.log_transition_from_logits(la[0], la[1]), log_rho, full_gamma=False)
             u = (p.prior.whiten(la - mu[:, None]) ** 2).sum()
             converged = monitor.report(fb.log_likelihood.sum() - 0.5 * u)
             xi = fb.xi
@@ -658,6 +705,30 @@ SOLVERS: dict[str, Callable] = {
 # --------------------------------------------------------------------------------------
 # The public entry point
 # --------------------------------------------------------------------------------------
+def _build_emission(name: str, opts: dict, log_odds: torch.Tensor, counts, obs_cells: torch.Tensor, grid: Grid):
+    """The emission model over the observed cells (rows in ``obs_cells`` order)."""
+    T = log_odds.shape[0]
+    if name == "paper":
+        if opts:
+            raise ValueError(f'emission_options: the "paper" emission takes none, got {sorted(opts)}')
+        return FixedLogOdds(log_odds.reshape(T, -1)[:, obs_cells].T)
+    known = {"classes", "init", "prior_occ", "prior_free"}
+    unknown = set(opts) - known
+    if unknown:
+        raise ValueError(f"emission_options: unknown key(s) {sorted(unknown)}; known: {sorted(known)}")
+    classes = opts.get("classes")
+    n_classes = None
+    if classes is not None:
+        classes = torch.as_tensor(classes).to(device=log_odds.device, dtype=torch.int64)
+        if tuple(classes.shape) != tuple(grid.shape):
+            raise ValueError(f"emission_options['classes'] must be an (H, W) = {grid.shape} int map, got {tuple(classes.shape)}")
+        n_classes = int(classes.max()) + 1
+        classes = classes.reshape(-1)[obs_cells]
+    hits, passes = (c.reshape(T, -1)[:, obs_cells].T for c in counts)
+    kw = {k: tuple(float(v) for v in opts[k]) for k in ("init", "prior_occ", "prior_free") if k in opts}
+    return LearnedHitRate(hits, passes, classes, n_classes=n_classes, fixed=(name == "counts_fixed"), **kw)
+
+
 def _probability(name: str, value) -> float:
     try:
         v = float(value)
@@ -679,7 +750,7 @@ def _positive(name: str, value) -> float:
 
 
 def fit_map(
-    log_odds: torch.Tensor,
+    evidence,
     grid: Grid,
     *,
     solver: str = "em",
@@ -697,15 +768,18 @@ def fit_map(
     callback: Callable[[dict], None] | None = None,
     state: dict | None = None,
     options: dict | None = None,
+    emission: str = "paper",
+    emission_options: dict | None = None,
 ) -> DynamicMap:
-    """Estimate the Markov-chain field from per-loop log-odds grids.
+    """Estimate the Markov-chain field from per-step evidence (or per-loop log-odds grids).
 
     Observed cells (at least one loop with L != 0) are estimated by the chosen solver; with the
     dense prior the others are then predicted by GP regression on the observed cells' logits
     (eqs 66-67, 71) and get their predictive variance.
 
     Args:
-        log_odds: (T, H, W) per-loop log-odds, T >= 2, finite; 0 = not observed in that loop.
+        evidence: a :class:`~torchmap.evidence.Evidence` (per-step hits, passes and log-odds),
+            or a (T, H, W) tensor of per-loop log-odds (0 = not observed in that loop), T >= 2, finite.
         grid: the Grid, ``grid.shape == (H, W)``; its resolution and the length-scale share a unit.
         solver: a key of ``SOLVERS``: "em" (default), "map", "paper", "independent".
         lengthscale: OU kernel length-scale l [grid unit], > 0 (the paper: 3 cells).
@@ -732,6 +806,13 @@ def fit_map(
         state: a state from ``callback`` to resume from ("em", "map").
         options: solver-specific settings (see each solver's docstring), e.g. for "paper":
             {"trace_cells": [c1, c2, c3, c4], "halt_at": 0.995}; for "em": {"mstep_max_iter": 50}.
+        emission: the observation model (:mod:`torchmap.emission`): "paper" (the fixed
+            log-odds of the evidence, eqs 26-31), "learned" (hit rates per state learned in the
+            same objective; needs evidence with hits and passes) or "counts_fixed" (the same
+            model with the rates held at ``emission_options["init"]``).
+        emission_options: for "learned" / "counts_fixed": ``classes`` ((H, W) int64 emission
+            class of every cell, default one class), ``init`` ((q_occ, q_free), default
+            (0.5, 0.01)), ``prior_occ`` / ``prior_free`` (Beta (a, b), default flat).
     Returns:
         DynamicMap with ``meta`` = {solver, prior, kernel, mean_a11, mean_a22, mean_logit_a11,
         mean_logit_a22, init_a, iterations, converged, n_observed, T, timings [s], ...} and
@@ -762,17 +843,29 @@ def fit_map(
     if callback is not None and not callable(callback):
         raise ValueError("callback must be callable (state) -> None")
     device = torch.device("cpu") if device is None else torch.device(device)
-    log_odds = torch.as_tensor(log_odds)
     H, W = grid.shape
-    if log_odds.ndim != 3 or tuple(log_odds.shape[1:]) != (H, W):
-        raise ValueError(f"log_odds must have shape (T, H, W) = (T, {H}, {W}), got {tuple(log_odds.shape)}")
+    if emission not in EMISSIONS:
+        raise ValueError(f"emission must be one of {EMISSIONS}, got {emission!r}")
+    if emission_options is not None and not isinstance(emission_options, dict):
+        raise ValueError(f"emission_options must be None or a dict, got {type(emission_options).__name__}")
+    if isinstance(evidence, Evidence):
+        if evidence.grid.shape != (H, W):
+            raise ValueError(f"evidence is on a {evidence.grid.shape} grid, grid is {(H, W)}")
+        log_odds, counts = evidence.log_odds, (evidence.hits, evidence.passes) if evidence.has_counts else None
+    else:
+        log_odds, counts = torch.as_tensor(evidence), None
+        if log_odds.ndim != 3 or tuple(log_odds.shape[1:]) != (H, W):
+            raise ValueError(f"log_odds must have shape (T, H, W) = (T, {H}, {W}), got {tuple(log_odds.shape)}")
+        if not (log_odds.is_floating_point() or log_odds.dtype in (torch.int32, torch.int64, torch.int16)):
+            raise ValueError(f"log_odds must be a real tensor, got dtype {log_odds.dtype}")
     if log_odds.shape[0] < 2:
         raise ValueError(f"log_odds must hold at least two loops (T >= 2), got T = {log_odds.shape[0]}")
-    if not (log_odds.is_floating_point() or log_odds.dtype in (torch.int32, torch.int64, torch.int16)):
-        raise ValueError(f"log_odds must be a real tensor, got dtype {log_odds.dtype}")
     log_odds = log_odds.to(device=device, dtype=dtype)
     if not torch.isfinite(log_odds).all():
         raise ValueError("log_odds must be finite (no NaN or inf); use 0 for 'not observed'")
+    if emission != "paper" and counts is None:
+        raise ValueError(f'emission "{emission}" needs evidence with hits and passes (a torchmap.evidence.Evidence '
+                         "built with counts), not log-odds alone")
     T = log_odds.shape[0]
     opts = dict(options or {})
 
@@ -786,12 +879,16 @@ def fit_map(
             n_faked_cells = int(fake.any(dim=0).sum())
             log_odds = torch.where(fake, torch.zeros_like(log_odds), log_odds)
 
-    observed = (log_odds != 0).any(dim=0)  # (H, W)
+    seen = log_odds != 0
+    if counts is not None:
+        counts = tuple(c.to(device=device, dtype=dtype) for c in counts)
+        seen = seen | (counts[0] + counts[1] > 0)
+    observed = seen.any(dim=0)  # (H, W)
     obs_cells = torch.nonzero(observed.reshape(-1)).squeeze(-1)  # (n_obs,)
     n_obs = int(obs_cells.numel())
     if n_obs == 0:
         raise ValueError("log_odds has no observed cell (every entry is 0); at least one L != 0 is needed")
-    log_emission = hmm.log_emission_from_log_odds(log_odds.reshape(T, -1)[:, obs_cells].T)  # (n_obs, T, 2)
+    emission_model = _build_emission(emission, dict(emission_options or {}), log_odds, counts, obs_cells, grid)
     kernel = grf.OUKernel(lengthscale=lengthscale, variance=variance)
     mean_logit = torch.tensor(
         [math.log(mean_a11) - math.log1p(-mean_a11), math.log(mean_a22) - math.log1p(-mean_a22)], dtype=dtype, device=device
@@ -826,7 +923,7 @@ def fit_map(
             raise ValueError("prior.to_logit must map w (2, n) to a zero-mean field (2, n_points) (to_logit(0) = 0)")
 
     problem = _Problem(
-        grid=grid, log_emission=log_emission, obs_cells=obs_cells, mean_logit=mean_logit,
+        grid=grid, emission=emission_model, obs_cells=obs_cells, mean_logit=mean_logit,
         init_logit=math.log(init_a) - math.log1p(-init_a), kernel=kernel, prior=prior_obj, obs_pos=obs_pos,
         max_iter=max_iter, tol=tol, progress=progress, callback=callback, state=state, options=opts,
         dtype=dtype, device=device,
@@ -884,6 +981,7 @@ def fit_map(
     }
     if solver == "paper":
         meta["n_faked_cells"] = n_faked_cells
+    meta["emission"] = emission_model.state()
     meta.update({k: v for k, v in sol.extra.items() if k != "w"})
     return DynamicMap(
         grid=grid,

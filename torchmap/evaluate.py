@@ -139,7 +139,8 @@ def identifiable_cells(log_odds, true_occupancy, truth_labels) -> torch.Tensor:
     at least once and object cells observed at least once *while occupied*.
 
     Args:
-        log_odds: (T, H, W) per-loop log-odds (0 = not observed)
+        log_odds: (T, H, W) per-loop log-odds (0 = not observed), or the (T, H, W) bool mask of
+            cells reached in each loop (``Evidence.seen``)
         true_occupancy: (T, H, W) bool true occupancy per loop (the simulator's truth)
         truth_labels: (H, W) int true labels (0 = free)
     Returns:

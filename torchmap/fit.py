@@ -206,6 +206,8 @@ def _grid(cfg: Config, world):
 class _LoopMapper:
     """Smoothed poses and the log-odds grid of one loop, with the config's parameters."""
 
+    truth_poses = None  # (N, 3) the simulator's true poses when mapping with pose.oracle_poses
+
     def __init__(self, cfg: Config, grid, world=None):
         from torchmap.beam import BeamModel, ScanLayout
         from torchmap.irsensor import SharpIR
@@ -233,23 +235,79 @@ class _LoopMapper:
         with np.errstate(divide="ignore"):
             return torch.as_tensor(self.sharp.distance(volts), dtype=torch.float64)
 
-    def poses(self, loop, smooth: bool = True):
-        from torchmap.smoother import predict_loop, smooth_loop
+    def observations(self, loop):
+        """The loop's two mark observations under ``pose.mark_model`` (torchmap.markmodel)."""
+        from torchmap.markmodel import loop_mark_observations
+
+        p = self.cfg.pose
+        return loop_mark_observations(self.mark, loop.controls, loop.dt, model=p.mark_model,
+                                      mark_noise=self.kw["mark_noise"], cross_sd=p.mark_cross_sd,
+                                      heading_sd=p.mark_heading_sd,
+                                      placed_start=p.mark_start_placed and loop.start_seq == 0)
+
+    def poses(self, loop, smooth: bool = True, full: bool = False):
+        """(mean (K+1, 3), cov (K+1, 3, 3)) of the loop; ``full``: the SmoothedLoop and the end observation."""
+        from torchmap.smoother import predict_loop, smooth_loop, smooth_loop_full
 
         u = torch.as_tensor(loop.controls, dtype=torch.float64)
         dt = torch.as_tensor(loop.dt, dtype=torch.float64)
+        obs = self.observations(loop)
+        kw = dict(self.kw, mark_noise=obs.end_noise, start_noise=obs.start_noise)
+        if full:
+            return smooth_loop_full(u, dt, obs.z_start, obs.z_end, **kw), obs.z_end
         if smooth:
-            return smooth_loop(u, dt, self.mark, self.mark, **self.kw)
-        return predict_loop(u, dt, self.mark, **self.kw)
+            return smooth_loop(u, dt, obs.z_start, obs.z_end, **kw)
+        return predict_loop(u, dt, obs.z_start, **kw)
 
-    def log_odds(self, loop, seed: int):
-        from torchmap.loopgrid import loop_log_odds
+    def consistency(self, loops, truth_poses=None) -> dict:
+        """Is the pose covariance honest? (torchmap.consistency; JSON-ready)
+
+        Args:
+            loops: the loops to smooth again (about 0.1 s each)
+            truth_poses: (N, 3) true pose per sample (a simulated run's ``truth.poses``,
+                indexed by ``seq``), or None for a real robot
+
+        Returns:
+            ``{"mark_model", "closure": loop-closure NIS and innovations}`` plus, with the
+            truth, ``"pooled"`` (NEES, ellipse coverage, median position error over every
+            step) and ``"per_loop"`` lists.
+        """
+        from torchmap.consistency import closure_nis, closure_summary, loop_consistency, pooled_consistency
+        from torchmap.motion import wrap_angle
+
+        per_loop, nis, innovations, covs = [], [], [], []
+        for loop in loops:
+            res, z_end = self.poses(loop, full=True)
+            nu = z_end - res.predicted_mark
+            nu[2] = wrap_angle(nu[2])
+            nis.append(closure_nis(nu, res.predicted_mark_cov))
+            innovations.append(nu)
+            covs.append(res.predicted_mark_cov)
+            if truth_poses is not None:
+                truth = torch.as_tensor(np.asarray(truth_poses)[loop.samples.seq.astype(np.int64)], dtype=torch.float64)
+                per_loop.append(loop_consistency(res.mean, res.cov, truth))
+        out = {"mark_model": self.cfg.pose.mark_model,
+               "closure": closure_summary(nis, torch.stack(innovations), torch.stack(covs))}
+        if per_loop:
+            out.update(pooled_consistency(per_loop))
+        return out
+
+    def evidence(self, loop, seed: int):
+        """The loop's LoopEvidence (hits, passes, the paper's log-odds) at its smoothed poses."""
+        from torchmap.loopgrid import loop_evidence
 
         mean, cov = self.poses(loop)
+        if self.truth_poses is not None:  # pose.oracle_poses: the simulator's truth, known exactly
+            mean = torch.as_tensor(np.asarray(self.truth_poses)[loop.samples.seq.astype(np.int64)], dtype=torch.float64)
+            cov = None
+        ranges = self.ranges(loop)
+        if not self.cfg.sensor.use_closing_sample:
+            # The closing mark sample opens the next loop (and is read in its world): one loop only.
+            mean, ranges = mean[:-1], ranges[:-1]
+            cov = None if cov is None else cov[:-1]
         gen = torch.Generator().manual_seed(seed)  # only used by a sampled pose point set
-        L, stats = loop_log_odds(self.grid, mean, cov, self.ranges(loop), self.layout.beam_angles,
-                                 self.layout.mounts, self.model, pose_points=self.pose_points, generator=gen)
-        return L, stats
+        return loop_evidence(self.grid, mean, cov, ranges, self.layout.beam_angles, self.layout.mounts, self.model,
+                             pose_points=self.pose_points, hit_rule=self.cfg.sensor.hit_rule, generator=gen)
 
 
 def _bar(iterable, total: int, desc: str, enabled: bool):
@@ -260,33 +318,51 @@ def _bar(iterable, total: int, desc: str, enabled: bool):
     return tqdm(iterable, total=total, desc=desc, leave=False)
 
 
-def _per_loop_grids(cfg, grid, loops, ckpt_dir: Path, fingerprint: str, resume: bool, world=None):
-    """(T, H, W) log-odds and summed reading counts, resuming from a partial checkpoint."""
+def _per_loop_grids(cfg, grid, loops, ckpt_dir: Path, fingerprint: str, resume: bool, world=None, truth_poses=None):
+    """The run's Evidence (per-loop hits, passes and log-odds) and summed reading counts,
+    resuming from a partial checkpoint."""
+    from torchmap.evidence import Evidence
+
     path = ckpt_dir / "grids.npz"
     T = len(loops)
     H, W = grid.shape
-    L = np.zeros((T, H, W), dtype=np.float64)
+    arrays = {name: np.zeros((T, H, W), dtype=np.float64) for name in ("log_odds", "hits", "passes")}
     counts: dict[str, int] = {}
     done = 0
     if resume and path.is_file():
         with np.load(path, allow_pickle=False) as z:
-            if str(z["fingerprint"]) == fingerprint and z["log_odds"].shape[1:] == (H, W):
+            if str(z["fingerprint"]) == fingerprint and z["log_odds"].shape[1:] == (H, W) and "hits" in z:
                 done = min(int(z["done"]), T)
-                L[:done] = z["log_odds"][:done]
+                for name, a in arrays.items():
+                    a[:done] = z[name][:done]
                 counts = json.loads(str(z["counts"]))
     mapper = _LoopMapper(cfg, grid, world)
+    mapper.truth_poses = truth_poses if cfg.pose.oracle_poses else None
     for t in _bar(range(done, T), T - done, "loops", cfg.run.progress):
-        Lt, stats = mapper.log_odds(loops[t], seed=cfg.run.seed * 100003 + t)
-        L[t] = Lt.numpy()
+        ev = mapper.evidence(loops[t], seed=cfg.run.seed * 100003 + t)
+        arrays["log_odds"][t], arrays["hits"][t], arrays["passes"][t] = ev.log_odds.numpy(), ev.hits.numpy(), ev.passes.numpy()
         for k in ("readings", "valid", "hits", "no_return", "nan", "negative", "below_min"):
-            counts[k] = counts.get(k, 0) + int(stats.get(k, 0))
+            counts[k] = counts.get(k, 0) + int(ev.stats.get(k, 0))
         if (t + 1) % _CHECKPOINT_LOOPS_EVERY == 0 or t + 1 == T:
-            atomic_savez(path, log_odds=L[: t + 1], done=np.int64(t + 1), fingerprint=np.array(fingerprint),
-                         counts=np.array(json.dumps(counts)))
-    return torch.from_numpy(L), counts, done
+            atomic_savez(path, **{k: a[: t + 1] for k, a in arrays.items()}, done=np.int64(t + 1),
+                         fingerprint=np.array(fingerprint), counts=np.array(json.dumps(counts)))
+    meta = {"source": cfg.input.source, "unit": cfg.input.unit, "step": "loop", "hit_rule": cfg.sensor.hit_rule,
+            "pose_points": cfg.pose.pose_points}
+    evidence = Evidence(grid, torch.from_numpy(arrays["log_odds"]), torch.from_numpy(arrays["hits"]),
+                        torch.from_numpy(arrays["passes"]), meta)
+    return evidence, counts, done
 
 
-def _fit(cfg, grid, L, ckpt_dir: Path, fingerprint: str, resume: bool, prior=None):
+def _emission_kwargs(cfg: Config) -> dict:
+    """fit_map's emission arguments from the [emission] section."""
+    e = cfg.emission
+    if e.model == "paper":
+        return {"emission": "paper"}
+    return {"emission": e.model, "emission_options": {"init": (e.init_q_occ, e.init_q_free), "prior_occ": e.prior_occ,
+                                                      "prior_free": e.prior_free}}
+
+
+def _fit(cfg, grid, evidence, ckpt_dir: Path, fingerprint: str, resume: bool, prior=None):
     from torchmap.estimate import fit_map
 
     f = cfg.fit
@@ -295,6 +371,8 @@ def _fit(cfg, grid, L, ckpt_dir: Path, fingerprint: str, resume: bool, prior=Non
         options["mstep_max_iter"] = f.em_mstep_max_iter
     elif f.solver == "paper":
         options.update(halt_at=f.paper_halt_at, fake_more_than=f.paper_fake_more_than, fake_n=f.paper_fake_n)
+    elif f.solver == "map":
+        options["emission_every"] = cfg.emission.every
     max_iter = f.max_iter or (f.map_max_iter if f.solver == "map" else None)  # None: the solver's default
     tol = f.tol if f.tol >= 0 else (f.map_tol if f.solver == "map" else None)
     resumable = f.solver in ("em", "map")
@@ -314,11 +392,11 @@ def _fit(cfg, grid, L, ckpt_dir: Path, fingerprint: str, resume: bool, prior=Non
     dtype = {"float64": torch.float64, "float32": torch.float32}[cfg.run.dtype]
     q = cfg.prior
     dynmap = fit_map(
-        L, grid, solver=f.solver, lengthscale=q.lengthscale, variance=q.variance, mean_a11=q.mean_a11,
+        evidence, grid, solver=f.solver, lengthscale=q.lengthscale, variance=q.variance, mean_a11=q.mean_a11,
         mean_a22=q.mean_a22, init_a=q.init_a, max_iter=max_iter, tol=tol,
         device=cfg.run.device, dtype=dtype, progress=cfg.run.progress,
         prior=_prior_name(cfg) if prior is None else prior, callback=callback,
-        state=state, options=options,
+        state=state, options=options, **_emission_kwargs(cfg),
     )
     return dynmap, state is not None
 
@@ -414,11 +492,13 @@ def run(cfg: Config, *, resume: bool = False) -> dict:
     lap("split_loops")
 
     # --- per-loop grids ----------------------------------------------------------------
-    L, reading_counts, loops_resumed = _per_loop_grids(cfg, grid, loops, ckpt, fingerprint, resume, world)
+    evidence, reading_counts, loops_resumed = _per_loop_grids(
+        cfg, grid, loops, ckpt, fingerprint, resume, world, truth_poses=None if sim_run is None else sim_run.truth.poses)
+    L = evidence.log_odds
     lap("poses_and_grids")
 
     # --- fit + predict -----------------------------------------------------------------
-    dynmap, fit_resumed = _fit(cfg, grid, L, ckpt, fingerprint, resume)
+    dynmap, fit_resumed = _fit(cfg, grid, evidence, ckpt, fingerprint, resume)
     lap("fit")
 
     # --- classify + evaluate -----------------------------------------------------------
@@ -430,7 +510,7 @@ def run(cfg: Config, *, resume: bool = False) -> dict:
     if truth is not None:
         occupancy = sim_run.truth.occupancy(grid).cpu()
         # the "identifiable" block needs the truth of exactly the loops that were fitted
-        identifiable = identifiable_cells(L, occupancy, truth) if occupancy.shape == L.shape else None
+        identifiable = identifiable_cells(evidence.seen, occupancy, truth) if occupancy.shape == L.shape else None
         evaluation = evaluate_map(dynmap, truth, thresholds, identifiable=identifiable)
     observed = dynmap.observed.cpu()
     candidates = observed & (truth == FREE) if truth is not None else observed
@@ -484,8 +564,13 @@ def run(cfg: Config, *, resume: bool = False) -> dict:
         "reading_counts": reading_counts, "loops_resumed_from_checkpoint": loops_resumed,
         "fit_resumed_from_checkpoint": fit_resumed, "fit_timings": meta.get("timings"),
         "figures": [str(p.relative_to(out)) for p in figures], "n_faked_cells": meta.get("n_faked_cells"),
+        "emission": meta.get("emission"), "evidence": evidence.meta,
     }
     extra["solver_history"] = dynmap.history  # every monitor and trace the solver kept
+    # Is the smoother's pose covariance honest? NEES and ellipse coverage against the truth of a
+    # simulated run; the loop-closure NIS also for a recording (no truth needed).
+    extra["pose_consistency"] = mapper.consistency(loops, sim_run.truth.poses if sim_run is not None else None)
+    lap("pose_consistency")
     if traces is not None:
         extra["table1_traces"] = {k: v.tolist() for k, v in traces.items()}
     timings["total"] = sum(timings.values())
@@ -530,18 +615,25 @@ def _carmen_window_grids(cfg: Config, scans, grid):
         raise RuntimeError(f"the log spans {len(windows)} window(s) of {cfg.input.window:g} s; an HMM needs at least 2")
     H, W = grid.shape
     L = torch.zeros(len(windows), H, W, dtype=torch.float64)
+    hits, passes = torch.zeros_like(L), torch.zeros_like(L)
     observations = torch.zeros(H, W, dtype=torch.int64)
     readings: dict[str, int] = {}
     n_scans, n_beams = [], 0
     for k in _bar(range(len(windows)), len(windows), "windows", cfg.run.progress):
-        Lk, st = build_window_grids(scans, [windows[k]], grid, model, beam_step=cfg.input.beam_step)
-        L[k] = Lk[0]
+        Lk, st = build_window_grids(scans, [windows[k]], grid, model, beam_step=cfg.input.beam_step,
+                                    hit_rule=cfg.sensor.hit_rule)
+        L[k], hits[k], passes[k] = Lk[0], st["hits"][0], st["passes"][0]
         observations += st["observations"][0]
         for key, v in st["readings"].items():
             readings[key] = readings.get(key, 0) + v
         n_scans += st["n_scans"]
         n_beams = st["n_beams"]
-    return L, {"n_scans": n_scans, "n_beams": n_beams, "readings": readings, "observations": observations}
+    from torchmap.evidence import Evidence
+
+    meta = {"source": "carmen", "unit": cfg.input.unit, "step": f"window of {cfg.input.window:g} s",
+            "hit_rule": cfg.sensor.hit_rule, "pose_points": "mean"}
+    evidence = Evidence(grid, L, hits, passes, meta)
+    return evidence, {"n_scans": n_scans, "n_beams": n_beams, "readings": readings, "observations": observations}
 
 
 def _heldout_markdown(heldout: dict, protocol: dict) -> str:
@@ -583,10 +675,11 @@ def _run_carmen(cfg: Config, *, resume: bool = False) -> dict:
         raise RuntimeError(f"no valid FLASER scan in {cfg.input.path!r} (reader counts: {reader_counts})")
     grid = grid_for_scans(scans, resolution=cfg.grid.resolution, margin=cfg.grid.margin)
     lap("read_carmen")
-    L, grid_stats = _carmen_window_grids(cfg, scans, grid)
+    evidence, grid_stats = _carmen_window_grids(cfg, scans, grid)
+    L = evidence.log_odds
     lap("window_grids")
 
-    dynmap, fit_resumed = _fit(cfg, grid, L, ckpt, fingerprint, resume, prior=_carmen_prior(cfg, L, grid))
+    dynmap, fit_resumed = _fit(cfg, grid, evidence, ckpt, fingerprint, resume, prior=_carmen_prior(cfg, L, grid))
     lap("fit")
 
     heldout = None
@@ -643,7 +736,7 @@ def _run_carmen(cfg: Config, *, resume: bool = False) -> dict:
         "reading_counts": grid_stats["readings"], "scans_per_window": grid_stats["n_scans"],
         "beams_per_scan": grid_stats["n_beams"], "fit_resumed_from_checkpoint": fit_resumed,
         "fit_timings": meta.get("timings"), "figures": [str(p.relative_to(out)) for p in figures],
-        "solver_history": dynmap.history,
+        "solver_history": dynmap.history, "emission": meta.get("emission"), "evidence": evidence.meta,
     }
     if heldout is not None:
         extra["heldout_per_window"] = heldout["per_window"]

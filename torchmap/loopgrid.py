@@ -23,15 +23,16 @@ L = 0 exactly for cells no beam reached: the paper's "not observed" (end of Sect
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import Sequence
 
 import torch
 
-from torchmap.beam import BeamModel, compose_poses, ray_segments, traverse_steps
+from torchmap.beam import BeamModel, compose_poses, ray_segments, traverse_entries, traverse_steps
 from torchmap.grid import Grid
 from torchmap.sigma import MerweSigmaPoints, check_covariance
 
-__all__ = ["POSE_POINTS", "pose_point_set", "loop_log_odds", "stack_loops"]
+__all__ = ["POSE_POINTS", "HIT_RULES", "LoopEvidence", "pose_point_set", "loop_evidence", "loop_log_odds", "stack_loops"]
 
 #: Named pose point sets accepted by ``pose_points`` (an int n means n random samples).
 POSE_POINTS = ("merwe1", "mean")
@@ -104,7 +105,38 @@ def pose_point_set(
     return pts, w
 
 
-def loop_log_odds(
+#: How a hit reading is attributed to a cell. "end" (the paper): the cell that holds the
+#: reading's end point. "entry" (ours): the cell along the ray whose *entry* point is nearest
+#: the reading, i.e. the most likely first occupied cell under a forward model in which a
+#: reading measures the distance to the surface of the first occupied cell. The two differ by
+#: half a cell on average: a surface at the boundary of two cells ends half the noisy readings
+#: inside the free cell in front of it, which the "end" rule then calls hit and the "entry"
+#: rule correctly calls passed (measured on the paper's replica, README "Finding the objects").
+HIT_RULES = ("end", "entry")
+
+
+@dataclass(frozen=True)
+class LoopEvidence:
+    """What the beams of one step (loop or window) said about every cell.
+
+    Attributes:
+        hits: (H, W) float64 pose-weighted number of readings whose obstacle was
+            attributed to the cell (sum over readings of the weight of the pose points whose
+            ray put the hit there; an integer count with known poses)
+        passes: (H, W) float64 pose-weighted number of readings whose ray crossed the cell
+            before its obstacle (or along a no-return beam)
+        log_odds: (H, W) float64 the paper's summed log-odds of the fixed beam model with the
+            pose mixture of eq 74/97 (0 where no beam reached)
+        stats: reading counts and traversal statistics, see :func:`loop_evidence`
+    """
+
+    hits: torch.Tensor
+    passes: torch.Tensor
+    log_odds: torch.Tensor
+    stats: dict
+
+
+def loop_evidence(
     grid: Grid,
     pose_mean: torch.Tensor,
     pose_cov: torch.Tensor | None,
@@ -114,15 +146,19 @@ def loop_log_odds(
     model: BeamModel,
     *,
     pose_points: str | int = "merwe1",
+    hit_rule: str = "end",
     generator: torch.Generator | None = None,
     max_chunk_entries: int = 1_000_000,
-) -> tuple[torch.Tensor, dict]:
-    """One loop's log-odds grid with pose uncertainty mixed in (eq 74/75/97).
+) -> LoopEvidence:
+    """One step's evidence grids with pose uncertainty mixed in (eqs 1, 74/75/97).
 
-    Every valid reading is traced from every pose point of its pose (all rays of the loop at
-    once, in chunks of readings); per (reading, cell) the weighted probabilities of the points
-    whose ray reached the cell are summed and the rest of the weight counts 0.5. The log-ratio
-    of the two mixtures is then summed over readings per cell.
+    Every valid reading is traced from every pose point of its pose (all rays of the step at
+    once, in chunks of readings). Each ray marks one hit cell (``hit_rule``; none for a
+    no-return beam) and the cells it crosses before it as passed; cells past the hit cell are
+    not observed by that ray. Per cell, ``hits`` and ``passes`` sum the weights of the rays that
+    hit / passed it. ``log_odds`` is the paper's: per (reading, cell) the weighted
+    probabilities of the points whose ray reached the cell are summed, the rest of the weight
+    counts 0.5, and the log-ratio of the two mixtures is summed over readings.
 
     Args:
         grid: the grid
@@ -131,27 +167,29 @@ def loop_log_odds(
         ranges: (P, B) range readings  # [unit]; NaN, negative and < min_range readings are
             dropped and counted, >= max_range (or +inf) are free beams of max_range
         beam_angles: (B,) beam angles relative to the sensor heading  # [rad]
-        mounts: (B, 3) or (3,) sensor poses (x, y, angle) on the robot  # [unit, unit, rad]
+        mounts: (B, 3) or (3,) sensor poses on the robot  # [unit, unit, rad]
         model: the inverse sensor model and range rules
         pose_points: the pose point set, see :func:`pose_point_set`
+        hit_rule: one of :data:`HIT_RULES`
         generator: random generator for a sampled point set
         max_chunk_entries: bound on (rays x cells per ray) handled at once; sets the memory
             (measured: about 250 bytes per entry at the peak with pose points, so the
             default adds about 0.3 GB)
     Returns:
-        L: (H, W) float64 log-odds, exactly 0 where no beam reached
-        stats: dict with the reading counts of :meth:`BeamModel.readings` (``readings``,
-            ``valid``, ``hits``, ``no_return``, ``nan``, ``negative``, ``below_min``) and
-            ``observations`` (H, W) int64 (number of readings whose rays touched each cell),
-            ``rays`` (rays traced), ``points_per_pose`` (K), ``zero_cov_poses``,
-            ``entries`` (traced (reading, cell) pairs), ``mixed_p_min`` / ``mixed_p_max``
-            (range of the mixed probabilities, NaN if none)
+        LoopEvidence; ``stats`` holds the reading counts of :meth:`BeamModel.readings`
+        (``readings``, ``valid``, ``hits``, ``no_return``, ``nan``, ``negative``,
+        ``below_min``) and ``observations`` (H, W) int64 (number of readings whose rays
+        touched each cell), ``rays`` (rays traced), ``points_per_pose`` (K),
+        ``zero_cov_poses``, ``entries`` (traced (reading, cell) pairs), ``mixed_p_min`` /
+        ``mixed_p_max`` (range of the mixed probabilities, NaN if none), ``hit_rule``.
     Raises:
         ValueError: inconsistent shapes, non-finite poses / angles / mounts, a covariance
-            that is not PSD, a bad ``pose_points`` or ``max_chunk_entries``.
+            that is not PSD, a bad ``pose_points``, ``hit_rule`` or ``max_chunk_entries``.
     """
     if not isinstance(model, BeamModel):
         raise ValueError(f"model must be a torchmap.beam.BeamModel, got {type(model).__name__}")
+    if hit_rule not in HIT_RULES:
+        raise ValueError(f"hit_rule must be one of {HIT_RULES}, got {hit_rule!r}")
     if int(max_chunk_entries) != max_chunk_entries or max_chunk_entries < 1:
         raise ValueError(f"max_chunk_entries must be a positive integer, got {max_chunk_entries!r}")
     mean = torch.as_tensor(pose_mean, dtype=torch.float64)
@@ -173,6 +211,8 @@ def loop_log_odds(
 
     n_cells = grid.n_cells
     L = torch.zeros(n_cells, dtype=torch.float64)
+    hits = torch.zeros(n_cells, dtype=torch.float64)
+    passes = torch.zeros(n_cells, dtype=torch.float64)
     obs = torch.zeros(n_cells, dtype=torch.int64)
     pts, w = pose_point_set(mean, pose_cov, pose_points, generator=generator)  # (P, K, 3), (P, K)
     K = pts.shape[1]
@@ -185,7 +225,13 @@ def loop_log_odds(
         entries=0,
         mixed_p_min=math.nan,
         mixed_p_max=math.nan,
+        hit_rule=hit_rule,
     )
+
+    def result() -> LoopEvidence:
+        stats["observations"] = obs.view(grid.shape)
+        return LoopEvidence(hits=hits.view(grid.shape), passes=passes.view(grid.shape), log_odds=L.view(grid.shape),
+                            stats=stats)
 
     # Rays = (valid reading, pose point of positive weight), ordered by reading.
     ray_mask = readings.valid[:, :, None] & (w[:, None, :] > 0)  # (P, B, K)
@@ -193,13 +239,16 @@ def loop_log_odds(
     R = int(rp.numel())
     stats["rays"] = R
     if R == 0:
-        stats["observations"] = obs.view(grid.shape)
-        return L.view(grid.shape), stats
+        return result()
     reading_id = rp * B + rb  # (R,) non-decreasing
     ray_w = w[rp, rk]  # (R,)
     ray_hit = readings.hit[rp, rb]
+    ray_z = readings.length[rp, rb]  # (R,) the reading (max_range for no-return beams)
+    # The "entry" rule looks a little past the reading for the cell the obstacle may begin in:
+    # the next cell's entry is at most one cell diagonal (sqrt 2 resolutions) beyond it.
+    reach = ray_z + (1.5 * grid.resolution if hit_rule == "entry" else 0.0) * ray_hit
     sensor = compose_poses(pts[rp, rk], m[rb])  # (R, 3)
-    start, end = ray_segments(sensor, angles[rb], readings.length[rp, rb])  # (R, 2) each
+    start, end = ray_segments(sensor, angles[rb], reach)  # (R, 2) each
     all_unit = bool((ray_w == 1.0).all())  # one ray per reading: no mixing needed
 
     # Traversal work per ray: 1 + |di| + |dj| cells (at most H + W + 3 after clipping).
@@ -211,7 +260,7 @@ def loop_log_odds(
     n_readings = P * B
     reading_width = torch.zeros(n_readings, dtype=torch.int64).scatter_reduce_(0, reading_id, width, "amax")
     order = torch.argsort(reading_width[reading_id] * n_readings + reading_id)
-    reading_id, ray_w, ray_hit = reading_id[order], ray_w[order], ray_hit[order]
+    reading_id, ray_w, ray_hit, ray_z, reach = reading_id[order], ray_w[order], ray_hit[order], ray_z[order], reach[order]
     start, end = start[order], end[order]
 
     # Chunk over whole readings so each (reading, cell) mixture is complete in one chunk,
@@ -232,37 +281,41 @@ def loop_log_odds(
         cost = (starts[lo_q + 1 :] - a) * width_q[lo_q:]  # (Q - lo_q,)
         hi_q = lo_q + max(1, int((cost <= max_chunk_entries).sum()))
         b = int(starts[hi_q])
-        # Slot n_events of a row is its end cell (-1 if outside the grid).
-        flat, n_events = traverse_steps(grid, start[a:b], end[a:b])  # (r, E+1), (r,)
         lo_q = hi_q
-        inside = flat >= 0  # (r, E+1)
-        cell = flat[inside]  # (n,) entries in row-major order
+        if hit_rule == "entry":
+            flat, n_events, entry = traverse_entries(grid, start[a:b], end[a:b])  # (r, E+1) x2, (r,)
+            # Hit slot: the slot whose entry distance is nearest the reading (no-return beams:
+            # past the end, so every slot up to the end is passed).
+            gap = (entry * reach[a:b, None] - ray_z[a:b, None]).abs()  # inf past n_events
+            hit_slot = torch.where(ray_hit[a:b], gap.argmin(dim=1), n_events + 1)
+        else:
+            # Slot n_events of a row is its end cell: the hit cell of a ray with a hit.
+            flat, n_events = traverse_steps(grid, start[a:b], end[a:b])
+            hit_slot = torch.where(ray_hit[a:b], n_events, n_events + 1)
+        slot = torch.arange(flat.shape[1])
+        seen = (slot[None, :] <= hit_slot[:, None]) & (flat >= 0)  # (r, E+1) cells this ray observed
+        cell = flat[seen]  # (n,) entries in row-major order
         if cell.numel() == 0:
             continue
+        is_hit = (slot[None, :] == hit_slot[:, None])[seen]  # (n,)
+        we = ray_w[a:b, None].expand_as(flat)[seen]  # (n,) weight of each entry's ray
+        hits.index_add_(0, cell, we * is_hit)
+        passes.index_add_(0, cell, we * ~is_hit)
+        stats["entries"] += int(cell.numel())
         if all_unit:
             # One ray per reading, so each (reading, cell) pair occurs once and the mixture is
             # the plain model: L = n_pass log-odds_pass + n_hit log-odds_hit per cell.
-            end_cell = flat.gather(1, n_events[:, None])[:, 0]  # (r,) -1 outside the grid
-            hit_cell = end_cell[ray_hit[a:b] & (end_cell >= 0)]
-            n_touch = torch.bincount(cell, minlength=n_cells)
-            n_hit = torch.bincount(hit_cell, minlength=n_cells)
-            L += (n_touch - n_hit) * lr_table[0] + n_hit * lr_table[1]
-            obs += n_touch
-            stats["entries"] += int(cell.numel())
-            used = ([1] if hit_cell.numel() else []) + ([0] if hit_cell.numel() < cell.numel() else [])
-            p_lo = min([p_lo] + [min(float(po[u]), float(pf[u])) for u in used])
-            p_hi = max([p_hi] + [max(float(po[u]), float(pf[u])) for u in used])
+            L.index_add_(0, cell, lr_table[is_hit.long()])
+            obs += torch.bincount(cell, minlength=n_cells)
+            used = is_hit.unique().long()
+            p_lo = min(p_lo, float(torch.minimum(po[used], pf[used]).min()))
+            p_hi = max(p_hi, float(torch.maximum(po[used], pf[used]).max()))
             continue
-        # Slot n_events of a row is its end cell: the hit cell of a ray with a hit.
-        slot = torch.arange(flat.shape[1])
-        is_hit = (slot[None, :] == n_events[:, None]) & ray_hit[a:b, None]
-        hit_e = is_hit[inside]
-        p_occ = po[hit_e.long()]  # (n,)
-        p_free = pf[hit_e.long()]
-        rows = inside.nonzero()[:, 0]  # ray of each entry
+        p_occ = po[is_hit.long()]  # (n,)
+        p_free = pf[is_hit.long()]
+        rows = seen.nonzero()[:, 0]  # ray of each entry
         key = reading_id[a:b][rows] * n_cells + cell
         ukey, inv = torch.unique(key, return_inverse=True)
-        we = ray_w[a:b][rows]
         s_w = torch.zeros(ukey.numel(), dtype=torch.float64).index_add_(0, inv, we)
         s_occ = torch.zeros_like(s_w).index_add_(0, inv, we * p_occ)
         s_free = torch.zeros_like(s_w).index_add_(0, inv, we * p_free)
@@ -271,13 +324,36 @@ def loop_log_odds(
         mix_occ, mix_free, cell_u = s_occ + rest, s_free + rest, ukey % n_cells
         L.index_add_(0, cell_u, torch.log(mix_occ) - torch.log(mix_free))
         obs.index_add_(0, cell_u, torch.ones_like(cell_u))
-        stats["entries"] += int(cell_u.numel())
         p_lo = min(p_lo, float(torch.minimum(mix_occ, mix_free).min()))
         p_hi = max(p_hi, float(torch.maximum(mix_occ, mix_free).max()))
     if stats["entries"]:
         stats["mixed_p_min"], stats["mixed_p_max"] = p_lo, p_hi
-    stats["observations"] = obs.view(grid.shape)
-    return L.view(grid.shape), stats
+    return result()
+
+
+def loop_log_odds(
+    grid: Grid,
+    pose_mean: torch.Tensor,
+    pose_cov: torch.Tensor | None,
+    ranges: torch.Tensor,
+    beam_angles: torch.Tensor,
+    mounts: torch.Tensor,
+    model: BeamModel,
+    *,
+    pose_points: str | int = "merwe1",
+    hit_rule: str = "end",
+    generator: torch.Generator | None = None,
+    max_chunk_entries: int = 1_000_000,
+) -> tuple[torch.Tensor, dict]:
+    """The paper's log-odds grid of one loop: :func:`loop_evidence`'s ``log_odds`` and stats.
+
+    Returns:
+        L: (H, W) float64 log-odds, exactly 0 where no beam reached; stats as
+        :func:`loop_evidence`.
+    """
+    ev = loop_evidence(grid, pose_mean, pose_cov, ranges, beam_angles, mounts, model, pose_points=pose_points,
+                       hit_rule=hit_rule, generator=generator, max_chunk_entries=max_chunk_entries)
+    return ev.log_odds, ev.stats
 
 
 def stack_loops(loops: Sequence[torch.Tensor]) -> torch.Tensor:

@@ -1,0 +1,213 @@
+"""Observation models: how the evidence of one step depends on a cell's state (paper Sec. 3.2).
+
+An emission model turns a cell's per-step evidence into log p(y_t | m_t = s) for the two
+states (0 = occupied, 1 = free), the (n, T, 2) tensor the forward-backward recursions take.
+
+- :class:`FixedLogOdds` is the paper's: one log-odds number L per step from its fixed
+  inverse sensor model, used as the normalised pair (log sigmoid(L), log sigmoid(-L))
+  (eqs 26-31); L = 0 leaves the posterior unchanged. Nothing is learned.
+- :class:`LearnedHitRate` (ours) models each reading that reached the cell in step t as a
+  Bernoulli trial "its obstacle was attributed here" (a hit) or "it went on" (a pass), with
+  a hit probability q_s that depends on the state s and on the cell's emission class k:
+
+      log p(h, m | s) = h log q_{k,s} + m log(1 - q_{k,s})        (h hits, m passes)
+
+  The q are shared by all cells of a class, so the thousands of cells that share them
+  identify them, and they are estimated in the same objective as the chains: each EM /
+  block step sets them to their MAP value under a Beta prior given the state posteriors,
+
+      q_{k,s} = (sum_{c in k, t} gamma_s(c, t) h + a_s - 1) / (sum gamma_s (h + m) + a_s + b_s - 2),
+
+  which cannot decrease the log posterior (it is an exact M-step). Its log-odds per step,
+  h log(q_o / q_f) + m log((1 - q_o) / (1 - q_f)), is the paper's L with learned weights per
+  hit and per pass: a pass no longer cancels a hit five times over when passes are what pose
+  and range noise produce at a real surface. The paper's values correspond to q_o = 0.992,
+  q_f = 0.00199 (:func:`paper_hit_rates`).
+
+Both share one interface (:class:`Emission`): ``log_emission()`` at the current parameters,
+``update(gamma_occ)`` (the closed-form M-step; a no-op for the fixed model), ``log_prior()``
+(the emission parameters' prior term of the log posterior) and ``state()`` for checkpoints.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Protocol, runtime_checkable
+
+import torch
+
+from torchmap import hmm
+
+__all__ = ["Emission", "FixedLogOdds", "LearnedHitRate", "paper_hit_rates", "EMISSIONS"]
+
+
+@runtime_checkable
+class Emission(Protocol):
+    """What a solver needs from an observation model over n cells and T steps."""
+
+    #: True when ``update`` changes the model (the solvers then need full gamma).
+    learned: bool
+
+    def log_emission(self) -> torch.Tensor:
+        """(n, T, 2) log p(y_t | s) (or a normalised version with the same ratios)."""
+        ...
+
+    def update(self, gamma_occ: torch.Tensor) -> None:
+        """M-step of the emission parameters given (n, T) posteriors p(m_t = occupied | y)."""
+        ...
+
+    def log_prior(self) -> torch.Tensor:
+        """0-d log prior density of the emission parameters (0 for a fixed model)."""
+        ...
+
+    def state(self) -> dict:
+        """JSON-able parameters (for the report and checkpoints)."""
+        ...
+
+
+class FixedLogOdds:
+    """The paper's emission: normalised pairs from per-step log-odds (eqs 26-31).
+
+    Args:
+        log_odds: (n, T) per-step log-odds of the cells, 0 = not observed
+    """
+
+    learned = False
+
+    def __init__(self, log_odds: torch.Tensor) -> None:
+        self._log_emission = hmm.log_emission_from_log_odds(log_odds)  # (n, T, 2)
+
+    def log_emission(self) -> torch.Tensor:
+        return self._log_emission
+
+    def update(self, gamma_occ: torch.Tensor) -> None:
+        return None
+
+    def log_prior(self) -> torch.Tensor:
+        return torch.zeros((), dtype=self._log_emission.dtype, device=self._log_emission.device)
+
+    def state(self) -> dict:
+        return {"name": "paper"}
+
+    def load_state(self, state: dict) -> None:
+        return None
+
+
+def paper_hit_rates(p_occ_hit: float = 0.998, p_free_hit: float = 0.002, p_occ_pass: float = 0.008,
+                    p_free_pass: float = 0.992) -> tuple[float, float]:
+    """The hit rates (q_occ, q_free) whose per-hit and per-pass log-odds are the paper's.
+
+    Solves q_o / q_f = p_occ_hit / p_free_hit and (1 - q_o) / (1 - q_f) = p_occ_pass / p_free_pass.
+
+    Returns:
+        (q_occ, q_free); (0.99194, 0.00199) for the paper's model.
+    """
+    r_hit = p_occ_hit / p_free_hit
+    r_pass = p_occ_pass / p_free_pass
+    if not (r_hit > 1.0 > r_pass):
+        raise ValueError("the model must make a hit favour occupied and a pass favour free")
+    q_free = (1.0 - r_pass) / (r_hit - r_pass)
+    return r_hit * q_free, q_free
+
+
+class LearnedHitRate:
+    """Bernoulli hit/pass emission with hit rates learned per (emission class, state).
+
+    Args:
+        hits: (n, T) pose-weighted hit counts >= 0 of the n cells
+        passes: (n, T) pose-weighted pass counts >= 0
+        classes: (n,) int64 emission class of each cell in [0, n_classes), or None (one class)
+        n_classes: number of classes (default: classes.max() + 1)
+        init: (q_occ, q_free) starting values, 0 < q_free < q_occ < 1
+        prior_occ: Beta (a, b) prior of q_occ; a = b = 1 is flat
+        prior_free: Beta (a, b) prior of q_free
+        fixed: do not learn (keep ``init``): the ablation "hit/pass counts, fixed rates"
+    Raises:
+        ValueError: shapes that disagree, negative or non-finite counts, bad rates or priors.
+    """
+
+    def __init__(
+        self,
+        hits: torch.Tensor,
+        passes: torch.Tensor,
+        classes: torch.Tensor | None = None,
+        *,
+        n_classes: int | None = None,
+        init: tuple[float, float] = (0.5, 0.01),
+        prior_occ: tuple[float, float] = (1.0, 1.0),
+        prior_free: tuple[float, float] = (1.0, 1.0),
+        fixed: bool = False,
+    ) -> None:
+        h = torch.as_tensor(hits)
+        m = torch.as_tensor(passes)
+        if h.ndim != 2 or h.shape != m.shape:
+            raise ValueError(f"hits and passes must both be (n, T), got {tuple(h.shape)} and {tuple(m.shape)}")
+        if not (bool(torch.isfinite(h).all()) and bool(torch.isfinite(m).all())):
+            raise ValueError("hits and passes must be finite")
+        if bool((h < 0).any()) or bool((m < 0).any()):
+            raise ValueError("hits and passes must be counts >= 0")
+        n = h.shape[0]
+        if classes is None:
+            classes = torch.zeros(n, dtype=torch.int64, device=h.device)
+        classes = torch.as_tensor(classes, device=h.device).to(torch.int64)
+        if classes.shape != (n,):
+            raise ValueError(f"classes must be (n,) = ({n},), got {tuple(classes.shape)}")
+        k = int(classes.max()) + 1 if n else 1
+        n_classes = k if n_classes is None else int(n_classes)
+        if n and (int(classes.min()) < 0 or k > n_classes):
+            raise ValueError(f"classes must lie in [0, {n_classes})")
+        q_occ, q_free = (float(v) for v in init)
+        if not (0.0 < q_free < q_occ < 1.0):
+            raise ValueError(f"init must satisfy 0 < q_free < q_occ < 1, got {init!r}")
+        for name, (a, b) in (("prior_occ", prior_occ), ("prior_free", prior_free)):
+            if not (a >= 1.0 and b >= 1.0 and math.isfinite(a) and math.isfinite(b)):
+                raise ValueError(f"{name} must be Beta parameters (a, b) >= 1 (a mode exists), got {(a, b)!r}")
+        self.hits, self.passes, self.classes, self.n_classes = h, m, classes, n_classes
+        self.prior = torch.tensor([prior_occ, prior_free], dtype=h.dtype, device=h.device)  # (2 states, [a, b])
+        self.q = torch.tensor([[q_occ, q_free]] * n_classes, dtype=h.dtype, device=h.device)  # (K, 2)
+        self.learned = not fixed
+        self.history: list[list[list[float]]] = [self.q.tolist()]
+
+    def log_emission(self) -> torch.Tensor:
+        q = self.q[self.classes]  # (n, 2)
+        return self.hits[..., None] * torch.log(q)[:, None, :] + self.passes[..., None] * torch.log1p(-q)[:, None, :]
+
+    def update(self, gamma_occ: torch.Tensor) -> None:
+        if not self.learned:
+            return
+        g = torch.stack([gamma_occ, 1.0 - gamma_occ], dim=-1)  # (n, T, 2)
+        gh = (g * self.hits[..., None]).sum(dim=1)  # (n, 2)
+        gn = (g * (self.hits + self.passes)[..., None]).sum(dim=1)
+        K = self.n_classes
+        num = torch.zeros(K, 2, dtype=gh.dtype, device=gh.device).index_add_(0, self.classes, gh)
+        den = torch.zeros(K, 2, dtype=gh.dtype, device=gh.device).index_add_(0, self.classes, gn)
+        a, b = self.prior[:, 0], self.prior[:, 1]
+        num = num + (a - 1.0)
+        den = den + (a + b - 2.0)
+        # A class with no reading and a flat prior has no information: keep its rates.
+        q_new = torch.where(den > 0, num / den.clamp_min(1e-300), self.q)
+        self.q = q_new.clamp(1e-9, 1.0 - 1e-9)
+        self.history.append(self.q.tolist())
+
+    def log_prior(self) -> torch.Tensor:
+        a, b = self.prior[:, 0], self.prior[:, 1]
+        # Beta densities up to their normalising constants (which do not depend on q).
+        return ((a - 1.0) * torch.log(self.q) + (b - 1.0) * torch.log1p(-self.q)).sum()
+
+    def state(self) -> dict:
+        return {"name": "learned" if self.learned else "counts_fixed", "q_occ": self.q[:, 0].tolist(),
+                "q_free": self.q[:, 1].tolist(), "n_classes": self.n_classes,
+                "prior_occ": self.prior[0].tolist(), "prior_free": self.prior[1].tolist(),
+                "history": self.history}
+
+    def load_state(self, state: dict) -> None:
+        """Set the rates from :meth:`state` (resume)."""
+        q = torch.tensor([state["q_occ"], state["q_free"]], dtype=self.q.dtype, device=self.q.device).T
+        if q.shape != self.q.shape:
+            raise ValueError(f"emission state has {q.shape[0]} classes, the model {self.q.shape[0]}")
+        self.q = q.contiguous()
+        self.history = [list(map(list, x)) for x in state.get("history", [self.q.tolist()])]
+
+
+#: Names accepted by ``fit_map(..., emission=...)``.
+EMISSIONS = ("paper", "learned", "counts_fixed")
