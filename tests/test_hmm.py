@@ -231,3 +231,29 @@ def test_baum_welch_update_zero_row_fallback_equals_brute_force():
     a11, a22, _ = baum_welch_update(forward_backward(stacked, A, init))
     torch.testing.assert_close(a11[:2], torch.tensor([0.5, 1.0], dtype=torch.float64), rtol=0, atol=1e-14)
     torch.testing.assert_close(a22[:2], torch.tensor([1.0, 0.5], dtype=torch.float64), rtol=0, atol=1e-14)
+
+
+def test_leave_one_out_against_enumeration():
+    # p(m_t | every observation but y_t), by summing over all 2^T paths (independent oracle).
+    import itertools
+
+    from torchmap.hmm import leave_one_out
+
+    gen = torch.Generator().manual_seed(11)
+    T, n = 6, 3
+    le = torch.randn(n, T, 2, dtype=torch.float64, generator=gen)
+    A = torch.softmax(torch.randn(n, 2, 2, dtype=torch.float64, generator=gen), -1).log()
+    p0 = torch.softmax(torch.randn(n, 2, dtype=torch.float64, generator=gen), -1).log()
+    got = leave_one_out(le, A, p0).exp()
+    for c in range(n):
+        for t in range(T):
+            w = torch.zeros(2, dtype=torch.float64)
+            for path in itertools.product((0, 1), repeat=T):
+                lp = p0[c, path[0]] + sum(A[c, path[i - 1], path[i]] for i in range(1, T))
+                lp = lp + sum(le[c, i, path[i]] for i in range(T) if i != t)
+                w[path[t]] += lp.exp()
+            torch.testing.assert_close(got[c, t], w / w.sum(), rtol=0.0, atol=1e-12)
+    # and it does not depend on y_t itself
+    le2 = le.clone()
+    le2[:, 2] = torch.randn(n, 2, dtype=torch.float64, generator=gen)
+    torch.testing.assert_close(leave_one_out(le2, A, p0)[:, 2], leave_one_out(le, A, p0)[:, 2], rtol=0.0, atol=1e-12)

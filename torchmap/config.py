@@ -40,6 +40,7 @@ __all__ = [
     "SensorConfig",
     "PoseConfig",
     "EmissionConfig",
+    "AlignConfig",
     "GridConfig",
     "PriorConfig",
     "FitConfig",
@@ -85,6 +86,15 @@ class InputConfig:
     window: float = 120.0  # length of one time window = one step of every cell's chain  # [s] (ours)
     keep_empty_windows: bool = True  # an empty window stays a step with no observation (ours; see carmen.window_indices)
     beam_step: int = 1  # use every beam_step-th beam of a scan (ours: all)
+    # How a CARMEN log is cut into steps (torchmap.carmen.step_indices): "time" (windows of
+    # input.window s), "scans" (input.scans_per_step scans each), "passes" (a new step when the
+    # robot comes back within input.pass_radius m of a place of the current step after more
+    # than input.pass_min_travel m of travel) or "auto" (time when the timestamps are usable,
+    # else scans, and the run says why).
+    step: str = "auto"  # (ours)
+    scans_per_step: int = 40  # (ours: about 120 s at the timed Radish logs' median of 3 s per scan)
+    pass_radius: float = 3.0  # [m] (ours)
+    pass_min_travel: float = 20.0  # [m] (ours)
 
 
 @dataclass
@@ -145,6 +155,18 @@ class EmissionConfig:
     prior_occ: tuple[float, float] = (1.0, 1.0)  # Beta (a, b) prior of q_occ; (1, 1) is flat (ours)
     prior_free: tuple[float, float] = (1.0, 1.0)  # Beta (a, b) prior of q_free (ours)
     every: int = 10  # "map" solver: LBFGS iterations between emission updates (ours)
+
+
+@dataclass
+class AlignConfig:
+    # Map-based refinement of every loop's poses (torchmap.align, ours): after a first fit, each
+    # loop's trajectory is re-estimated against the map the other loops predict for it, then
+    # the evidence is rebuilt at the refined poses and the map refitted; repeated `rounds` times.
+    rounds: int = 0  # 0 = off (the paper: poses from the smoother only)
+    range_sd: float = 0.5  # s: spread of a reading about the surface  # [unit] (ours: ~IR noise at 15 cm plus map blur)
+    outlier: float = 0.01  # likelihood floor of a reading far from any predicted surface (ours)
+    max_iter: int = 60  # LBFGS iterations per round (ours)
+    pose_points: str = "mean"  # beam mixture at the refined poses (ours: "mean"; see pose.pose_points)
 
 
 @dataclass
@@ -266,6 +288,7 @@ class Config:
     sensor: SensorConfig = field(default_factory=SensorConfig)
     pose: PoseConfig = field(default_factory=PoseConfig)
     emission: EmissionConfig = field(default_factory=EmissionConfig)
+    align: AlignConfig = field(default_factory=AlignConfig)
     grid: GridConfig = field(default_factory=GridConfig)
     prior: PriorConfig = field(default_factory=PriorConfig)
     fit: FitConfig = field(default_factory=FitConfig)
@@ -429,6 +452,11 @@ def validate(cfg: Config) -> Config:
     need(cfg.input.unit in ("cm", "m", "mm"), "input.unit", '"cm", "m" or "mm"')
     need(cfg.input.window > 0 and finite(cfg.input.window), "input.window", "a positive number of seconds")
     need(cfg.input.beam_step >= 1, "input.beam_step", "an integer >= 1")
+    need(cfg.input.step in ("auto", "time", "scans", "passes"), "input.step", '"auto", "time", "scans" or "passes"')
+    need(cfg.input.scans_per_step >= 1, "input.scans_per_step", "an integer >= 1")
+    need(cfg.input.pass_radius > 0 and finite(cfg.input.pass_radius), "input.pass_radius", "a positive distance")
+    need(cfg.input.pass_min_travel > cfg.input.pass_radius and finite(cfg.input.pass_min_travel),
+         "input.pass_min_travel", "a finite distance > input.pass_radius")
     s = cfg.sim
     need(s.world != "", "sim.world", "a world file path")
     for name in ("dt", "speed", "lookahead", "max_wheel_speed", "ir_far_distance", "max_loop_factor"):
@@ -459,6 +487,13 @@ def validate(cfg: Config) -> Config:
     for name in ("prior_occ", "prior_free"):
         need(all(v >= 1 and finite(v) for v in getattr(em, name)), f"emission.{name}", "Beta parameters (a, b) >= 1")
     need(em.every >= 1, "emission.every", "an integer >= 1")
+    al = cfg.align
+    need(al.rounds >= 0, "align.rounds", "an integer >= 0")
+    need(al.range_sd > 0 and finite(al.range_sd), "align.range_sd", "a positive length")
+    need(0 < al.outlier < 1, "align.outlier", "a number in (0, 1)")
+    need(al.max_iter >= 1, "align.max_iter", "an integer >= 1")
+    need(al.pose_points in ("merwe1", "mean") or (al.pose_points.isdigit() and int(al.pose_points) >= 1),
+         "align.pose_points", '"merwe1", "mean" or a positive sample count')
     need(em.model == "paper" or cfg.fit.solver != "paper", "emission.model", '"paper" when fit.solver is "paper"')
     p = cfg.pose
     need(all(v > 0 for v in p.motion_noise) and finite(p.motion_noise), "pose.motion_noise", "three positive variances")

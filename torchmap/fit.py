@@ -292,11 +292,31 @@ class _LoopMapper:
             out.update(pooled_consistency(per_loop))
         return out
 
-    def evidence(self, loop, seed: int):
-        """The loop's LoopEvidence (hits, passes, the paper's log-odds) at its smoothed poses."""
+    def track(self, loop, init: torch.Tensor):
+        """The loop as torchmap.align needs it, starting from the trajectory ``init`` (K+1, 3)."""
+        from torchmap.align import LoopTrack
+
+        obs = self.observations(loop)
+        ranges = self.ranges(loop)
+        if not self.cfg.sensor.use_closing_sample:
+            ranges = ranges[:-1]
+        return LoopTrack(controls=torch.as_tensor(loop.controls, dtype=torch.float64),
+                         dt=torch.as_tensor(loop.dt, dtype=torch.float64), init=init, z_start=obs.z_start,
+                         z_end=obs.z_end, start_cov=obs.start_noise, end_cov=obs.end_noise, ranges=ranges,
+                         hit=self.model.readings(ranges).hit)
+
+    def evidence(self, loop, seed: int, poses: torch.Tensor | None = None):
+        """The loop's LoopEvidence (hits, passes, the paper's log-odds) at its smoothed poses,
+        or at ``poses`` (K+1, 3) taken as exact (map-aligned poses, ``align.pose_points``)."""
         from torchmap.loopgrid import loop_evidence
 
-        mean, cov = self.poses(loop)
+        if poses is None:
+            mean, cov = self.poses(loop)
+            pose_points = self.pose_points
+        else:
+            mean, cov = poses, None
+            pp = self.cfg.align.pose_points
+            pose_points = int(pp) if pp.isdigit() else pp
         if self.truth_poses is not None:  # pose.oracle_poses: the simulator's truth, known exactly
             mean = torch.as_tensor(np.asarray(self.truth_poses)[loop.samples.seq.astype(np.int64)], dtype=torch.float64)
             cov = None
@@ -307,7 +327,7 @@ class _LoopMapper:
             cov = None if cov is None else cov[:-1]
         gen = torch.Generator().manual_seed(seed)  # only used by a sampled pose point set
         return loop_evidence(self.grid, mean, cov, ranges, self.layout.beam_angles, self.layout.mounts, self.model,
-                             pose_points=self.pose_points, hit_rule=self.cfg.sensor.hit_rule, generator=gen)
+                             pose_points=pose_points, hit_rule=self.cfg.sensor.hit_rule, generator=gen)
 
 
 def _bar(iterable, total: int, desc: str, enabled: bool):
@@ -362,7 +382,7 @@ def _emission_kwargs(cfg: Config) -> dict:
                                                       "prior_free": e.prior_free}}
 
 
-def _fit(cfg, grid, evidence, ckpt_dir: Path, fingerprint: str, resume: bool, prior=None):
+def _fit(cfg, grid, evidence, ckpt_dir: Path, fingerprint: str, resume: bool, prior=None, state_name: str = "fit_state.pt"):
     from torchmap.estimate import fit_map
 
     f = cfg.fit
@@ -376,7 +396,7 @@ def _fit(cfg, grid, evidence, ckpt_dir: Path, fingerprint: str, resume: bool, pr
     max_iter = f.max_iter or (f.map_max_iter if f.solver == "map" else None)  # None: the solver's default
     tol = f.tol if f.tol >= 0 else (f.map_tol if f.solver == "map" else None)
     resumable = f.solver in ("em", "map")
-    state_path = ckpt_dir / "fit_state.pt"
+    state_path = ckpt_dir / state_name
     state = None
     if resume and resumable and state_path.is_file():
         saved = torch.load(state_path, weights_only=True)
@@ -420,6 +440,52 @@ def _save_map(path: Path, dynmap, **extra) -> None:
     if clash:
         raise ValueError(f"extra arrays {sorted(clash)} would overwrite DynamicMap fields")
     atomic_savez(path, **arrays, **extra)
+
+
+def _pose_error(poses, loops, truth_poses) -> dict:
+    """Median and 90th percentile of the position error of trajectories against the simulator's truth."""
+    err = torch.cat([(p[:, :2] - torch.as_tensor(np.asarray(truth_poses)[loop.samples.seq.astype(np.int64), :2])).norm(dim=1)
+                     for p, loop in zip(poses, loops)])
+    return {"median": float(err.median()), "p90": float(torch.quantile(err, 0.9))}
+
+
+def _align_rounds(cfg, grid, loops, evidence, world, ckpt, fingerprint, resume, lap, truth_poses=None):
+    """Fit, align every loop's poses to the map the other loops predict, rebuild the evidence
+    at the aligned poses and refit, ``align.rounds`` times (torchmap.align).
+
+    Returns:
+        (evidence, dynmap, per-round stats, whether the last fit resumed from a checkpoint)
+    """
+    from torchmap.align import align_loops
+    from torchmap.evidence import Evidence
+    from torchmap.posterior import step_posteriors
+
+    mapper = _LoopMapper(cfg, grid, world)
+    a = cfg.align
+    poses = [mapper.poses(loop)[0] for loop in loops]
+    stats = []
+    for r in range(a.rounds):
+        dynmap, _ = _fit(cfg, grid, evidence, ckpt, fingerprint, resume, state_name=f"fit_state_round{r}.pt")
+        lap(f"fit_round{r}")
+        occupancy = step_posteriors(dynmap, evidence, "leave_one_out")
+        known = evidence.observed.to(torch.float64)
+        tracks = [mapper.track(loop, init) for loop, init in zip(loops, poses)]
+        poses, st = align_loops(tracks, occupancy, known, grid, mapper.layout.beam_angles, mapper.layout.mounts,
+                                motion_noise=mapper.kw["motion_noise"], wheel_base=cfg.robot.wheel_base,
+                                mark_offset=mapper.kw["mark_offset"], offset_frame=cfg.pose.offset_frame,
+                                range_sd=a.range_sd, outlier=a.outlier, max_iter=a.max_iter)
+        if truth_poses is not None:
+            st["position_error_before"] = _pose_error([t.init for t in tracks], loops, truth_poses)
+            st["position_error_after"] = _pose_error(poses, loops, truth_poses)
+        stats.append(st)
+        lap(f"align_round{r}")
+        parts = [mapper.evidence(loop, seed=cfg.run.seed * 100003 + t, poses=p) for t, (loop, p) in enumerate(zip(loops, poses))]
+        evidence = Evidence.stack(grid, [e.log_odds for e in parts], [e.hits for e in parts], [e.passes for e in parts],
+                                  dict(evidence.meta, aligned_rounds=r + 1, pose_points=a.pose_points))
+        lap(f"evidence_round{r}")
+    dynmap, resumed = _fit(cfg, grid, evidence, ckpt, fingerprint, resume)
+    mapper.aligned_poses = poses
+    return evidence, dynmap, stats, resumed
 
 
 # --------------------------------------------------------------------------------------
@@ -498,7 +564,14 @@ def run(cfg: Config, *, resume: bool = False) -> dict:
     lap("poses_and_grids")
 
     # --- fit + predict -----------------------------------------------------------------
-    dynmap, fit_resumed = _fit(cfg, grid, evidence, ckpt, fingerprint, resume)
+    align_stats = []
+    if cfg.align.rounds > 0 and not cfg.pose.oracle_poses:
+        evidence, dynmap, align_stats, fit_resumed = _align_rounds(
+            cfg, grid, loops, evidence, world, ckpt, fingerprint, resume, lap,
+            truth_poses=None if sim_run is None else sim_run.truth.poses)
+        L = evidence.log_odds
+    else:
+        dynmap, fit_resumed = _fit(cfg, grid, evidence, ckpt, fingerprint, resume)
     lap("fit")
 
     # --- classify + evaluate -----------------------------------------------------------
@@ -564,7 +637,7 @@ def run(cfg: Config, *, resume: bool = False) -> dict:
         "reading_counts": reading_counts, "loops_resumed_from_checkpoint": loops_resumed,
         "fit_resumed_from_checkpoint": fit_resumed, "fit_timings": meta.get("timings"),
         "figures": [str(p.relative_to(out)) for p in figures], "n_faked_cells": meta.get("n_faked_cells"),
-        "emission": meta.get("emission"), "evidence": evidence.meta,
+        "emission": meta.get("emission"), "evidence": evidence.meta, "align": align_stats,
     }
     extra["solver_history"] = dynmap.history  # every monitor and trace the solver kept
     # Is the smoother's pose covariance honest? NEES and ellipse coverage against the truth of a
@@ -605,14 +678,20 @@ def _carmen_prior(cfg: Config, L: torch.Tensor, grid):
 
 def _carmen_window_grids(cfg: Config, scans, grid):
     """(T, H, W) log-odds of the windows, one tqdm step per window; stats of build_window_grids."""
-    from torchmap.carmen import build_window_grids, lidar_beam_model, window_indices
+    from torchmap.carmen import build_window_grids, lidar_beam_model, step_indices
 
     e = cfg.sensor
     model = lidar_beam_model(p_occ_hit=e.p_occ_hit, p_free_hit=e.p_free_hit, p_occ_pass=e.p_occ_pass,
                              p_free_pass=e.p_free_pass, min_range=e.min_range, max_range=e.max_range)
-    windows = window_indices(scans.t, cfg.input.window, keep_empty=cfg.input.keep_empty_windows)
-    if len(windows) < 2:
-        raise RuntimeError(f"the log spans {len(windows)} window(s) of {cfg.input.window:g} s; an HMM needs at least 2")
+    i = cfg.input
+    try:
+        windows, step_info = step_indices(scans, step=i.step, window=i.window, keep_empty=i.keep_empty_windows,
+                                          scans_per_step=i.scans_per_step, pass_radius=i.pass_radius,
+                                          pass_min_travel=i.pass_min_travel)
+    except ValueError as err:  # unusable timestamps for step = "time", or fewer than 2 steps
+        raise RuntimeError(str(err)) from None
+    if step_info["message"]:
+        print(f"torchmap.fit: {step_info['message']}", file=sys.stderr)
     H, W = grid.shape
     L = torch.zeros(len(windows), H, W, dtype=torch.float64)
     hits, passes = torch.zeros_like(L), torch.zeros_like(L)
@@ -630,7 +709,8 @@ def _carmen_window_grids(cfg: Config, scans, grid):
         n_beams = st["n_beams"]
     from torchmap.evidence import Evidence
 
-    meta = {"source": "carmen", "unit": cfg.input.unit, "step": f"window of {cfg.input.window:g} s",
+    meta = {"source": "carmen", "unit": cfg.input.unit, "step": step_info["description"],
+            "step_kind": step_info["kind"], "step_message": step_info["message"],
             "hit_rule": cfg.sensor.hit_rule, "pose_points": "mean"}
     evidence = Evidence(grid, L, hits, passes, meta)
     return evidence, {"n_scans": n_scans, "n_beams": n_beams, "readings": readings, "observations": observations}

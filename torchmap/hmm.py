@@ -25,6 +25,7 @@ __all__ = [
     "forward_backward",
     "log_likelihood",
     "forward_filter",
+    "leave_one_out",
     "log_emission_from_log_odds",
     "log_transition_from_logits",
     "baum_welch_update",
@@ -221,6 +222,40 @@ def forward_filter(log_emission, log_transition, log_initial) -> torch.Tensor:
     f0, f1 = _forward(log_emission, log_transition, log_initial)
     alpha = torch.stack([f0, f1], dim=-1).movedim(0, -2)  # (..., T, 2)
     return alpha - torch.logsumexp(alpha, dim=-1, keepdim=True)
+
+
+def leave_one_out(log_emission, log_transition, log_initial) -> torch.Tensor:
+    """Log posterior of each step's state given every *other* step's observation.
+
+    ``p(m_t | y_0..y_{t-1}, y_{t+1}..y_{T-1})`` is proportional to the one-step prediction
+    from the forward message of t - 1 (the initial distribution for t = 0) times the backward
+    message of t (which already excludes y_t): the "cavity" distribution of step t. It is what
+    the chain says about step t without that step's own evidence, e.g. to check or align the
+    evidence of step t against the map without aligning it to itself.
+
+    Args:
+        log_emission: (..., T, 2); log_transition: (..., 2, 2) rows = from-state;
+        log_initial: (..., 2)
+    Returns:
+        (..., T, 2) normalised log posteriors
+    """
+    log_emission, log_transition, log_initial = _check(log_emission, log_transition, log_initial)
+    e0, e1, A00, A01, A10, A11, p0, p1 = _split(log_emission, log_transition, log_initial)
+    f0, f1 = _forward(log_emission, log_transition, log_initial)  # (T, ...)
+    T = f0.shape[0]
+    b0, b1 = torch.zeros_like(f0[0]), torch.zeros_like(f0[0])
+    out0, out1 = [None] * T, [None] * T
+    for t in range(T - 1, -1, -1):
+        if t == 0:
+            c0, c1 = p0 + b0, p1 + b1
+        else:
+            c0 = torch.logaddexp(f0[t - 1] + A00, f1[t - 1] + A10) + b0
+            c1 = torch.logaddexp(f0[t - 1] + A01, f1[t - 1] + A11) + b1
+        norm = torch.logaddexp(c0, c1)
+        out0[t], out1[t] = c0 - norm, c1 - norm
+        eb0, eb1 = e0[t] + b0, e1[t] + b1
+        b0, b1 = torch.logaddexp(A00 + eb0, A01 + eb1), torch.logaddexp(A10 + eb0, A11 + eb1)
+    return torch.stack([torch.stack(out0, dim=-1), torch.stack(out1, dim=-1)], dim=-1)
 
 
 def forward_backward(log_emission, log_transition, log_initial, *, full_gamma: bool = True) -> FBResult:

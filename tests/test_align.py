@@ -1,0 +1,97 @@
+"""Map-based pose refinement (torchmap.align) on a robot driving along a wall of a known map."""
+
+import math
+
+import pytest
+import torch
+
+from torchmap.align import LoopTrack, align_loops
+from torchmap.grid import Grid
+
+torch.set_num_threads(1)
+F64 = torch.float64
+GRID = Grid((0.0, 0.0), 1.0, (40, 60))
+R = torch.diag(torch.tensor([1e-5, 1e-5, 5e-5], dtype=F64))
+Q = torch.diag(torch.tensor([1e-4, 1e-4, 1e-6], dtype=F64))
+OFFSET = torch.zeros(3, dtype=F64)
+ANGLES = torch.tensor([math.pi / 2], dtype=F64)  # one beam to the left
+MOUNTS = torch.zeros(1, 3, dtype=F64)
+WALL_Y = 30.0  # the wall's surface: cells of rows >= 30 are occupied (a cell border)
+
+
+def _wall_map() -> torch.Tensor:
+    occ = torch.zeros(GRID.shape, dtype=F64)
+    occ[30:, :] = 1.0
+    return occ
+
+
+def _track(init: torch.Tensor, K: int = 100, y_true: float = 20.0) -> LoopTrack:
+    """Straight drive along +x at y_true; the beam reads the true distance to the wall."""
+    v, dt = 10.0, 0.05
+    truth = torch.stack([5.0 + v * dt * torch.arange(K + 1, dtype=F64), torch.full((K + 1,), y_true, dtype=F64),
+                         torch.zeros(K + 1, dtype=F64)], dim=1)
+    ranges = torch.full((K, 1), WALL_Y - y_true, dtype=F64)
+    return LoopTrack(controls=torch.full((K, 2), v, dtype=F64), dt=torch.full((K,), dt, dtype=F64), init=init,
+                     z_start=truth[0], z_end=truth[-1], start_cov=Q, end_cov=Q, ranges=ranges,
+                     hit=torch.ones(K, 1, dtype=torch.bool)), truth
+
+
+def _align(tracks, **kw):
+    occ = _wall_map().expand(len(tracks), *GRID.shape)
+    return align_loops(tracks, occ, torch.ones(GRID.shape, dtype=F64), GRID, ANGLES, MOUNTS, motion_noise=R,
+                       wheel_base=8.2, mark_offset=OFFSET, range_sd=0.3, max_iter=100, **kw)
+
+
+def test_a_drifted_loop_is_pulled_onto_the_wall_readings():
+    K = 100
+    _, truth = _track(torch.zeros(K + 1, 3, dtype=F64), K)
+    # A smooth lateral drift of up to 0.8 cm in mid-loop (what a heading random walk does),
+    # consistent with both marks.
+    bump = 0.8 * torch.sin(math.pi * torch.arange(K + 1, dtype=F64) / K)
+    init = truth.clone()
+    init[:, 1] += bump
+    track, _ = _track(init, K)
+    (poses,), stats = _align([track])
+    before = (init[:, 1] - truth[:, 1]).abs().max()
+    after = (poses[:, 1] - truth[:, 1]).abs()
+    assert float(after.max()) < 0.1 * float(before), (float(after.max()), float(before))
+    assert stats["objective_after"] < stats["objective_before"]
+    assert stats["near_surface_after"] == K and stats["hit_readings"] == K
+
+
+def test_the_true_trajectory_is_a_fixed_point():
+    K = 60
+    _, truth = _track(torch.zeros(K + 1, 3, dtype=F64), K)
+    track, _ = _track(truth.clone(), K)
+    (poses,), stats = _align([track])
+    torch.testing.assert_close(poses, truth, rtol=0.0, atol=2e-3)
+
+
+def test_unknown_space_neither_attracts_nor_repels():
+    # With no known cell the readings carry no information: the result is the one without any
+    # hit reading (the motion prior and the marks alone).
+    K = 40
+    _, truth = _track(torch.zeros(K + 1, 3, dtype=F64), K)
+    init = truth.clone()
+    init[:, 1] += 0.5 * torch.sin(math.pi * torch.arange(K + 1, dtype=F64) / K)
+    track, _ = _track(init, K)
+    occ = _wall_map()[None]
+    kw = dict(motion_noise=R, wheel_base=8.2, mark_offset=OFFSET, range_sd=0.3, max_iter=50)
+    (poses,), _ = align_loops([track], occ, torch.zeros(GRID.shape, dtype=F64), GRID, ANGLES, MOUNTS, **kw)
+    blind = LoopTrack(**{**track.__dict__, "hit": torch.zeros_like(track.hit)})
+    (reference,), _ = align_loops([blind], occ, torch.ones(GRID.shape, dtype=F64), GRID, ANGLES, MOUNTS, **kw)
+    torch.testing.assert_close(poses, reference, rtol=0.0, atol=1e-9)
+
+
+def test_bad_input_is_refused():
+    K = 10
+    _, truth = _track(torch.zeros(K + 1, 3, dtype=F64), K)
+    track, _ = _track(truth, K)
+    with pytest.raises(ValueError, match="at least one loop"):
+        _align([])
+    with pytest.raises(ValueError, match="range_sd"):
+        align_loops([track], _wall_map()[None], torch.ones(GRID.shape), GRID, ANGLES, MOUNTS, motion_noise=R,
+                    wheel_base=8.2, mark_offset=OFFSET, range_sd=0.0)
+    with pytest.raises(ValueError, match="occupancy"):
+        align_loops([track], _wall_map(), torch.ones(GRID.shape), GRID, ANGLES, MOUNTS, motion_noise=R,
+                    wheel_base=8.2, mark_offset=OFFSET)
