@@ -34,6 +34,8 @@ __all__ = [
     "observation_counts",
     "table1_free_points",
     "free_point_traces",
+    "identifiable_cells",
+    "evidence_block",
 ]
 
 TABLE3_KEYS = ("TF", "FF", "TO", "FO", "TLD", "FLD", "THD", "FHD", "UN")
@@ -266,3 +268,50 @@ def free_point_traces(log_odds, *, init_a: float = 0.5, iterations: int = 100) -
         l22 = (torch.log(xi[:, 1, 1]) - torch.log(xi[:, 1, 0])).nan_to_num(0.0).clamp(-50.0, 50.0)
         log_rho = torch.log(fb.gamma[:, 0, :].clamp_min(1e-300))
     return {k: torch.stack(v).numpy() for k, v in rows.items()}
+
+
+def evidence_block(step_log_odds, seen, true_occupancy, truth_labels, cells=None, hits=None) -> dict:
+    """What the per-step evidence says, per true class, while the object is there and while not.
+
+    For the cells of each true class (free, occupied, low / high dynamic; within ``cells``), and
+    separately for the steps in which the cell is truly occupied ("present") and truly free
+    ("absent"), the share of those (cell, step) pairs that the step's own evidence reads
+    occupied (log-odds > 0), free (< 0) or not at all (not seen), and, with ``hits``, the share
+    with at least one hit. This is the evidence the chains get: no estimator can find an object
+    whose present steps mostly read free.
+
+    Args:
+        step_log_odds: (T, H, W) per-step log-odds under the fitted emission
+        seen: (T, H, W) bool, the step reached the cell
+        true_occupancy: (T, H, W) bool (the simulator's truth)
+        truth_labels: (H, W) int codes 0..3
+        cells: (H, W) bool cells to count (default all)
+        hits: (T, H, W) hit counts or None
+    Returns:
+        {class name: {"present": {...}, "absent": {...}}} with ``pairs``, ``occupied``, ``free``,
+        ``unseen`` (and ``any_hit``) shares; a state with no pair is left out.
+    """
+    lo = torch.as_tensor(step_log_odds)
+    seen = torch.as_tensor(seen).to(torch.bool)
+    occ = torch.as_tensor(true_occupancy).to(torch.bool)
+    lab = torch.as_tensor(truth_labels)
+    mask = torch.ones_like(lab, dtype=torch.bool) if cells is None else torch.as_tensor(cells).to(torch.bool)
+    out = {}
+    for code, name in enumerate(("free", "occupied", "low_dynamic", "high_dynamic")):
+        sel = (lab == code) & mask  # (H, W)
+        if not bool(sel.any()):
+            continue
+        block = {}
+        for state, when in (("present", occ), ("absent", ~occ)):
+            pair = when & sel[None]
+            n = int(pair.sum())
+            if n == 0:
+                continue
+            s_ = pair & seen
+            entry = {"pairs": n, "occupied": float((s_ & (lo > 0)).sum()) / n, "free": float((s_ & (lo < 0)).sum()) / n,
+                     "unseen": float((pair & ~seen).sum()) / n}
+            if hits is not None:
+                entry["any_hit"] = float((pair & (torch.as_tensor(hits) > 0)).sum()) / n
+            block[state] = entry
+        out[name] = block
+    return out

@@ -579,12 +579,18 @@ def run(cfg: Config, *, resume: bool = False) -> dict:
     pred = dynmap.classify(thresholds).cpu()
     counts_free, counts_occ = observation_counts(L)
     truth = sim_run.truth.labels(grid).cpu() if sim_run is not None else None
-    evaluation = {}
+    evaluation, evidence_summary = {}, None
     if truth is not None:
         occupancy = sim_run.truth.occupancy(grid).cpu()
         # the "identifiable" block needs the truth of exactly the loops that were fitted
         identifiable = identifiable_cells(evidence.seen, occupancy, truth) if occupancy.shape == L.shape else None
         evaluation = evaluate_map(dynmap, truth, thresholds, identifiable=identifiable)
+        if identifiable is not None:
+            from torchmap.evaluate import evidence_block
+            from torchmap.posterior import step_log_odds
+
+            evidence_summary = evidence_block(step_log_odds(dynmap, evidence), evidence.seen, occupancy, truth,
+                                                    cells=identifiable, hits=evidence.hits)
     observed = dynmap.observed.cpu()
     candidates = observed & (truth == FREE) if truth is not None else observed
     table1 = table1_free_points(counts_free, counts_occ, cfg.evaluate.table1_targets,
@@ -649,7 +655,7 @@ def run(cfg: Config, *, resume: bool = False) -> dict:
     timings["total"] = sum(timings.values())
     write_report(out, evaluation=evaluation, timings=timings, config_dict=config_to_dict(cfg), table1=table1,
                  iterations=iterations, history=history_dict, telemetry_counts=telemetry_counts,
-                 loop_report=loop_report.summary, extra=extra)
+                 loop_report=loop_report.summary, extra=extra, evidence=evidence_summary)
     return json.loads((out / "report.json").read_text())
 
 

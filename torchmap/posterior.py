@@ -22,7 +22,7 @@ from torchmap.dynmap import DynamicMap
 from torchmap.emission import FixedLogOdds, LearnedHitRate
 from torchmap.evidence import Evidence
 
-__all__ = ["KINDS", "emission_for", "step_posteriors"]
+__all__ = ["KINDS", "emission_for", "step_log_odds", "step_posteriors"]
 
 KINDS = ("smoothed", "leave_one_out", "filtered")
 
@@ -74,3 +74,15 @@ def step_posteriors(dynmap: DynamicMap, evidence: Evidence, kind: str = "smoothe
         post = hmm.forward_filter(log_em, log_a, log_init)[..., 0].exp()
     out[:, obs] = post.T
     return out.reshape(T, *dynmap.shape)
+
+
+def step_log_odds(dynmap: DynamicMap, evidence: Evidence) -> torch.Tensor:
+    """(T, H, W) float64 log p(y_t | occupied) - log p(y_t | free) under the map's fitted
+    emission: what each step's evidence says on its own (0 where the step saw nothing)."""
+    T = evidence.T
+    obs = evidence.observed.reshape(-1).nonzero().squeeze(-1)
+    out = torch.zeros(T, evidence.grid.n_cells, dtype=torch.float64)
+    if obs.numel():
+        le = emission_for(dynmap, evidence, obs).log_emission()  # (n, T, 2)
+        out[:, obs] = (le[..., 0] - le[..., 1]).T
+    return out.reshape(T, *evidence.grid.shape)

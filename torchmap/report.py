@@ -71,6 +71,21 @@ def _pose_consistency_lines(pc: dict | None) -> list[str]:
     return lines
 
 
+def _evidence_lines(ev: dict | None) -> list[str]:
+    """The "evidence" block: how each true class's steps read, while present and while absent."""
+    if not ev:
+        return []
+    lines = ["## Evidence per true class (identifiable cells)", "",
+             "Share of (cell, step) pairs whose own evidence reads occupied / free / nothing under the fitted "
+             "emission, and with at least one hit, while the cell is truly occupied (present) and free (absent).", ""]
+    rows = []
+    for cls, block in ev.items():
+        for state, e in block.items():
+            rows.append([cls, state, str(e["pairs"]), _pct(e["occupied"]), _pct(e["free"]), _pct(e["unseen"]),
+                         _pct(e["any_hit"]) if "any_hit" in e else "n/a"])
+    return lines + _table(["class", "state", "pairs", "reads occupied", "reads free", "unseen", "any hit"], rows) + [""]
+
+
 def render_markdown(report: dict) -> str:
     """``report.md`` text from the report dict that :func:`write_report` writes as JSON."""
     cfg = report.get("config", {})
@@ -103,6 +118,7 @@ def render_markdown(report: dict) -> str:
     lines += ["## Recall per true class", ""]
     rows = [[block, *[_pct(report[block]["recall"][c]) for c in TRUTH_CLASSES]] for block in _BLOCKS if report.get(block)]
     lines += _table(["block", *TRUTH_CLASSES], rows) + [""]
+    lines += _evidence_lines(report.get("evidence"))
 
     if report.get("all"):
         lines += ["## Confusion matrix, all cells (rows: truth, columns: predicted)", ""]
@@ -170,8 +186,12 @@ def write_report(
     telemetry_counts: dict | None = None,
     loop_report: dict | None = None,
     extra: dict | None = None,
+    evidence: dict | None = None,
 ) -> tuple[Path, Path]:
     """Write ``report.json`` and ``report.md`` into ``out_dir`` (atomically).
+
+    ``evidence`` (simulated runs): :func:`torchmap.evaluate.evidence_block`'s per-class shares,
+    written as the report's "evidence" entry.
 
     Args:
         out_dir: output directory (created if missing)
@@ -213,6 +233,8 @@ def write_report(
         report["loop_report"] = loop_report
     if extra is not None:
         report["extra"] = extra
+    if evidence is not None:
+        report["evidence"] = evidence
     out = Path(out_dir)
     json_path = atomic_write_json(out / "report.json", report)
     md_path = atomic_write_text(out / "report.md", render_markdown(report))
