@@ -22,7 +22,7 @@ from pathlib import Path
 
 import torch
 
-from torchmap.carmen import build_window_grids, grid_for_scans, lidar_beam_model, read_carmen, window_indices
+from torchmap.carmen import build_window_grids, grid_for_scans, lidar_beam_model, read_carmen, step_indices
 from torchmap.heldout import MODELS, heldout_evaluation, plot_heldout_logloss
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "carmen"
@@ -42,7 +42,9 @@ def run_log(path: Path, args) -> dict:
         max_range=args.max_range,
     )
     grid = grid_for_scans(scans, resolution=args.resolution, margin=args.max_range)
-    windows = window_indices(scans.t, args.window)
+    windows, step_info = step_indices(scans, step=args.step, window=args.window, scans_per_step=args.scans_per_step)
+    if step_info["message"]:
+        print(step_info["message"], flush=True)
     t0 = time.perf_counter()
     L, stats = build_window_grids(scans, windows, grid, model, beam_step=args.beam_step)
     t_grids = time.perf_counter() - t0
@@ -74,6 +76,8 @@ def main(argv=None) -> None:
     p.add_argument("--logs", nargs="*", default=[str(DATA / f) for f in LOGS])
     p.add_argument("--out", default="runs/carmen_heldout")
     p.add_argument("--window", type=float, default=120.0, help="window length [s]")
+    p.add_argument("--step", default="auto", choices=("auto", "time", "scans", "passes"), help="how steps are cut")
+    p.add_argument("--scans-per-step", type=int, default=40)
     p.add_argument("--resolution", type=float, default=0.25, help="cell side [m]")
     p.add_argument("--max-range", type=float, default=15.0, help="modelling max range [m]")
     p.add_argument("--min-range", type=float, default=0.05, help="min valid reading [m]")

@@ -254,3 +254,152 @@ def test_build_window_grids_chunking_and_beam_step_agree(seed):
     torch.testing.assert_close(c, d, rtol=0.0, atol=1e-12)
     with pytest.raises(ValueError, match="beam_step"):
         build_window_grids(scans, windows, grid, model, beam_step=0)
+
+
+# --------------------------------------------------------------------------------------
+# Steps without usable timestamps (issue 12)
+# --------------------------------------------------------------------------------------
+SHARED = Path(__file__).resolve().parents[2] / "shared" / "data" / "carmen"
+
+
+def _write_log(path, times, poses, n_beams=5):
+    lines = ["# hand-written log"]
+    for t, (x, y, th) in zip(times, poses):
+        r = " ".join(["2.0"] * n_beams)
+        lines.append(f"FLASER {n_beams} {r} {x} {y} {th} {x} {y} {th} {t} host {t}")
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def test_timestamp_report_kinds():
+    from torchmap.carmen import timestamp_report
+
+    ok = timestamp_report(torch.arange(100, dtype=torch.float64) * 3.0, 120.0)
+    assert ok["usable"] and ok["orderable"] and ok["reason"] is None and ok["resolution"] == 3.0
+    assert ok["n_windows"] == 3
+    zero = timestamp_report(torch.zeros(50), 120.0)
+    assert not zero["usable"] and "all 50 timestamps are 0" in zero["reason"]
+    equal = timestamp_report(torch.full((40,), 1.01893e9), 120.0)
+    assert not equal["usable"] and "equal" in equal["reason"]
+    # 6 significant digits: 1.13486e+09 / 1.13487e+09 for hundreds of scans
+    low = timestamp_report(torch.tensor([1.13486e9] * 200 + [1.13487e9] * 200), 120.0)
+    assert not low["usable"] and "low-precision" in low["reason"] and low["resolution"] == 1e4
+    coarse = timestamp_report(torch.arange(10, dtype=torch.float64) * 500.0, 120.0)
+    assert not coarse["usable"] and "too coarse" in coarse["reason"]
+    short = timestamp_report(torch.arange(10, dtype=torch.float64), 120.0)
+    assert not short["usable"] and "single window" in short["reason"]
+
+
+def test_scan_count_steps_by_hand():
+    from torchmap.carmen import scan_count_indices
+
+    # 7 scans of 3: a last step of 1 (< 3 / 2) is merged into the one before.
+    assert [x.tolist() for x in scan_count_indices(7, 3)] == [[0, 1, 2], [3, 4, 5, 6]]
+    assert [x.tolist() for x in scan_count_indices(8, 3)] == [[0, 1, 2], [3, 4, 5], [6, 7]]
+    assert [x.tolist() for x in scan_count_indices(2, 5)] == [[0, 1]]
+    with pytest.raises(ValueError, match="per_step"):
+        scan_count_indices(5, 0)
+
+
+def test_pass_steps_by_hand():
+    """Out along a 10 m corridor, back, and out again: x = 0..10, 9..0, 1..10 (scan i at 1 m steps).
+
+    radius 1.5 m, min travel 5 m. Going out nothing is revisited. Coming back, scan 12 (x = 8)
+    is 1 m from scan 7 after 5 m of travel (not > 5); scan 13 (x = 7) is on scan 7 after 6 m:
+    scan 13 opens step 2. In step 2 the robot reaches x = 0 (scan 20) and turns; scan 22
+    (x = 2) is 1 m from scan 17 after 5 m (no); scan 23 (x = 3) is on scan 17 after 6 m:
+    scan 23 opens step 3.
+    """
+    from torchmap.carmen import pass_indices
+
+    xs = list(range(0, 11)) + list(range(9, -1, -1)) + list(range(1, 11))  # 31 poses
+    pose = torch.tensor([[float(x), 0.0, 0.0] for x in xs])
+    steps = pass_indices(pose, radius=1.5, min_travel=5.0, min_scans=1)
+    starts = [int(s[0]) for s in steps]
+    assert starts == [0, 13, 23]
+    assert sum(s.numel() for s in steps) == 31
+    # The robot never comes back: one step.
+    line = torch.tensor([[float(x), 0.0, 0.0] for x in range(20)])
+    assert len(pass_indices(line, radius=1.5, min_travel=5.0)) == 1
+    # A short last step is merged into the one before.
+    merged = pass_indices(pose[:25], radius=1.5, min_travel=5.0, min_scans=3)
+    assert [int(s[0]) for s in merged] == [0, 13]
+
+
+@pytest.mark.parametrize("kind", ["zero", "low_precision"])
+def test_unusable_timestamps_say_so_and_offer_working_steps(tmp_path, kind):
+    from torchmap.carmen import step_indices
+
+    n = 60
+    xs = [float(x % 20) if (x // 20) % 2 == 0 else float(19 - x % 20) for x in range(n)]  # back and forth
+    times = [0.0] * n if kind == "zero" else ["1.13486e+09"] * 30 + ["1.13487e+09"] * 30
+    path = _write_log(tmp_path / "log.log", times, [(x, 0.0, 0.0) for x in xs])
+    scans, _ = read_carmen(path)
+    assert scans.meta["order"] == "file" and not scans.meta["timestamps"]["orderable"]
+    torch.testing.assert_close(scans.pose[:, 0], torch.tensor(xs, dtype=torch.float64), rtol=0, atol=0)  # file order
+    with pytest.raises(ValueError, match="cannot cut time windows.*passes.*scans"):
+        step_indices(scans, step="time", window=120.0)
+    steps, info = step_indices(scans, step="auto", window=120.0, scans_per_step=10)
+    assert info["kind"] == "scans" and "timestamps unusable" in info["message"]
+    assert len(steps) == 6 and [s.numel() for s in steps] == [10] * 6
+    steps, info = step_indices(scans, step="passes", pass_radius=1.5, pass_min_travel=5.0)
+    assert info["kind"] == "passes" and len(steps) >= 2
+    assert torch.equal(torch.cat(steps), torch.arange(n))
+    # And the steps make working evidence grids.
+    grid = grid_for_scans(scans, resolution=0.5, margin=3.0)
+    L, st = build_window_grids(scans, steps, grid, lidar_beam_model(max_range=3.0))
+    assert L.shape[0] == len(steps) and bool((L != 0).any(dim=(1, 2)).all())
+
+
+def test_too_few_steps_is_a_clear_error(tmp_path):
+    from torchmap.carmen import step_indices
+
+    path = _write_log(tmp_path / "one.log", [1.0, 2.0, 3.0], [(0.0, 0.0, 0.0)] * 3)
+    scans, _ = read_carmen(path)
+    with pytest.raises(ValueError, match="single window"):
+        step_indices(scans, step="time", window=120.0)
+    with pytest.raises(ValueError, match="at least 2"):
+        step_indices(scans, step="scans", scans_per_step=10)
+
+
+@pytest.mark.skipif(not SHARED.is_dir(), reason="../shared/data/carmen (the eight Radish logs) is not present")
+def test_shared_logs_timestamps_as_documented():
+    from torchmap.carmen import timestamp_report
+
+    want_unusable = {"csail": "low-precision", "belgioioso": "equal", "orebro": "are 0"}
+    for name in ("aces", "fhw", "acapulco", "edmonton", "freiburg-101", "csail", "belgioioso", "orebro"):
+        scans, _ = read_carmen(SHARED / f"{name}-corrected.log.gz")
+        rep = timestamp_report(scans.t, 120.0)
+        if name in want_unusable:
+            assert not rep["usable"] and want_unusable[name] in rep["reason"], (name, rep)
+            assert scans.meta["order"] == "file"
+        else:
+            assert rep["usable"], (name, rep)
+
+
+def test_fit_cli_on_a_log_without_timestamps_cuts_scan_steps(tmp_path, capsys):
+    """The CLI on an all-zero-timestamp log: says so on stderr and fits 40-scan steps."""
+    import json
+
+    from torchmap.fit import main
+
+    n_beams, lines = 31, ["# zero timestamps"]
+    for k in range(6 * 8):  # 6 steps of 8 scans; a ring at 1 m present in odd steps
+        r = 1.0 if (k // 8) % 2 else 2.0
+        lines.append(f"FLASER {n_beams} " + " ".join([f"{r:.3f}"] * n_beams) + " 0 0 0 0 0 0 0 host 0")
+    log = tmp_path / "zero.log"
+    log.write_text("\n".join(lines) + "\n")
+    config = Path(__file__).resolve().parent.parent / "configs" / "carmen.toml"
+    out = tmp_path / "run"
+    status = main(["--config", str(config), "--out", str(out), "--quiet", "--set", f"input.path={json.dumps(str(log))}",
+                   "--set", "input.scans_per_step=8", "--set", "sensor.max_range=3.0", "--set", "grid.margin=2.5",
+                   "--set", "fit.map_max_iter=10", "--set", "run.figures=false"])
+    assert status == 0
+    assert "timestamps unusable (all 48 timestamps are 0)" in capsys.readouterr().err
+    report = json.loads((out / "report.json").read_text())
+    assert report["extra"]["evidence"]["step_kind"] == "scans"
+    assert report["extra"]["scans_per_window"] == [8] * 6
+    # input.step = "time" refuses with the alternatives named (a run error, not a crash in the fit).
+    with pytest.raises(RuntimeError, match="cannot cut time windows"):
+        main(["--config", str(config), "--out", str(tmp_path / "run2"), "--quiet", "--set",
+              f"input.path={json.dumps(str(log))}", "--set", 'input.step="time"'])

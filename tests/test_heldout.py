@@ -230,3 +230,115 @@ def test_heldout_bad_arguments():
         heldout_evaluation(torch.zeros(4, 3, 2), grid, models=("static",))
     with pytest.raises(ValueError, match="models"):
         heldout_evaluation(torch.zeros(4, 2, 2), grid, models=("bogus",))
+
+
+# --------------------------------------------------------------------------------------
+# Issue 12: bootstrap intervals, win marks, k-step HMM predictions
+# --------------------------------------------------------------------------------------
+def test_bootstrap_matches_the_known_sampling_distribution(seed):
+    """Constant predictions q: Brier and log-loss are linear in the label mean, whose
+    bootstrap distribution (one group per pair) is Binomial(n, ybar) / n: known SE."""
+    from torchmap.heldout import bootstrap_scores
+
+    g = torch.Generator().manual_seed(seed)
+    n = 400
+    y = (torch.rand(n, generator=g, dtype=torch.float64) < 0.3).to(torch.float64)
+    ybar = float(y.mean())
+    q = 0.2
+    pred = torch.full((n,), q, dtype=torch.float64)
+    # A second model whose scores differ from the first by a known constant (its Brier is
+    # (q2 - y)^2): the paired difference is again linear in ybar.
+    q2 = 0.4
+    boot = bootstrap_scores({"a": pred, "b": torch.full((n,), q2, dtype=torch.float64)}, y, torch.arange(n),
+                            n_boot=4000, seed=seed, batch=500)
+    se_ybar = math.sqrt(ybar * (1 - ybar) / n)
+    se_brier = abs((1 - q) ** 2 - q**2) * se_ybar
+    se_ll = abs(-math.log(q) + math.log(1 - q)) * se_ybar
+    sa = boot["scores"]["a"]
+    assert sa["brier"]["se"] == pytest.approx(se_brier, rel=0.06)
+    assert sa["logloss"]["se"] == pytest.approx(se_ll, rel=0.06)
+    assert sa["brier"]["value"] == pytest.approx((1 - q) ** 2 * ybar + q**2 * (1 - ybar), rel=1e-12)
+    # The 95 % percentile interval is about value +- 1.96 SE (normal approximation of the binomial).
+    half = (sa["brier"]["hi"] - sa["brier"]["lo"]) / 2
+    assert half == pytest.approx(1.96 * se_brier, rel=0.1)
+    # Difference a - b in Brier: ((1-q)^2 - (1-q2)^2) ybar + (q^2 - q2^2)(1 - ybar), slope known.
+    slope = ((1 - q) ** 2 - (1 - q2) ** 2) - (q**2 - q2**2)
+    d = boot["diff"]["a|b"]["brier"]
+    assert (d["hi"] - d["lo"]) / 2 == pytest.approx(1.96 * abs(slope) * se_ybar, rel=0.1)
+    assert math.isnan(sa["auc"]["value"]) or 0.0 <= sa["auc"]["value"] <= 1.0
+
+
+def test_bootstrap_weighted_auc_equals_plain_auc_without_resampling(seed):
+    """With every weight 1 the weighted Mann-Whitney of the bootstrap is roc_auc (ties included)."""
+    from torchmap.heldout import _weighted_scores
+
+    g = torch.Generator().manual_seed(seed)
+    n = 300
+    y = (torch.rand(n, generator=g) < 0.4).to(torch.float64)
+    p = torch.round(torch.rand(n, generator=g, dtype=torch.float64) * 10) / 10  # many ties
+    s, order = torch.sort(p)
+    _, tg = torch.unique_consecutive(s, return_inverse=True)
+    w = torch.ones(2, n, dtype=torch.float64)
+    out = _weighted_scores(p, y, w, 1e-6, tg, order, int(tg.max()) + 1)
+    assert float(out["auc"][0]) == pytest.approx(roc_auc(p, y), abs=1e-13)
+    assert float(out["logloss"][1]) == pytest.approx(log_loss(p, y), abs=1e-13)
+    assert float(out["brier"][0]) == pytest.approx(brier_score(p, y), abs=1e-13)
+    # Integer weights = repeating the pairs.
+    k = torch.randint(0, 3, (n,), generator=g).to(torch.float64)
+    k[0] = 1.0
+    rep = torch.repeat_interleave(torch.arange(n), k.long())
+    out = _weighted_scores(p, y, k[None, :], 1e-6, tg, order, int(tg.max()) + 1)
+    assert float(out["auc"][0]) == pytest.approx(roc_auc(p[rep], y[rep]), abs=1e-12)
+
+
+def test_bootstrap_winner_needs_the_interval_to_exclude_zero(seed):
+    from torchmap.heldout import bootstrap_scores, bootstrap_winner
+
+    g = torch.Generator().manual_seed(seed)
+    n = 2000
+    y = (torch.rand(n, generator=g) < 0.5).to(torch.float64)
+    good = torch.where(y > 0, 0.8, 0.2).to(torch.float64)
+    noisy = (good + 0.3 * torch.randn(n, generator=g, dtype=torch.float64)).clamp(0.01, 0.99)
+    same = good.clone()
+    same[0] = 0.5  # almost identical to "good": no win can be claimed between them
+    groups = torch.arange(n) // 20
+    boot = bootstrap_scores({"good": good, "noisy": noisy}, y, groups, n_boot=300, seed=seed)
+    assert bootstrap_winner(boot, "logloss") == "good" and bootstrap_winner(boot, "auc") == "good"
+    boot = bootstrap_scores({"good": good, "same": same, "noisy": noisy}, y, groups, n_boot=300, seed=seed)
+    assert bootstrap_winner(boot, "logloss") is None
+
+
+def test_hmm_horizon_predictions_bma_weights_lag_with_k(seed):
+    from torchmap.dynmap import DynamicMap
+    from torchmap.grid import Grid
+    from torchmap.heldout import hmm_horizon_predictions, predict_bma
+
+    g = torch.Generator().manual_seed(seed)
+    T, H, W = 6, 2, 2
+    L = torch.randn(T, H, W, generator=g, dtype=torch.float64) * 2.0
+    grid = Grid(origin=(0.0, 0.0), resolution=1.0, shape=(H, W))
+    dm = DynamicMap(grid, torch.randn(H, W, generator=g, dtype=torch.float64), torch.randn(H, W, generator=g, dtype=torch.float64),
+                    torch.rand(H, W, generator=g, dtype=torch.float64), torch.zeros(2, H, W), torch.ones(H, W, dtype=torch.bool))
+    one = predict_hmm(L, dm.logit_a11, dm.logit_a22, dm.rho)
+    out = hmm_horizon_predictions(L, dm, "bma", 2)
+    torch.testing.assert_close(out[1], predict_bma(L, one, predict_static(L)), rtol=0, atol=1e-14)
+    plain = hmm_horizon_predictions(L, dm, "hmm", 2)
+    torch.testing.assert_close(plain[1], one, rtol=0, atol=0)
+    assert out[2].shape == (T, H, W) and bool(((out[2] >= 0) & (out[2] <= 1)).all())
+
+
+def test_emission_log_odds_of_learned_hit_rates_by_hand():
+    from torchmap.evidence import Evidence
+    from torchmap.grid import Grid
+    from torchmap.heldout import emission_log_odds
+
+    grid = Grid(origin=(0.0, 0.0), resolution=1.0, shape=(1, 2))
+    hits = torch.tensor([[[2.0, 0.0]], [[0.0, 1.0]]], dtype=torch.float64)
+    passes = torch.tensor([[[1.0, 3.0]], [[0.0, 1.0]]], dtype=torch.float64)
+    ev = Evidence(grid, torch.zeros(2, 1, 2, dtype=torch.float64), hits, passes)
+    q_o, q_f = 0.6, 0.05
+    got = emission_log_odds(ev, {"name": "learned", "q_occ": [q_o], "q_free": [q_f]})
+    wh, wp = math.log(q_o / q_f), math.log((1 - q_o) / (1 - q_f))
+    want = torch.tensor([[[2 * wh + wp, 3 * wp]], [[0.0, wh + wp]]], dtype=torch.float64)
+    torch.testing.assert_close(got, want, rtol=0, atol=1e-14)
+    assert emission_log_odds(ev, {"name": "paper"}) is ev.log_odds

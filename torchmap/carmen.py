@@ -11,7 +11,11 @@ CARMEN convention), ``x y theta`` the (here SLAM-corrected) laser pose [m, m, ra
 
 Time: every scan is stamped with its ``ipc_timestamp``, the time the laser module published the
 scan (the closest available stamp to the acquisition time). ``logger_timestamp`` is the time the
-logger wrote it; in the shipped logs the two are equal.
+logger wrote it; in the shipped logs the two are equal. Some logs carry no usable time (all 0,
+all equal, or printed with 6 significant digits so that hundreds of scans share one stamp):
+:func:`timestamp_report` says so, the reader then keeps the file order, and
+:func:`step_indices` cuts such a log into steps by scan count or by passes of the robot
+through places it saw before instead of time windows (never one silent window).
 
 Poses: the corrected poses are treated as exact (known poses, ``pose_points="mean"`` with no
 covariance): the logs carry no pose uncertainty, and a SLAM-corrected pose is accurate to a few
@@ -38,6 +42,11 @@ __all__ = [
     "read_carmen",
     "carmen_beam_angles",
     "window_indices",
+    "timestamp_report",
+    "scan_count_indices",
+    "pass_indices",
+    "step_indices",
+    "STEP_KINDS",
     "lidar_beam_model",
     "grid_for_scans",
     "build_window_grids",
@@ -137,7 +146,9 @@ def read_carmen(path: str | os.PathLike) -> tuple[LaserScans, dict]:
     one seen on a tie) and counts the others as ``other_beam_count``: one scan layout per log
     keeps the grid builder batched, and real logs mix counts only when a second laser or a
     reconfiguration is involved, which a user should split by hand. A gzip file cut short is
-    read up to the cut and counted as ``truncated_gzip``. Scans are sorted by time (stable).
+    read up to the cut and counted as ``truncated_gzip``. Scans are sorted by time (stable) when
+the timestamps can order them (:func:`timestamp_report` ``orderable``), else kept in file
+order; ``scans.meta["timestamps"]`` holds the report and ``meta["order"]`` says which.
 
     Args:
         path: the log file
@@ -188,8 +199,10 @@ def read_carmen(path: str | os.PathLike) -> tuple[LaserScans, dict]:
     t = torch.tensor([r[1] for r in records], dtype=torch.float64)
     pose = torch.tensor([r[2] for r in records], dtype=torch.float64).reshape(-1, 3)
     ranges = torch.tensor([r[3] for r in records], dtype=torch.float64).reshape(-1, n_keep)
-    order = torch.argsort(t, stable=True)
-    t, pose, ranges = t[order], pose[order], ranges[order]
+    report = timestamp_report(t)
+    if report["orderable"]:
+        order = torch.argsort(t, stable=True)
+        t, pose, ranges = t[order], pose[order], ranges[order]
     max_reading = float(ranges.max()) if ranges.numel() else float("nan")
     scans = LaserScans(
         t=t,
@@ -197,7 +210,8 @@ def read_carmen(path: str | os.PathLike) -> tuple[LaserScans, dict]:
         ranges=ranges,
         angles=carmen_beam_angles(n_keep),
         max_reading=max_reading,
-        meta={"path": str(path), "time_field": "ipc_timestamp", "n_beams": n_keep},
+        meta={"path": str(path), "time_field": "ipc_timestamp", "n_beams": n_keep, "timestamps": report,
+              "order": "time" if report["orderable"] else "file"},
     )
     return scans, counts
 
@@ -234,6 +248,193 @@ def window_indices(t: torch.Tensor, window: float = 120.0, *, keep_empty: bool =
     if not keep_empty:
         parts = [p for p in parts if p.numel() > 0]
     return parts
+
+
+#: Ways of cutting a log into steps (``input.step``): "auto" = "time" when the timestamps are
+#: usable for the window, else "scans" (and the report says why).
+STEP_KINDS = ("auto", "time", "scans", "passes")
+
+
+def timestamp_report(t: torch.Tensor, window: float | None = None) -> dict:
+    """Are these scan times usable to cut the log, and to cut it into windows of ``window`` s?
+
+    Unusable: no scans; all zero; all equal; fewer than half of the scans with a stamp of their
+    own (low-precision printing such as ``1.13486e+09``, where hundreds of scans share one value);
+    or, for a given window, a typical gap between distinct stamps (their median) of at least
+    the window, or all scans in one window (nothing to step through).
+
+    Args:
+        t: (N,) scan times in file order  # [s]
+        window: the window length  # [s], or None to judge the stamps alone
+    Returns:
+        dict: ``usable`` (bool), ``orderable`` (bool: the stamps can order the scans: not all
+        equal, most scans distinct), ``reason`` (str, None when usable), ``n_scans``,
+        ``n_distinct``, ``resolution`` (median gap between distinct sorted stamps [s], nan for
+        fewer than two), ``span`` [s], ``shared_fraction`` (fraction of scans sharing their
+        stamp), ``n_windows`` (for a given window)
+    """
+    t = torch.as_tensor(t, dtype=torch.float64).reshape(-1)
+    n = int(t.numel())
+    rep = {"usable": False, "orderable": False, "reason": None, "n_scans": n, "n_distinct": 0,
+           "resolution": math.nan, "span": math.nan, "shared_fraction": math.nan, "n_windows": None}
+    if n == 0:
+        rep["reason"] = "no scans"
+        return rep
+    u, counts = torch.unique(t, return_counts=True)
+    rep["n_distinct"] = int(u.numel())
+    rep["span"] = float(t.max() - t.min())
+    rep["shared_fraction"] = float(counts[counts > 1].sum()) / n
+    if u.numel() >= 2:
+        rep["resolution"] = float(torch.median(u.diff()))
+    rep["orderable"] = u.numel() >= 2 and rep["shared_fraction"] < 0.5
+    if bool((t == 0).all()):
+        rep["reason"] = f"all {n} timestamps are 0"
+    elif u.numel() == 1:
+        rep["reason"] = f"all {n} timestamps are equal ({float(u[0]):.6g})"
+    elif rep["shared_fraction"] >= 0.5:
+        rep["reason"] = (f"low-precision timestamps: {n} scans share {rep['n_distinct']} distinct values "
+                         f"(median gap {rep['resolution']:.6g} s)")
+    elif window is not None:
+        n_windows = int(math.floor(rep["span"] / window)) + 1
+        rep["n_windows"] = n_windows
+        if rep["resolution"] >= window:
+            rep["reason"] = (f"timestamps too coarse for {window:g} s windows (median gap between distinct "
+                             f"stamps {rep['resolution']:.6g} s)")
+        elif n_windows < 2:
+            rep["reason"] = f"the log spans {rep['span']:.6g} s, a single window of {window:g} s"
+    rep["usable"] = rep["reason"] is None
+    return rep
+
+
+def scan_count_indices(n_scans: int, per_step: int) -> list[torch.Tensor]:
+    """Steps of ``per_step`` consecutive scans (in the scans' order); the last may be shorter.
+
+    A last step shorter than half of ``per_step`` is merged into the one before (a step of a
+    few scans would be a step of the chain that observes almost nothing).
+
+    Args:
+        n_scans: number of scans N
+        per_step: scans per step, >= 1
+    Returns:
+        list of (n_k,) int64 index tensors, covering 0..N-1 in order
+    """
+    if int(per_step) != per_step or per_step < 1:
+        raise ValueError(f"per_step must be a positive integer, got {per_step!r}")
+    idx = torch.arange(int(n_scans), dtype=torch.int64)
+    parts = list(torch.split(idx, int(per_step)))
+    if len(parts) >= 2 and parts[-1].numel() < per_step / 2:
+        parts = parts[:-2] + [torch.cat(parts[-2:])]
+    return parts
+
+
+def pass_indices(pose: torch.Tensor, *, radius: float = 3.0, min_travel: float = 20.0,
+                 min_scans: int = 5) -> list[torch.Tensor]:
+    """Steps by passes: a new step begins when the robot comes back to a place of the current step.
+
+    Scans are taken in order with their cumulative travelled distance s_i (sum of the xy steps
+    between consecutive poses). The current step starts at scan a; scan i opens a new step when
+    some scan j of the current step (a <= j < i) lies within ``radius`` of it while the robot
+    has travelled more than ``min_travel`` since j: the robot has left that place and come back.
+    So within one step each place is passed once, and a place seen again belongs to a later
+    step: every step is one pass, the unit in which a cell's state can have changed. A step
+    shorter than ``min_scans`` scans is not cut (the revisit test waits), and a last step
+    shorter than that is merged into the one before.
+
+    Args:
+        pose: (N, 3) or (N, 2) poses in order  # [m]
+        radius: how close counts as the same place  # [m], > 0
+        min_travel: how far the robot must have gone in between  # [m], > radius
+        min_scans: smallest number of scans in a step, >= 1
+    Returns:
+        list of (n_k,) int64 index tensors covering 0..N-1 in order (one step when the robot
+        never comes back)
+    """
+    if not (radius > 0 and math.isfinite(radius)):
+        raise ValueError(f"radius must be a positive number of metres, got {radius!r}")
+    if not (min_travel > radius and math.isfinite(min_travel)):
+        raise ValueError(f"min_travel must be a finite distance > radius, got {min_travel!r}")
+    if int(min_scans) != min_scans or min_scans < 1:
+        raise ValueError(f"min_scans must be a positive integer, got {min_scans!r}")
+    xy = torch.as_tensor(pose, dtype=torch.float64)[:, :2]
+    n = int(xy.shape[0])
+    if n == 0:
+        return []
+    s = torch.cat([torch.zeros(1, dtype=torch.float64), torch.cumsum((xy[1:] - xy[:-1]).norm(dim=1), 0)])
+    starts = [0]
+    a = 0
+    for i in range(1, n):
+        if i - a < min_scans:
+            continue
+        near = (xy[a:i] - xy[i]).norm(dim=1) < radius
+        far = (s[i] - s[a:i]) > min_travel
+        if bool((near & far).any()):
+            starts.append(i)
+            a = i
+    if len(starts) >= 2 and n - starts[-1] < min_scans:
+        starts.pop()
+    bounds = starts + [n]
+    return [torch.arange(bounds[k], bounds[k + 1], dtype=torch.int64) for k in range(len(starts))]
+
+
+def step_indices(
+    scans: "LaserScans",
+    *,
+    step: str = "auto",
+    window: float = 120.0,
+    keep_empty: bool = True,
+    scans_per_step: int = 40,
+    pass_radius: float = 3.0,
+    pass_min_travel: float = 20.0,
+) -> tuple[list[torch.Tensor], dict]:
+    """Cut a log into the steps of every cell's chain: time windows, scan counts or passes.
+
+    ``step="time"``: windows of ``window`` seconds (:func:`window_indices`); refused with a
+    message naming the alternatives when the timestamps are unusable (:func:`timestamp_report`).
+    ``"scans"``: :func:`scan_count_indices`. ``"passes"``: :func:`pass_indices`. ``"auto"``:
+    time windows when the timestamps are usable, else steps of ``scans_per_step`` scans, and
+    ``info["message"]`` says why. (Scans rather than passes: on the shipped logs the robot comes
+    back to a place only 2-9 times, too few steps for a chain; 40 scans are about 120 s at the
+    timed logs' median of 3 s per scan.)
+
+    Returns:
+        (steps, info): info holds ``kind`` (the kind used), ``requested``, ``timestamps`` (the
+        report for ``window``), ``message`` (None or what was decided and why), ``n_steps``,
+        ``description`` (e.g. "window of 120 s")
+    Raises:
+        ValueError: an unknown ``step``; "time" with unusable timestamps; fewer than 2 steps
+            (with the numbers and what to change).
+    """
+    if step not in STEP_KINDS:
+        raise ValueError(f"step must be one of {STEP_KINDS}, got {step!r}")
+    rep = timestamp_report(scans.t, window)
+    info = {"requested": step, "timestamps": rep, "message": None}
+    kind = step
+    if step == "auto":
+        kind = "time" if rep["usable"] else "scans"
+        if kind == "scans":
+            info["message"] = (f"{scans.meta.get('path', 'log')}: timestamps unusable ({rep['reason']}); cutting the "
+                               f"log into steps of {scans_per_step} scans instead of {window:g} s windows; "
+                               f"input.step = \"passes\" cuts it where the robot comes back to a place")
+    elif step == "time" and not rep["usable"]:
+        raise ValueError(f"{scans.meta.get('path', 'log')}: cannot cut time windows: {rep['reason']}; "
+                         f"set input.step = \"passes\" (the robot coming back to a place) or \"scans\" "
+                         f"(input.scans_per_step scans per step), or \"auto\"")
+    if kind == "time":
+        steps = window_indices(scans.t, window, keep_empty=keep_empty)
+        desc = f"window of {window:g} s"
+    elif kind == "scans":
+        steps = scan_count_indices(scans.n_scans, scans_per_step)
+        desc = f"{scans_per_step} scans"
+    else:
+        steps = pass_indices(scans.pose, radius=pass_radius, min_travel=pass_min_travel)
+        desc = f"pass (revisit within {pass_radius:g} m after {pass_min_travel:g} m)"
+    info.update(kind=kind, n_steps=len(steps), description=desc)
+    if len(steps) < 2:
+        hint = {"time": "a shorter input.window", "scans": "a smaller input.scans_per_step",
+                "passes": "a smaller input.pass_min_travel or input.step = \"scans\""}[kind]
+        raise ValueError(f"{scans.meta.get('path', 'log')}: {scans.n_scans} scans make {len(steps)} step(s) "
+                         f"({desc}); an HMM needs at least 2: try {hint}")
+    return steps, info
 
 
 def lidar_beam_model(

@@ -209,6 +209,12 @@ class DynamicMap:
         both_absorbing = torch.isinf(ll11) & torch.isinf(ll22)
         return torch.where(both_absorbing, torch.full_like(g1, 0.5), g1)
 
+    def forecast(self, p_now: torch.Tensor, k: int) -> torch.Tensor:
+        """(H, W) P(occupied k steps after a filtered state p_now), see :func:`torchmap.forecast.forecast_map`."""
+        from torchmap.forecast import forecast_map
+
+        return forecast_map(self, p_now, k)
+
     def expected_duration(self) -> torch.Tensor:
         """Overall expected duration at stationarity, eq 4, in loops (time steps).
 
