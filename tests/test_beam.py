@@ -274,3 +274,106 @@ def test_fan_layout_like_carmen():
         ScanLayout(beam_angles=torch.zeros(3), mounts=torch.zeros(2, 3))
     with pytest.raises(ValueError, match="n_beams"):
         ScanLayout.fan(0)
+
+
+# --------------------------------------------------------------------------------------
+# traverse_entries (entry parameter of every traversal slot)
+# --------------------------------------------------------------------------------------
+from torchmap.beam import traverse_entries, traverse_steps  # noqa: E402
+
+
+def _dense_first_samples(grid, s, e, n):
+    """First sample index k (of t_k = k / n, k = 0..n) that falls in each in-grid cell.
+
+    The oracle of the entry parameter: the segment enters a cell at some t in
+    ((k - 1) / n, k / n] where k is the cell's first sample (k = 0: the start cell, t = 0)."""
+    t = np.arange(n + 1) / n
+    p = s[None, :] + t[:, None] * (e - s)[None, :]
+    j = np.floor((p[:, 0] - grid.origin[0]) / grid.resolution).astype(np.int64)
+    i = np.floor((p[:, 1] - grid.origin[1]) / grid.resolution).astype(np.int64)
+    inside = (i >= 0) & (i < grid.H) & (j >= 0) & (j < grid.W)
+    flat = np.where(inside, i * grid.W + j, -1)
+    first = {}
+    for k in np.flatnonzero(inside & np.concatenate([[True], flat[1:] != flat[:-1]])):
+        first.setdefault(int(flat[k]), int(k))
+    return first
+
+
+def test_traverse_entries_match_dense_sampling_on_random_segments():
+    seed = 4321
+    rng = np.random.default_rng(seed)
+    grid = Grid(origin=(-1.3, 0.7), resolution=0.37, shape=(9, 12))
+    r = grid.resolution
+    B = 1500
+    # Starts up to 4 cells outside the grid (the traversal clamps far-outside cells).
+    lo = np.array([grid.origin[0] - 4 * r, grid.origin[1] - 4 * r])
+    hi = np.array([grid.extent[1] + 4 * r, grid.extent[3] + 4 * r])
+    s = lo + (hi - lo) * rng.random((B, 2))
+    length = np.where(rng.random(B) < 0.6, 3.0 * rng.random(B), 7.0 * rng.random(B))
+    ang = rng.uniform(-math.pi, math.pi, B)
+    e = s + length[:, None] * np.stack([np.cos(ang), np.sin(ang)], 1)
+    e[:60, 0] = s[:60, 0]  # vertical (dx = 0 exactly)
+    e[60:120, 1] = s[60:120, 1]  # horizontal (dy = 0 exactly)
+    s[120:150] = np.array([grid.origin[0] - 30 * r, grid.origin[1]]) + rng.random((30, 2)) * [r, grid.H * r]
+    e[120:150] = s[120:150] + np.array([40 * r, 0.0]) + rng.normal(0, 2 * r, (30, 2))  # far outside, crossing
+    st, en = torch.from_numpy(s), torch.from_numpy(e)
+    flat, n_events, entry = traverse_entries(grid, st, en)
+    flat_s, n_s = traverse_steps(grid, st, en)
+    assert torch.equal(flat, flat_s) and torch.equal(n_events, n_s), f"seed {seed}: slots differ from traverse_steps"
+    assert entry.dtype == torch.float64 and entry.shape == flat.shape
+    n_missed = n_checked = 0
+    for b in range(B):
+        ne = int(n_events[b])
+        ent = entry[b].numpy()
+        gs = (s[b] - np.array(grid.origin)) / r
+        near = (gs[0] >= -1.0) and (gs[0] < grid.W + 1.0) and (gs[1] >= -1.0) and (gs[1] < grid.H + 1.0)
+        # slot 0 is entered at 0 unless the start was clamped (then where it enters the clamped cell)
+        assert (ent[0] == 0.0 if near else 0.0 <= ent[0] <= 1.0) and np.isinf(ent[ne + 1 :]).all(), f"seed {seed}, segment {b}"
+        assert np.all(np.diff(ent[: ne + 1]) >= 0) and ent[ne] <= 1.0, f"seed {seed}, segment {b}: {ent[: ne + 1]}"
+        seg_len = float(np.hypot(*(e[b] - s[b])))
+        n = max(1, math.ceil(seg_len / (r * 1e-3)))  # samples every <= 1e-3 cells
+        dt = 1.0 / n
+        first = _dense_first_samples(grid, s[b], e[b], n)
+        slots = {int(flat[b, k]): k for k in range(ne + 1) if int(flat[b, k]) >= 0}
+        assert len(slots) == sum(int(flat[b, k]) >= 0 for k in range(ne + 1)), f"seed {seed}, segment {b}: repeated cell"
+        for cell, k in first.items():
+            assert cell in slots, f"seed {seed}, segment {b}: {s[b]} -> {e[b]}: sampled cell {cell} not traversed"
+            t_entry = float(ent[slots[cell]])
+            assert (k - 1) * dt - 1e-12 < t_entry <= k * dt + 1e-12, (
+                f"seed {seed}, segment {b}: cell {cell} entry {t_entry}, first sample at {k * dt} (step {dt})")
+            n_checked += 1
+        for cell, k in slots.items():  # traversed but never sampled: only a sliver of a cell
+            if cell not in first:
+                chord = (float(ent[k + 1]) if k < ne else 1.0) - float(ent[k])
+                assert chord < dt, f"seed {seed}, segment {b}: cell {cell} has chord {chord} >= {dt} but no sample"
+                n_missed += 1
+    assert n_checked > 3000, f"seed {seed}: only {n_checked} entries checked"
+    assert n_missed <= 5, f"seed {seed}: {n_missed} cells missed by the samples"
+    print(f"seed {seed}: {n_checked} entries within one sampling step, {n_missed} sliver cells")
+
+
+def test_traverse_entries_hand_made_exact_cases():
+    grid = Grid(origin=(0.0, 0.0), resolution=1.0, shape=(4, 5))
+    W = grid.W
+    f = lambda i, j: i * W + j  # noqa: E731
+    cases = [
+        # horizontal: crosses x = 1, 2, 3 at t = 0.5/3, 1.5/3, 2.5/3
+        ((0.5, 1.5), (3.5, 1.5), [f(1, 0), f(1, 1), f(1, 2), f(1, 3)], [0.0, 1 / 6, 1 / 2, 5 / 6]),
+        # diagonal through corners (1, 1), (2, 2): x-first cells have zero length (same entry twice)
+        ((0.5, 0.5), (2.5, 2.5), [f(0, 0), f(0, 1), f(1, 1), f(1, 2), f(2, 2)], [0.0, 0.25, 0.25, 0.75, 0.75]),
+        # starts 3 cells left of the grid (clamped to the cell just outside, entered at x = -1);
+        # the first in-grid cell is entered at x = 0
+        ((-3.0, 0.5), (2.0, 0.5), [-1, f(0, 0), f(0, 1), f(0, 2)], [0.4, 0.6, 0.8, 1.0]),
+        # vertical downwards from above the grid (clamped cell entered at y = 5)
+        ((2.5, 6.0), (2.5, 1.5), [-1, f(3, 2), f(2, 2), f(1, 2)], [1 / 4.5, 2 / 4.5, 3 / 4.5, 4 / 4.5]),
+        # ends on a grid line: the end cell is entered at t = 1
+        ((3.5, 0.5), (4.0, 0.5), [f(0, 3), f(0, 4)], [0.0, 1.0]),
+    ]
+    s = torch.tensor([c[0] for c in cases], dtype=torch.float64)
+    e = torch.tensor([c[1] for c in cases], dtype=torch.float64)
+    flat, n_events, entry = traverse_entries(grid, s, e)
+    for b, (_, _, cells, ent) in enumerate(cases):
+        ne = int(n_events[b])
+        assert flat[b, : ne + 1].tolist() == cells, f"case {b}: {flat[b].tolist()}"
+        torch.testing.assert_close(entry[b, : ne + 1], torch.tensor(ent), rtol=0, atol=1e-15, msg=f"case {b}")
+        assert bool(torch.isinf(entry[b, ne + 1 :]).all())

@@ -357,3 +357,263 @@ def test_merwe1_point_set_carries_a_singular_covariance_exactly():
     c = torch.einsum("pk,pki,pkj->pij", w, d, d)
     torch.testing.assert_close(m, mean, rtol=0, atol=1e-14)
     torch.testing.assert_close(c, cov, rtol=0, atol=1e-14)
+
+
+# --------------------------------------------------------------------------------------
+# loop_evidence: hits and passes per cell, both hit rules, pose mixtures
+# --------------------------------------------------------------------------------------
+from torchmap.loopgrid import loop_evidence  # noqa: E402
+
+
+def _clip(gs, ge, j, i):
+    """Parameter interval (t0, t1) of the segment gs->ge (grid units) inside the unit box
+    [j, j+1] x [i, i+1] (Liang-Barsky), or None when it meets the box in less than a point
+    interval of positive length."""
+    t0, t1 = 0.0, 1.0
+    d = (ge[0] - gs[0], ge[1] - gs[1])
+    for p, q in ((-d[0], gs[0] - j), (d[0], j + 1 - gs[0]), (-d[1], gs[1] - i), (d[1], i + 1 - gs[1])):
+        if p == 0.0:
+            if q < 0.0:
+                return None
+        else:
+            t = q / p
+            if p < 0.0:
+                t0 = max(t0, t)
+            else:
+                t1 = min(t1, t)
+    return (t0, t1) if t0 < t1 else None
+
+
+def _ray_cells(grid, s, e):
+    """Every cell, inside the grid or not, that the segment s->e (world) passes through, as
+    (entry parameter, i, j) sorted by entry: box-by-box clipping, no traversal code."""
+    gs = ((s[0] - grid.origin[0]) / grid.resolution, (s[1] - grid.origin[1]) / grid.resolution)
+    ge = ((e[0] - grid.origin[0]) / grid.resolution, (e[1] - grid.origin[1]) / grid.resolution)
+    out = []
+    for i in range(math.floor(min(gs[1], ge[1])), math.floor(max(gs[1], ge[1])) + 1):
+        for j in range(math.floor(min(gs[0], ge[0])), math.floor(max(gs[0], ge[0])) + 1):
+            c = _clip(gs, ge, j, i)
+            if c is not None:
+                out.append((c[0], i, j))
+    out.sort()
+    return out, (math.floor(ge[1]), math.floor(ge[0]))
+
+
+def _reference_evidence(grid, points, weights, ranges, angles, mounts, model, hit_rule):
+    """Reading-by-reading, point-by-point reference of loop_evidence (plain Python).
+
+    Per ray: the cells it crosses (exact box clipping), the hit cell by the rule ("end": the
+    cell of the end point; "entry": the cell whose entry distance is nearest the reading,
+    looking 1.5 cells past it, out-of-grid cells included), passed = the cells before the hit
+    (all of them for a no-return beam). Returns hits, passes, log_odds (the mixture of the
+    module docstring: points that did not observe a cell count 0.5 / 0.5), observations, and
+    per reading the in-grid hit weight and passed weight."""
+    H, W = grid.shape
+    r = grid.resolution
+    hits, passes, L = np.zeros((H, W)), np.zeros((H, W)), np.zeros((H, W))
+    obs = np.zeros((H, W), dtype=np.int64)
+    per_reading = {}
+    P, B = ranges.shape
+    for p in range(P):
+        for b in range(B):
+            z = float(ranges[p, b])
+            if not (z >= model.min_range):  # NaN, negative, too short
+                continue
+            hit = z < model.max_range
+            length = z if hit else model.max_range
+            reach = length + (1.5 * r if (hit and hit_rule == "entry") else 0.0)
+            mix = {}  # (i, j) -> [weight, weight * p_occ, weight * p_free]
+            h_w = m_w = 0.0
+            for k in range(points.shape[1]):
+                w = float(weights[p, k])
+                if w == 0.0:
+                    continue
+                x, y, phi = (float(v) for v in points[p, k])
+                mx, my, ma = (float(v) for v in mounts[b])
+                s = (x + math.cos(phi) * mx - math.sin(phi) * my, y + math.sin(phi) * mx + math.cos(phi) * my)
+                a = phi + ma + float(angles[b])
+                e = (s[0] + reach * math.cos(a), s[1] + reach * math.sin(a))
+                cells, end_cell = _ray_cells(grid, s, e)
+                assert (cells[-1][1], cells[-1][2]) == end_cell  # the oracle's own sanity
+                if not hit:
+                    n_hit = len(cells)  # past the last cell: everything is passed
+                elif hit_rule == "end":
+                    n_hit = len(cells) - 1
+                else:
+                    n_hit = min(range(len(cells)), key=lambda n: abs(cells[n][0] * reach - z))
+                for n, (_, i, j) in enumerate(cells[: n_hit + 1]):
+                    if not (0 <= i < H and 0 <= j < W):
+                        continue
+                    is_hit = n == n_hit
+                    (hits if is_hit else passes)[i, j] += w
+                    h_w += w * is_hit
+                    m_w += w * (not is_hit)
+                    acc = mix.setdefault((i, j), [0.0, 0.0, 0.0])
+                    acc[0] += w
+                    acc[1] += w * (model.p_occ_hit if is_hit else model.p_occ_pass)
+                    acc[2] += w * (model.p_free_hit if is_hit else model.p_free_pass)
+            for (i, j), (sw, so, sf) in mix.items():
+                rest = 0.5 * max(0.0, 1.0 - sw)
+                L[i, j] += math.log(so + rest) - math.log(sf + rest)
+                obs[i, j] += 1
+            per_reading[(p, b)] = (h_w, m_w)
+    t = torch.from_numpy
+    return t(hits), t(passes), t(L), t(obs), per_reading
+
+
+def _evidence_case(seed, P=8):
+    """Poses inside a small grid (sensors inside too), readings of every kind."""
+    g = torch.Generator().manual_seed(seed)
+    grid = Grid(origin=(-0.3, 0.2), resolution=0.5, shape=(9, 11))
+    mean = torch.stack([
+        0.7 + 3.5 * torch.rand(P, generator=g, dtype=torch.float64),
+        1.2 + 2.5 * torch.rand(P, generator=g, dtype=torch.float64),
+        math.pi * (2 * torch.rand(P, generator=g, dtype=torch.float64) - 1),
+    ], 1)
+    A = torch.randn(P, 3, 3, generator=g, dtype=torch.float64) * torch.tensor([0.15, 0.15, 0.06])[:, None]
+    cov = A @ A.transpose(1, 2)
+    ranges = 0.3 + 2.6 * torch.rand(P, 3, generator=g, dtype=torch.float64)
+    ranges[0, 0] = float("inf")  # no return
+    ranges[1, 1] = float("nan")
+    ranges[2, 2] = 0.1  # below min_range
+    angles = torch.tensor([-0.7, 0.0, 0.9])
+    mounts = torch.tensor([[0.2, 0.1, 0.1], [0.2, 0.0, 0.0], [0.2, -0.1, -0.1]])
+    model = BeamModel(min_range=0.25, max_range=2.5)
+    return grid, mean, cov, ranges, angles, mounts, model
+
+
+@pytest.mark.parametrize("hit_rule", ["end", "entry"])
+@pytest.mark.parametrize("seed", [101, 102, 103])
+def test_loop_evidence_known_poses_equal_box_clipping_reference(hit_rule, seed):
+    grid, mean, _, ranges, angles, mounts, model = _evidence_case(seed)
+    ev = loop_evidence(grid, mean, None, ranges, angles, mounts, model, hit_rule=hit_rule)
+    hits, passes, L, obs, _ = _reference_evidence(grid, mean[:, None, :], torch.ones(len(mean), 1), ranges, angles,
+                                                  mounts, model, hit_rule)
+    msg = f"seed {seed}, hit_rule {hit_rule}"
+    assert ev.hits.shape == ev.passes.shape == ev.log_odds.shape == grid.shape and ev.hits.dtype == torch.float64
+    torch.testing.assert_close(ev.hits, hits, rtol=0, atol=0, msg=msg)  # integer counts: exact
+    torch.testing.assert_close(ev.passes, passes, rtol=0, atol=0, msg=msg)
+    torch.testing.assert_close(ev.stats["observations"], obs, rtol=0, atol=0, msg=msg)
+    # Known poses: the paper's log-odds are n_pass lo_pass + n_hit lo_hit, whatever the rule.
+    torch.testing.assert_close(ev.log_odds, passes * model.log_odds_pass + hits * model.log_odds_hit,
+                               rtol=1e-12, atol=1e-12, msg=msg)
+    torch.testing.assert_close(ev.log_odds, L, rtol=1e-12, atol=1e-12, msg=msg)
+    assert ev.stats["hit_rule"] == hit_rule and ev.stats["valid"] == 8 * 3 - 2
+    assert float(hits.sum()) >= 15 and float(passes.sum()) > 40, msg  # a real scene
+    # Chunking changes nothing.
+    small = loop_evidence(grid, mean, None, ranges, angles, mounts, model, hit_rule=hit_rule, max_chunk_entries=7)
+    assert torch.equal(small.hits, ev.hits) and torch.equal(small.passes, ev.passes), msg
+    # the wrapper returns the same log-odds
+    L2, st2 = loop_log_odds(grid, mean, None, ranges, angles, mounts, model, hit_rule=hit_rule)
+    assert torch.equal(L2, ev.log_odds) and st2["hit_rule"] == hit_rule
+
+
+def test_hit_rules_differ_where_they_should():
+    """A beam along a row ends 0.2 cells into cell 3: "end" hits cell 3 (holding the end
+    point), "entry" hits cell 3 too (its entry is 0.2 cells from the reading, cell 4's is 0.8);
+    ending 0.7 cells in, "entry" hits cell 4 (its entry is 0.3 away) and passes cell 3."""
+    grid = Grid(origin=(0.0, 0.0), resolution=1.0, shape=(1, 8))
+    model = BeamModel(min_range=0.1, max_range=7.0)
+    pose = torch.tensor([[0.5, 0.5, 0.0], [0.5, 0.5, 0.0]])
+    ranges = torch.tensor([[2.7], [3.2]])  # ends at x = 3.2 and 3.7
+    for z, hit_end, hit_entry in ((2.7, 3, 3), (3.2, 3, 4)):
+        ends = loop_evidence(grid, pose[:1], None, torch.tensor([[z]]), torch.zeros(1), torch.zeros(3), model)
+        entry = loop_evidence(grid, pose[:1], None, torch.tensor([[z]]), torch.zeros(1), torch.zeros(3), model,
+                              hit_rule="entry")
+        assert ends.hits[0].tolist() == [float(j == hit_end) for j in range(8)], z
+        assert ends.passes[0].tolist() == [float(j < hit_end) for j in range(8)], z
+        assert entry.hits[0].tolist() == [float(j == hit_entry) for j in range(8)], z
+        assert entry.passes[0].tolist() == [float(j < hit_entry) for j in range(8)], z
+    both = loop_evidence(grid, pose, None, ranges, torch.zeros(1), torch.zeros(3), model, hit_rule="entry")
+    assert both.hits[0].tolist() == [0, 0, 0, 1, 1, 0, 0, 0] and both.passes[0].tolist() == [2, 2, 2, 1, 0, 0, 0, 0]
+
+
+@pytest.mark.parametrize("hit_rule", ["end", "entry"])
+@pytest.mark.parametrize("pose_points", ["merwe1", 5, "mean"])
+def test_loop_evidence_pose_points_are_weight_sums_of_plain_evidence(hit_rule, pose_points):
+    seed = 211
+    grid, mean, cov, ranges, angles, mounts, model = _evidence_case(seed, P=5)
+    ev = loop_evidence(grid, mean, cov, ranges, angles, mounts, model, pose_points=pose_points, hit_rule=hit_rule,
+                       generator=torch.Generator().manual_seed(3))
+    pts, w = pose_point_set(mean, cov, pose_points, generator=torch.Generator().manual_seed(3))
+    msg = f"seed {seed}, pose_points {pose_points!r}, hit_rule {hit_rule}"
+    # (a) weight-sums of plain (known-pose) evidence, computed point by point
+    H_ref = torch.zeros(grid.shape)
+    M_ref = torch.zeros(grid.shape)
+    for p in range(len(mean)):
+        for k in range(pts.shape[1]):
+            one = loop_evidence(grid, pts[p : p + 1, k], None, ranges[p : p + 1], angles, mounts, model,
+                                hit_rule=hit_rule)
+            H_ref += w[p, k] * one.hits
+            M_ref += w[p, k] * one.passes
+    torch.testing.assert_close(ev.hits, H_ref, rtol=1e-13, atol=1e-13, msg=msg)
+    torch.testing.assert_close(ev.passes, M_ref, rtol=1e-13, atol=1e-13, msg=msg)
+    # (b) the box-clipping reference, mixture log-odds and observation counts included
+    hits, passes, L, obs, per_reading = _reference_evidence(grid, pts, w, ranges, angles, mounts, model, hit_rule)
+    torch.testing.assert_close(ev.hits, hits, rtol=1e-13, atol=1e-13, msg=msg)
+    torch.testing.assert_close(ev.passes, passes, rtol=1e-13, atol=1e-13, msg=msg)
+    torch.testing.assert_close(ev.log_odds, L, rtol=1e-12, atol=1e-12, msg=msg)
+    torch.testing.assert_close(ev.stats["observations"], obs, rtol=0, atol=0, msg=msg)
+    if pose_points != "mean":  # a genuine mixture: fractional counts somewhere
+        assert bool(((ev.hits % 1) != 0).any()), msg
+    # (c) weight is conserved reading by reading: the hit weight of a reading is the weight
+    # of its rays whose hit cell is in the grid (1 here, all hits land inside), its pass
+    # weight that of its passed in-grid cells
+    n_full = 0
+    for (p, b), (h_w, m_w) in per_reading.items():
+        only = torch.full_like(ranges, float("nan"))
+        only[p, b] = ranges[p, b]
+        one = loop_evidence(grid, mean, cov, only, angles, mounts, model, pose_points=pose_points,
+                            hit_rule=hit_rule, generator=torch.Generator().manual_seed(3))
+        hit_reading = bool(ranges[p, b] < model.max_range)
+        assert math.isclose(float(one.hits.sum()), h_w, rel_tol=1e-13, abs_tol=1e-13), (msg, p, b)
+        assert math.isclose(float(one.passes.sum()), m_w, rel_tol=1e-13, abs_tol=1e-13), (msg, p, b)
+        if hit_reading:
+            n_full += math.isclose(h_w, 1.0, rel_tol=1e-13)
+        else:
+            assert h_w == 0.0, (msg, p, b)
+    assert n_full >= 8, f"{msg}: only {n_full} hit readings with all their weight in the grid"
+
+
+def test_loop_evidence_log_odds_of_the_end_rule_unchanged():
+    """The "end" rule's log-odds are the paper's: the old mixture reference of this file
+    (_brute_force_log_odds) with pose points, and n_pass lo_pass + n_hit lo_hit with known poses."""
+    for seed in (301, 302):
+        grid, mean, cov, ranges, angles, mounts, model = _evidence_case(seed, P=5)
+        ev = loop_evidence(grid, mean, cov, ranges, angles, mounts, model)
+        pts, w = pose_point_set(mean, cov, "merwe1")
+        ref = _brute_force_log_odds(grid, pts, w, ranges, angles, mounts, model)
+        torch.testing.assert_close(ev.log_odds, ref, rtol=1e-12, atol=1e-12, msg=f"seed {seed}")
+        known = loop_evidence(grid, mean, None, ranges, angles, mounts, model)
+        n_hit, n_pass = known.hits, known.passes
+        torch.testing.assert_close(known.log_odds, n_pass * PASS + n_hit * HIT, rtol=1e-12, atol=1e-12,
+                                   msg=f"seed {seed}")
+        assert bool((n_hit == n_hit.round()).all() and (n_pass == n_pass.round()).all())
+
+
+def test_loop_evidence_end_rule_sensor_outside_the_grid_equals_reference():
+    seed = 401
+    grid, mean, _, ranges, angles, mounts, model = _evidence_case(seed)
+    far = mean - torch.tensor([2.0, 0.0, 0.0])  # 4 cells left: several sensors outside the grid
+    ev = loop_evidence(grid, far, None, ranges, angles, mounts, model)
+    hits, passes, _, _, _ = _reference_evidence(grid, far[:, None, :], torch.ones(len(far), 1), ranges, angles,
+                                                mounts, model, "end")
+    torch.testing.assert_close(ev.hits, hits, rtol=0, atol=0, msg=f"seed {seed}")
+    torch.testing.assert_close(ev.passes, passes, rtol=0, atol=0, msg=f"seed {seed}")
+
+
+# (was an xfail found by review: the clamped start cell's entry; fixed in beam.traverse_entries)
+def test_loop_evidence_entry_rule_sensor_outside_the_grid():
+    grid = Grid(origin=(0.0, 0.0), resolution=1.0, shape=(5, 5))
+    model = BeamModel(min_range=0.1, max_range=10.0)
+    # Sensor at x = -5.5 looking +x. Reading 4.9 ends at x = -0.6: the cells at x in [-1, 0)
+    # (entry distance 4.5) and [0, 1) (entry 5.5) are 0.4 and 0.6 from it, so the obstacle is
+    # outside the grid and no in-grid cell is observed (cells after the hit are unobserved).
+    for x0, z in ((-5.5, 4.9), (-1.5, 0.9)):
+        ev = loop_evidence(grid, torch.tensor([[x0, 2.5, 0.0]]), None, torch.tensor([[z]]), torch.zeros(1),
+                           torch.zeros(3), model, hit_rule="entry")
+        hits, passes, _, _, _ = _reference_evidence(grid, torch.tensor([[[x0, 2.5, 0.0]]]), torch.ones(1, 1),
+                                                    torch.tensor([[z]]), torch.zeros(1), torch.zeros(1, 3), model,
+                                                    "entry")
+        assert float(hits.sum()) == 0.0 and float(passes.sum()) == 0.0  # the oracle's answer
+        assert float(ev.hits.sum()) == 0.0, f"sensor x = {x0}, reading {z}: hits at {ev.hits.nonzero().tolist()}"

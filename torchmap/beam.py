@@ -186,6 +186,18 @@ def traverse_steps(grid: Grid, start: torch.Tensor, end: torch.Tensor) -> tuple[
     return flat, n_events
 
 
+def _clamped_entry(g0: torch.Tensor, g1: torch.Tensor, n_lines: int) -> torch.Tensor:
+    """(B,) parameter at which a segment enters the clamped start cell along one axis (0 if unclamped)."""
+    delta = g1 - g0
+    safe = torch.where(delta == 0, torch.ones_like(delta), delta)
+    low = (g0 < -1.0) & (delta > 0)  # start clamped to cell -1, entered at line -1
+    high = (g0 >= n_lines + 1.0) & (delta < 0)  # start clamped to cell n_lines, entered at line n_lines + 1
+    t = torch.zeros_like(g0)
+    t = torch.where(low, (-1.0 - g0) / safe, t)
+    t = torch.where(high, (n_lines + 1.0 - g0) / safe, t)
+    return t.clamp(0.0, 1.0)
+
+
 def traverse_entries(grid: Grid, start: torch.Tensor, end: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """:func:`traverse_steps` plus where the segment enters each slot's cell.
 
@@ -216,9 +228,15 @@ def traverse_entries(grid: Grid, start: torch.Tensor, end: torch.Tensor) -> tupl
     merged = torch.sort(torch.cat([tx, ty], dim=1), dim=1).values  # (B, Kx + Ky)
     E = flat.shape[1] - 1
     entry = torch.full(flat.shape, math.inf, dtype=start.dtype, device=start.device)
-    entry[:, 0] = 0.0
+    # Slot 0 is the start cell, entered at 0 - unless the start lies more than one cell outside
+    # the grid, where the traversal clamps it to the border cell just outside: the segment then
+    # enters that cell where it crosses the clamped cell's outer line on each clamped axis.
+    entry[:, 0] = torch.maximum(_clamped_entry(gx0, gx1, grid.W), _clamped_entry(gy0, gy1, grid.H))
     k = min(E, merged.shape[1])
     entry[:, 1 : k + 1] = merged[:, :k]
+    # Crossings of the other axis' lines while still in the clamped (virtual) outside cells
+    # happen before that entry; they stay outside cells, so order them from the clamped entry on.
+    entry = torch.maximum(entry, entry[:, :1])
     entry.masked_fill_(torch.arange(E + 1, device=start.device) > n_events[:, None], math.inf)
     return flat, n_events, entry
 
