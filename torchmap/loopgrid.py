@@ -128,19 +128,12 @@ class LoopEvidence:
         log_odds: (H, W) float64 the paper's summed log-odds of the fixed beam model with the
             pose mixture of eq 74/97 (0 where no beam reached)
         stats: reading counts and traversal statistics, see :func:`loop_evidence`
-        candidates: with ``hit_rule="entry"``, for every hit ray the cells that may hold its
-            obstacle, for a later soft attribution (torchmap.attribution): a dict of
-            ``cells`` (R_h, 3) int64 flat indices of the slots before, at and after the hit
-            slot (-1 where there is none or it is outside the grid), ``entry`` (R_h, 3)
-            distances along the ray at which the ray enters them (inf where none), ``z``
-            (R_h,) the readings and ``weight`` (R_h,) the rays' pose-point weights; None otherwise
     """
 
     hits: torch.Tensor
     passes: torch.Tensor
     log_odds: torch.Tensor
     stats: dict
-    candidates: dict | None = None
 
 
 def loop_evidence(
@@ -235,17 +228,10 @@ def loop_evidence(
         hit_rule=hit_rule,
     )
 
-    cand: dict[str, list] = {"cells": [], "entry": [], "z": [], "weight": []}
-
     def result() -> LoopEvidence:
         stats["observations"] = obs.view(grid.shape)
-        candidates = None
-        if hit_rule == "entry":
-            empty = {"cells": torch.zeros(0, 3, dtype=torch.int64), "entry": torch.zeros(0, 3, dtype=torch.float64),
-                     "z": torch.zeros(0, dtype=torch.float64), "weight": torch.zeros(0, dtype=torch.float64)}
-            candidates = {k: torch.cat(v) if v else empty[k] for k, v in cand.items()}
         return LoopEvidence(hits=hits.view(grid.shape), passes=passes.view(grid.shape), log_odds=L.view(grid.shape),
-                            stats=stats, candidates=candidates)
+                            stats=stats)
 
     # Rays = (valid reading, pose point of positive weight), ordered by reading.
     ray_mask = readings.valid[:, :, None] & (w[:, None, :] > 0)  # (P, B, K)
@@ -300,21 +286,8 @@ def loop_evidence(
             flat, n_events, entry = traverse_entries(grid, start[a:b], end[a:b])  # (r, E+1) x2, (r,)
             # Hit slot: the slot whose entry distance is nearest the reading (no-return beams:
             # past the end, so every slot up to the end is passed).
-            dist = entry * reach[a:b, None]  # (r, E+1) entry distances, inf past n_events
-            gap = (dist - ray_z[a:b, None]).abs()
+            gap = (entry * reach[a:b, None] - ray_z[a:b, None]).abs()  # inf past n_events
             hit_slot = torch.where(ray_hit[a:b], gap.argmin(dim=1), n_events + 1)
-            # The slots before, at and after the hit slot, for a soft attribution later.
-            rows = ray_hit[a:b].nonzero().squeeze(-1)
-            if rows.numel():
-                s3 = hit_slot[rows, None] + torch.arange(-1, 2)  # (h, 3)
-                ok = (s3 >= 0) & (s3 <= n_events[rows, None])
-                s3c = s3.clamp(0, flat.shape[1] - 1)
-                cells3 = torch.where(ok, flat[rows[:, None], s3c], torch.full_like(s3, -1))
-                ent3 = torch.where(ok & (cells3 >= 0), dist[rows[:, None], s3c], torch.full(s3.shape, math.inf, dtype=dist.dtype))
-                cand["cells"].append(cells3)
-                cand["entry"].append(ent3)
-                cand["z"].append(ray_z[a:b][rows])
-                cand["weight"].append(ray_w[a:b][rows])
         else:
             # Slot n_events of a row is its end cell: the hit cell of a ray with a hit.
             flat, n_events = traverse_steps(grid, start[a:b], end[a:b])
