@@ -617,3 +617,50 @@ def test_loop_evidence_entry_rule_sensor_outside_the_grid():
                                                     "entry")
         assert float(hits.sum()) == 0.0 and float(passes.sum()) == 0.0  # the oracle's answer
         assert float(ev.hits.sum()) == 0.0, f"sensor x = {x0}, reading {z}: hits at {ev.hits.nonzero().tolist()}"
+
+
+@pytest.mark.parametrize("hit_rule", ["end", "entry"])
+def test_loop_evidence_sensors_far_outside_the_grid_equal_reference(hit_rule):
+    """Sensors 1 to 8 cells outside the grid on one or both axes, beams pointing back in
+    (the traversal clamps the outside cells; the "entry" rule must still compare the reading
+    with the true entry of the cell just outside)."""
+    seed = 402
+    g = torch.Generator().manual_seed(seed)
+    grid = Grid(origin=(0.0, 0.0), resolution=1.0, shape=(6, 7))
+    P = 40
+    side = torch.randint(0, 4, (P,), generator=g)
+    out = 1.0 + 7.0 * torch.rand(P, generator=g, dtype=torch.float64)  # cells outside
+    along = torch.rand(P, generator=g, dtype=torch.float64)
+    x = torch.where(side == 0, -out, torch.where(side == 1, 7.0 + out, 7.0 * along))
+    y = torch.where(side == 2, -out, torch.where(side == 3, 6.0 + out, 6.0 * along))
+    corner = torch.rand(P, generator=g) < 0.3  # outside on both axes
+    y = torch.where(corner & (side < 2), -out * along, y)
+    x = torch.where(corner & (side >= 2), 7.0 + out * along, x)
+    aim = torch.atan2(3.0 - y, 3.5 - x) + 0.5 * (2 * torch.rand(P, generator=g, dtype=torch.float64) - 1)
+    pose = torch.stack([x, y, aim], 1)
+    dist = torch.hypot(3.5 - x, 3.0 - y)
+    ranges = (dist * (0.2 + 1.2 * torch.rand(P, generator=g, dtype=torch.float64)))[:, None]
+    # Half the readings end within 1.2 cells before the ray enters the grid (found with the
+    # oracle's own clipping), where the cell just outside competes with the first cell inside.
+    u = torch.rand(P, generator=g, dtype=torch.float64)
+    for p in range(0, P, 2):
+        s = (float(x[p]), float(y[p]))
+        far = (s[0] + 30.0 * math.cos(float(aim[p])), s[1] + 30.0 * math.sin(float(aim[p])))
+        inside = [c[0] * 30.0 for c in _ray_cells(grid, s, far)[0] if 0 <= c[1] < 6 and 0 <= c[2] < 7]
+        if inside:
+            ranges[p, 0] = max(0.2, inside[0] - 1.2 * float(u[p]))
+    model = BeamModel(min_range=0.1, max_range=14.0)
+    ev = loop_evidence(grid, pose, None, ranges, torch.zeros(1), torch.zeros(3), model, hit_rule=hit_rule)
+    hits, passes, _, _, _ = _reference_evidence(grid, pose[:, None, :], torch.ones(P, 1), ranges, torch.zeros(1),
+                                                torch.zeros(1, 3), model, hit_rule)
+    msg = f"seed {seed}, hit_rule {hit_rule}"
+    torch.testing.assert_close(ev.hits, hits, rtol=0, atol=0, msg=msg)
+    torch.testing.assert_close(ev.passes, passes, rtol=0, atol=0, msg=msg)
+    assert float(hits.sum()) >= 8 and float(passes.sum()) > 30, msg
+    # ... and reading by reading (a wrong attribution can hide in the sums)
+    for p in range(P):
+        one = loop_evidence(grid, pose[p : p + 1], None, ranges[p : p + 1], torch.zeros(1), torch.zeros(3), model,
+                            hit_rule=hit_rule)
+        h1, m1, _, _, _ = _reference_evidence(grid, pose[p : p + 1, None, :], torch.ones(1, 1), ranges[p : p + 1],
+                                              torch.zeros(1), torch.zeros(1, 3), model, hit_rule)
+        assert torch.equal(one.hits, h1) and torch.equal(one.passes, m1), f"{msg}, reading {p}: pose {pose[p].tolist()}, z {float(ranges[p])}"
