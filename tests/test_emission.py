@@ -211,13 +211,6 @@ def test_em_optimum_is_a_fixed_point_of_both_blocks_and_map_agrees_there():
     torch.testing.assert_close(mp.logit_a22, em.logit_a22, rtol=0, atol=2e-3, msg=f"seed {seed}")
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "estimate._solve_map with a learned emission converges very slowly: every emission update "
-    "(emission_every=10) starts a new LBFGS, whose first steps barely move the logit-rho directions "
-    "(EM puts rho = gamma(0) ~ 1e-14..1e-44 or 1; MAP's |logit rho| sits near 6.7 after 1000 iterations), "
-    "so on this 9-cell problem MAP is 0.106 below EM's optimum after 300 iterations and still 0.0105 "
-    "below after its default 1000 (8 s), while EM converges in 13 and MAP with the rates fixed at "
-    "EM's in 60"))
 def test_map_with_learned_emission_reaches_the_em_optimum():
     seed = 12
     ev, grid, em = _em_optimum(seed)
@@ -227,11 +220,6 @@ def test_map_with_learned_emission_reaches_the_em_optimum():
     torch.testing.assert_close(mp.logit_a11, em.logit_a11, rtol=0, atol=1e-2)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "estimate._solve_map with a learned emission reports converged=True as soon as one LBFGS "
-    "iteration changes the objective by < tol, even between two emission updates: with "
-    "emission_every=100 it stops at iteration 57 with the rates never updated (q = init) and a log "
-    "posterior 50.3 below EM's optimum"))
 def test_map_converged_flag_means_the_learned_rates_are_at_their_optimum():
     seed = 12
     ev, grid, em = _em_optimum(seed)
@@ -393,10 +381,6 @@ def test_em_resume_with_learned_emission_equals_an_uninterrupted_run():
         fit_map(ev, grid, max_iter=8, state=bad, **kw)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "emission.LearnedHitRate.state() returns its live history list, so every callback state of one "
-    "run shares one emission['history'] that keeps growing after the callback returned; a run resumed "
-    "from an early state then reports a longer rate history than the uninterrupted run"))
 def test_callback_states_are_snapshots_of_the_emission_history():
     seed = 18
     ev, grid, *_ = simulate(seed, side=4, T=20)

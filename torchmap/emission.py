@@ -100,7 +100,7 @@ def paper_hit_rates(p_occ_hit: float = 0.998, p_free_hit: float = 0.002, p_occ_p
     Solves q_o / q_f = p_occ_hit / p_free_hit and (1 - q_o) / (1 - q_f) = p_occ_pass / p_free_pass.
 
     Returns:
-        (q_occ, q_free); (0.99194, 0.00199) for the paper's model.
+        (q_occ, q_free); (0.991952, 0.001988) for the paper's model.
     """
     r_hit = p_occ_hit / p_free_hit
     r_pass = p_occ_pass / p_free_pass
@@ -198,7 +198,7 @@ class LearnedHitRate:
         return {"name": "learned" if self.learned else "counts_fixed", "q_occ": self.q[:, 0].tolist(),
                 "q_free": self.q[:, 1].tolist(), "n_classes": self.n_classes,
                 "prior_occ": self.prior[0].tolist(), "prior_free": self.prior[1].tolist(),
-                "history": self.history}
+                "history": [list(map(list, h)) for h in self.history]}  # a snapshot, not the live list
 
     def load_state(self, state: dict) -> None:
         """Set the rates from :meth:`state` (resume)."""

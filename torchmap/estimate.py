@@ -457,8 +457,11 @@ def _solve_map(p: _Problem) -> _Solution:
 
     With a learned emission the emission parameters are updated in blocks: every
     ``emission_every`` LBFGS iterations one forward-backward pass gives the state posteriors
-    and the emission takes its closed-form M-step (an exact EM step in those parameters, so
-    F cannot drop), after which LBFGS restarts its curvature history (the function changed).
+    and the emission takes its closed-form M-step, and rho its closed form gamma(0) (eq 62;
+    LBFGS moves the rho logits, which go to +-inf for a cell whose first state is certain,
+    only slowly). Both are exact EM steps, so F cannot drop; LBFGS then restarts its curvature
+    history (the function changed). Convergence is accepted only when an emission update
+    right after LBFGS converged changes F by less than ``tol`` as well.
 
     Options:
         emission_every (int, 10): LBFGS iterations between emission updates.
@@ -513,21 +516,37 @@ def _solve_map(p: _Problem) -> _Solution:
     if monitor.iter == 0:
         with torch.no_grad():
             converged = monitor.report(objective(x))
+    def emission_step() -> None:
+        """Closed-form EM steps of the emission and of rho at the current transitions."""
+        nonlocal log_em, opt
+        with torch.no_grad():
+            _, l_, lr_ = parts(x)
+            log_init = _log_initial(logsigmoid(lr_), logsigmoid(-lr_))
+            fb = hmm.forward_backward(log_em, hmm.log_transition_from_logits(l_[0], l_[1]), log_init)
+            em.update(fb.gamma[..., 0])
+            log_rho = _log_rho_from_gamma(fb.gamma)
+            x[2 * n_w :] = (log_rho[:, 0] - log_rho[:, 1]).clamp(-MAX_LOGIT, MAX_LOGIT)
+        log_em = em.log_emission()
+        opt = new_optimiser()
+
     since_update = 0
     while not monitor.stop:
         if em.learned and since_update == every:
-            with torch.no_grad():
-                _, l_, lr_ = parts(x)
-                log_init = _log_initial(logsigmoid(lr_), logsigmoid(-lr_))
-                fb = hmm.forward_backward(log_em, hmm.log_transition_from_logits(l_[0], l_[1]), log_init)
-            em.update(fb.gamma[..., 0])
-            log_em = em.log_emission()
-            opt = new_optimiser()
+            emission_step()
             since_update = 0
         opt.step(closure)  # one LBFGS iteration (direction + strong-Wolfe line search)
         since_update += 1
         with torch.no_grad():
             converged = monitor.report(objective(x))
+        if converged and em.learned and since_update > 1:
+            # LBFGS settled for these rates; converged only if updating them changes nothing.
+            emission_step()
+            since_update = 0
+            with torch.no_grad():
+                before = monitor.history[-1]
+                after = float(objective(x))
+            if abs(after - before) >= monitor.tol * max(abs(before), 1e-300):
+                monitor.converged = converged = False
         if bar is not None:
             bar.update(1)
             bar.set_postfix(objective=f"{monitor.history[-1]:.10g}")
