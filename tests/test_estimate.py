@@ -325,3 +325,17 @@ def test_fit_map_on_cuda_matches_cpu(dtype):
         atol = 1e-5 if dtype == torch.float64 else 1e-2
         torch.testing.assert_close(gpu.logit_a11.cpu().double(), cpu.logit_a11, rtol=0, atol=atol, msg=prior)
         torch.testing.assert_close(gpu.logit_a22.cpu().double(), cpu.logit_a22, rtol=0, atol=atol, msg=prior)
+
+
+def test_warm_start_from_the_optimum_stays_there():
+    # A map fitted to convergence is a fixed point: warm-starting from it converges at once to
+    # the same map (within the solver's tolerance), with a fresh monitor.
+    pr = _small_problem()
+    kw = dict(solver="map", tol=1e-12, **pr.fit_kwargs())
+    first = fit_map(pr.log_odds, pr.grid, max_iter=400, **kw)
+    again = fit_map(pr.log_odds, pr.grid, max_iter=400, warm_start=first, **kw)
+    assert again.meta["iterations"] < first.meta["iterations"] / 4
+    torch.testing.assert_close(again.logit_a11, first.logit_a11, rtol=0.0, atol=1e-4)
+    torch.testing.assert_close(again.logit_a22, first.logit_a22, rtol=0.0, atol=1e-4)
+    with pytest.raises(ValueError, match="warm_start"):
+        fit_map(pr.log_odds, pr.grid, solver="independent", warm_start=first, **pr.fit_kwargs())

@@ -161,9 +161,10 @@ class EmissionConfig:
 class AlignConfig:
     # Map-based refinement of every loop's poses (torchmap.align, ours): after a first fit, each
     # loop's trajectory is re-estimated against the map the other loops predict for it, then
-    # the evidence is rebuilt at the refined poses and the map refitted; repeated `rounds` times.
-    rounds: int = 0  # 0 = off (the paper: poses from the smoother only)
-    range_sd: float = 0.5  # s: spread of a reading about the surface  # [unit] (ours: ~IR noise at 15 cm plus map blur)
+    # the evidence is rebuilt at the refined poses and the map refitted (warm-started), once per
+    # entry of range_sd: the spread s of a reading about the surface in that round, coarse to
+    # fine, so that a first, smeared map still pulls the loops in ([] = off: the paper's poses).
+    range_sd: tuple[float, ...] = ()  # [unit] (ours)
     outlier: float = 0.01  # likelihood floor of a reading far from any predicted surface (ours)
     max_iter: int = 60  # LBFGS iterations per round (ours)
     pose_points: str = "mean"  # beam mixture at the refined poses (ours: "mean"; see pose.pose_points)
@@ -488,8 +489,7 @@ def validate(cfg: Config) -> Config:
         need(all(v >= 1 and finite(v) for v in getattr(em, name)), f"emission.{name}", "Beta parameters (a, b) >= 1")
     need(em.every >= 1, "emission.every", "an integer >= 1")
     al = cfg.align
-    need(al.rounds >= 0, "align.rounds", "an integer >= 0")
-    need(al.range_sd > 0 and finite(al.range_sd), "align.range_sd", "a positive length")
+    need(all(v > 0 and finite(v) for v in al.range_sd), "align.range_sd", "a list of positive lengths (one per round)")
     need(0 < al.outlier < 1, "align.outlier", "a number in (0, 1)")
     need(al.max_iter >= 1, "align.max_iter", "an integer >= 1")
     need(al.pose_points in ("merwe1", "mean") or (al.pose_points.isdigit() and int(al.pose_points) >= 1),

@@ -206,7 +206,7 @@ class LearnedHitRate:
         if q.shape != self.q.shape:
             raise ValueError(f"emission state has {q.shape[0]} classes, the model {self.q.shape[0]}")
         self.q = q.contiguous()
-        self.history = [list(map(list, x)) for x in state.get("history", [self.q.tolist()])]
+        self.history = [list(map(list, x)) for x in state.get("history") or [self.q.tolist()]]
 
 
 #: Names accepted by ``fit_map(..., emission=...)``.

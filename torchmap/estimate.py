@@ -159,6 +159,7 @@ class _Problem:
     options: dict
     dtype: torch.dtype
     device: torch.device
+    warm: DynamicMap | None = None  # a previous map to start from (fresh monitor)
 
 
 @dataclass
@@ -311,10 +312,22 @@ def _field_logits(p: _Problem, w: torch.Tensor) -> torch.Tensor:
 def _initial_w(p: _Problem) -> torch.Tensor:
     n_points = p.prior.cells.shape[0]
     target = torch.full((2, n_points), p.init_logit, dtype=p.dtype, device=p.device) - p.mean_logit[:, None]
+    if p.warm is not None:
+        cells = torch.as_tensor(p.prior.cells, device=p.device)
+        warm = torch.stack([p.warm.logit_a11.reshape(-1), p.warm.logit_a22.reshape(-1)]).to(p.device, p.dtype)
+        target = warm[:, cells] - p.mean_logit[:, None]
     whiten = getattr(p.prior, "whiten", None)
     if whiten is None:
         return torch.zeros(2, p.prior.n, dtype=p.dtype, device=p.device)
     return whiten(target).detach().clone()
+
+
+def _warm_log_rho(p: _Problem) -> torch.Tensor | None:
+    """(n_obs, 2) log rho from the warm-start map, or None."""
+    if p.warm is None:
+        return None
+    rho = p.warm.rho.reshape(-1).to(p.device, p.dtype)[p.obs_cells].clamp(1e-300, 1.0)
+    return torch.stack([torch.log(rho), torch.log1p(-rho).clamp_min(-1e300)], dim=-1)
 
 
 def _check_state(p: _Problem, solver: str, n_rho: int) -> tuple[torch.Tensor, torch.Tensor, ConvergenceMonitor] | None:
@@ -379,6 +392,8 @@ def _solve_em(p: _Problem) -> _Solution:
     if resumed is None:
         w = _initial_w(p)
         log_rho = torch.full((n_obs, 2), math.log(0.5), dtype=p.dtype, device=p.device)
+        if p.warm is not None:
+            log_rho = _warm_log_rho(p)
         monitor = ConvergenceMonitor(tol=tol, max_iter=max_iter, name="log_posterior", roundoff_rtol=_roundoff(p))
     else:
         w, log_rho, monitor = resumed
@@ -479,6 +494,9 @@ def _solve_map(p: _Problem) -> _Solution:
     if resumed is None:
         w = _initial_w(p)
         logit_rho = torch.zeros(n_obs, dtype=p.dtype, device=p.device)
+        if p.warm is not None:
+            lr = _warm_log_rho(p)
+            logit_rho = (lr[:, 0] - lr[:, 1]).clamp(-MAX_LOGIT, MAX_LOGIT)
         monitor = ConvergenceMonitor(tol=tol, max_iter=max_iter, name="log_posterior", roundoff_rtol=_roundoff(p))
     else:
         w, log_rho, monitor = resumed
@@ -789,6 +807,7 @@ def fit_map(
     options: dict | None = None,
     emission: str = "paper",
     emission_options: dict | None = None,
+    warm_start: DynamicMap | None = None,
 ) -> DynamicMap:
     """Estimate the Markov-chain field from per-step evidence (or per-loop log-odds grids).
 
@@ -832,6 +851,9 @@ def fit_map(
         emission_options: for "learned" / "counts_fixed": ``classes`` ((H, W) int64 emission
             class of every cell, default one class), ``init`` ((q_occ, q_free), default
             (0.5, 0.01)), ``prior_occ`` / ``prior_free`` (Beta (a, b), default flat).
+        warm_start: a DynamicMap on the same grid (e.g. the fit of slightly different evidence)
+            whose logits, rho and learned emission rates are the starting point of "em" / "map"
+            (a fresh convergence monitor; unlike ``state``, which resumes an interrupted run).
     Returns:
         DynamicMap with ``meta`` = {solver, prior, kernel, mean_a11, mean_a22, mean_logit_a11,
         mean_logit_a22, init_a, iterations, converged, n_observed, T, timings [s], ...} and
@@ -941,11 +963,21 @@ def fit_map(
         if tuple(zero.shape) != (2, cells.numel()) or bool(zero.abs().max() > 0):
             raise ValueError("prior.to_logit must map w (2, n) to a zero-mean field (2, n_points) (to_logit(0) = 0)")
 
+    if warm_start is not None:
+        if not isinstance(warm_start, DynamicMap) or warm_start.shape != (H, W):
+            raise ValueError(f"warm_start must be a DynamicMap on the ({H}, {W}) grid")
+        if solver not in ("em", "map"):
+            raise ValueError(f'warm_start applies to the "em" and "map" solvers, not {solver!r}')
+        if state is not None:
+            raise ValueError("give warm_start or state (resume), not both")
+        ws = warm_start.meta.get("emission") or {}
+        if emission_model.learned and ws.get("name") == emission_model.state()["name"]:
+            emission_model.load_state({"q_occ": ws["q_occ"], "q_free": ws["q_free"]})  # rates only
     problem = _Problem(
         grid=grid, emission=emission_model, obs_cells=obs_cells, mean_logit=mean_logit,
         init_logit=math.log(init_a) - math.log1p(-init_a), kernel=kernel, prior=prior_obj, obs_pos=obs_pos,
         max_iter=max_iter, tol=tol, progress=progress, callback=callback, state=state, options=opts,
-        dtype=dtype, device=device,
+        dtype=dtype, device=device, warm=warm_start,
     )
     t_setup = time.perf_counter()
     sol = SOLVERS[solver](problem)

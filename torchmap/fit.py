@@ -382,7 +382,8 @@ def _emission_kwargs(cfg: Config) -> dict:
                                                       "prior_free": e.prior_free}}
 
 
-def _fit(cfg, grid, evidence, ckpt_dir: Path, fingerprint: str, resume: bool, prior=None, state_name: str = "fit_state.pt"):
+def _fit(cfg, grid, evidence, ckpt_dir: Path, fingerprint: str, resume: bool, prior=None, state_name: str = "fit_state.pt",
+         warm=None):
     from torchmap.estimate import fit_map
 
     f = cfg.fit
@@ -398,7 +399,7 @@ def _fit(cfg, grid, evidence, ckpt_dir: Path, fingerprint: str, resume: bool, pr
     resumable = f.solver in ("em", "map")
     state_path = ckpt_dir / state_name
     state = None
-    if resume and resumable and state_path.is_file():
+    if resume and resumable and state_path.is_file() and warm is None:
         saved = torch.load(state_path, weights_only=True)
         if saved.get("fingerprint") == fingerprint:
             state = saved["state"]
@@ -416,7 +417,7 @@ def _fit(cfg, grid, evidence, ckpt_dir: Path, fingerprint: str, resume: bool, pr
         mean_a22=q.mean_a22, init_a=q.init_a, max_iter=max_iter, tol=tol,
         device=cfg.run.device, dtype=dtype, progress=cfg.run.progress,
         prior=_prior_name(cfg) if prior is None else prior, callback=callback,
-        state=state, options=options, **_emission_kwargs(cfg),
+        state=state, options=options, **_emission_kwargs(cfg), warm_start=warm if state is None and resumable else None,
     )
     return dynmap, state is not None
 
@@ -451,7 +452,7 @@ def _pose_error(poses, loops, truth_poses) -> dict:
 
 def _align_rounds(cfg, grid, loops, evidence, world, ckpt, fingerprint, resume, lap, truth_poses=None):
     """Fit, align every loop's poses to the map the other loops predict, rebuild the evidence
-    at the aligned poses and refit, ``align.rounds`` times (torchmap.align).
+    at the aligned poses and refit (warm-started), once per entry of ``align.range_sd`` (torchmap.align).
 
     Returns:
         (evidence, dynmap, per-round stats, whether the last fit resumed from a checkpoint)
@@ -464,8 +465,9 @@ def _align_rounds(cfg, grid, loops, evidence, world, ckpt, fingerprint, resume, 
     a = cfg.align
     poses = [mapper.poses(loop)[0] for loop in loops]
     stats = []
-    for r in range(a.rounds):
-        dynmap, _ = _fit(cfg, grid, evidence, ckpt, fingerprint, resume, state_name=f"fit_state_round{r}.pt")
+    dynmap = None
+    for r, range_sd in enumerate(a.range_sd):
+        dynmap, _ = _fit(cfg, grid, evidence, ckpt, fingerprint, resume, state_name=f"fit_state_round{r}.pt", warm=dynmap)
         lap(f"fit_round{r}")
         occupancy = step_posteriors(dynmap, evidence, "leave_one_out")
         known = evidence.observed.to(torch.float64)
@@ -473,7 +475,7 @@ def _align_rounds(cfg, grid, loops, evidence, world, ckpt, fingerprint, resume, 
         poses, st = align_loops(tracks, occupancy, known, grid, mapper.layout.beam_angles, mapper.layout.mounts,
                                 motion_noise=mapper.kw["motion_noise"], wheel_base=cfg.robot.wheel_base,
                                 mark_offset=mapper.kw["mark_offset"], offset_frame=cfg.pose.offset_frame,
-                                range_sd=a.range_sd, outlier=a.outlier, max_iter=a.max_iter)
+                                range_sd=range_sd, outlier=a.outlier, max_iter=a.max_iter)
         if truth_poses is not None:
             st["position_error_before"] = _pose_error([t.init for t in tracks], loops, truth_poses)
             st["position_error_after"] = _pose_error(poses, loops, truth_poses)
@@ -483,8 +485,7 @@ def _align_rounds(cfg, grid, loops, evidence, world, ckpt, fingerprint, resume, 
         evidence = Evidence.stack(grid, [e.log_odds for e in parts], [e.hits for e in parts], [e.passes for e in parts],
                                   dict(evidence.meta, aligned_rounds=r + 1, pose_points=a.pose_points))
         lap(f"evidence_round{r}")
-    dynmap, resumed = _fit(cfg, grid, evidence, ckpt, fingerprint, resume)
-    mapper.aligned_poses = poses
+    dynmap, resumed = _fit(cfg, grid, evidence, ckpt, fingerprint, resume, warm=dynmap)
     return evidence, dynmap, stats, resumed
 
 
@@ -565,7 +566,7 @@ def run(cfg: Config, *, resume: bool = False) -> dict:
 
     # --- fit + predict -----------------------------------------------------------------
     align_stats = []
-    if cfg.align.rounds > 0 and not cfg.pose.oracle_poses:
+    if cfg.align.range_sd and not cfg.pose.oracle_poses:
         evidence, dynmap, align_stats, fit_resumed = _align_rounds(
             cfg, grid, loops, evidence, world, ckpt, fingerprint, resume, lap,
             truth_poses=None if sim_run is None else sim_run.truth.poses)
