@@ -35,12 +35,15 @@ WORLDS_DIR = Path(__file__).resolve().parent.parent / "torchmap" / "configs" / "
 VARIANTS: dict[str, tuple[str, list[str]]] = {
     "default": ("the default command", []),
     "paper_emission": ("paper's fixed emission (summed log-odds)", ['emission.model="paper"']),
-    "counts_fixed": ("hit/pass counts, rates fixed at their start values", ['emission.model="counts_fixed"']),
     "end_rule": ('hit in the end cell (sensor.hit_rule="end")', ['sensor.hit_rule="end"']),
+    "no_align": ("no map-based pose alignment (smoother poses)", ["align.range_sd=[]"]),
+    "merwe1": ("beam mixture over the pose (pose.pose_points=\"merwe1\")", ['pose.pose_points="merwe1"']),
     "closing_sample": ("closing mark sample counted in both loops", ["sensor.use_closing_sample=true"]),
-    "mean_pose": ("beam at the mean pose (no pose mixture)", ['pose.pose_points="mean"']),
+    "fixed_mark_q": ("the paper's fixed mark noise Q", ['pose.mark_model="fixed"']),
     "paper_all": ("all of the above back to the paper", ['emission.model="paper"', 'sensor.hit_rule="end"',
-                                                         "sensor.use_closing_sample=true"]),
+                                                         "align.range_sd=[]", 'pose.pose_points="merwe1"',
+                                                         "sensor.use_closing_sample=true", 'pose.mark_model="fixed"']),
+    "oracle_poses": ("diagnostic: the simulator's true poses, no alignment", ["pose.oracle_poses=true"]),
 }
 
 CLASSES = ("free", "occupied", "low_dynamic", "high_dynamic")

@@ -136,7 +136,7 @@ class SensorConfig:
     # Which cell a hit reading is attributed to: "end" (paper: the cell holding the end point)
     # or "entry" (ours: the cell whose entry along the ray is nearest the reading, the first
     # occupied cell of a forward model; removes the half-cell bias towards the sensor).
-    hit_rule: str = "end"
+    hit_rule: str = "entry"
     # The closing mark sample of a loop is also the first sample of the next loop, read in the
     # next loop's world (sim/run.py): false (ours) uses it in the next loop only; true counts it
     # in both (the project's behaviour before, which lets a loop see the next loop's objects).
@@ -149,7 +149,7 @@ class EmissionConfig:
     # "paper": the fixed log-odds of sensor.p_* (eqs 26-31). "learned" (ours): per-step hit and
     # pass counts with hit rates q_occ, q_free learned in the same objective as the chains.
     # "counts_fixed": the same counts model with the rates held at init_q_*.
-    model: str = "paper"
+    model: str = "learned"
     init_q_occ: float = 0.5  # starting p(a reading that reaches an occupied cell stops there) (ours)
     init_q_free: float = 0.01  # starting p(... a free cell) (ours)
     prior_occ: tuple[float, float] = (1.0, 1.0)  # Beta (a, b) prior of q_occ; (1, 1) is flat (ours)
@@ -164,9 +164,10 @@ class AlignConfig:
     # the evidence is rebuilt at the refined poses and the map refitted (warm-started), once per
     # entry of range_sd: the spread s of a reading about the surface in that round, coarse to
     # fine, so that a first, smeared map still pulls the loops in ([] = off: the paper's poses).
-    range_sd: tuple[float, ...] = ()  # [unit] (ours)
+    range_sd: tuple[float, ...] = (1.5, 0.8, 0.5)  # [unit] (ours: from a loop's smoother spread down to the IR noise)
     outlier: float = 0.01  # likelihood floor of a reading far from any predicted surface (ours)
-    max_iter: int = 60  # LBFGS iterations per round (ours)
+    max_iter: int = 100  # LBFGS iterations of the alignment per round (ours)
+    fit_max_iter: int = 50  # LBFGS iterations of the map fits between rounds (ours; the last fit uses fit.*)
     pose_points: str = "mean"  # beam mixture at the refined poses (ours: "mean"; see pose.pose_points)
 
 
@@ -188,7 +189,10 @@ class PoseConfig:
     oracle_poses: bool = False  # (ours)
     mark_offset: tuple[float, float, float] = (-4.75, 0.0, 0.0)  # observation offset of eq 89  # [cm, cm, rad] (paper)
     offset_frame: str = "world"  # mark_offset in the world frame (paper, constant) or "body" (rotated by the heading)
-    pose_points: str = "merwe1"  # positive-weight point set of the beam mixture, eq 97 (ours; see DESIGN.md)
+    # Point set of the beam mixture of eq 74/97: "merwe1" (positive-weight sigma points, see
+    # DESIGN.md), "mean" (the mean pose alone) or a sample count. Ours: "mean" - the mixture
+    # spreads every hit over the pose spread and lowered free recall on every world (README ablation).
+    pose_points: str = "mean"
     # The mark observation (torchmap.markmodel). "fixed" is the paper: z = pose.mark and
     # Q = pose.mark_noise at both loop ends. "detection" (ours) models how the mark is seen:
     # the flag comes at the first sample after the sensors cross the line, so the pose lies
@@ -492,6 +496,7 @@ def validate(cfg: Config) -> Config:
     need(all(v > 0 and finite(v) for v in al.range_sd), "align.range_sd", "a list of positive lengths (one per round)")
     need(0 < al.outlier < 1, "align.outlier", "a number in (0, 1)")
     need(al.max_iter >= 1, "align.max_iter", "an integer >= 1")
+    need(al.fit_max_iter >= 1, "align.fit_max_iter", "an integer >= 1")
     need(al.pose_points in ("merwe1", "mean") or (al.pose_points.isdigit() and int(al.pose_points) >= 1),
          "align.pose_points", '"merwe1", "mean" or a positive sample count')
     need(em.model == "paper" or cfg.fit.solver != "paper", "emission.model", '"paper" when fit.solver is "paper"')

@@ -247,16 +247,21 @@ class _LoopMapper:
 
     def poses(self, loop, smooth: bool = True, full: bool = False):
         """(mean (K+1, 3), cov (K+1, 3, 3)) of the loop; ``full``: the SmoothedLoop and the end observation."""
-        from torchmap.smoother import predict_loop, smooth_loop, smooth_loop_full
+        from torchmap.smoother import predict_loop, smooth_loop_full
 
         u = torch.as_tensor(loop.controls, dtype=torch.float64)
         dt = torch.as_tensor(loop.dt, dtype=torch.float64)
         obs = self.observations(loop)
         kw = dict(self.kw, mark_noise=obs.end_noise, start_noise=obs.start_noise)
-        if full:
-            return smooth_loop_full(u, dt, obs.z_start, obs.z_end, **kw), obs.z_end
-        if smooth:
-            return smooth_loop(u, dt, obs.z_start, obs.z_end, **kw)
+        if full or smooth:
+            # Smoothed once per loop and kept: the grids, the alignment and the consistency
+            # report all read the same smoothed loop (smooth_loop returns exactly these).
+            key = (loop.start_seq, loop.end_seq)
+            cache = self.__dict__.setdefault("_smoothed", {})
+            if key not in cache:
+                cache[key] = smooth_loop_full(u, dt, obs.z_start, obs.z_end, **kw)
+            res = cache[key]
+            return (res, obs.z_end) if full else (res.mean, res.cov)
         return predict_loop(u, dt, obs.z_start, **kw)
 
     def consistency(self, loops, truth_poses=None) -> dict:
@@ -338,7 +343,8 @@ def _bar(iterable, total: int, desc: str, enabled: bool):
     return tqdm(iterable, total=total, desc=desc, leave=False)
 
 
-def _per_loop_grids(cfg, grid, loops, ckpt_dir: Path, fingerprint: str, resume: bool, world=None, truth_poses=None):
+def _per_loop_grids(cfg, grid, loops, ckpt_dir: Path, fingerprint: str, resume: bool, world=None, truth_poses=None,
+                    mapper=None):
     """The run's Evidence (per-loop hits, passes and log-odds) and summed reading counts,
     resuming from a partial checkpoint."""
     from torchmap.evidence import Evidence
@@ -356,7 +362,7 @@ def _per_loop_grids(cfg, grid, loops, ckpt_dir: Path, fingerprint: str, resume: 
                 for name, a in arrays.items():
                     a[:done] = z[name][:done]
                 counts = json.loads(str(z["counts"]))
-    mapper = _LoopMapper(cfg, grid, world)
+    mapper = mapper or _LoopMapper(cfg, grid, world)
     mapper.truth_poses = truth_poses if cfg.pose.oracle_poses else None
     for t in _bar(range(done, T), T - done, "loops", cfg.run.progress):
         ev = mapper.evidence(loops[t], seed=cfg.run.seed * 100003 + t)
@@ -383,7 +389,7 @@ def _emission_kwargs(cfg: Config) -> dict:
 
 
 def _fit(cfg, grid, evidence, ckpt_dir: Path, fingerprint: str, resume: bool, prior=None, state_name: str = "fit_state.pt",
-         warm=None):
+         warm=None, max_iter: int | None = None):
     from torchmap.estimate import fit_map
 
     f = cfg.fit
@@ -394,12 +400,13 @@ def _fit(cfg, grid, evidence, ckpt_dir: Path, fingerprint: str, resume: bool, pr
         options.update(halt_at=f.paper_halt_at, fake_more_than=f.paper_fake_more_than, fake_n=f.paper_fake_n)
     elif f.solver == "map":
         options["emission_every"] = cfg.emission.every
-    max_iter = f.max_iter or (f.map_max_iter if f.solver == "map" else None)  # None: the solver's default
+    if max_iter is None:
+        max_iter = f.max_iter or (f.map_max_iter if f.solver == "map" else None)  # None: the solver's default
     tol = f.tol if f.tol >= 0 else (f.map_tol if f.solver == "map" else None)
     resumable = f.solver in ("em", "map")
     state_path = ckpt_dir / state_name
     state = None
-    if resume and resumable and state_path.is_file() and warm is None:
+    if resume and resumable and state_path.is_file():
         saved = torch.load(state_path, weights_only=True)
         if saved.get("fingerprint") == fingerprint:
             state = saved["state"]
@@ -450,9 +457,12 @@ def _pose_error(poses, loops, truth_poses) -> dict:
     return {"median": float(err.median()), "p90": float(torch.quantile(err, 0.9))}
 
 
-def _align_rounds(cfg, grid, loops, evidence, world, ckpt, fingerprint, resume, lap, truth_poses=None):
+def _align_rounds(cfg, grid, loops, evidence, world, ckpt, fingerprint, resume, lap, truth_poses=None, mapper=None):
     """Fit, align every loop's poses to the map the other loops predict, rebuild the evidence
     at the aligned poses and refit (warm-started), once per entry of ``align.range_sd`` (torchmap.align).
+
+    Each round's aligned poses are checkpointed (``align_round{r}.pt``); ``--resume`` starts
+    after the last finished round and resumes the final fit from its own checkpoint.
 
     Returns:
         (evidence, dynmap, per-round stats, whether the last fit resumed from a checkpoint)
@@ -461,13 +471,32 @@ def _align_rounds(cfg, grid, loops, evidence, world, ckpt, fingerprint, resume, 
     from torchmap.evidence import Evidence
     from torchmap.posterior import step_posteriors
 
-    mapper = _LoopMapper(cfg, grid, world)
+    mapper = mapper or _LoopMapper(cfg, grid, world)
     a = cfg.align
     poses = [mapper.poses(loop)[0] for loop in loops]
     stats = []
     dynmap = None
+
+    def rebuild(r):
+        parts = [mapper.evidence(loop, seed=cfg.run.seed * 100003 + t, poses=p) for t, (loop, p) in enumerate(zip(loops, poses))]
+        return Evidence.stack(grid, [e.log_odds for e in parts], [e.hits for e in parts], [e.passes for e in parts],
+                              dict(evidence.meta, aligned_rounds=r + 1, pose_points=a.pose_points))
+
+    first = 0
+    if resume:
+        for r in range(len(a.range_sd) - 1, -1, -1):
+            path = ckpt / f"align_round{r}.pt"
+            if path.is_file():
+                saved = torch.load(path, weights_only=True)
+                if saved.get("fingerprint") == fingerprint and len(saved["poses"]) == len(loops):
+                    poses, stats, first = list(saved["poses"]), list(saved["stats"]), r + 1
+                    evidence = rebuild(r)
+                    break
     for r, range_sd in enumerate(a.range_sd):
-        dynmap, _ = _fit(cfg, grid, evidence, ckpt, fingerprint, resume, state_name=f"fit_state_round{r}.pt", warm=dynmap)
+        if r < first:
+            continue
+        dynmap, _ = _fit(cfg, grid, evidence, ckpt, fingerprint, resume, state_name=f"fit_state_round{r}.pt", warm=dynmap,
+                         max_iter=a.fit_max_iter)
         lap(f"fit_round{r}")
         occupancy = step_posteriors(dynmap, evidence, "leave_one_out")
         known = evidence.observed.to(torch.float64)
@@ -480,10 +509,11 @@ def _align_rounds(cfg, grid, loops, evidence, world, ckpt, fingerprint, resume, 
             st["position_error_before"] = _pose_error([t.init for t in tracks], loops, truth_poses)
             st["position_error_after"] = _pose_error(poses, loops, truth_poses)
         stats.append(st)
+        buf = io.BytesIO()
+        torch.save({"fingerprint": fingerprint, "poses": poses, "stats": stats}, buf)
+        atomic_write_bytes(ckpt / f"align_round{r}.pt", buf.getvalue())
         lap(f"align_round{r}")
-        parts = [mapper.evidence(loop, seed=cfg.run.seed * 100003 + t, poses=p) for t, (loop, p) in enumerate(zip(loops, poses))]
-        evidence = Evidence.stack(grid, [e.log_odds for e in parts], [e.hits for e in parts], [e.passes for e in parts],
-                                  dict(evidence.meta, aligned_rounds=r + 1, pose_points=a.pose_points))
+        evidence = rebuild(r)
         lap(f"evidence_round{r}")
     dynmap, resumed = _fit(cfg, grid, evidence, ckpt, fingerprint, resume, warm=dynmap)
     return evidence, dynmap, stats, resumed
@@ -559,8 +589,10 @@ def run(cfg: Config, *, resume: bool = False) -> dict:
     lap("split_loops")
 
     # --- per-loop grids ----------------------------------------------------------------
+    mapper = _LoopMapper(cfg, grid, world)  # one mapper: every stage reads its smoothed loops
     evidence, reading_counts, loops_resumed = _per_loop_grids(
-        cfg, grid, loops, ckpt, fingerprint, resume, world, truth_poses=None if sim_run is None else sim_run.truth.poses)
+        cfg, grid, loops, ckpt, fingerprint, resume, world, truth_poses=None if sim_run is None else sim_run.truth.poses,
+        mapper=mapper)
     L = evidence.log_odds
     lap("poses_and_grids")
 
@@ -569,7 +601,7 @@ def run(cfg: Config, *, resume: bool = False) -> dict:
     if cfg.align.range_sd and not cfg.pose.oracle_poses:
         evidence, dynmap, align_stats, fit_resumed = _align_rounds(
             cfg, grid, loops, evidence, world, ckpt, fingerprint, resume, lap,
-            truth_poses=None if sim_run is None else sim_run.truth.poses)
+            truth_poses=None if sim_run is None else sim_run.truth.poses, mapper=mapper)
         L = evidence.log_odds
     else:
         dynmap, fit_resumed = _fit(cfg, grid, evidence, ckpt, fingerprint, resume)
@@ -612,7 +644,6 @@ def run(cfg: Config, *, resume: bool = False) -> dict:
         extra_arrays["truth_labels"] = truth.numpy()
     # Loop 0's poses before and after the loop closure (Figures 10-11), saved so that
     # `python -m torchmap.plot` can redraw them without re-running anything.
-    mapper = _LoopMapper(cfg, grid, world)
     predicted, smoothed = mapper.poses(loops[0], smooth=False), mapper.poses(loops[0])
     extra_arrays.update(
         pose_predicted_mean=np.asarray(predicted[0]), pose_predicted_cov=np.asarray(predicted[1]),
