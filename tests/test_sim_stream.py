@@ -188,6 +188,8 @@ class SocketRelay:
         rx, _ = self._rx.accept()
         tx, _ = self._tx.accept()
         self._conns += [rx, tx]
+        for conn in (rx, tx):  # no blocking read or write without an end
+            conn.settimeout(20.0)
         while data := tx.recv(65536):
             rx.sendall(data)
 
@@ -208,7 +210,12 @@ def size(path: Path) -> int:
 def start_recorder(port: str, out: Path) -> subprocess.Popen:
     proc = subprocess.Popen([sys.executable, "-m", "torchmap.record", "--port", port, "--out", str(out)],
                             stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
-    first = proc.stderr.readline()  # printed once the port is open
+    try:  # printed once the port is open
+        first = waiting.readline(proc.stderr, 30.0, "the recorder's first line")
+    except AssertionError:
+        proc.kill()
+        proc.communicate(timeout=10)
+        raise
     assert "recording" in first, first
     return proc
 

@@ -153,7 +153,7 @@ def record(port_url: str, out_path, *, baudrate: int = 9600, overwrite: bool = F
                     summary.reconnects += 1
                 continue
             if data:
-                fh.write(data)  # unbuffered: in the kernel now, safe from our own crash
+                _write_all(fh, data)  # unbuffered: in the kernel now, safe from our own crash
                 summary.bytes += len(data)
                 unsynced = True
                 parser.feed(data)
@@ -181,6 +181,16 @@ def record(port_url: str, out_path, *, baudrate: int = 9600, overwrite: bool = F
         print(("\n" if tty else "") + f"{_PROG}: stopped; {_status_text(parser, summary.bytes, summary.seconds)}, "
               f"{summary.reconnects} reconnects -> {out_path}", file=log, flush=True)
     return summary
+
+
+def _write_all(fh, data: bytes) -> None:
+    """Write every byte of ``data``: a raw (unbuffered) file's write may take fewer than asked."""
+    view = memoryview(data)
+    while view:
+        n = fh.write(view)
+        if not n:
+            raise OSError(f"write to the recording took {n!r} of {len(view)} bytes")
+        view = view[n:]
 
 
 def _reconnect(open_port, url, baudrate, timeout, stop, log, delay, delay_max, start, max_seconds):
