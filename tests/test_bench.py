@@ -1,9 +1,9 @@
-"""Smoke tests of ``python -m torchmap.bench`` at tiny sizes (seconds, no timing assertions)."""
+"""Tests of ``python -m torchmap.bench`` at tiny sizes: what each section computes (the same answers
+as independent fits, ratios of spans timed on a scripted clock, the JSON schema); no timing thresholds."""
 
 from __future__ import annotations
 
 import json
-import math
 
 import pytest
 import torch
@@ -25,12 +25,46 @@ def test_synthetic_problem_shapes_and_coverage():
     assert set(kw) == {"lengthscale", "variance", "mean_a11", "mean_a22"}
 
 
-def test_estep_agrees_with_hmmlearn_on_the_subset():
+class SquareClock:
+    """Stands in for ``time`` in torchmap.bench: call n of perf_counter() returns n^2 ms, so each
+    span the bench measures is known from the call count alone and no two spans are equal."""
+
+    def __init__(self):
+        self.calls = 0
+
+    def t(self, n):
+        return n * n * 1e-3
+
+    def perf_counter(self):
+        value = self.t(self.calls)
+        self.calls += 1
+        return value
+
+
+def test_estep_agrees_with_hmmlearn_on_the_subset(monkeypatch):
     pytest.importorskip("hmmlearn")
+    clock = SquareClock()
+    monkeypatch.setattr(bench, "time", clock)
     r = bench.bench_estep(300, 12, 25, seed=1)
-    assert r["baseline_cells"] == 25 and r["cells"] >= 289
+    assert r["baseline_cells"] == 25 and r["cells"] == 17 * 17 and r["T"] == 12  # H = 17, W = 300 // 17
+    # the baseline and the candidate compute the same answer on the subset
     assert r["max_abs_xi_difference"] < 1e-9
-    assert r["speedup"] == pytest.approx(r["torchmap_cell_loops_per_s"] / r["hmmlearn_cell_loops_per_s"], rel=1e-12)
+    # throughputs from the separately timed spans: torch [t1 - t0] = 1 ms, hmmlearn [t3 - t2] = 5 ms
+    assert clock.calls == 4
+    t_torch, t_ref = clock.t(1) - clock.t(0), clock.t(3) - clock.t(2)
+    assert r["torchmap_cell_loops_per_s"] == pytest.approx(289 * 12 / t_torch, rel=1e-12)
+    assert r["hmmlearn_cell_loops_per_s"] == pytest.approx(25 * 12 / t_ref, rel=1e-12)
+    assert r["speedup"] == pytest.approx((289 / t_torch) / (25 / t_ref), rel=1e-12)  # = 5 * 289 / 25
+
+
+def test_estep_difference_is_measured_not_assumed(monkeypatch):
+    """max_abs_xi_difference is a real comparison: a baseline fed other transitions shows it."""
+    pytest.importorskip("hmmlearn")
+    from hmmlearn import _hmmc
+
+    real = _hmmc.compute_log_xi_sum
+    monkeypatch.setattr(_hmmc, "compute_log_xi_sum", lambda fwd, a, bwd, frame: real(fwd, a.T.copy(), bwd, frame))
+    assert bench.bench_estep(64, 10, 8, seed=2)["max_abs_xi_difference"] > 1e-3
 
 
 def test_time_to_reach_uses_the_relative_tolerance():
@@ -48,21 +82,132 @@ def test_solvers_section_tiny():
         assert r[k]["last_minus_paper_relative"] >= -bench.OBJECTIVE_RTOL
 
 
-def test_dense_vs_fft_section_tiny():
+def test_dense_vs_fft_section_tiny(monkeypatch):
     pytest.importorskip("torchmap.estimate")
+    from torchmap.estimate import fit_map
+
+    # The test's own fits of the section's problem (synthetic_problem at seed + 1), counting the
+    # callbacks that timestamp an objective (one perf_counter call each in the bench).
+    grid, log_odds, kw = bench.synthetic_problem(5, 6, 8, seed=1)
+    own = {}
+    for prior in ("dense", "fft"):
+        stamps = []
+        m = fit_map(log_odds, grid, solver="em", prior=prior, max_iter=2, tol=0.0, **kw,
+                    callback=lambda st: stamps.append(1) if st["history"]["history"] else None)
+        own[prior] = (m, len(stamps))
+    clock = SquareClock()
+    monkeypatch.setattr(bench, "time", clock)
     r = bench.bench_dense_vs_fft(5, 6, 8, n_iter=2, seed=0)
-    assert r["iterations"] == 2 and r["fft_speedup"] > 0
+    assert r["iterations"] == 2 and r["cells"] == 30 and r["T"] == 8
+    (m_d, c_d), (m_f, c_f) = own["dense"], own["fft"]
+    assert r["observed_cells"] == int(m_d.observed.sum())
+    # both fits' objectives are the ones the same fits give here, and the difference is theirs
+    f_d, f_f = m_d.history["em"]["history"][-1], m_f.history["em"]["history"][-1]
+    assert r["dense_objective"] == f_d and r["fft_objective"] == f_f
+    assert r["objective_relative_difference"] == pytest.approx((f_f - f_d) / abs(f_d), rel=1e-12)
+    obs = m_d.observed
+    assert r["max_abs_logit_a11_difference_observed"] == pytest.approx(
+        float((m_d.logit_a11 - m_f.logit_a11)[obs].abs().max()), rel=1e-12)
     # The same function of the same data after the same iterations: close, not yet equal.
-    assert abs(r["objective_relative_difference"]) < 1e-2
-    assert math.isfinite(r["max_abs_logit_a11_difference_observed"])
+    assert 0 < abs(r["objective_relative_difference"]) < 1e-2
+    # times from the clock: dense = calls 0 .. c_d + 1, FFT = calls c_d + 2 .. c_d + c_f + 3
+    assert clock.calls == c_d + c_f + 4
+    dense_s = clock.t(c_d + 1) - clock.t(0)
+    fft_s = clock.t(c_d + c_f + 3) - clock.t(c_d + 2)
+    assert r["dense_time_s"] == pytest.approx(dense_s, rel=1e-12)
+    assert r["fft_time_s"] == pytest.approx(fft_s, rel=1e-12)
+    assert r["fft_speedup"] == pytest.approx(dense_s / fft_s, rel=1e-12)
 
 
-def test_main_writes_json(tmp_path, capsys):
+def test_main_writes_json(tmp_path, capsys, monkeypatch):
+    """The JSON file: its schema, the sections not asked for, the pipeline section's arithmetic
+    (torchmap.fit.run stubbed: a real fit is tested in test_fit.py; here its report's timings are
+    the stub's) and wall_s from the scripted clock."""
+    pytest.importorskip("hmmlearn")
+    import torchmap.fit
+    from torchmap.config import load_config
+
+    seen = {}
+
+    def fake_run(cfg):
+        seen["cfg"] = cfg
+        return {"timings": {"simulate": 1.0, "poses_and_grids": 5.0, "fit": 2.0, "total": 8.0}}
+
+    monkeypatch.setattr(torchmap.fit, "run", fake_run)
+    clock = SquareClock()
+    monkeypatch.setattr(bench, "time", clock)
     out = tmp_path / "bench.json"
-    results = bench.main(["--quick", "--sections", "pipeline", "--json", str(out)])
+    results = bench.main(["--quick", "--sections", "estep,pipeline", "--json", str(out)])
     loaded = json.loads(out.read_text())
-    assert loaded["quick"] is True and "pipeline" in loaded and loaded["wall_s"] >= 0
-    assert results["estep"] == {"skipped": "not requested (--sections)"}
-    assert "pipeline" in capsys.readouterr().out
+    assert loaded == json.loads(json.dumps(results, default=str))  # the file is the returned results
+    assert set(loaded) == {"command", "machine", "quick", "estep", "solvers", "dense_vs_fft", "scaling",
+                           "pipeline", "wall_s"}
+    assert loaded["command"] == "python -m torchmap.bench --quick --sections estep,pipeline --json " + str(out)
+    assert set(loaded["machine"]) == {"platform", "python", "torch", "threads", "cpus"}
+    assert loaded["machine"]["torch"] == torch.__version__ and loaded["quick"] is True
+    for name in ("solvers", "dense_vs_fft", "scaling"):
+        assert loaded[name] == {"skipped": "not requested (--sections)"}, name
+    assert set(loaded["estep"]) == {"cells", "T", "baseline_cells", "torchmap_cell_loops_per_s",
+                                    "hmmlearn_cell_loops_per_s", "speedup", "max_abs_xi_difference"}
+    assert loaded["estep"]["cells"] == 70 * 71 and loaded["estep"]["baseline_cells"] == 200  # --quick sizes
+    assert loaded["pipeline"] == {"config": "paper (10 loops, no figures)", "total [s]": 8.0, "fit [s]": 2.0,
+                                  "poses_and_grids [s]": 5.0, "fit share of total": 0.25}
+    cfg = seen["cfg"]  # the quick run: the paper config, 10 loops, no figures, no progress bar
+    assert cfg.run.loops == 10 and cfg.run.figures is False and cfg.run.progress is False
+    assert cfg.sim.world == load_config(None, []).sim.world
+    # main's own span: call 0 (start) to its last call, after the estep section's four
+    assert clock.calls == 6 and loaded["wall_s"] == pytest.approx(clock.t(5) - clock.t(0), rel=1e-12)
+    text = capsys.readouterr().out
+    assert "pipeline" in text and "E-step throughput" in text and f"wrote {out}" in text
     with pytest.raises(SystemExit):
         bench.main(["--sections", "nonsense"])
+
+
+def test_scaling_section_runs_its_child_process():
+    """bench_scaling's child script end to end at one tiny size (a fresh interpreter)."""
+    pytest.importorskip("torchmap.estimate")
+    r = bench.bench_scaling([30], 3, max_iter=1, seed=0)
+    (row,) = r["rows"]
+    assert "error" not in row, row
+    assert row["cells"] == 30 and row["T"] == 3 and row["iterations"] == 1 and row["converged"] is False
+    assert set(row["timings"]) >= {"setup_s", "solve_s", "total_s"}
+    assert row["maxrss_kib"] > 50_000  # a process that imported torch
+    assert row["peak_rss_gib"] == pytest.approx(row["maxrss_kib"] / 2**20, rel=1e-12)
+    assert row["time_ratio_to_smallest"] == row["cells_ratio_to_smallest"] == row["rss_ratio_to_smallest"] == 1.0
+
+
+def test_scaling_rows_ratios_and_errors(monkeypatch):
+    """The rows bench_scaling assembles from its children's output: sizes rounded to H x W,
+    ratios to the smallest successful size, a failed child and a timed-out child as errors."""
+    import subprocess
+
+    pytest.importorskip("torchmap.estimate")
+    outputs = {  # child's H, W (from the code it is given) -> what it prints or does
+        (5, 5): {"fit_s": 2.0, "iterations": 3, "converged": False, "timings": {}, "maxrss_kib": 1000},
+        (7, 7): "fail",
+        (10, 10): {"fit_s": 6.0, "iterations": 3, "converged": True, "timings": {}, "maxrss_kib": 2500},
+        (12, 12): "timeout",
+    }
+    calls = []
+
+    def fake_run(argv, capture_output, text, timeout):
+        code = argv[-1]
+        hw = tuple(int(code.split(f"synthetic_problem(")[1].split(",")[i]) for i in (0, 1))
+        calls.append((hw, timeout))
+        what = outputs[hw]
+        if what == "timeout":
+            raise subprocess.TimeoutExpired(argv, timeout)
+        if what == "fail":
+            return subprocess.CompletedProcess(argv, 1, stdout="", stderr="Traceback ...\nMemoryError: boom\n")
+        return subprocess.CompletedProcess(argv, 0, stdout="log line\n" + json.dumps(what) + "\n", stderr="")
+
+    monkeypatch.setattr(bench.subprocess, "run", fake_run)
+    r = bench.bench_scaling([25, 49, 100, 150], 7, max_iter=3, seed=4, timeout_s=11)
+    assert [hw for hw, _ in calls] == [(5, 5), (7, 7), (10, 10), (12, 12)] and {t for _, t in calls} == {11}
+    a, b, c, d = r["rows"]
+    assert b == {"cells": 49, "error": "MemoryError: boom"}
+    assert d == {"cells": 144, "error": "timed out after 11 s"}
+    assert a["cells"] == 25 and c["cells"] == 100 and a["T"] == c["T"] == 7
+    assert a["time_ratio_to_smallest"] == 1.0 and c["time_ratio_to_smallest"] == 3.0
+    assert c["cells_ratio_to_smallest"] == 4.0 and c["rss_ratio_to_smallest"] == 2.5
+    assert c["peak_rss_gib"] == 2500 / 2**20 and c["converged"] is True
