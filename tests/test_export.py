@@ -277,3 +277,54 @@ def test_help_explains_every_option(capsys):
                    "--unknown-unobserved", "--predicted-unobserved", "--unit"):
         assert option in text
     assert "205" in text and "log10" in text  # the encodings are in the help
+
+
+def test_cli_mode_duration_max_and_unknown_unobserved(tmp_path, capsys):
+    """--mode, --duration-max and --unknown-unobserved reach the files (read back by the loader
+    above; the duration layer against eq 4 in numpy), and equal the library call's files."""
+    dm = _dynmap(seed=8)
+    run = _run_dir(tmp_path, dm, unit="cm")
+    obs = dm.observed.numpy()
+    p = stationary_oracle(dm)
+    cli = tmp_path / "cli" / "map"
+    assert export.main([str(run), "--ros", str(cli), "--mode", "raw", "--layers", "duration",
+                        "--duration-max", "50", "--unknown-unobserved"]) == 0
+    names = ["map.pgm", "map.yaml", "map_duration.pgm", "map_duration.yaml"]
+    assert capsys.readouterr().out.split() == [str(cli.parent / n) for n in names]
+    values, meta = load_map(cli.parent / "map.yaml")
+    assert meta["mode"] == "raw"
+    assert (values[~obs] == -1).all()
+    np.testing.assert_allclose(values[obs], 100 * p[obs], rtol=0, atol=0.5 + 1e-9)
+    # duration layer, 254 = 50 loops: pixel = round(254 log10(E) / log10(50)) clipped to 0..254
+    a11 = 1.0 / (1.0 + np.exp(-dm.logit_a11.numpy()))
+    a22 = 1.0 / (1.0 + np.exp(-dm.logit_a22.numpy()))
+    e = p / (1.0 - a11) + (1.0 - p) / (1.0 - a22)
+    expected = np.rint(254 * np.clip(np.log10(e) / np.log10(50.0), 0.0, 1.0))
+    img = read_pgm(cli.parent / "map_duration.pgm")[::-1].astype(np.int64)
+    np.testing.assert_array_equal(img[obs], expected[obs])
+    assert (img[~obs] == 255).all()
+    assert (expected[obs] == 254).any() and ((expected[obs] > 0) & (expected[obs] < 254)).any()
+    assert "log10(50.0)" in (cli.parent / "map_duration.yaml").read_text()
+    # the same files as the library call with the same options
+    api = tmp_path / "api" / "map"
+    export.export_ros(dm, api, unit="cm", mode="raw", layers=("duration",), duration_max=50.0,
+                      predicted_unobserved=False)
+    for n in names:
+        assert (cli.parent / n).read_bytes() == (api.parent / n).read_bytes(), n
+    # --unknown-unobserved is the default; --predicted-unobserved is not
+    assert export.main([str(run), "--ros", str(tmp_path / "dflt" / "map"), "--mode", "raw"]) == 0
+    assert (tmp_path / "dflt" / "map.pgm").read_bytes() == (cli.parent / "map.pgm").read_bytes()
+    assert export.main([str(run), "--ros", str(tmp_path / "pred" / "map"), "--mode", "raw",
+                        "--predicted-unobserved"]) == 0
+    assert (tmp_path / "pred" / "map.pgm").read_bytes() != (cli.parent / "map.pgm").read_bytes()
+    # --mode scale from the command line
+    assert export.main([str(run), "--ros", str(tmp_path / "sc" / "map"), "--mode", "scale"]) == 0
+    assert load_map(tmp_path / "sc" / "map.yaml")[1]["mode"] == "scale"
+    capsys.readouterr()
+    # bad values: a refusal with a reason, not a traceback
+    assert export.main([str(run), "--ros", str(tmp_path / "x"), "--layers", "duration", "--duration-max", "1"]) == 2
+    assert "duration_max" in capsys.readouterr().err
+    for bad in (["--mode", "binary"], ["--unknown-unobserved", "--predicted-unobserved"]):
+        with pytest.raises(SystemExit) as exc:
+            export.main([str(run), "--ros", str(tmp_path / "x"), *bad])
+        assert exc.value.code == 2, bad

@@ -6,16 +6,19 @@ report.json and config.toml alone must give the same PNG bytes (same inputs, sam
 """
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
+import torchmap
 from torchmap import plot
 from torchmap.dynmap import DynamicMap
 from torchmap.fit import main as fit_main
 from torchmap.grid import Grid
 
+SMALL = Path(torchmap.__file__).parent / "configs" / "small.toml"  # from any working directory
 SMALL_FAST = ["--set", "grid.from_world=false", "--set", "grid.resolution=5.0", "--set", "grid.shape=[14, 18]",
               "--set", "run.loops=3", "--set", "fit.max_iter=3", "--quiet"]
 
@@ -23,7 +26,7 @@ SMALL_FAST = ["--set", "grid.from_world=false", "--set", "grid.resolution=5.0", 
 @pytest.fixture(scope="module")
 def fitted_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("run") / "small"
-    assert fit_main(["--config", "torchmap/configs/small.toml", "--out", str(out), *SMALL_FAST]) == 0
+    assert fit_main(["--config", str(SMALL), "--out", str(out), *SMALL_FAST]) == 0
     return out
 
 
@@ -107,3 +110,11 @@ def test_help_explains_every_option(capsys):
     for option in ("--only", "--out", "--dpi", "--list", "RUN_DIR"):
         assert option in text
     assert "fig24_classes" in text  # the figure names are listed
+
+
+def test_list_prints_the_figure_names_without_a_run(capsys):
+    assert plot.main(["--list"]) == 0
+    assert capsys.readouterr().out.splitlines() == list(plot.FIGURES)
+    with pytest.raises(SystemExit) as exc:  # without --list a run directory is required
+        plot.main([])
+    assert exc.value.code == 2 and "RUN_DIR" in capsys.readouterr().err

@@ -427,3 +427,16 @@ def test_fit_from_a_faulty_recording_reports_the_loss(tmp_path, direct_fit):
     assert loops["kept"] == 2 and loops["lost_in_kept_loops"] == counts["lost"]
     with np.load(direct_out / "map.npz") as a, np.load(tmp_path / "faulty" / "map.npz") as b:
         assert not np.array_equal(a["logit_a11"], b["logit_a11"])  # the lost samples changed the poses
+
+
+def test_write_overwrite_replaces_an_existing_file(tmp_path, capsys):
+    """--overwrite lets --write replace a file, with exactly the bytes a fresh write gives."""
+    fresh, existing = tmp_path / "fresh.tm1", tmp_path / "existing.tm1"
+    args = ["--config", str(SMALL), "--loops", "2", "--seed", "3"]
+    assert sim_main(["--write", str(fresh), *args]) == 0
+    existing.write_bytes(b"an older, longer recording " * 1000)
+    assert sim_main(["--write", str(existing), *args]) == 2  # refused without --overwrite
+    assert existing.read_bytes().startswith(b"an older")
+    assert sim_main(["--write", str(existing), *args, "--overwrite"]) == 0
+    assert existing.read_bytes() == fresh.read_bytes()  # replaced, not appended to or merged
+    assert read_recording(existing)[1]["samples"] == len(simulate(World.paper(), loops=2, seed=3).samples)

@@ -248,7 +248,8 @@ def _parser() -> argparse.ArgumentParser:
         ),
         epilog="Figure names: " + ", ".join(FIGURES),
     )
-    p.add_argument("run_dir", metavar="RUN_DIR", help="a run directory written by python -m torchmap.fit")
+    p.add_argument("run_dir", metavar="RUN_DIR", nargs="?", default=None,
+                   help="a run directory written by python -m torchmap.fit (not needed with --list)")
     p.add_argument("--only", nargs="+", metavar="NAME", default=None,
                    help="render only these figures: a full name (fig24_classes) or its prefix before an "
                         "underscore (fig24, fig1); default: all")
@@ -260,10 +261,13 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``python -m torchmap.plot``; returns the exit status (2 on a bad argument)."""
-    args = _parser().parse_args(argv)
+    parser = _parser()
+    args = parser.parse_args(argv)
     if args.list:
         print("\n".join(FIGURES))
         return 0
+    if args.run_dir is None:
+        parser.error("the following arguments are required: RUN_DIR")
     if args.dpi < 1:
         print(f"torchmap.plot: --dpi must be a positive integer, got {args.dpi}", file=sys.stderr)
         return 2
