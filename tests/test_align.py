@@ -38,6 +38,7 @@ def _track(init: torch.Tensor, K: int = 100, y_true: float = 20.0) -> LoopTrack:
 
 def _align(tracks, **kw):
     occ = _wall_map().expand(len(tracks), *GRID.shape)
+    kw = {"anchor_sd": None, **kw}  # one loop: nothing to average over
     return align_loops(tracks, occ, torch.ones(GRID.shape, dtype=F64), GRID, ANGLES, MOUNTS, motion_noise=R,
                        wheel_base=8.2, mark_offset=OFFSET, range_sd=0.3, max_iter=100, **kw)
 
@@ -76,7 +77,7 @@ def test_unknown_space_neither_attracts_nor_repels():
     init[:, 1] += 0.5 * torch.sin(math.pi * torch.arange(K + 1, dtype=F64) / K)
     track, _ = _track(init, K)
     occ = _wall_map()[None]
-    kw = dict(motion_noise=R, wheel_base=8.2, mark_offset=OFFSET, range_sd=0.3, max_iter=50)
+    kw = dict(motion_noise=R, wheel_base=8.2, mark_offset=OFFSET, range_sd=0.3, max_iter=50, anchor_sd=None)
     (poses,), _ = align_loops([track], occ, torch.zeros(GRID.shape, dtype=F64), GRID, ANGLES, MOUNTS, **kw)
     blind = LoopTrack(**{**track.__dict__, "hit": torch.zeros_like(track.hit)})
     (reference,), _ = align_loops([blind], occ, torch.ones(GRID.shape, dtype=F64), GRID, ANGLES, MOUNTS, **kw)
@@ -95,3 +96,31 @@ def test_bad_input_is_refused():
     with pytest.raises(ValueError, match="occupancy"):
         align_loops([track], _wall_map(), torch.ones(GRID.shape), GRID, ANGLES, MOUNTS, motion_noise=R,
                     wheel_base=8.2, mark_offset=OFFSET)
+
+
+def test_the_anchor_keeps_the_mean_over_loops_and_fixes_each_loops_deviation():
+    # Two loops drifted by +-0.6 cm about the truth: their mean is already right, so with the
+    # anchor both are pulled onto the wall readings; a map biased by 0.4 cm (the wall drawn
+    # closer) cannot drag the pair's mean along with it.
+    K = 80
+    _, truth = _track(torch.zeros(K + 1, 3, dtype=F64), K)
+    bump = 0.6 * torch.sin(math.pi * torch.arange(K + 1, dtype=F64) / K)
+    tracks = []
+    for sign in (1.0, -1.0):
+        init = truth.clone()
+        init[:, 1] += sign * bump
+        tracks.append(_track(init, K)[0])
+    (p1, p2), _ = _align(tracks, anchor_sd=0.01)
+    for p in (p1, p2):
+        assert float((p[:, 1] - truth[:, 1]).abs().max()) < 0.2 * 0.6  # 80 % of each drift removed
+    biased = torch.zeros(GRID.shape, dtype=F64)
+    biased[29:, :] = 1.0  # the wall one cell closer
+    occ = torch.stack([biased, biased])
+    free_poses, _ = align_loops(tracks, occ, torch.ones(GRID.shape, dtype=F64), GRID, ANGLES, MOUNTS, motion_noise=R,
+                                wheel_base=8.2, mark_offset=OFFSET, range_sd=0.3, max_iter=100, anchor_sd=None)
+    kept, _ = align_loops(tracks, occ, torch.ones(GRID.shape, dtype=F64), GRID, ANGLES, MOUNTS, motion_noise=R,
+                          wheel_base=8.2, mark_offset=OFFSET, range_sd=0.3, max_iter=100, anchor_sd=0.01)
+    mid = K // 2
+    drift_free = float((free_poses[0][mid, 1] + free_poses[1][mid, 1]) / 2 - truth[mid, 1])
+    drift_kept = float((kept[0][mid, 1] + kept[1][mid, 1]) / 2 - truth[mid, 1])
+    assert drift_free < -0.5 and abs(drift_kept) < 0.05, (drift_free, drift_kept)

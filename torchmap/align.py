@@ -54,6 +54,8 @@ class LoopTrack:
         start_cov, end_cov: (3, 3) their covariances (Q)
         ranges: (P, B) range readings at poses 0..P-1 (P <= K+1)  # [unit]
         hit: (P, B) bool, the reading is an obstacle (not a no-return or invalid reading)
+        anchor: (K+1, 3) the smoother's trajectory, whose mean over loops the alignment keeps
+            (see :func:`align_loops`); None = ``init``
     """
 
     controls: torch.Tensor
@@ -65,6 +67,7 @@ class LoopTrack:
     end_cov: torch.Tensor
     ranges: torch.Tensor
     hit: torch.Tensor
+    anchor: torch.Tensor | None = None
 
 
 def _observe(pose: torch.Tensor, offset: torch.Tensor, frame: str) -> torch.Tensor:
@@ -96,6 +99,7 @@ def align_loops(
     range_sd: float = 0.5,
     outlier: float = 0.01,
     max_iter: int = 60,
+    anchor_sd: float | None = 0.02,
 ) -> tuple[list[torch.Tensor], dict]:
     """MAP trajectories of loops given their controls, marks and hit readings against the map.
 
@@ -113,6 +117,14 @@ def align_loops(
         outlier: kappa, the floor of a reading's likelihood (readings far from any predicted
             surface, e.g. of an object the map does not expect, cost -log kappa at most)
         max_iter: LBFGS iterations
+        anchor_sd: keep the mean over loops of each step's correction (aligned minus
+            ``anchor``) near 0 within this standard deviation [unit; headings scaled by
+            1 / range of 10 units]; None = no such term. The loops' errors about the commanded
+            motion are independent and zero-mean, so averaged over many loops the smoother's
+            trajectory is already right; what the map can fix is each loop's own deviation.
+            Without the term the alternation of map fits and alignments may drift as a whole
+            (the map follows the poses, the poses the map): measured on the replica worlds,
+            the position error rose again over later rounds.
     Returns:
         (poses, stats): poses a list of (K+1, 3) refined trajectories (float64, detached);
         stats with the objective before / after, the mean |shift| of the positions, the
@@ -159,6 +171,13 @@ def align_loops(
         z[i, :p] = torch.as_tensor(t.ranges, dtype=f64).nan_to_num(0.0)
         hit[i, :p] = torch.as_tensor(t.hit)
     k_end = torch.tensor(K)
+    anchor = torch.zeros(L, Kmax + 1, 3, dtype=f64)
+    for i, (t, k) in enumerate(zip(tracks, K)):
+        a_ = torch.as_tensor(t.init if t.anchor is None else t.anchor, dtype=f64)
+        anchor[i, : k + 1] = a_
+        anchor[i, k + 1 :] = a_[-1]
+    pose_mask = torch.cat([torch.ones(L, 1, dtype=f64), step_mask], dim=1)  # (L, Kmax+1) real poses
+    n_at = pose_mask.sum(0).clamp_min(1.0)  # loops that reach each step
     z_start = torch.stack([torch.as_tensor(t.z_start, dtype=f64) for t in tracks])
     z_end = torch.stack([torch.as_tensor(t.z_end, dtype=f64) for t in tracks])
     q_start = torch.stack([torch.as_tensor(t.start_cov, dtype=f64) for t in tracks])
@@ -222,6 +241,11 @@ def align_loops(
         r1 = torch.cat([r1[:, :2], wrap_angle(r1[:, 2:])], dim=1)
         prior = 0.5 * (w * w).sum() + 0.5 * _mahalanobis(r0, q_start).sum() + 0.5 * _mahalanobis(r1, q_end).sum()
         loglik, n_near = surface_terms(traj)
+        if anchor_sd is not None:
+            d = (traj - anchor) * pose_mask[..., None]
+            d = torch.cat([d[..., :2], 10.0 * d[..., 2:]], dim=-1)  # a heading error of 0.1 rad ~ 1 unit at 10 units
+            mean_d = d.sum(0) / n_at[:, None]  # (Kmax+1, 3)
+            prior = prior + 0.5 * (n_at[:, None] * mean_d * mean_d).sum() / float(anchor_sd) ** 2
         return prior - loglik, n_near, traj
 
     x = torch.cat([torch.zeros(L * 3, dtype=f64), w0.reshape(-1)]).requires_grad_(True)

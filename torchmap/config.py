@@ -79,10 +79,10 @@ class RunConfig:
 
 @dataclass
 class InputConfig:
-    source: str = "sim"  # "sim" (simulate the experiment), "telemetry" (a recording), "carmen" (a lidar log) (ours)
+    source: str = "sim"  # "sim" (simulate the experiment), "telemetry" (a recording), "carmen" (a lidar log), "rosbag" (a ROS 1 / ROS 2 bag) (ours)
     path: str = ""  # recording or log file for source != "sim", relative to the config file (ours)
     unit: str = "cm"  # length unit of poses, ranges and the grid; cm for the paper's experiment (paper)
-    # The three keys below apply to source = "carmen" only (torchmap.carmen).
+    # The keys below apply to the lidar sources, "carmen" and "rosbag" (torchmap.carmen).
     window: float = 120.0  # length of one time window = one step of every cell's chain  # [s] (ours)
     keep_empty_windows: bool = True  # an empty window stays a step with no observation (ours; see carmen.window_indices)
     beam_step: int = 1  # use every beam_step-th beam of a scan (ours: all)
@@ -95,6 +95,14 @@ class InputConfig:
     scans_per_step: int = 40  # (ours: about 120 s at the timed Radish logs' median of 3 s per scan)
     pass_radius: float = 3.0  # [m] (ours)
     pass_min_travel: float = 20.0  # [m] (ours)
+    # The keys below apply to source = "rosbag" only (torchmap.rosbag; the steps and grids are
+    # the CARMEN path's, with the keys above).
+    scan_topic: str = "/scan"  # the sensor_msgs/LaserScan topic (ours)
+    pose_source: str = "tf"  # "tf" (/tf + /tf_static, map frame -> scan frame) or a nav_msgs/Odometry, PoseStamped or PoseWithCovarianceStamped topic (ours)
+    map_frame: str = "map"  # the frame the map is built in (ours: REP 105's name)
+    base_frame: str = ""  # the frame a pose topic gives the pose of; "" = Odometry's child_frame_id, or the scan's frame (ours)
+    pose_tolerance: float = 0.0  # a scan stamp may lie this far outside the tf / pose messages (nearest one used)  # [s] (ours: tf2's 0)
+    min_scan_interval: float = 0.0  # keep a scan only this long after the last kept one; 0 = every scan  # [s] (ours)
 
 
 @dataclass
@@ -166,6 +174,7 @@ class AlignConfig:
     # fine, so that a first, smeared map still pulls the loops in ([] = off: the paper's poses).
     range_sd: tuple[float, ...] = (1.5, 0.8, 0.5)  # [unit] (ours: from a loop's smoother spread down to the IR noise)
     outlier: float = 0.01  # likelihood floor of a reading far from any predicted surface (ours)
+    anchor_sd: float = 0.02  # keep each step's correction averaged over loops within this of 0  # [unit] (ours; 0 = off; torchmap.align)
     max_iter: int = 100  # LBFGS iterations of the alignment per round (ours)
     fit_max_iter: int = 50  # LBFGS iterations of the map fits between rounds (ours; the last fit uses fit.*)
     pose_points: str = "mean"  # beam mixture at the refined poses (ours: "mean"; see pose.pose_points)
@@ -449,11 +458,22 @@ def validate(cfg: Config) -> Config:
     need(r.out != "", "run.out", "a non-empty directory path")
     need(r.checkpoint_every >= 1, "run.checkpoint_every", "an integer >= 1")
     need(r.threads >= 0, "run.threads", "an integer >= 0 (0 = torch's default)")
-    need(cfg.input.source in ("sim", "telemetry", "carmen"), "input.source", '"sim", "telemetry" or "carmen"')
+    need(cfg.input.source in ("sim", "telemetry", "carmen", "rosbag"), "input.source",
+         '"sim", "telemetry", "carmen" or "rosbag"')
     need(cfg.input.source != "telemetry" or cfg.input.path != "", "input.path",
          'a recording file when input.source is "telemetry" (set it with --set input.path=FILE)')
     need(cfg.input.source != "carmen" or cfg.input.path != "", "input.path",
          'a CARMEN log file when input.source is "carmen" (set it with --set input.path=LOG)')
+    need(cfg.input.source != "rosbag" or cfg.input.path != "", "input.path",
+         'a ROS bag (a .bag file or a ROS 2 bag folder) when input.source is "rosbag" (set it with --set input.path=BAG)')
+    need(cfg.input.source != "rosbag" or cfg.input.unit == "m", "input.unit", '"m" when input.source is "rosbag" (REP 103)')
+    need(cfg.input.scan_topic != "", "input.scan_topic", "a topic name such as \"/scan\"")
+    need(cfg.input.pose_source != "", "input.pose_source", '"tf" or a pose topic name such as "/odom"')
+    need(cfg.input.map_frame.lstrip("/") != "", "input.map_frame", "a frame id such as \"map\"")
+    need(cfg.input.pose_tolerance >= 0 and finite(cfg.input.pose_tolerance), "input.pose_tolerance",
+         "a number of seconds >= 0")
+    need(cfg.input.min_scan_interval >= 0 and finite(cfg.input.min_scan_interval), "input.min_scan_interval",
+         "a number of seconds >= 0")
     need(cfg.input.unit in ("cm", "m", "mm"), "input.unit", '"cm", "m" or "mm"')
     need(cfg.input.window > 0 and finite(cfg.input.window), "input.window", "a positive number of seconds")
     need(cfg.input.beam_step >= 1, "input.beam_step", "an integer >= 1")
@@ -495,6 +515,7 @@ def validate(cfg: Config) -> Config:
     al = cfg.align
     need(all(v > 0 and finite(v) for v in al.range_sd), "align.range_sd", "a list of positive lengths (one per round)")
     need(0 < al.outlier < 1, "align.outlier", "a number in (0, 1)")
+    need(al.anchor_sd >= 0 and finite(al.anchor_sd), "align.anchor_sd", "a length >= 0 (0 = off)")
     need(al.max_iter >= 1, "align.max_iter", "an integer >= 1")
     need(al.fit_max_iter >= 1, "align.fit_max_iter", "an integer >= 1")
     need(al.pose_points in ("merwe1", "mean") or (al.pose_points.isdigit() and int(al.pose_points) >= 1),

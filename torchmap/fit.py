@@ -14,6 +14,14 @@ before any work; the exit status is 2 and the message names the key. ``--resume`
 checkpoints in ``OUT/checkpoint/``: the per-loop grids (saved every few loops and at the end)
 and the fit state (saved every ``run.checkpoint_every`` iterations through ``fit_map``'s
 callback); a checkpoint written under a different config is refused, not mixed in.
+``--resume`` with no checkpoint (a missing or empty ``OUT/checkpoint/``) says so on one line
+and starts from scratch.
+
+A recording or log that cannot give a map (empty, not telemetry, fewer than two loops) and an
+output folder that cannot be written are errors too (exit status 2, one line), and the run
+then removes what it created (never what the folder held before). Ctrl-C stops a run with one
+line that names the command that resumes it (exit status 130); every output file is written
+atomically with the mode the umask gives (torchmap.io).
 
 Example::
 
@@ -46,6 +54,10 @@ __all__ = ["main", "run"]
 _CHECKPOINT_LOOPS_EVERY = 10  # per-loop grids checkpointed every this many loops
 
 
+class InputError(RuntimeError):
+    """The input (a recording, a log) cannot give a map: one line and exit status 2 from main()."""
+
+
 # --------------------------------------------------------------------------------------
 # Command line
 # --------------------------------------------------------------------------------------
@@ -60,7 +72,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="override one config value (TOML literal; repeatable)")
     p.add_argument("--solver", default=None, help='fit.solver: "em", "map", "paper" or "independent"')
     p.add_argument("--device", default=None, help='run.device: "cpu" or "cuda"')
-    p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint/ if present")
+    p.add_argument("--resume", action="store_true",
+                   help="continue from OUT/checkpoint/ (same --out and config); without a checkpoint there, "
+                        "say so and start from scratch")
     p.add_argument("--telemetry", metavar="FILE", default=None,
                    help="read a telemetry recording instead of simulating (input.source = telemetry)")
     p.add_argument("--quiet", action="store_true", help="no progress bars (run.progress = false)")
@@ -80,9 +94,34 @@ def _resolve_config(args: argparse.Namespace) -> Config:
         overrides += ["input.source=\"telemetry\"", f"input.path={json.dumps(str(args.telemetry))}"]
     if args.quiet:
         overrides.append("run.progress=false")
-    cfg = load_config(args.config, overrides)
+    if args.config is not None and Path(args.config).is_dir():
+        raise ConfigError(f"--config: {str(args.config)!r} is a directory, not a TOML file")
+    try:
+        cfg = load_config(args.config, overrides)
+    except (OSError, UnicodeDecodeError) as err:  # unreadable, or not text
+        raise ConfigError(f"--config: cannot read {str(args.config)!r}: {getattr(err, 'strerror', None) or err}") from None
     _check_runnable(cfg)
+    _check_out(cfg.run.out)
     return cfg
+
+
+def _check_out(out: str) -> None:
+    """run.out must be a folder or creatable as one: no existing file on its path."""
+    p = Path(out)
+    for q in (p, *p.parents):
+        if q.exists():
+            if not q.is_dir():
+                what = "is a file" if q == p else f"lies under {str(q)!r}, which is a file"
+                raise ConfigError(f"run.out: {out!r} {what}, not a directory")
+            return
+
+
+def _check_input_file(path: str, what: str) -> None:
+    p = Path(path)
+    if p.is_dir():
+        raise ConfigError(f"input.path: {what} {path!r} is a directory, not a file")
+    if not p.is_file():
+        raise ConfigError(f"input.path: {what} {path!r} does not exist")
 
 
 def _check_runnable(cfg: Config) -> None:
@@ -97,10 +136,23 @@ def _check_runnable(cfg: Config) -> None:
         except (ValueError, OSError) as err:
             raise ConfigError(f"sim.world: {err}") from None
         _mark_geometry(cfg, world)  # a pose.mark that contradicts the world is an error now
-    if cfg.input.source == "telemetry" and not Path(cfg.input.path).is_file():
-        raise ConfigError(f"input.path: recording {cfg.input.path!r} does not exist")
-    if cfg.input.source == "carmen" and not Path(cfg.input.path).is_file():
-        raise ConfigError(f"input.path: CARMEN log {cfg.input.path!r} does not exist")
+    if cfg.input.source == "telemetry":
+        _check_input_file(cfg.input.path, "recording")
+    if cfg.input.source == "carmen":
+        _check_input_file(cfg.input.path, "CARMEN log")
+    if cfg.input.source == "rosbag":  # the bag opens and holds the topics, before any work
+        from torchmap.rosbag import bag_topics, check_topics
+
+        try:
+            topics = bag_topics(cfg.input.path)
+        except ImportError as err:
+            raise ConfigError(f"input.source: {err}") from None
+        except ValueError as err:
+            raise ConfigError(f"input.path: {err}") from None
+        try:
+            check_topics(topics, cfg.input.scan_topic, cfg.input.pose_source)
+        except ValueError as err:
+            raise ConfigError(f"input.scan_topic / input.pose_source: {err}") from None
     if cfg.run.device.startswith("cuda") and not torch.cuda.is_available():
         raise ConfigError(f"run.device: {cfg.run.device!r} requested but CUDA is not available")
     if cfg.fit.solver == "paper" and cfg.prior.kind != "dense" and cfg.prior.kind != "auto":
@@ -298,7 +350,8 @@ class _LoopMapper:
         return out
 
     def track(self, loop, init: torch.Tensor):
-        """The loop as torchmap.align needs it, starting from the trajectory ``init`` (K+1, 3)."""
+        """The loop as torchmap.align needs it, starting from the trajectory ``init`` (K+1, 3),
+        anchored (over all loops) at its smoothed trajectory."""
         from torchmap.align import LoopTrack
 
         obs = self.observations(loop)
@@ -308,7 +361,7 @@ class _LoopMapper:
         return LoopTrack(controls=torch.as_tensor(loop.controls, dtype=torch.float64),
                          dt=torch.as_tensor(loop.dt, dtype=torch.float64), init=init, z_start=obs.z_start,
                          z_end=obs.z_end, start_cov=obs.start_noise, end_cov=obs.end_noise, ranges=ranges,
-                         hit=self.model.readings(ranges).hit)
+                         hit=self.model.readings(ranges).hit, anchor=self.poses(loop)[0])
 
     def evidence(self, loop, seed: int, poses: torch.Tensor | None = None):
         """The loop's LoopEvidence (hits, passes, the paper's log-odds) at its smoothed poses,
@@ -364,7 +417,7 @@ def _per_loop_grids(cfg, grid, loops, ckpt_dir: Path, fingerprint: str, resume: 
                 counts = json.loads(str(z["counts"]))
     mapper = mapper or _LoopMapper(cfg, grid, world)
     mapper.truth_poses = truth_poses if cfg.pose.oracle_poses else None
-    for t in _bar(range(done, T), T - done, "loops", cfg.run.progress):
+    for t in _bar(range(done, T), T - done, "per-loop grids", cfg.run.progress):
         ev = mapper.evidence(loops[t], seed=cfg.run.seed * 100003 + t)
         arrays["log_odds"][t], arrays["hits"][t], arrays["passes"][t] = ev.log_odds.numpy(), ev.hits.numpy(), ev.passes.numpy()
         for k in ("readings", "valid", "hits", "no_return", "nan", "negative", "below_min"):
@@ -389,7 +442,8 @@ def _emission_kwargs(cfg: Config) -> dict:
 
 
 def _fit(cfg, grid, evidence, ckpt_dir: Path, fingerprint: str, resume: bool, prior=None, state_name: str = "fit_state.pt",
-         warm=None, max_iter: int | None = None):
+         warm=None, max_iter: int | None = None, label: str = "fit"):
+    """``fit_map`` with the config's settings and checkpoints; ``label`` names the stage on its bar."""
     from torchmap.estimate import fit_map
 
     f = cfg.fit
@@ -422,7 +476,7 @@ def _fit(cfg, grid, evidence, ckpt_dir: Path, fingerprint: str, resume: bool, pr
     dynmap = fit_map(
         evidence, grid, solver=f.solver, lengthscale=q.lengthscale, variance=q.variance, mean_a11=q.mean_a11,
         mean_a22=q.mean_a22, init_a=q.init_a, max_iter=max_iter, tol=tol,
-        device=cfg.run.device, dtype=dtype, progress=cfg.run.progress,
+        device=cfg.run.device, dtype=dtype, progress=label if cfg.run.progress else False,
         prior=_prior_name(cfg) if prior is None else prior, callback=callback,
         state=state, options=options, **_emission_kwargs(cfg), warm_start=warm if state is None and resumable else None,
     )
@@ -496,7 +550,7 @@ def _align_rounds(cfg, grid, loops, evidence, world, ckpt, fingerprint, resume, 
         if r < first:
             continue
         dynmap, _ = _fit(cfg, grid, evidence, ckpt, fingerprint, resume, state_name=f"fit_state_round{r}.pt", warm=dynmap,
-                         max_iter=a.fit_max_iter)
+                         max_iter=a.fit_max_iter, label=f"alignment round {r + 1}/{len(a.range_sd)} fit")
         lap(f"fit_round{r}")
         occupancy = step_posteriors(dynmap, evidence, "leave_one_out")
         known = evidence.observed.to(torch.float64)
@@ -504,7 +558,8 @@ def _align_rounds(cfg, grid, loops, evidence, world, ckpt, fingerprint, resume, 
         poses, st = align_loops(tracks, occupancy, known, grid, mapper.layout.beam_angles, mapper.layout.mounts,
                                 motion_noise=mapper.kw["motion_noise"], wheel_base=cfg.robot.wheel_base,
                                 mark_offset=mapper.kw["mark_offset"], offset_frame=cfg.pose.offset_frame,
-                                range_sd=range_sd, outlier=a.outlier, max_iter=a.max_iter)
+                                range_sd=range_sd, outlier=a.outlier, max_iter=a.max_iter,
+                                anchor_sd=a.anchor_sd if a.anchor_sd > 0 else None)
         if truth_poses is not None:
             st["position_error_before"] = _pose_error([t.init for t in tracks], loops, truth_poses)
             st["position_error_after"] = _pose_error(poses, loops, truth_poses)
@@ -540,10 +595,33 @@ def _start_run(cfg: Config):
     config fingerprint that checkpoints are matched against, and the stage clock."""
     out = Path(cfg.run.out)
     ckpt = out / "checkpoint"
-    ckpt.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out / "config.toml", config_to_toml(cfg))
+    try:
+        ckpt.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(out / "config.toml", config_to_toml(cfg))
+    except OSError as err:  # e.g. --out /proc/x, a read-only or full disk
+        raise ConfigError(f"run.out: cannot write to {cfg.run.out!r}: {err.strerror or err}") from None
     timings: dict[str, float] = {}
     return out, ckpt, _fingerprint(cfg), timings, _StageClock(timings)
+
+
+def _check_loops(cfg: Config, samples, loops, counts: dict | None) -> None:
+    """InputError unless the input gave at least two loops of the two IR sensors the config maps."""
+    if cfg.input.source != "telemetry":
+        if len(loops) < 2:
+            raise InputError(f"only {len(loops)} loop(s) found between marks; an HMM needs at least 2")
+        return
+    name = f"input.path: recording {cfg.input.path!r}"
+    if len(samples) == 0:
+        if os.path.getsize(cfg.input.path) == 0:
+            raise InputError(f"{name} is empty")
+        bad = ", ".join(f"{v} {k}" for k, v in (counts or {}).items() if v and k not in ("lines", "samples"))
+        raise InputError(f"{name} holds no valid TM1 sample ({(counts or {}).get('lines', 0)} lines"
+                         f"{': ' + bad if bad else ''}); is it a torchmap.record recording?")
+    if samples.n_sensors != 2:
+        raise InputError(f"{name} has {samples.n_sensors} IR readings per sample; the config maps a pair (2)")
+    if len(loops) < 2:
+        raise InputError(f"{name} holds only {len(loops)} complete loop(s) between marks ({len(samples)} samples); "
+                         "an HMM needs at least 2")
 
 
 def run(cfg: Config, *, resume: bool = False) -> dict:
@@ -564,7 +642,7 @@ def run(cfg: Config, *, resume: bool = False) -> dict:
     if cfg.run.threads > 0:
         # Many tiny ops (3x3 sigma-point algebra per step): extra threads only add hand-offs.
         torch.set_num_threads(cfg.run.threads)
-    if cfg.input.source == "carmen":
+    if cfg.input.source in LIDAR_SOURCES:
         return _run_carmen(cfg, resume=resume)
     out, ckpt, fingerprint, timings, lap = _start_run(cfg)
 
@@ -584,8 +662,7 @@ def run(cfg: Config, *, resume: bool = False) -> dict:
     loops, loop_report = split_loops(samples)
     if len(loops) > cfg.run.loops:
         loops = loops[: cfg.run.loops]
-    if len(loops) < 2:
-        raise RuntimeError(f"only {len(loops)} loop(s) found between marks; an HMM needs at least 2")
+    _check_loops(cfg, samples, loops, telemetry_counts)
     lap("split_loops")
 
     # --- per-loop grids ----------------------------------------------------------------
@@ -727,7 +804,7 @@ def _carmen_window_grids(cfg: Config, scans, grid):
                                           scans_per_step=i.scans_per_step, pass_radius=i.pass_radius,
                                           pass_min_travel=i.pass_min_travel)
     except ValueError as err:  # unusable timestamps for step = "time", or fewer than 2 steps
-        raise RuntimeError(str(err)) from None
+        raise InputError(str(err)) from None
     if step_info["message"]:
         print(f"torchmap.fit: {step_info['message']}", file=sys.stderr)
     H, W = grid.shape
@@ -736,7 +813,7 @@ def _carmen_window_grids(cfg: Config, scans, grid):
     observations = torch.zeros(H, W, dtype=torch.int64)
     readings: dict[str, int] = {}
     n_scans, n_beams = [], 0
-    for k in _bar(range(len(windows)), len(windows), "windows", cfg.run.progress):
+    for k in _bar(range(len(windows)), len(windows), "per-window grids", cfg.run.progress):
         Lk, st = build_window_grids(scans, [windows[k]], grid, model, beam_step=cfg.input.beam_step,
                                     hit_rule=cfg.sensor.hit_rule)
         L[k], hits[k], passes[k] = Lk[0], st["hits"][0], st["passes"][0]
@@ -771,6 +848,24 @@ def _heldout_markdown(heldout: dict, protocol: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _read_carmen(i):
+    from torchmap.carmen import read_carmen
+
+    return read_carmen(i.path)
+
+
+def _read_rosbag(i):
+    from torchmap.rosbag import read_rosbag
+
+    return read_rosbag(i.path, scan_topic=i.scan_topic, pose_source=i.pose_source, map_frame=i.map_frame,
+                       base_frame=i.base_frame, pose_tolerance=i.pose_tolerance, min_scan_interval=i.min_scan_interval)
+
+
+#: The lidar sources by ``input.source``: each reads the [input] section into
+#: (torchmap.carmen.LaserScans, reader counts); everything after that is _run_carmen's.
+LIDAR_SOURCES = {"carmen": _read_carmen, "rosbag": _read_rosbag}
+
+
 def _run_carmen(cfg: Config, *, resume: bool = False) -> dict:
     """The lidar path: read -> windows -> per-window grids -> fit (all windows) -> held-out -> write.
 
@@ -779,7 +874,7 @@ def _run_carmen(cfg: Config, *, resume: bool = False) -> dict:
     parameter behind a score has seen the window it predicts. ``--resume`` reuses a fit
     checkpoint of the full map; the window grids take about a second and are always rebuilt.
     """
-    from torchmap.carmen import grid_for_scans, read_carmen
+    from torchmap.carmen import grid_for_scans
     from torchmap.dynmap import ClassThresholds
     from torchmap.evaluate import observation_counts
     from torchmap.heldout import heldout_evaluation, plot_heldout_logloss
@@ -788,9 +883,12 @@ def _run_carmen(cfg: Config, *, resume: bool = False) -> dict:
 
     out, ckpt, fingerprint, timings, lap = _start_run(cfg)
 
-    scans, reader_counts = read_carmen(cfg.input.path)
+    try:
+        scans, reader_counts = LIDAR_SOURCES[cfg.input.source](cfg.input)
+    except ValueError as err:  # a bag without the map frame, ...: bad input, one line
+        raise InputError(str(err)) from None
     if scans.n_scans == 0:
-        raise RuntimeError(f"no valid FLASER scan in {cfg.input.path!r} (reader counts: {reader_counts})")
+        raise InputError(f"no usable scan in {cfg.input.path!r} (reader counts: {reader_counts})")
     grid = grid_for_scans(scans, resolution=cfg.grid.resolution, margin=cfg.grid.margin)
     lap("read_carmen")
     evidence, grid_stats = _carmen_window_grids(cfg, scans, grid)
@@ -875,15 +973,76 @@ def _run_carmen(cfg: Config, *, resume: bool = False) -> dict:
     return report
 
 
+class _OutputGuard:
+    """What the output folder held before a run, so that a run that fails on its input removes
+    exactly what it created: the folder if the run made it, else its new config.toml (an old
+    one gets its content back) and a checkpoint folder the run made; nothing else is touched."""
+
+    def __init__(self, out: str) -> None:
+        self.out = Path(out)
+        self.root = None  # the topmost folder on the path that does not exist yet
+        for q in (self.out.absolute(), *self.out.absolute().parents):
+            if os.path.lexists(q):
+                break
+            self.root = q
+        self.had_ckpt = (self.out / "checkpoint").exists()
+        cfg_path = self.out / "config.toml"
+        self.config = cfg_path.read_bytes() if self.root is None and cfg_path.is_file() else None
+
+    def undo(self) -> None:
+        import shutil
+
+        if self.root is not None:
+            shutil.rmtree(self.root, ignore_errors=True)
+            return
+        cfg_path = self.out / "config.toml"
+        if self.config is not None:
+            atomic_write_bytes(cfg_path, self.config)
+        elif cfg_path.is_file():
+            cfg_path.unlink()
+        if not self.had_ckpt:
+            shutil.rmtree(self.out / "checkpoint", ignore_errors=True)
+
+
+def _resume_notice(out: str) -> None:
+    """--resume on a folder without a checkpoint: one line, and the run starts from scratch."""
+    ckpt = Path(out) / "checkpoint"
+    why = "does not exist" if not ckpt.is_dir() else "is empty" if not any(ckpt.iterdir()) else None
+    if why:
+        print(f"torchmap.fit: --resume: {str(ckpt)!r} {why}; starting from scratch", file=sys.stderr)
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of ``python -m torchmap.fit`` and ``torchmap-fit``; returns the exit status."""
+    """Entry point of ``python -m torchmap.fit`` and ``torchmap-fit``; returns the exit status
+    (0; 2 on a bad config, input or output folder, with one line and nothing left half-written;
+    130 on Ctrl-C, with the command that resumes)."""
+    import shlex
+
+    argv = sys.argv[1:] if argv is None else list(argv)
     args = _parser().parse_args(argv)
     try:
         cfg = _resolve_config(args)
     except ConfigError as err:
         print(f"torchmap.fit: config error: {err}", file=sys.stderr)
         return 2
-    report = run(cfg, resume=args.resume)
+    except KeyboardInterrupt:
+        print("torchmap.fit: interrupted before any work", file=sys.stderr)
+        return 130
+    if args.resume:
+        _resume_notice(cfg.run.out)
+    guard = _OutputGuard(cfg.run.out)
+    try:
+        report = run(cfg, resume=args.resume)
+    except (ConfigError, InputError) as err:
+        guard.undo()
+        kind = "config error" if isinstance(err, ConfigError) else "input error"
+        print(f"torchmap.fit: {kind}: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        again = argv if args.resume else [*argv, "--resume"]
+        print(f"torchmap.fit: interrupted; checkpoints are in {str(Path(cfg.run.out) / 'checkpoint')!r}; continue "
+              f"with the same --out and config: {shlex.join(['python', '-m', 'torchmap.fit', *again])}", file=sys.stderr)
+        return 130
     block = report.get("observed")
     if report.get("heldout"):
         h = report["heldout"]
