@@ -204,6 +204,18 @@ def test_progress_bar_and_meta():
     assert set(m.meta["timings"]) >= {"solve_s", "total_s"}
 
 
+def test_progress_label_names_the_stage(capsys):
+    """progress="<stage>" puts the stage before the solver on the bar ("fit (MAP)"); True keeps the solver alone."""
+    pr = _small_problem()
+    fit_map(pr.log_odds, pr.grid, solver="map", max_iter=2, progress="held-out grf fit", **pr.fit_kwargs())
+    assert "held-out grf fit (MAP):" in capsys.readouterr().err
+    fit_map(pr.log_odds, pr.grid, solver="em", max_iter=2, progress=True, **pr.fit_kwargs())
+    err = capsys.readouterr().err
+    assert "EM:" in err and "(EM)" not in err
+    fit_map(pr.log_odds, pr.grid, solver="map", max_iter=2, progress=False, **pr.fit_kwargs())
+    assert capsys.readouterr().err == ""
+
+
 def _ok_inputs():
     grid = Grid((0.0, 0.0), 1.0, (3, 4))
     L = torch.zeros(5, 3, 4)

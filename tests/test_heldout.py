@@ -342,3 +342,17 @@ def test_emission_log_odds_of_learned_hit_rates_by_hand():
     want = torch.tensor([[[2 * wh + wp, 3 * wp]], [[0.0, wh + wp]]], dtype=torch.float64)
     torch.testing.assert_close(got, want, rtol=0, atol=1e-14)
     assert emission_log_odds(ev, {"name": "paper"}) is ev.log_odds
+
+
+def test_each_heldout_fit_names_itself_on_its_bar(capsys):
+    """The held-out fits' bars say which model they fit, not just "MAP:" like the main fit."""
+    from torchmap.grid import Grid
+
+    g = torch.Generator().manual_seed(4)
+    L = torch.randn(6, 3, 4, generator=g, dtype=torch.float64) * 2.0
+    grid = Grid(origin=(0.0, 0.0), resolution=1.0, shape=(3, 4))
+    heldout_evaluation(L, grid, n_train=4, threshold=0.5, fit_kwargs={"lengthscale": 1.0, "max_iter": 2},
+                       grf_solver="map", progress=True)
+    err = capsys.readouterr().err
+    assert "held-out independent fit (independent EM):" in err and "held-out grf fit (MAP):" in err
+    assert "\rMAP:" not in err and not err.startswith("MAP:")

@@ -100,3 +100,26 @@ def test_render_all_writes_every_figure(tmp_path):
     assert "fig24_classes.png" in names and "fig26_expected_duration_log.png" in names
     for p in paths:
         assert p.stat().st_size > 1000 and imread(p).shape[0] > 20
+
+
+def test_convergence_legend_does_not_cover_the_curves():
+    """The legend sits outside the plotting area: "best" inside it saw only the objective's axes,
+    not the twin axes' relative change, and covered that curve."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    fig = Figure(figsize=(6.0, 4.5))
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
+    values = -815.0 + 26.0 * (1.0 - np.exp(-0.5 * np.arange(8)))  # rises to a plateau, like a short fit
+    plots.plot_convergence(ax, values, name="log_posterior")
+    renderer = fig.canvas.get_renderer()
+    fig.draw(renderer)
+    legend = ax.get_legend()
+    assert legend is not None and [t.get_text() for t in legend.get_texts()] == ["log_posterior", "relative change"]
+    box = legend.get_window_extent(renderer)
+    assert len(fig.axes) == 2  # the objective and its twin (relative change)
+    for a in fig.axes:
+        assert not box.overlaps(a.get_window_extent(renderer)), (box, a.get_window_extent(renderer))
+    assert box.y1 < ax.get_window_extent(renderer).y0  # below the plot
+    saved = fig.get_tightbbox(renderer).transformed(fig.dpi_scale_trans)  # what save_figure writes (bbox "tight")
+    assert saved.x0 <= box.x0 and box.x1 <= saved.x1 and saved.y0 <= box.y0 + 1e-6

@@ -113,3 +113,44 @@ def test_atomic_write_fails_inside_the_temp_file(tmp_path, monkeypatch):
     with pytest.raises(_Boom):
         atomic_write_bytes(tmp_path / "z.bin", b"data" * 1000)
     assert os.listdir(tmp_path) == []
+
+
+def test_report_without_truth_leaves_out_the_simulated_sections(tmp_path):
+    """A recording or a lidar log has no truth: no Table 3 with the paper's row alone, no empty
+    recall table, no "No cell ..." line; a Table 1 it does have is kept."""
+    kw = dict(timings={"fit": 1.0}, config_dict=config_to_dict(load_config()), iterations={"total": 3},
+              history={}, evaluation={})
+    _, md_path = write_report(tmp_path / "lidar", table1=[], **kw)
+    md = md_path.read_text()
+    for absent in ("Table 3", "Recall per true class", "No cell with free", "Table 1", "Confusion matrix"):
+        assert absent not in md, absent
+    assert "## Iterations" in md and "## Timings [s]" in md
+    table1 = [{"point": 1, "ij": [2, 3], "flat": 19, "free": 20, "occupied": 0, "target": 19}]
+    md = write_report(tmp_path / "telemetry", table1=table1, **kw)[1].read_text()
+    assert "## Table 1: selected free points" in md and "| free observations | 20 |" in md
+    assert "Table 3" not in md and "Recall per true class" not in md
+    # A simulated run keeps every section, the empty Table 1 saying so.
+    md = write_report(tmp_path / "sim", table1=[], **dict(kw, evaluation=_evaluation()))[1].read_text()
+    for present in ("## Classification (the paper's Table 3)", "| paper (Table 3) |", "## Recall per true class",
+                    "No cell with free and without occupied observations."):
+        assert present in md, present
+
+
+@pytest.mark.parametrize("umask", [0o022, 0o002])
+def test_atomic_writes_honour_the_umask(tmp_path, umask):
+    """mkstemp makes 0600 files; every atomic writer gives what open() would: 0o666 & ~umask."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(1, 1))
+    fig.add_subplot().plot([0, 1])
+    old = os.umask(umask)
+    try:
+        paths = [atomic_write_bytes(tmp_path / "a.bin", b"x"), atomic_write_text(tmp_path / "b.txt", "x"),
+                 atomic_write_json(tmp_path / "c.json", {"x": 1}), atomic_savez(tmp_path / "d.npz", a=np.zeros(2)),
+                 save_figure(fig, tmp_path / "e.png")]
+        (tmp_path / "b.txt").chmod(0o600)
+        paths.append(atomic_write_text(tmp_path / "b.txt", "replaced"))  # a replaced file too
+    finally:
+        os.umask(old)
+    for p in paths:
+        assert p.stat().st_mode & 0o777 == 0o666 & ~umask, (p, oct(p.stat().st_mode))

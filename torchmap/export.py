@@ -33,10 +33,13 @@ Example::
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
+import shutil
 import sys
+import zipfile
 from pathlib import Path
 from typing import Iterable, Sequence
 
@@ -386,8 +389,19 @@ def main(argv: list[str] | None = None) -> int:
     if not map_path.is_file():
         print(f"torchmap.export: {map_path} does not exist", file=sys.stderr)
         return 2
-    dynmap = DynamicMap.load(map_path)
-    unit = args.unit or run_unit(run_dir, dynmap)
+    prefix = Path(args.ros)
+    for q in prefix.parents:  # the nearest existing folder on the prefix's path must be a folder
+        if q.exists():
+            if not q.is_dir():
+                print(f"torchmap.export: --ros {args.ros!r}: {str(q)!r} is a file, not a directory", file=sys.stderr)
+                return 2
+            break
+    try:
+        dynmap = DynamicMap.load(map_path)
+        unit = args.unit or run_unit(run_dir, dynmap)
+    except (ValueError, KeyError, OSError, EOFError, zipfile.BadZipFile) as err:
+        print(f"torchmap.export: {str(map_path)!r} is not a readable torchmap map ({err})", file=sys.stderr)
+        return 2
     if unit is None:
         print("torchmap.export: the run states no unit (report.json config.input.unit); pass --unit", file=sys.stderr)
         return 2
@@ -399,6 +413,16 @@ def main(argv: list[str] | None = None) -> int:
 
         cls_cfg = json.loads(report.read_text()).get("config", {}).get("classify")
         thresholds = ClassThresholds(**cls_cfg) if cls_cfg else None  # the run's own Table 2 thresholds
+    # What this export may write, and the topmost folder it would create, so that a failed
+    # write removes exactly what it made (earlier files of the same prefix are left alone).
+    stems = [prefix, *(prefix.with_name(f"{prefix.name}_{layer}") for layer in layers)]
+    targets = [s.with_name(s.name + ext) for s in stems for ext in (".pgm", ".yaml")]
+    new_files = [t for t in targets if not os.path.lexists(t)]
+    root = None
+    for q in prefix.absolute().parents:
+        if os.path.lexists(q):
+            break
+        root = q
     try:
         written = export_ros(dynmap, args.ros, unit=unit, mode=args.mode, occupied_thresh=args.occupied_thresh,
                              free_thresh=args.free_thresh, layers=layers,
@@ -406,6 +430,14 @@ def main(argv: list[str] | None = None) -> int:
                              thresholds=thresholds)
     except ValueError as err:
         print(f"torchmap.export: {err}", file=sys.stderr)
+        return 2
+    except OSError as err:  # e.g. --ros /proc/x/map, a read-only or full disk
+        for t in new_files:
+            with contextlib.suppress(OSError):
+                t.unlink()
+        if root is not None:
+            shutil.rmtree(root, ignore_errors=True)
+        print(f"torchmap.export: --ros {args.ros!r}: cannot write: {err.strerror or err}", file=sys.stderr)
         return 2
     for path in written:
         print(path)

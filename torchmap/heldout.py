@@ -339,7 +339,7 @@ def heldout_evaluation(
             model's ``fit_map`` only, applied over ``fit_kwargs`` (e.g. a different max_iter)
         predictor: "hmm" (one-step filter) or "bma" (average with the static grid, see
             :func:`predict_bma`) for the HMM models
-        progress: tqdm bars of the fits
+        progress: tqdm bars of the fits, each named by its model ("held-out grf fit (MAP)")
         fit_kwargs: extra keyword arguments for ``estimate.fit_map`` (lengthscale [m],
             variance, mean_a11, mean_a22, max_iter, tol, prior, ...), shared by both HMM models
             (``prior`` is given to the GRF model only; by default dense up to
@@ -387,7 +387,7 @@ def heldout_evaluation(
             from torchmap.estimate import fit_map  # imported here: the static model needs no fit
 
             solver = "independent" if name == "independent" else grf_solver
-            kwargs = {**fit_kwargs, **model_kwargs.get(name, {}), "progress": progress}
+            kwargs = {**fit_kwargs, **model_kwargs.get(name, {}), "progress": f"held-out {name} fit" if progress else False}
             if solver != "independent":
                 if "prior" not in kwargs:
                     kwargs["prior"] = _default_grf_prior(L[:n_train], grid, kwargs)

@@ -6,6 +6,9 @@ POSIX makes atomic), is flushed and ``fsync``ed, and only then replaces the dest
 the writer raises midway, the temporary file is removed and the destination is untouched.
 An interrupted ``python -m torchmap.fit`` therefore never leaves a truncated ``map.npz`` or
 ``report.json`` that ``--resume`` or a reader would trust.
+
+The file gets the mode an ordinary ``open(path, "w")`` would give it, ``0o666 & ~umask``
+(``mkstemp`` alone makes it 0600, which a map_server running as another user cannot read).
 """
 
 from __future__ import annotations
@@ -23,6 +26,18 @@ import numpy as np
 __all__ = ["atomic_write_bytes", "atomic_write_text", "atomic_write_json", "atomic_savez", "save_figure"]
 
 
+def _umask() -> int:
+    """The process umask, read without changing it where Linux says it (/proc/self/status)."""
+    with contextlib.suppress(OSError, ValueError):
+        with open("/proc/self/status", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    mask = os.umask(0o022)  # elsewhere: set and restore (the only portable way to read it)
+    os.umask(mask)
+    return mask
+
+
 @contextlib.contextmanager
 def _atomic_open(path: str | os.PathLike) -> Iterator[io.BufferedWriter]:
     """Yield a binary file that becomes ``path`` only if the ``with`` block completes."""
@@ -33,6 +48,7 @@ def _atomic_open(path: str | os.PathLike) -> Iterator[io.BufferedWriter]:
         with os.fdopen(fd, "wb") as f:
             yield f
             f.flush()
+            os.chmod(tmp, 0o666 & ~_umask())  # mkstemp's 0600 -> what open() would give
             os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:

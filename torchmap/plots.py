@@ -282,7 +282,9 @@ def plot_convergence(ax, values, *, name: str = "objective"):
                               label="relative change")
         ax2.set_ylabel("relative change")
     ax.set_title("Convergence")
-    ax.legend(handles=lines, loc="best", fontsize="small")
+    # Below the axes: inside, "best" sees only this axes' curve, not the twin's, and covered it.
+    ax.legend(handles=lines, loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=len(lines), fontsize="small",
+              frameon=False)
     return lines
 
 

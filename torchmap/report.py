@@ -3,7 +3,9 @@
 Both hold the same content: Table 3 confusion blocks (observed, unobserved, all cells) beside
 the paper's own Table 3 and its 96 % accuracy on observed space, per-class recall and the full
 confusion matrix, Table 1 (the four free points), iteration counts, the convergence history,
-stage timings and the resolved config. Both files are written atomically.
+stage timings and the resolved config. Both files are written atomically. A run without
+truth (a recording, a lidar log) has no Table 3 or recall, and report.md leaves those sections
+out, as it does an empty Table 1 there.
 """
 
 from __future__ import annotations
@@ -86,15 +88,9 @@ def _evidence_lines(ev: dict | None) -> list[str]:
     return lines + _table(["class", "state", "pairs", "reads occupied", "reads free", "unseen", "any hit"], rows) + [""]
 
 
-def render_markdown(report: dict) -> str:
-    """``report.md`` text from the report dict that :func:`write_report` writes as JSON."""
-    cfg = report.get("config", {})
-    name = cfg.get("run", {}).get("name", "run")
-    solver = cfg.get("fit", {}).get("solver", "?")
-    lines = [f"# torchmap report: {name}", ""]
-    lines += [f"Solver `{solver}`; {report.get('iterations', {}).get('total', '?')} iterations.", ""]
-
-    lines += ["## Classification (the paper's Table 3)", ""]
+def _classification_lines(report: dict, blocks: list[str]) -> list[str]:
+    """Table 3 (each evaluated block beside the paper's row) and the recall per true class."""
+    lines = ["## Classification (the paper's Table 3)", ""]
     lines += [
         "Letter pair = predicted class; T when the truth is the same class, F when not; UN = predicted unknown. "
         "Accuracy = (TF + TO + TLD + THD) / cells. The paper's row is its whole experiment grid. "
@@ -104,10 +100,9 @@ def render_markdown(report: dict) -> str:
     ]
     header = ["block", *TABLE3_KEYS, "cells", "accuracy"]
     rows = []
-    for block in _BLOCKS:
-        b = report.get(block)
-        if b:
-            rows.append([block, *[str(b[k]) for k in TABLE3_KEYS], str(b["cells"]), _pct(b["accuracy"])])
+    for block in blocks:
+        b = report[block]
+        rows.append([block, *[str(b[k]) for k in TABLE3_KEYS], str(b["cells"]), _pct(b["accuracy"])])
     paper_cells = sum(PAPER_TABLE3.values())
     rows.append(
         ["paper (Table 3)", *[str(PAPER_TABLE3[k]) for k in TABLE3_KEYS], str(paper_cells),
@@ -116,8 +111,23 @@ def render_markdown(report: dict) -> str:
     lines += _table(header, rows) + [""]
 
     lines += ["## Recall per true class", ""]
-    rows = [[block, *[_pct(report[block]["recall"][c]) for c in TRUTH_CLASSES]] for block in _BLOCKS if report.get(block)]
-    lines += _table(["block", *TRUTH_CLASSES], rows) + [""]
+    rows = [[block, *[_pct(report[block]["recall"][c]) for c in TRUTH_CLASSES]] for block in blocks]
+    return lines + _table(["block", *TRUTH_CLASSES], rows) + [""]
+
+
+def render_markdown(report: dict) -> str:
+    """``report.md`` text from the report dict that :func:`write_report` writes as JSON."""
+    cfg = report.get("config", {})
+    name = cfg.get("run", {}).get("name", "run")
+    solver = cfg.get("fit", {}).get("solver", "?")
+    lines = [f"# torchmap report: {name}", ""]
+    lines += [f"Solver `{solver}`; {report.get('iterations', {}).get('total', '?')} iterations.", ""]
+
+    # Tables 3 and the recall need the truth (simulated runs): a recording or a lidar log has
+    # none, and its report leaves them out rather than print the paper's row alone.
+    evaluated = [block for block in _BLOCKS if report.get(block)]
+    if evaluated:
+        lines += _classification_lines(report, evaluated)
     lines += _evidence_lines(report.get("evidence"))
 
     if report.get("all"):
@@ -128,7 +138,8 @@ def render_markdown(report: dict) -> str:
         lines += [""]
 
     table1 = report.get("table1") or []
-    lines += ["## Table 1: selected free points", ""]
+    if table1 or evaluated:  # "none found" is worth saying only where the paper's experiment ran
+        lines += ["## Table 1: selected free points", ""]
     if table1:
         header = ["free point", *[str(p["point"]) for p in table1]]
         rows = [
@@ -141,7 +152,7 @@ def render_markdown(report: dict) -> str:
             if all(key in p for p in table1):
                 rows.append([key, *[_fmt(p[key], 4) for p in table1]])
         lines += _table(header, rows) + [""]
-    else:
+    elif evaluated:
         lines += ["No cell with free and without occupied observations.", ""]
 
     lines += ["## Iterations", ""]

@@ -44,11 +44,13 @@ class RobotSamples:
         self.t = np.asarray(self.t, dtype=np.float64).reshape(-1)
         self.wheel_speed = np.asarray(self.wheel_speed, dtype=np.float64).reshape(n, 2)
         ir = np.asarray(self.ir_adc)
+        if n == 0:  # reshape(0, -1) is undefined: keep the sensor count of a (0, S) array
+            ir = ir.reshape(0, ir.shape[-1] if ir.ndim == 2 else 0)
         if ir.ndim == 1:
             ir = ir.reshape(n, -1)
         if ir.size and (np.any(ir < 0) or np.any(ir > 65535)):
             raise ValueError("ir_adc must hold read_u16 values in [0, 65535]")
-        self.ir_adc = ir.astype(np.uint16).reshape(n, -1)
+        self.ir_adc = ir.astype(np.uint16).reshape(n, -1) if n else ir.astype(np.uint16)
         self.mark = np.asarray(self.mark, dtype=bool).reshape(-1)
         for name in ("t", "mark"):
             if getattr(self, name).shape[0] != n:
