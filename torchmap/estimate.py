@@ -153,7 +153,7 @@ class _Problem:
     obs_pos: torch.Tensor | None  # (n_obs,) positions of the observed cells in prior.cells
     max_iter: int | None
     tol: float | None
-    progress: bool
+    progress: bool | str
     callback: Callable | None
     state: dict | None
     options: dict
@@ -193,11 +193,13 @@ def _log_initial(log_rho_occ: torch.Tensor, log_rho_free: torch.Tensor) -> torch
 
 
 def _bar(problem: _Problem, total: int, desc: str):
+    """A tqdm bar named by the solver, after the caller's stage label when ``progress`` is one."""
     if not problem.progress:
         return None
     from tqdm.auto import tqdm
 
-    return tqdm(total=total, desc=desc, leave=False)
+    label = problem.progress if isinstance(problem.progress, str) else None
+    return tqdm(total=total, desc=f"{label} ({desc})" if label else desc, leave=False)
 
 
 # --------------------------------------------------------------------------------------
@@ -800,7 +802,7 @@ def fit_map(
     tol: float | None = None,
     device=None,
     dtype: torch.dtype = torch.float64,
-    progress: bool = False,
+    progress: bool | str = False,
     prior="dense",
     callback: Callable[[dict], None] | None = None,
     state: dict | None = None,
@@ -834,7 +836,8 @@ def fit_map(
             default (em 1e-10, map 1e-12, paper 0 = run to max_iter, independent 1e-9).
         device, dtype: where and in what precision to compute (float64 CPU by default; float32
             on GPU works). The returned map's tensors live there too.
-        progress: show a tqdm bar over iterations with the objective in the postfix.
+        progress: show a tqdm bar over iterations with the objective in the postfix; a string
+            names the stage on the bar ("fit" -> "fit (MAP)").
         prior: "dense", another key of ``PRIORS`` ("fft", "auto" once ``torchmap.fftprior`` is
             imported), or a ``LogitPrior`` object (zero-mean field; its ``cells`` must contain
             every observed cell).
