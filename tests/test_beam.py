@@ -377,3 +377,23 @@ def test_traverse_entries_hand_made_exact_cases():
         assert flat[b, : ne + 1].tolist() == cells, f"case {b}: {flat[b].tolist()}"
         torch.testing.assert_close(entry[b, : ne + 1], torch.tensor(ent), rtol=0, atol=1e-15, msg=f"case {b}")
         assert bool(torch.isinf(entry[b, ne + 1 :]).all())
+
+
+def test_compose_poses_equals_homogeneous_matrix_product():
+    """a (+) b against 3 x 3 homogeneous transforms (numpy), for random poses in every quadrant."""
+    from torchmap.beam import compose_poses
+
+    rng = np.random.default_rng(5)
+    a = rng.uniform([-5, -5, -4], [5, 5, 4], size=(50, 3))
+    b = rng.uniform([-2, -2, -4], [2, 2, 4], size=(50, 3))
+
+    def hom(p):
+        c, s = math.cos(p[2]), math.sin(p[2])
+        return np.array([[c, -s, p[0]], [s, c, p[1]], [0.0, 0.0, 1.0]])
+
+    got = compose_poses(torch.from_numpy(a), torch.from_numpy(b)).numpy()
+    for k in range(50):
+        T = hom(a[k]) @ hom(b[k])
+        np.testing.assert_allclose(got[k, :2], T[:2, 2], rtol=0, atol=1e-12)
+        np.testing.assert_allclose([math.cos(got[k, 2]), math.sin(got[k, 2])], [T[0, 0], T[1, 0]], rtol=0, atol=1e-12)
+        assert got[k, 2] == pytest.approx(a[k, 2] + b[k, 2], abs=1e-15)  # heading not wrapped

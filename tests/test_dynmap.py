@@ -252,3 +252,35 @@ def test_constructor_shape_checks(field, value):
     kwargs[field] = value
     with pytest.raises(ValueError, match=field):
         DynamicMap(**kwargs)
+
+
+def _table2_first_rule(a11, a22, t):
+    """Table 2 as the paper writes it: the first rule that holds, one cell at a time (oracle)."""
+    if a11 < t.free_a11_below and a22 > t.free_a22_above:
+        return 0
+    if a11 > t.occ_a11_above and a22 < t.occ_a22_below:
+        return 1
+    if a11 > t.ld_above and a22 > t.ld_above:
+        return 2
+    if t.unknown_low < a11 < t.unknown_high and t.unknown_low < a22 < t.unknown_high:
+        return 4
+    return 3
+
+
+@pytest.mark.parametrize("thresholds", [
+    ClassThresholds(),  # the paper's: regions disjoint but for the rule order
+    ClassThresholds(occ_a22_below=0.95, ld_above=0.8),  # occupied and low dynamic overlap
+    ClassThresholds(free_a11_below=0.95, free_a22_above=0.4, occ_a11_above=0.3, occ_a22_below=0.9,
+                    ld_above=0.35, unknown_low=0.2, unknown_high=0.99),  # every pair overlaps
+])
+def test_classify_equals_first_matching_rule_on_a_lattice_with_the_edges(thresholds):
+    t = thresholds
+    edges = sorted({0.0, 1.0, 0.5, 0.93, 0.07, *(v for v in vars(t).values()),
+                    *(np.nextafter(v, 2.0) for v in vars(t).values()), *(np.nextafter(v, -1.0) for v in vars(t).values())})
+    a11, a22 = torch.meshgrid(torch.tensor(edges, dtype=torch.float64), torch.tensor(edges, dtype=torch.float64),
+                              indexing="ij")
+    got = classify_probabilities(a11, a22, t)
+    want = torch.tensor([[_table2_first_rule(float(x), float(y), t) for x, y in zip(r1, r2)]
+                         for r1, r2 in zip(a11, a22)])
+    assert torch.equal(got, want)
+    assert len(set(want.reshape(-1).tolist())) == 5  # every class occurs

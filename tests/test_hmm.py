@@ -1,6 +1,7 @@
 """forward_backward against brute-force enumeration and against hmmlearn's lattices."""
 
 import itertools
+import math
 
 import numpy as np
 import pytest
@@ -257,3 +258,16 @@ def test_leave_one_out_against_enumeration():
     le2 = le.clone()
     le2[:, 2] = torch.randn(n, 2, dtype=torch.float64, generator=gen)
     torch.testing.assert_close(leave_one_out(le2, A, p0)[:, 2], leave_one_out(le, A, p0)[:, 2], rtol=0.0, atol=1e-12)
+
+
+def test_log_emission_pairs_are_occupied_then_free():
+    """State 0 is occupied: [..., 0] = log sigmoid(L) = log p(occ | this loop alone, flat prior)."""
+    L = torch.tensor([2.0, -3.0, 0.0, 40.0], dtype=torch.float64)
+    e = log_emission_from_log_odds(L)
+    expected = torch.stack([-torch.log1p(torch.exp(-L)), -torch.log1p(torch.exp(L))], dim=-1)
+    torch.testing.assert_close(e, expected, rtol=0, atol=1e-15)
+    torch.testing.assert_close(e[:, 0] - e[:, 1], L, rtol=0, atol=1e-12)  # the log-odds, occupied over free
+    # one observation of L = 2 with a flat start: p(occupied) = sigmoid(2) = 0.8808
+    fb = forward_backward(e[:1, None, :], log_transition_from_logits(torch.tensor(0.0), torch.tensor(0.0)),
+                          torch.log(torch.tensor([0.5, 0.5], dtype=torch.float64)))
+    assert fb.gamma[0, 0].tolist() == pytest.approx([1 / (1 + math.exp(-2.0)), 1 / (1 + math.exp(2.0))], abs=1e-15)

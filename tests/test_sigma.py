@@ -148,3 +148,21 @@ def test_batched_points_broadcast(seed):
 def test_constructor_bad_input(args, match):
     with pytest.raises(ValueError, match=match):
         MerweSigmaPoints(*args)
+
+
+@pytest.mark.parametrize("alpha, beta, kappa", [(0.5, 2.0, 0.0), (1.0, 0.0, 0.0), (0.8, 2.0, 1.0)])
+def test_unscented_transform_of_nonlinear_points_equals_filterpy(seed, alpha, beta, kappa):
+    """Mean and covariance of transformed points (the mean offset is far from 0) against
+    filterpy's unscented_transform, the textbook sum of Wc (y - mean)(y - mean)^T."""
+    from filterpy.kalman import unscented_transform as ut_filterpy
+
+    sp = MerweSigmaPoints(3, alpha, beta, kappa)
+    mean = torch.tensor([2.0, -1.0, 0.4])
+    cov = _random_spd((), 3, scale=0.5)
+    x = sp.points(mean, cov)
+    y = torch.stack([x[:, 0] ** 2 + x[:, 1], torch.exp(0.5 * x[:, 1]) * x[:, 2], x[:, 0] * x[:, 2]], dim=-1)
+    got_mean, got_cov = unscented_transform(y, sp.Wm, sp.Wc, angle_dims=())
+    ref_mean, ref_cov = ut_filterpy(y.numpy(), sp.Wm.numpy(), sp.Wc.numpy())
+    assert float((got_mean - y[0]).abs().max()) > 0.1  # the mean offset the rewrite must handle
+    torch.testing.assert_close(got_mean, torch.from_numpy(ref_mean), rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(got_cov, torch.from_numpy(ref_cov), rtol=1e-10, atol=1e-12)

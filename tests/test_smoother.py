@@ -261,3 +261,50 @@ def test_bad_start_noise():
     with pytest.raises(ValueError, match="start_noise"):
         smooth_loop(torch.ones(5, 2), 0.05, torch.zeros(3), torch.zeros(3), motion_noise=PAPER_R, mark_noise=PAPER_Q,
                     start_noise=-torch.eye(3), wheel_base=W, mark_offset=OFFSET)
+
+
+@pytest.mark.parametrize("heading", [0.7, -2.2])
+def test_body_frame_offset_is_the_world_offset_rotated_by_the_mark_heading(seed, heading):
+    """Without heading noise the heading is known exactly, so a body-frame offset o equals the
+    world-frame offset R(heading) o, at any heading (at -pi the rotation is its own inverse)."""
+    controls = _circle_controls(80, 0.05, 12.0)  # one full turn: the loop ends at the start heading
+    z = torch.tensor([45.0, 25.0, heading])
+    body = torch.tensor([4.75, 1.5, 0.0])
+    c, s = math.cos(heading), math.sin(heading)
+    world = torch.tensor([c * 4.75 - s * 1.5, s * 4.75 + c * 1.5, 0.0])
+    kw = dict(motion_noise=torch.diag(torch.tensor([1e-3, 1e-3, 0.0])),
+              mark_noise=torch.diag(torch.tensor([1e-2, 1e-2, 0.0])), wheel_base=W)
+    mw, cw = smooth_loop(controls, 0.05, z, z + torch.tensor([0.2, -0.1, 0.0]), mark_offset=world, **kw)
+    mb, cb = smooth_loop(controls, 0.05, z, z + torch.tensor([0.2, -0.1, 0.0]), mark_offset=body,
+                         offset_frame="body", **kw)
+    torch.testing.assert_close(mb, mw, rtol=0.0, atol=1e-9)
+    torch.testing.assert_close(cb, cw, rtol=0.0, atol=1e-9)
+
+
+def test_time_varying_controls_match_importance_sampling(seed):
+    """A wiggly loop (every step's wheel speeds differ from the last) with heading noise: the
+    smoother against the importance-sampling posterior, as for the constant-turn loop above, so
+    that a control applied at the wrong step shows."""
+    K, dt = 100, 0.05
+    k = torch.arange(K, dtype=torch.float64)
+    turn = torch.where(k % 2 == 0, 14.0, -14.0) + 2 * math.pi * W / (K * dt) * -1.0  # zig-zag on a clockwise turn
+    speed = 12.0 + 4.0 * torch.sin(k / 7.0)
+    controls = torch.stack([speed - turn / 2, speed + turn / 2], dim=-1)
+    R = torch.diag(torch.tensor([2e-3, 2e-3, 2e-5]))
+    Q = torch.diag(torch.tensor([0.2, 0.2, 2e-4]))
+    z_start = torch.tensor([45.0, 25.0, -math.pi])
+    end = rollout(z_start - OFFSET, controls, dt, W)[-1] + OFFSET
+    z_end = end + torch.tensor([0.4, -0.3, 0.01])
+    res = smooth_loop_full(controls, dt, z_start, z_end, motion_noise=R, mark_noise=Q, wheel_base=W, mark_offset=OFFSET)
+    gen = torch.Generator().manual_seed(seed)
+    traj, w, ess = _importance_sampling_posterior(controls, dt, z_start, z_end, R, Q, 20000, gen)
+    assert ess > 2000, ess  # (3343 with this seed)
+    for kk in (25, 50, 75):
+        x = traj[:, kk]
+        mc_mean = (w[:, None] * x).sum(0)
+        dev = x - mc_mean
+        mc_cov = torch.einsum("n,ni,nj->ij", w, dev, dev)
+        sd = mc_cov.diagonal().sqrt()
+        assert bool(((res.mean[kk] - mc_mean).abs() <= 5 * sd / math.sqrt(ess)).all()), (kk, res.mean[kk], mc_mean)
+        rel = (res.cov[kk] - mc_cov) / torch.outer(sd, sd)
+        assert float(rel.abs().max()) < 5 * math.sqrt(2 / ess), f"k={kk}: {rel}"
