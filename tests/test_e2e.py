@@ -1,0 +1,83 @@
+"""End to end against the truth: a wiring mistake anywhere in the pipeline must fail here.
+
+The unit tests check each module against an oracle of its own; these run the whole default
+pipeline (simulator -> telemetry samples -> loops -> smoother -> evidence -> alignment ->
+learned emission + GRF fit -> Table 2) and the lidar path (CARMEN log -> windows -> fit ->
+held-out scores) and hold the results to floors.
+
+Floors (issue 15): measured on this configuration (seed 0) and set below the measurement by
+about twice the spread we saw across the changes of this project's history that were *not*
+wiring errors (0.01-0.03 on free recall and accuracy; 0.1-0.15 on the object classes, whose
+cells are few: 35 occupied and 41 high-dynamic identifiable cells here). Measured when the
+floors were set, simulated run: recall free 0.966, occupied 0.657, high dynamic 0.764,
+identifiable accuracy 0.945. Wiring mistakes measured against them: the two IR sensors' sides
+swapped -> occupied 0.00, high dynamic 0.07, accuracy 0.80; forward-predicted poses instead of
+the loop-closed ones -> occupied 0.34, accuracy 0.90. With 12 loops the objects switching every
+20 and 50 loops do not switch, so low-dynamic recall is not floored here (the full runs in the
+README's ablation table cover it).
+Lidar: the shipped FHW log on 0.5 m cells; measured GRF-HMM AUC 0.987, log-loss 0.092 against
+the static grid's 0.176.
+"""
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from torchmap.config import load_config
+from torchmap.fit import run
+
+ROOT = Path(__file__).resolve().parent.parent
+FHW = ROOT / "data" / "carmen" / "fhw-corrected.log.gz"
+
+
+@pytest.fixture(scope="module")
+def sim_report(tmp_path_factory):
+    torch.set_num_threads(1)
+    out = tmp_path_factory.mktemp("e2e") / "paper12"
+    cfg = load_config(None, [
+        "run.loops=12", "run.figures=false", "run.progress=false", "run.threads=1", f"run.out={json.dumps(str(out))}",
+        # one coarse alignment round and short fits: the same stages as the default, quicker
+        "align.range_sd=[1.0]", "align.max_iter=30", "align.fit_max_iter=20", "fit.map_max_iter=40",
+    ])
+    return run(cfg)
+
+
+def test_simulated_run_finds_the_objects(sim_report):
+    ident = sim_report["identifiable"]
+    recall = ident["recall"]
+    print("identifiable recall", recall, "accuracy", ident["accuracy"])
+    assert recall["free"] >= 0.94
+    assert recall["occupied"] >= 0.50
+    assert recall["high_dynamic"] >= 0.60
+    assert ident["accuracy"] >= 0.925
+    assert sim_report["observed"]["accuracy"] >= 0.91
+
+
+def test_simulated_run_poses_and_evidence_are_sane(sim_report):
+    extra = sim_report["extra"]
+    # the smoother's covariance covers the truth (NEES near 3, the 95 % ellipse ~95 %)
+    pooled = extra["pose_consistency"]["pooled"]
+    assert 1.5 <= pooled["mean_nees3"] <= 6.0 and pooled["coverage95_2d"] >= 0.85
+    # the alignment moved the poses towards the truth, not away
+    (a,) = extra["align"]
+    assert a["position_error_after"]["median"] < a["position_error_before"]["median"]
+    # a present object's cells read occupied far more often than free cells do
+    ev = sim_report["evidence"]
+    assert ev["occupied"]["present"]["occupied"] > 10 * ev["free"]["absent"]["occupied"]
+    assert extra["emission"]["q_occ"][0] > 0.2 and extra["emission"]["q_free"][0] < 0.05
+
+
+@pytest.mark.skipif(not FHW.is_file(), reason="data/carmen/fhw-corrected.log.gz is not in this checkout")
+def test_lidar_log_held_out_scores(tmp_path):
+    torch.set_num_threads(1)
+    cfg = load_config(ROOT / "configs" / "carmen.toml", [
+        f"input.path={json.dumps(str(FHW))}", f"run.out={json.dumps(str(tmp_path / 'fhw'))}", "grid.resolution=0.5",
+        "run.figures=false", "run.progress=false", "run.threads=1", "fit.map_max_iter=40",
+    ])
+    h = run(cfg)["heldout"]
+    print({m: (round(s["auc"], 4), round(s["logloss"], 4)) for m, s in h.items()})
+    assert h["grf"]["auc"] >= 0.97
+    assert h["grf"]["logloss"] <= 0.13
+    assert h["grf"]["logloss"] < h["static"]["logloss"]
