@@ -399,7 +399,9 @@ def test_fit_cli_on_a_log_without_timestamps_cuts_scan_steps(tmp_path, capsys):
     report = json.loads((out / "report.json").read_text())
     assert report["extra"]["evidence"]["step_kind"] == "scans"
     assert report["extra"]["scans_per_window"] == [8] * 6
-    # input.step = "time" refuses with the alternatives named (a run error, not a crash in the fit).
-    with pytest.raises(RuntimeError, match="cannot cut time windows"):
-        main(["--config", str(config), "--out", str(tmp_path / "run2"), "--quiet", "--set",
-              f"input.path={json.dumps(str(log))}", "--set", 'input.step="time"'])
+    # input.step = "time" refuses with the alternatives named: one line, exit 2, no traceback.
+    status = main(["--config", str(config), "--out", str(tmp_path / "run2"), "--quiet", "--set",
+                   f"input.path={json.dumps(str(log))}", "--set", 'input.step="time"'])
+    err = capsys.readouterr().err
+    assert status == 2 and "cannot cut time windows" in err and 'input.step = "passes"' in err
+    assert "Traceback" not in err
