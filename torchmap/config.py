@@ -174,7 +174,11 @@ class AlignConfig:
     # fine, so that a first, smeared map still pulls the loops in ([] = off: the paper's poses).
     range_sd: tuple[float, ...] = (1.5, 0.8, 0.5)  # [unit] (ours: from a loop's smoother spread down to the IR noise)
     outlier: float = 0.01  # likelihood floor of a reading far from any predicted surface (ours)
-    anchor_sd: float = 0.02  # keep each step's correction averaged over loops within this of 0  # [unit] (ours; 0 = off; torchmap.align)
+    # Keep each step's correction, averaged over loops, within anchor_sd of 0 (torchmap.align).
+    # Off (0) by default: on the ell world 0.02 kept the position error from growing over the
+    # rounds (0.72 -> 0.68 -> 0.67 -> 0.71 cm, without: 0.72 -> 0.64 -> 0.69 -> 0.80) but did not
+    # win on recall (occupied +0.02, low dynamic -0.05, high dynamic -0.02).
+    anchor_sd: float = 0.0  # [unit] (ours)
     max_iter: int = 100  # LBFGS iterations of the alignment per round (ours)
     fit_max_iter: int = 50  # LBFGS iterations of the map fits between rounds (ours; the last fit uses fit.*)
     pose_points: str = "mean"  # beam mixture at the refined poses (ours: "mean"; see pose.pose_points)
