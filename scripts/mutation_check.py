@@ -345,7 +345,7 @@ PIPELINE_MUTATIONS: list[Mutation] = [
     M("emission-paper-rates", "torchmap/emission.py",
       "q_free = (1.0 - r_pass) / (r_hit - r_pass)", "q_free = (1.0 - r_pass) / (r_hit + r_pass)",
       "tests/test_emission.py", "sign", "the paper's hit rates solved wrongly"),
-    M("emission-resume-ignored", "torchmap/estimate.py",
+    M("emission-resume-ignored", "torchmap/solvers/base.py",
       "        p.emission.load_state(s[\"emission\"])", "        pass",
       "tests/test_emission.py", "wiring", "a resumed fit forgets its learned rates"),
     M("emission-states-swapped", "torchmap/emission.py",

@@ -37,6 +37,7 @@ from typing import Callable, NamedTuple
 
 import torch
 
+from torchmap import priors
 from torchmap.grf import DenseGRFPrior, OUKernel
 from torchmap.grid import Grid
 
@@ -486,29 +487,15 @@ def sample_posterior_variance(
 
 
 def _build_fft(grid: Grid, observed_cells: torch.Tensor, kernel: OUKernel, dtype, device) -> FFTGRFPrior:
-    """``estimate.PRIORS`` builder: a zero-mean FFT prior over every cell (the solver adds the mean)."""
+    """``priors.PRIORS`` builder: a zero-mean FFT prior over every cell (the solver adds the mean)."""
     return FFTGRFPrior(grid, kernel, 0.0, dtype=dtype, device=device)
 
 
 def _build_auto(grid: Grid, observed_cells: torch.Tensor, kernel: OUKernel, dtype, device):
-    """``estimate.PRIORS`` builder: dense up to ``AUTO_DENSE_MAX_CELLS`` observed cells, FFT above."""
+    """``priors.PRIORS`` builder: dense up to ``AUTO_DENSE_MAX_CELLS`` observed cells, FFT above."""
     if observed_cells.numel() <= AUTO_DENSE_MAX_CELLS:
-        from torchmap import estimate
-
-        return estimate.PRIORS["dense"](grid, observed_cells, kernel, dtype, device)
+        return priors.PRIORS["dense"](grid, observed_cells, kernel, dtype, device)
     return _build_fft(grid, observed_cells, kernel, dtype, device)
-
-
-def _register() -> None:
-    """Register "fft" and "auto" with ``estimate.fit_map`` (no-op while estimate is absent)."""
-    try:
-        from torchmap import estimate
-    except ImportError:  # estimate not written yet: make_prior still works on its own
-        return
-    register = getattr(estimate, "register_prior", None)
-    if register is not None:
-        register("fft", _build_fft)
-        register("auto", _build_auto)
 
 
 def make_prior(
@@ -569,4 +556,6 @@ def make_prior(
     return prior
 
 
-_register()
+# Importing this module makes "fft" and "auto" known to ``fit_map(prior=...)`` (torchmap.priors).
+priors.register_prior("fft", _build_fft)
+priors.register_prior("auto", _build_auto)

@@ -1,0 +1,138 @@
+"""``"map"``: the log posterior F maximised directly over (w, logit rho) by LBFGS.
+
+The forward algorithm (``hmm.log_likelihood``) is differentiated by autograd; same function as
+"em", same optimum. A learned emission is updated in closed-form blocks between LBFGS runs.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch.nn.functional import logsigmoid
+
+from torchmap import hmm
+from torchmap.monitor import ConvergenceMonitor
+from torchmap.solvers.base import (
+    MAX_LOGIT, Problem, Solution, check_state, checkpoint_state, field_logits, initial_w, log_initial,
+    log_rho_from_gamma, map_objective, pop_options, progress_bar, roundoff, warm_log_rho,
+)
+
+__all__ = ["solve_map"]
+
+
+def solve_map(p: Problem) -> Solution:
+    """Direct MAP: LBFGS on (w, logit rho) through the forward algorithm, by autograd.
+
+    rho is free (no prior), so this maximises the same F as "em" (whose eq 62 update is rho's
+    exact maximiser given the posterior). One monitor entry per LBFGS iteration.
+
+    With a learned emission the emission parameters are updated in blocks: every
+    ``emission_every`` LBFGS iterations one forward-backward pass gives the state posteriors
+    and the emission takes its closed-form M-step, and rho its closed form gamma(0) (eq 62;
+    LBFGS moves the rho logits, which go to +-inf for a cell whose first state is certain,
+    only slowly). Both are exact EM steps, so F cannot drop; LBFGS then restarts its curvature
+    history (the function changed). Convergence is accepted only when an emission update
+    right after LBFGS converged changes F by less than ``tol`` as well.
+
+    Options:
+        emission_every (int, 10): LBFGS iterations between emission updates.
+    """
+    opts = pop_options(p.options, {"emission_every": 10}, "map")
+    every = int(opts["emission_every"])
+    if every < 1:
+        raise ValueError(f"options['emission_every'] must be >= 1, got {every}")
+    max_iter = 1000 if p.max_iter is None else p.max_iter
+    tol = 1e-12 if p.tol is None else p.tol
+    n_obs = p.obs_cells.numel()
+    n_w = p.prior.n
+    em = p.emission
+    resumed = check_state(p, "map", n_obs)
+    if resumed is None:
+        w = initial_w(p)
+        logit_rho = torch.zeros(n_obs, dtype=p.dtype, device=p.device)
+        if p.warm is not None:
+            lr = warm_log_rho(p)
+            logit_rho = (lr[:, 0] - lr[:, 1]).clamp(-MAX_LOGIT, MAX_LOGIT)
+        monitor = ConvergenceMonitor(tol=tol, max_iter=max_iter, name="log_posterior", roundoff_rtol=roundoff(p))
+    else:
+        w, log_rho, monitor = resumed
+        logit_rho = (log_rho[:, 0] - log_rho[:, 1]).clamp(-MAX_LOGIT, MAX_LOGIT)
+        monitor.tol, monitor.max_iter = tol, max_iter
+
+    x = torch.cat([w.reshape(-1), logit_rho]).detach().requires_grad_(True)
+    log_em = em.log_emission()
+
+    def parts(x_):
+        w_ = x_[: 2 * n_w].reshape(2, n_w)
+        l_ = field_logits(p, w_)[:, p.obs_pos]
+        return w_, l_, x_[2 * n_w :]
+
+    def objective(x_):
+        w_, l_, lr_ = parts(x_)
+        return map_objective(log_em, l_[0], l_[1], lr_, w_) + em.log_prior()
+
+    def new_optimiser():
+        return torch.optim.LBFGS(
+            [x], lr=1.0, max_iter=1, max_eval=30, history_size=30, line_search_fn="strong_wolfe",
+            tolerance_grad=1e-12, tolerance_change=1e-15,
+        )
+
+    opt = new_optimiser()
+
+    def closure():
+        opt.zero_grad()
+        loss = -objective(x)
+        loss.backward()
+        return loss
+
+    bar = progress_bar(p, max_iter, "MAP")
+    converged = monitor.converged
+    if monitor.iter == 0:
+        with torch.no_grad():
+            converged = monitor.report(objective(x))
+    def emission_step() -> None:
+        """Closed-form EM steps of the emission and of rho at the current transitions."""
+        nonlocal log_em, opt
+        with torch.no_grad():
+            _, l_, lr_ = parts(x)
+            log_init = log_initial(logsigmoid(lr_), logsigmoid(-lr_))
+            fb = hmm.forward_backward(log_em, hmm.log_transition_from_logits(l_[0], l_[1]), log_init)
+            em.update(fb.gamma[..., 0])
+            log_rho = log_rho_from_gamma(fb.gamma)
+            x[2 * n_w :] = (log_rho[:, 0] - log_rho[:, 1]).clamp(-MAX_LOGIT, MAX_LOGIT)
+        log_em = em.log_emission()
+        opt = new_optimiser()
+
+    since_update = 0
+    while not monitor.stop:
+        if em.learned and since_update == every:
+            emission_step()
+            since_update = 0
+        opt.step(closure)  # one LBFGS iteration (direction + strong-Wolfe line search)
+        since_update += 1
+        with torch.no_grad():
+            converged = monitor.report(objective(x))
+        if converged and em.learned and since_update > 1:
+            # LBFGS settled for these rates; converged only if updating them changes nothing.
+            emission_step()
+            since_update = 0
+            with torch.no_grad():
+                before = monitor.history[-1]
+                after = float(objective(x))
+            if abs(after - before) >= monitor.tol * max(abs(before), 1e-300):
+                monitor.converged = converged = False
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(objective=f"{monitor.history[-1]:.10g}")
+        if p.callback is not None:
+            xd = x.detach()
+            lr = xd[2 * n_w :]
+            p.callback(checkpoint_state("map", xd[: 2 * n_w].reshape(2, n_w), log_initial(logsigmoid(lr), logsigmoid(-lr)),
+                                 monitor, em))
+    if bar is not None:
+        bar.close()
+    xd = x.detach()
+    w = xd[: 2 * n_w].reshape(2, n_w)
+    return Solution(
+        logit=field_logits(p, w).detach(), cells=p.prior.cells, rho_obs=torch.sigmoid(xd[2 * n_w :]),
+        history={"map": monitor.to_dict()}, iterations=monitor.iter, converged=converged, extra={"w": w},
+    )
