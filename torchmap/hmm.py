@@ -165,6 +165,33 @@ def _forward_backward(log_emission, log_transition, log_initial, full_gamma: boo
     return gamma, xi, loglik
 
 
+def _use_native(*tensors) -> bool:
+    """The compiled kernel applies: CPU float32/float64, nothing to differentiate through."""
+    if any(t.requires_grad for t in tensors) and torch.is_grad_enabled():
+        return False
+    if any(t.device.type != "cpu" or t.dtype not in (torch.float32, torch.float64) for t in tensors):
+        return False
+    from torchmap import native
+
+    return native.available()
+
+
+def _fb(log_emission, log_transition, log_initial, full_gamma: bool):
+    """(gamma, xi, loglik) of broadcast inputs: the compiled kernel where it applies, else torch."""
+    if not _use_native(log_emission, log_transition, log_initial):
+        return _forward_backward(log_emission, log_transition, log_initial, full_gamma)
+    from torchmap import native
+
+    batch = log_emission.shape[:-2]
+    T = log_emission.shape[-2]
+    dtype = log_emission.dtype
+    occ, xi, ll = native.forward_backward(log_emission.reshape(-1, T, 2), log_transition.to(dtype).reshape(-1, 2, 2),
+                                          log_initial.to(dtype).reshape(-1, 2), full_gamma)
+    occ = occ.reshape(*batch, occ.shape[-1])
+    gamma = torch.stack([occ, 1.0 - occ], dim=-1)
+    return gamma, xi.reshape(*batch, 2, 2), ll.reshape(batch)
+
+
 class _LogLikelihood(torch.autograd.Function):
     """log p(y) with its exact gradient from one forward-backward pass.
 
@@ -177,7 +204,7 @@ class _LogLikelihood(torch.autograd.Function):
     @staticmethod
     def forward(ctx, log_emission, log_transition, log_initial):
         need_e = ctx.needs_input_grad[0]
-        gamma, xi, loglik = _forward_backward(log_emission, log_transition, log_initial, full_gamma=need_e)
+        gamma, xi, loglik = _fb(log_emission, log_transition, log_initial, full_gamma=need_e)
         ctx.save_for_backward(gamma, xi)
         return loglik
 
@@ -269,10 +296,12 @@ def forward_backward(log_emission, log_transition, log_initial, *, full_gamma: b
             (..., T, 2) output when only rho = gamma(0) is needed)
     Returns:
         FBResult(gamma, xi, log_likelihood); see its docstring for shapes. Differentiable
-        by autograd (through the recursions).
+        by autograd (through the torch recursions) when an input requires grad; otherwise, on
+        the CPU, the compiled kernel of :mod:`torchmap.native` computes the same quantities
+        (scaled recursions in float64, equal to round-off) when it is available.
     """
     log_emission, log_transition, log_initial = _check(log_emission, log_transition, log_initial)
-    gamma, xi, loglik = _forward_backward(log_emission, log_transition, log_initial, full_gamma)
+    gamma, xi, loglik = _fb(log_emission, log_transition, log_initial, full_gamma)
     return FBResult(gamma=gamma, xi=xi, log_likelihood=loglik)
 
 
