@@ -134,10 +134,18 @@ def bench_estep(n_cells: int, T: int, n_baseline: int, *, seed: int = 0) -> dict
     log_a = hmm.log_transition_from_logits(l11, l22)  # (n, 2, 2)
     log_rho = torch.full((n, 2), math.log(0.5), dtype=torch.float64)
 
-    hmm.forward_backward(log_em[:16], log_a[:16], log_rho[:16], full_gamma=False)  # warm-up
+    from torchmap import native
+
+    hmm.forward_backward(log_em[:16], log_a[:16], log_rho[:16], full_gamma=False)  # warm-up (builds the kernel)
     t0 = time.perf_counter()
-    fb = hmm.forward_backward(log_em, log_a, log_rho, full_gamma=False)
+    fb = hmm.forward_backward(log_em, log_a, log_rho, full_gamma=False)  # compiled kernel where available
     t_torch = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    ref = hmm._forward_backward(log_em, log_a, log_rho, False)  # the torch recursions
+    t_recursions = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    log_em.clone()  # reading and writing the input once: the memory-bound floor
+    t_copy = time.perf_counter() - t0
 
     k = min(n_baseline, n)
     em_np, a_np = log_em[:k].numpy(), np.exp(log_a[:k].numpy())
@@ -157,6 +165,9 @@ def bench_estep(n_cells: int, T: int, n_baseline: int, *, seed: int = 0) -> dict
         "cells": n, "T": T, "baseline_cells": k,
         "torchmap_cell_loops_per_s": ours, "hmmlearn_cell_loops_per_s": base,
         "speedup": ours / base, "max_abs_xi_difference": err,
+        "native": native.status(), "torch_recursions_cell_loops_per_s": n * T / t_recursions,
+        "native_vs_torch_recursions": t_recursions / t_torch, "time_over_input_copy": t_torch / t_copy,
+        "max_abs_xi_difference_native_vs_torch": float((fb.xi - ref[1]).abs().max()),
     }
 
 
@@ -379,7 +390,11 @@ def _report(results: dict) -> None:
         _print_table("E-step throughput (cell-loops/s)", [
             ("torchmap forward_backward", e["torchmap_cell_loops_per_s"]),
             (f"hmmlearn per-cell loop ({e['baseline_cells']} cells)", e["hmmlearn_cell_loops_per_s"]),
-            ("speedup (ratio)", e["speedup"]), ("max |xi difference|", e["max_abs_xi_difference"])])
+            ("speedup (ratio)", e["speedup"]), ("max |xi difference|", e["max_abs_xi_difference"]),
+            ("torch recursions (cell-loops/s)", e.get("torch_recursions_cell_loops_per_s")),
+            ("compiled kernel vs torch recursions (ratio)", e.get("native_vs_torch_recursions")),
+            ("time / copying the input once (ratio)", e.get("time_over_input_copy")),
+            ("kernel", e.get("native"))])
     s = results["solvers"]
     if "skipped" in s:
         _print_table("solvers", [("skipped", s["skipped"])])
