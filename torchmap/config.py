@@ -50,6 +50,7 @@ __all__ = [
     "load_config",
     "apply_overrides",
     "validate",
+    "require",
     "config_to_dict",
     "config_to_toml",
     "default_config_path",
@@ -79,7 +80,7 @@ class RunConfig:
 
 @dataclass
 class InputConfig:
-    source: str = "sim"  # "sim" (simulate the experiment), "telemetry" (a recording), "carmen" (a lidar log), "rosbag" (a ROS 1 / ROS 2 bag) (ours)
+    source: str = "sim"  # a name in torchmap.sources.SOURCES: "sim" (simulate the experiment), "telemetry" (a recording), "carmen" (a lidar log), "rosbag" (a ROS 1 / ROS 2 bag) (ours)
     path: str = ""  # recording or log file for source != "sim", relative to the config file (ours)
     unit: str = "cm"  # length unit of poses, ranges and the grid; cm for the paper's experiment (paper)
     # The keys below apply to the lidar sources, "carmen" and "rosbag" (torchmap.carmen).
@@ -96,7 +97,7 @@ class InputConfig:
     pass_radius: float = 3.0  # [m] (ours)
     pass_min_travel: float = 20.0  # [m] (ours)
     # The keys below apply to source = "rosbag" only (torchmap.rosbag; the steps and grids are
-    # the CARMEN path's, with the keys above).
+    # those of a CARMEN log, with the keys above: torchmap.sources.lidar).
     scan_topic: str = "/scan"  # the sensor_msgs/LaserScan topic (ours)
     pose_source: str = "tf"  # "tf" (/tf + /tf_static, map frame -> scan frame) or a nav_msgs/Odometry, PoseStamped or PoseWithCovarianceStamped topic (ours)
     map_frame: str = "map"  # the frame the map is built in (ours: REP 105's name)
@@ -289,7 +290,7 @@ class EvaluateConfig:
 
 @dataclass
 class HeldoutConfig:
-    # Held-out prediction without ground truth (torchmap.heldout), run for source = "carmen".
+    # Held-out prediction without ground truth (torchmap.heldout), run for the lidar sources ("carmen", "rosbag").
     enabled: bool = True  # score static / independent / GRF-HMM one-step predictions (ours)
     train_fraction: float = 0.5  # parameters are fitted on the first this fraction of the windows (ours)
     threshold: float = 2.0  # a cell is a confident label of window t where |L_t| > threshold (ours)
@@ -440,6 +441,13 @@ def apply_overrides(cfg: Config, overrides: Iterable[str]) -> Config:
 # --------------------------------------------------------------------------------------
 # Value checks
 # --------------------------------------------------------------------------------------
+def require(cfg: Config, ok: bool, key: str, what: str) -> None:
+    """ConfigError ``"<key> must be <what>, got <value>"`` unless ``ok`` (``key`` = "section.name")."""
+    if not ok:
+        section, name = key.split(".")
+        raise ConfigError(f"{key} must be {what}, got {getattr(getattr(cfg, section), name)!r}")
+
+
 def validate(cfg: Config) -> Config:
     """Check every value that a module would reject later, so a run fails before any work.
 
@@ -448,9 +456,7 @@ def validate(cfg: Config) -> Config:
     """
 
     def need(ok: bool, key: str, what: str) -> None:
-        if not ok:
-            section, name = key.split(".")
-            raise ConfigError(f"{key} must be {what}, got {getattr(getattr(cfg, section), name)!r}")
+        require(cfg, ok, key, what)
 
     def finite(x) -> bool:
         return all(math.isfinite(v) for v in (x if isinstance(x, tuple) else (x,)))
@@ -462,15 +468,13 @@ def validate(cfg: Config) -> Config:
     need(r.out != "", "run.out", "a non-empty directory path")
     need(r.checkpoint_every >= 1, "run.checkpoint_every", "an integer >= 1")
     need(r.threads >= 0, "run.threads", "an integer >= 0 (0 = torch's default)")
-    need(cfg.input.source in ("sim", "telemetry", "carmen", "rosbag"), "input.source",
-         '"sim", "telemetry", "carmen" or "rosbag"')
-    need(cfg.input.source != "telemetry" or cfg.input.path != "", "input.path",
-         'a recording file when input.source is "telemetry" (set it with --set input.path=FILE)')
-    need(cfg.input.source != "carmen" or cfg.input.path != "", "input.path",
-         'a CARMEN log file when input.source is "carmen" (set it with --set input.path=LOG)')
-    need(cfg.input.source != "rosbag" or cfg.input.path != "", "input.path",
-         'a ROS bag (a .bag file or a ROS 2 bag folder) when input.source is "rosbag" (set it with --set input.path=BAG)')
-    need(cfg.input.source != "rosbag" or cfg.input.unit == "m", "input.unit", '"m" when input.source is "rosbag" (REP 103)')
+    # The sources' registry (torchmap.sources, which imports no torch): the name must be in it,
+    # and the source checks its own keys (input.path, ...).
+    from torchmap.sources import SOURCES
+
+    names = [f'"{name}"' for name in SOURCES]
+    need(cfg.input.source in SOURCES, "input.source", ", ".join(names[:-1]) + " or " + names[-1])
+    SOURCES[cfg.input.source].validate(cfg)
     need(cfg.input.scan_topic != "", "input.scan_topic", "a topic name such as \"/scan\"")
     need(cfg.input.pose_source != "", "input.pose_source", '"tf" or a pose topic name such as "/odom"')
     need(cfg.input.map_frame.lstrip("/") != "", "input.map_frame", "a frame id such as \"map\"")

@@ -3,9 +3,10 @@
 Both hold the same content: Table 3 confusion blocks (observed, unobserved, all cells) beside
 the paper's own Table 3 and its 96 % accuracy on observed space, per-class recall and the full
 confusion matrix, Table 1 (the four free points), iteration counts, the convergence history,
-stage timings and the resolved config. Both files are written atomically. A run without
-truth (a recording, a lidar log) has no Table 3 or recall, and report.md leaves those sections
-out, as it does an empty Table 1 there.
+stage timings and the resolved config; a run scored on held-out steps (a lidar log) ends with
+the held-out table. Both files are written atomically. A run without truth (a recording, a
+lidar log) has no Table 3 or recall, and report.md leaves those sections out, as it does an
+empty Table 1 there.
 """
 
 from __future__ import annotations
@@ -115,6 +116,24 @@ def _classification_lines(report: dict, blocks: list[str]) -> list[str]:
     return lines + _table(["block", *TRUTH_CLASSES], rows) + [""]
 
 
+def _heldout_markdown(heldout: dict, protocol: dict) -> str:
+    """The held-out section that ends report.md of a run scored on held-out steps (a lidar log)."""
+    lines = [
+        "",
+        "## Held-out prediction",
+        "",
+        f"Fitted on windows 0..{protocol['n_train'] - 1} of {protocol['n_windows']}; every later window t is "
+        f"predicted from windows < t ({protocol['predictor']} predictor) and scored on its cells with "
+        f"|L_t| > {protocol['threshold']:g}; predictions clipped to [{protocol['eps']:g}, 1 - {protocol['eps']:g}].",
+        "",
+        "| model | AUC | log-loss [nats] | Brier | n |",
+        "| --- | --- | --- | --- | --- |",
+    ]
+    for name, h in heldout.items():
+        lines.append(f"| {name} | {h['auc']:.4f} | {h['logloss']:.4f} | {h['brier']:.4f} | {h['n']} |")
+    return "\n".join(lines) + "\n"
+
+
 def render_markdown(report: dict) -> str:
     """``report.md`` text from the report dict that :func:`write_report` writes as JSON."""
     cfg = report.get("config", {})
@@ -182,7 +201,11 @@ def render_markdown(report: dict) -> str:
         lines += _table(["quantity", "value"], [[k, _fmt(v)] for k, v in report["extra"].items() if not isinstance(v, (list, dict))])
         lines += [""]
     lines += ["The resolved config is in `config.toml` and under `config` in `report.json`.", ""]
-    return "\n".join(lines)
+    text = "\n".join(lines)
+    protocol = (report.get("extra") or {}).get("heldout_protocol")
+    if report.get("heldout") and protocol:
+        text += _heldout_markdown(report["heldout"], protocol)
+    return text
 
 
 def write_report(
@@ -198,6 +221,7 @@ def write_report(
     loop_report: dict | None = None,
     extra: dict | None = None,
     evidence: dict | None = None,
+    entries: dict | None = None,
 ) -> tuple[Path, Path]:
     """Write ``report.json`` and ``report.md`` into ``out_dir`` (atomically).
 
@@ -217,6 +241,9 @@ def write_report(
         telemetry_counts: parser counts by kind, when the input was telemetry
         loop_report: the loop splitter's report
         extra: anything else JSON-able worth keeping (e.g. invalid-reading counts)
+        entries: further top-level entries, after ``loop_report``: a source's own (its reader's
+            "telemetry_counts" / "carmen_counts", "loop_report") and the held-out scores
+            ("heldout", with ``extra["heldout_protocol"]``: report.md ends with their table)
     Returns:
         (path of report.json, path of report.md)
     Raises:
@@ -242,6 +269,7 @@ def write_report(
         report["telemetry_counts"] = telemetry_counts
     if loop_report is not None:
         report["loop_report"] = loop_report
+    report.update(entries or {})
     if extra is not None:
         report["extra"] = extra
     if evidence is not None:

@@ -4,7 +4,7 @@ Reads ROS 1 bags (a ``.bag`` file) and ROS 2 bags (a folder holding ``metadata.y
 ``.db3`` / ``.mcap`` files, or one such file) with the pure-Python ``rosbags`` library, no ROS
 install (``pip install torchmap[ros]``). The result is the structure that
 :func:`torchmap.carmen.read_carmen` returns, so that time windows, grids, fit and outputs are
-shared with the CARMEN path (``input.source = "rosbag"``).
+those of a CARMEN log (``input.source = "rosbag"``: torchmap.sources.rosbag, torchmap.sources.lidar).
 
 Poses: every scan needs the pose of its frame (``header.frame_id``, the laser) in the map
 frame at its stamp (``header.stamp``). Two sources:

@@ -1,0 +1,111 @@
+"""Map-based pose alignment rounds: the robot sources' refinement of the fit (torchmap.align).
+
+Fit, align every loop's poses to the map the other loops predict, rebuild the evidence at the
+aligned poses and refit (warm-started), once per entry of ``align.range_sd``. The pipeline
+calls :class:`AlignRounds` in place of its single fit when the source gives one
+(:attr:`torchmap.sources.base.SourceRun.refine`).
+"""
+
+from __future__ import annotations
+
+import io
+from typing import Callable
+
+import numpy as np
+import torch
+
+from torchmap.io import atomic_write_bytes
+from torchmap.sources.base import Refined, RunContext
+
+__all__ = ["AlignRounds"]
+
+
+def _pose_error(poses, loops, truth_poses) -> dict:
+    """Median and 90th percentile of the position error of trajectories against the simulator's truth."""
+    err = torch.cat([(p[:, :2] - torch.as_tensor(np.asarray(truth_poses)[loop.samples.seq.astype(np.int64), :2])).norm(dim=1)
+                     for p, loop in zip(poses, loops)])
+    return {"median": float(err.median()), "p90": float(torch.quantile(err, 0.9))}
+
+
+class AlignRounds:
+    """The alignment rounds of one run (a :class:`~torchmap.sources.base.Refinement`).
+
+    Each round's aligned poses are checkpointed (``align_round{r}.pt``, each round's fit
+    ``fit_state_round{r}.pt``); ``--resume`` starts after the last finished round and resumes
+    the final fit from its own checkpoint (``fit_state.pt``).
+
+    Args:
+        mapper: the run's :class:`~torchmap.sources.robot.LoopMapper` (its smoothed loops are
+            the first round's poses and the anchor)
+        loops: the T loops the evidence was built from, in step order
+        truth_poses: (N, 3) the simulator's true poses (position errors before / after each
+            round in the stats), or None
+    """
+
+    def __init__(self, mapper, loops, truth_poses=None) -> None:
+        self.mapper, self.loops, self.truth_poses = mapper, loops, truth_poses
+
+    def __call__(self, ctx: RunContext, evidence, fit: Callable[..., tuple]) -> Refined:
+        """Run every round and the final fit.
+
+        Args:
+            ctx: the run (config, checkpoint folder, fingerprint, resume, stage clock)
+            evidence: the per-loop evidence at the smoothed poses (T, H, W)
+            fit: the pipeline's fit, ``fit(evidence, *, state_name, warm, max_iter, label)``
+        Returns:
+            Refined(evidence at the last round's poses, the final map, whether the final fit
+            resumed, one stats dict per round)
+        """
+        from torchmap.align import align_loops
+        from torchmap.evidence import Evidence
+        from torchmap.posterior import step_posteriors
+
+        cfg, ckpt, fingerprint, lap = ctx.cfg, ctx.ckpt, ctx.fingerprint, ctx.lap
+        mapper, loops, truth_poses = self.mapper, self.loops, self.truth_poses
+        grid = evidence.grid
+        a = cfg.align
+        poses = [mapper.poses(loop)[0] for loop in loops]
+        stats = []
+        dynmap = None
+
+        def rebuild(r):
+            parts = [mapper.evidence(loop, seed=cfg.run.seed * 100003 + t, poses=p) for t, (loop, p) in enumerate(zip(loops, poses))]
+            return Evidence.stack(grid, [e.log_odds for e in parts], [e.hits for e in parts], [e.passes for e in parts],
+                                  dict(evidence.meta, aligned_rounds=r + 1, pose_points=a.pose_points))
+
+        first = 0
+        if ctx.resume:
+            for r in range(len(a.range_sd) - 1, -1, -1):
+                path = ckpt / f"align_round{r}.pt"
+                if path.is_file():
+                    saved = torch.load(path, weights_only=True)
+                    if saved.get("fingerprint") == fingerprint and len(saved["poses"]) == len(loops):
+                        poses, stats, first = list(saved["poses"]), list(saved["stats"]), r + 1
+                        evidence = rebuild(r)
+                        break
+        for r, range_sd in enumerate(a.range_sd):
+            if r < first:
+                continue
+            dynmap, _ = fit(evidence, state_name=f"fit_state_round{r}.pt", warm=dynmap, max_iter=a.fit_max_iter,
+                            label=f"alignment round {r + 1}/{len(a.range_sd)} fit")
+            lap(f"fit_round{r}")
+            occupancy = step_posteriors(dynmap, evidence, "leave_one_out")
+            known = evidence.observed.to(torch.float64)
+            tracks = [mapper.track(loop, init) for loop, init in zip(loops, poses)]
+            poses, st = align_loops(tracks, occupancy, known, grid, mapper.layout.beam_angles, mapper.layout.mounts,
+                                    motion_noise=mapper.kw["motion_noise"], wheel_base=cfg.robot.wheel_base,
+                                    mark_offset=mapper.kw["mark_offset"], offset_frame=cfg.pose.offset_frame,
+                                    range_sd=range_sd, outlier=a.outlier, max_iter=a.max_iter,
+                                    anchor_sd=a.anchor_sd if a.anchor_sd > 0 else None)
+            if truth_poses is not None:
+                st["position_error_before"] = _pose_error([t.init for t in tracks], loops, truth_poses)
+                st["position_error_after"] = _pose_error(poses, loops, truth_poses)
+            stats.append(st)
+            buf = io.BytesIO()
+            torch.save({"fingerprint": fingerprint, "poses": poses, "stats": stats}, buf)
+            atomic_write_bytes(ckpt / f"align_round{r}.pt", buf.getvalue())
+            lap(f"align_round{r}")
+            evidence = rebuild(r)
+            lap(f"evidence_round{r}")
+        dynmap, resumed = fit(evidence, warm=dynmap)
+        return Refined(evidence=evidence, dynmap=dynmap, resumed=resumed, stats=stats)

@@ -1,0 +1,28 @@
+"""A CARMEN log as a source: FLASER lines with corrected poses (torchmap.carmen), windowed in time."""
+
+from __future__ import annotations
+
+from torchmap.config import Config, require
+from torchmap.sources.base import RunContext, Source, SourceRun, check_input_file
+
+__all__ = ["SOURCE"]
+
+
+def _validate(cfg: Config) -> None:
+    require(cfg, cfg.input.path != "", "input.path",
+            'a CARMEN log file when input.source is "carmen" (set it with --set input.path=LOG)')
+
+
+def _check(cfg: Config) -> None:
+    check_input_file(cfg.input.path, "CARMEN log")
+
+
+def _load(ctx: RunContext) -> SourceRun:
+    from torchmap.carmen import read_carmen
+    from torchmap.sources.lidar import scans_run
+
+    return scans_run(ctx, lambda: read_carmen(ctx.cfg.input.path))
+
+
+SOURCE = Source("carmen", load=_load, validate=_validate, check=_check,
+                description="a CARMEN 2-D lidar log (torchmap.carmen)")

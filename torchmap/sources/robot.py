@@ -1,0 +1,314 @@
+"""A robot's loops -> poses -> per-loop evidence: the half the sim and telemetry sources share.
+
+The robot (simulated or recorded) sends samples (torchmap.samples); :func:`split_loops` cuts
+them at the marks into loops, and :class:`LoopMapper` turns each loop into poses (the unscented
+loop-closure smoother, torchmap.smoother, with the mark observations of torchmap.markmodel) and
+those into one step of evidence (torchmap.loopgrid). :func:`loops_run` assembles the
+:class:`~torchmap.sources.base.SourceRun`: the per-loop evidence (checkpointed every few loops
+for ``--resume``), loop 0's poses for Figures 10-11, the map-based pose alignment as the fit's
+refinement (torchmap.sources.alignment) and the pose-consistency diagnostic.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import torch
+
+from torchmap.config import Config, ConfigError
+from torchmap.io import atomic_savez
+from torchmap.sources.base import LoopPoses, RunContext, SourceRun, Truth, progress
+
+__all__ = ["LoopMapper", "mark_geometry", "grid_for", "split_loops", "per_loop_grids", "loops_run"]
+
+_CHECKPOINT_LOOPS_EVERY = 10  # per-loop grids checkpointed every this many loops
+
+
+def mark_geometry(cfg: Config, world=None) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+    """The pose observed at the mark and the observation offset of eq 80, in the world frame.
+
+    For a simulated run with ``pose.mark_from_world`` (the default) the mark position and the
+    driving direction there come from the world file, and a world-frame ``pose.mark_offset``
+    (stated for the heading of ``pose.mark``: the paper's (-4.75, 0, 0) at -pi) is rotated to
+    the world's heading. Otherwise ``pose.mark`` is used as given; in a simulated run it must
+    then agree with the world (1e-6 cm, 1e-6 rad), or this raises naming both.
+
+    Returns:
+        (mark (x, y, phi), mark_offset (dx, dy, dphi))  # [unit, unit, rad]
+    Raises:
+        ConfigError: ``pose.mark_from_world = false`` and a pose.mark that is not the world's.
+    """
+    mark, offset = tuple(cfg.pose.mark), tuple(cfg.pose.mark_offset)
+    if world is None:
+        return mark, offset
+    wx, wy = (float(v) for v in world.track.mark)
+    wphi = float(world.track.mark_heading)
+    if cfg.pose.mark_from_world:
+        if cfg.pose.offset_frame == "world":
+            turn = wphi - mark[2]
+            c, s = math.cos(turn), math.sin(turn)
+            offset = (c * offset[0] - s * offset[1], s * offset[0] + c * offset[1], offset[2])
+        return (wx, wy, wphi), offset
+    dphi = math.remainder(mark[2] - wphi, 2.0 * math.pi)
+    if abs(mark[0] - wx) > 1e-6 or abs(mark[1] - wy) > 1e-6 or abs(dphi) > 1e-6:
+        raise ConfigError(
+            f"pose.mark {list(mark)} is not the mark of the world {cfg.sim.world!r} ({[wx, wy, wphi]}); "
+            "set pose.mark_from_world = true or give the world's mark"
+        )
+    return mark, offset
+
+
+
+def grid_for(cfg: Config, world=None):
+    """The run's Grid: the world's own (``grid.from_world``, a simulated run) or the [grid] section's."""
+    from torchmap.grid import Grid
+
+    if cfg.grid.from_world and world is not None and world.grid is not None:
+        return world.grid
+    return Grid(origin=cfg.grid.origin, resolution=cfg.grid.resolution, shape=cfg.grid.shape)
+
+
+
+class LoopMapper:
+    """Smoothed poses and the log-odds grid of one loop, with the config's parameters."""
+
+    truth_poses = None  # (N, 3) the simulator's true poses when mapping with pose.oracle_poses
+
+    def __init__(self, cfg: Config, grid, world=None):
+        from torchmap.beam import BeamModel, ScanLayout
+        from torchmap.irsensor import SharpIR
+
+        e, p = cfg.sensor, cfg.pose
+        self.cfg, self.grid = cfg, grid
+        self.model = BeamModel(p_occ_hit=e.p_occ_hit, p_free_hit=e.p_free_hit, p_occ_pass=e.p_occ_pass,
+                               p_free_pass=e.p_free_pass, min_range=e.min_range, max_range=e.max_range)
+        self.layout = ScanLayout.ir_pair(angle=math.radians(cfg.robot.ir_angle_deg), offset=cfg.robot.ir_offset)
+        self.sharp = SharpIR(coef=e.sharp_coef, power=e.sharp_power)
+        f64 = torch.float64
+        mark, offset = mark_geometry(cfg, world)
+        self.mark = torch.tensor(mark, dtype=f64)
+        self.kw = dict(motion_noise=torch.diag(torch.tensor(p.motion_noise, dtype=f64)),
+                       mark_noise=torch.diag(torch.tensor(p.mark_noise, dtype=f64)),
+                       wheel_base=cfg.robot.wheel_base, mark_offset=torch.tensor(offset, dtype=f64),
+                       alpha=p.alpha, beta=p.beta, kappa=p.kappa, offset_frame=p.offset_frame)
+        self.pose_points = int(p.pose_points) if p.pose_points.isdigit() else p.pose_points
+
+    def ranges(self, loop) -> torch.Tensor:
+        """(K+1, S) distances [cm] from the loop's raw read_u16 values through the calibration."""
+        from torchmap.irsensor import adc_u16_to_volts
+
+        volts = adc_u16_to_volts(loop.readings, vref=self.cfg.sensor.adc_vref, bits=self.cfg.sensor.adc_bits)
+        with np.errstate(divide="ignore"):
+            return torch.as_tensor(self.sharp.distance(volts), dtype=torch.float64)
+
+    def observations(self, loop):
+        """The loop's two mark observations under ``pose.mark_model`` (torchmap.markmodel)."""
+        from torchmap.markmodel import loop_mark_observations
+
+        p = self.cfg.pose
+        return loop_mark_observations(self.mark, loop.controls, loop.dt, model=p.mark_model,
+                                      mark_noise=self.kw["mark_noise"], cross_sd=p.mark_cross_sd,
+                                      heading_sd=p.mark_heading_sd,
+                                      placed_start=p.mark_start_placed and loop.start_seq == 0)
+
+    def poses(self, loop, smooth: bool = True, full: bool = False):
+        """(mean (K+1, 3), cov (K+1, 3, 3)) of the loop; ``full``: the SmoothedLoop and the end observation."""
+        from torchmap.smoother import predict_loop, smooth_loop_full
+
+        u = torch.as_tensor(loop.controls, dtype=torch.float64)
+        dt = torch.as_tensor(loop.dt, dtype=torch.float64)
+        obs = self.observations(loop)
+        kw = dict(self.kw, mark_noise=obs.end_noise, start_noise=obs.start_noise)
+        if full or smooth:
+            # Smoothed once per loop and kept: the grids, the alignment and the consistency
+            # report all read the same smoothed loop (smooth_loop returns exactly these).
+            key = (loop.start_seq, loop.end_seq)
+            cache = self.__dict__.setdefault("_smoothed", {})
+            if key not in cache:
+                cache[key] = smooth_loop_full(u, dt, obs.z_start, obs.z_end, **kw)
+            res = cache[key]
+            return (res, obs.z_end) if full else (res.mean, res.cov)
+        return predict_loop(u, dt, obs.z_start, **kw)
+
+    def consistency(self, loops, truth_poses=None) -> dict:
+        """Is the pose covariance honest? (torchmap.consistency; JSON-ready)
+
+        Args:
+            loops: the loops to smooth again (about 0.1 s each)
+            truth_poses: (N, 3) true pose per sample (a simulated run's ``truth.poses``,
+                indexed by ``seq``), or None for a real robot
+
+        Returns:
+            ``{"mark_model", "closure": loop-closure NIS and innovations}`` plus, with the
+            truth, ``"pooled"`` (NEES, ellipse coverage, median position error over every
+            step) and ``"per_loop"`` lists.
+        """
+        from torchmap.consistency import closure_nis, closure_summary, loop_consistency, pooled_consistency
+        from torchmap.motion import wrap_angle
+
+        per_loop, nis, innovations, covs = [], [], [], []
+        for loop in loops:
+            res, z_end = self.poses(loop, full=True)
+            nu = z_end - res.predicted_mark
+            nu[2] = wrap_angle(nu[2])
+            nis.append(closure_nis(nu, res.predicted_mark_cov))
+            innovations.append(nu)
+            covs.append(res.predicted_mark_cov)
+            if truth_poses is not None:
+                truth = torch.as_tensor(np.asarray(truth_poses)[loop.samples.seq.astype(np.int64)], dtype=torch.float64)
+                per_loop.append(loop_consistency(res.mean, res.cov, truth))
+        out = {"mark_model": self.cfg.pose.mark_model,
+               "closure": closure_summary(nis, torch.stack(innovations), torch.stack(covs))}
+        if per_loop:
+            out.update(pooled_consistency(per_loop))
+        return out
+
+    def track(self, loop, init: torch.Tensor):
+        """The loop as torchmap.align needs it, starting from the trajectory ``init`` (K+1, 3),
+        anchored (over all loops) at its smoothed trajectory."""
+        from torchmap.align import LoopTrack
+
+        obs = self.observations(loop)
+        ranges = self.ranges(loop)
+        if not self.cfg.sensor.use_closing_sample:
+            ranges = ranges[:-1]
+        return LoopTrack(controls=torch.as_tensor(loop.controls, dtype=torch.float64),
+                         dt=torch.as_tensor(loop.dt, dtype=torch.float64), init=init, z_start=obs.z_start,
+                         z_end=obs.z_end, start_cov=obs.start_noise, end_cov=obs.end_noise, ranges=ranges,
+                         hit=self.model.readings(ranges).hit, anchor=self.poses(loop)[0])
+
+    def evidence(self, loop, seed: int, poses: torch.Tensor | None = None):
+        """The loop's LoopEvidence (hits, passes, the paper's log-odds) at its smoothed poses,
+        or at ``poses`` (K+1, 3) taken as exact (map-aligned poses, ``align.pose_points``)."""
+        from torchmap.loopgrid import loop_evidence
+
+        if poses is None:
+            mean, cov = self.poses(loop)
+            pose_points = self.pose_points
+        else:
+            mean, cov = poses, None
+            pp = self.cfg.align.pose_points
+            pose_points = int(pp) if pp.isdigit() else pp
+        if self.truth_poses is not None:  # pose.oracle_poses: the simulator's truth, known exactly
+            mean = torch.as_tensor(np.asarray(self.truth_poses)[loop.samples.seq.astype(np.int64)], dtype=torch.float64)
+            cov = None
+        ranges = self.ranges(loop)
+        if not self.cfg.sensor.use_closing_sample:
+            # The closing mark sample opens the next loop (and is read in its world): one loop only.
+            mean, ranges = mean[:-1], ranges[:-1]
+            cov = None if cov is None else cov[:-1]
+        gen = torch.Generator().manual_seed(seed)  # only used by a sampled pose point set
+        return loop_evidence(self.grid, mean, cov, ranges, self.layout.beam_angles, self.layout.mounts, self.model,
+                             pose_points=pose_points, hit_rule=self.cfg.sensor.hit_rule, generator=gen)
+
+
+
+def split_loops(cfg: Config, samples):
+    """(loops, report) of ``loops.split_loops``, at most ``run.loops`` loops kept."""
+    from torchmap.loops import split_loops as split
+
+    loops, loop_report = split(samples)
+    if len(loops) > cfg.run.loops:
+        loops = loops[: cfg.run.loops]
+    return loops, loop_report
+
+
+def per_loop_grids(ctx: RunContext, grid, loops, mapper: LoopMapper, truth_poses=None):
+    """The run's Evidence (per-loop hits, passes and log-odds) and summed reading counts,
+    resuming from a partial checkpoint (``ctx.ckpt / "grids.npz"``).
+
+    Args:
+        ctx: the run (config, checkpoint folder, fingerprint, resume)
+        grid: the Grid (H, W)
+        loops: the T loops, one step each
+        mapper: the run's LoopMapper (its smoothed loops are kept for the later stages)
+        truth_poses: (N, 3) the simulator's true poses, used with ``pose.oracle_poses``
+    Returns:
+        (Evidence (T, H, W), reading counts {readings, valid, hits, no_return, ...}, number of
+        loops taken from the checkpoint)
+    """
+    from torchmap.evidence import Evidence
+
+    cfg = ctx.cfg
+    path = ctx.ckpt / "grids.npz"
+    T = len(loops)
+    H, W = grid.shape
+    arrays = {name: np.zeros((T, H, W), dtype=np.float64) for name in ("log_odds", "hits", "passes")}
+    counts: dict[str, int] = {}
+    done = 0
+    if ctx.resume and path.is_file():
+        with np.load(path, allow_pickle=False) as z:
+            if str(z["fingerprint"]) == ctx.fingerprint and z["log_odds"].shape[1:] == (H, W) and "hits" in z:
+                done = min(int(z["done"]), T)
+                for name, a in arrays.items():
+                    a[:done] = z[name][:done]
+                counts = json.loads(str(z["counts"]))
+    mapper.truth_poses = truth_poses if cfg.pose.oracle_poses else None
+    for t in progress(range(done, T), T - done, "per-loop grids", cfg.run.progress):
+        ev = mapper.evidence(loops[t], seed=cfg.run.seed * 100003 + t)
+        arrays["log_odds"][t], arrays["hits"][t], arrays["passes"][t] = ev.log_odds.numpy(), ev.hits.numpy(), ev.passes.numpy()
+        for k in ("readings", "valid", "hits", "no_return", "nan", "negative", "below_min"):
+            counts[k] = counts.get(k, 0) + int(ev.stats.get(k, 0))
+        if (t + 1) % _CHECKPOINT_LOOPS_EVERY == 0 or t + 1 == T:
+            atomic_savez(path, **{k: a[: t + 1] for k, a in arrays.items()}, done=np.int64(t + 1),
+                         fingerprint=np.array(ctx.fingerprint), counts=np.array(json.dumps(counts)))
+    meta = {"source": cfg.input.source, "unit": cfg.input.unit, "step": "loop", "hit_rule": cfg.sensor.hit_rule,
+            "pose_points": cfg.pose.pose_points}
+    evidence = Evidence(grid, torch.from_numpy(arrays["log_odds"]), torch.from_numpy(arrays["hits"]),
+                        torch.from_numpy(arrays["passes"]), meta)
+    return evidence, counts, done
+
+
+def loops_run(ctx: RunContext, grid, loops, loop_report, *, world=None, truth=None, report: dict | None = None) -> SourceRun:
+    """The SourceRun of a robot's loops (stage "poses_and_grids").
+
+    Args:
+        ctx: the run
+        grid: the Grid
+        loops: at least two loops (torchmap.loops.Loop), one step each
+        loop_report: the splitter's report (its ``summary`` goes to report.json "loop_report")
+        world: the simulated world, or None for a recording
+        truth: the simulator's SimTruth, or None
+        report: the source's own top-level report entries (a recording's "telemetry_counts")
+    Returns:
+        the SourceRun: per-loop evidence, loop 0's poses, the alignment rounds as refinement
+        (unless ``align.range_sd`` is empty or ``pose.oracle_poses``), the pose consistency as
+        a diagnostic, and the truth of a simulated run.
+    """
+    from torchmap.sources.alignment import AlignRounds
+
+    cfg = ctx.cfg
+    truth_poses = None if truth is None else truth.poses
+    mapper = LoopMapper(cfg, grid, world)  # one mapper: every stage reads its smoothed loops
+    evidence, reading_counts, loops_resumed = per_loop_grids(ctx, grid, loops, mapper, truth_poses)
+    ctx.lap("poses_and_grids")
+
+    refine = None
+    if cfg.align.range_sd and not cfg.pose.oracle_poses:
+        refine = AlignRounds(mapper, loops, truth_poses)
+    # Loop 0's poses before and after the loop closure (Figures 10-11), saved in map.npz so that
+    # `python -m torchmap.plot` can redraw them without re-running anything.
+    true_xy = None
+    if truth is not None:
+        s0 = loops[0].samples.seq  # sample indices of loop 0 (seq counts samples from 0 in the simulator)
+        true_xy = truth.poses[s0.astype(np.int64), :2]
+    poses = LoopPoses(predicted=mapper.poses(loops[0], smooth=False), smoothed=mapper.poses(loops[0]),
+                      true_xy=true_xy, mark=mapper.mark[:2].tolist())
+    sim_truth = None
+    if truth is not None:
+        sim_truth = Truth(labels=truth.labels(grid).cpu(), occupancy=truth.occupancy(grid).cpu(), poses=truth.poses,
+                          world=world)
+    return SourceRun(
+        evidence=evidence,
+        report={**(report or {}), "loop_report": loop_report.summary},
+        extra={"reading_counts": reading_counts, "loops_resumed_from_checkpoint": loops_resumed},
+        truth=sim_truth,
+        poses=poses,
+        refine=refine,
+        # Is the smoother's pose covariance honest? NEES and ellipse coverage against the truth of
+        # a simulated run; the loop-closure NIS also for a recording (no truth needed).
+        diagnostics={"pose_consistency": lambda: mapper.consistency(loops, truth_poses)},
+        paper=True,
+    )
