@@ -297,18 +297,17 @@ MUTATIONS: list[Mutation] = [
 ]
 
 # --------------------------------------------------------------------------------------
-# Pipeline-level mutations (torchmap/fit.py wiring: sensor sides, forward-predicted instead
-# of smoothed poses, the sign of an angle, a unit), killed by the end-to-end accuracy tests of
-# issue 15 item 1. RESERVED: the pipeline developer adds them here once fit.py settles, e.g.
-#   M("fit-sensor-sides", "torchmap/fit.py", "<exact text>", "<mutated>", "tests/test_<e2e>.py", "sides"),
-#   M("fit-predicted-poses", "torchmap/fit.py", "<exact text>", "<mutated>", "tests/test_<e2e>.py", "wiring"),
+# Pipeline-level mutations (the robot sources' wiring in torchmap/sources/robot.py: sensor
+# sides, forward-predicted instead of smoothed poses; the sign of an angle, a unit), killed by
+# the end-to-end accuracy tests of issue 15 item 1 (tests/test_e2e.py). The "fit-" names date
+# from when this wiring lived in torchmap/fit.py.
 # --------------------------------------------------------------------------------------
 PIPELINE_MUTATIONS: list[Mutation] = [
-    M("fit-sensor-sides", "torchmap/fit.py",
+    M("fit-sensor-sides", "torchmap/sources/robot.py",
       "ScanLayout.ir_pair(angle=math.radians(cfg.robot.ir_angle_deg)",
       "ScanLayout.ir_pair(angle=-math.radians(cfg.robot.ir_angle_deg)",
       "tests/test_e2e.py", "sides", "the two IR sensors swapped"),
-    M("fit-predicted-poses", "torchmap/fit.py",
+    M("fit-predicted-poses", "torchmap/sources/robot.py",
       "return (res, obs.z_end) if full else (res.mean, res.cov)",
       "return (res, obs.z_end) if full else (res.prior_mean, res.prior_cov)",
       "tests/test_e2e.py", "wiring", "forward-predicted instead of loop-closed poses"),

@@ -103,11 +103,11 @@ def test_bad_shapes():
 
 
 def _simulated_coverage(model: str, world, loops, truth_poses):
-    from torchmap import fit
     from torchmap.config import load_config
+    from torchmap.sources.robot import LoopMapper
 
     cfg = load_config(None, [f'pose.mark_model="{model}"'])
-    mapper = fit._LoopMapper(cfg, None, world)  # the grid is not used for poses
+    mapper = LoopMapper(cfg, None, world)  # the grid is not used for poses
     return mapper.consistency(loops, truth_poses)
 
 

@@ -117,7 +117,7 @@ def test_mark_comes_from_the_world(tmp_path):
 
     import torchmap.sim as sim
     from torchmap.config import ConfigError, load_config
-    from torchmap.fit import _mark_geometry
+    from torchmap.sources.robot import mark_geometry as _mark_geometry
 
     moved = _world_with_mark(tmp_path, (50.0, 25.0))
     cfg = load_config(None, [f"sim.world={json.dumps(str(moved))}"])

@@ -98,15 +98,16 @@ def _recompute_poses(run_dir: Path) -> tuple[dict, str | None]:
         return {}, f"no pose arrays in map.npz, and the input ({cfg.input.source}) is not the simulator"
     if not Path(cfg.sim.world).is_file():
         return {}, f"no pose arrays in map.npz, and the world file {cfg.sim.world!r} is gone"
-    # The fit CLI's own stage functions, so the poses are the ones the fit used.
-    from torchmap.fit import _LoopMapper, _grid, _simulate
+    # The simulator source's own stage functions, so the poses are the ones the fit used.
     from torchmap.loops import split_loops
+    from torchmap.sources.robot import LoopMapper, grid_for
+    from torchmap.sources.sim import simulate
 
-    world, sim_run = _simulate(cfg)
+    world, sim_run = simulate(cfg)
     loops, _ = split_loops(sim_run.samples)
     if not loops:
         return {}, "the re-simulated run has no loop"
-    mapper = _LoopMapper(cfg, _grid(cfg, world), world)
+    mapper = LoopMapper(cfg, grid_for(cfg, world), world)
     seq = loops[0].samples.seq.astype(np.int64)  # sample indices of loop 0 (from 0 in the simulator)
     return {
         "predicted_poses": mapper.poses(loops[0], smooth=False),
