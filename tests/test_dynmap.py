@@ -284,3 +284,23 @@ def test_classify_equals_first_matching_rule_on_a_lattice_with_the_edges(thresho
                          for r1, r2 in zip(a11, a22)])
     assert torch.equal(got, want)
     assert len(set(want.reshape(-1).tolist())) == 5  # every class occurs
+
+
+def test_save_honours_the_umask(tmp_path):
+    # map.npz is read by other users' tools (a map_server): not mkstemp's 0600.
+    import os
+    import stat
+
+    from torchmap.grid import Grid
+
+    grid = Grid((0.0, 0.0), 1.0, (2, 3))
+    z = torch.zeros(2, 3, dtype=torch.float64)
+    dm = DynamicMap(grid=grid, logit_a11=z, logit_a22=z, rho=z + 0.5, logit_variance=torch.zeros(2, 2, 3),
+                    observed=torch.ones(2, 3, dtype=torch.bool), history={}, meta={})
+    old = os.umask(0o022)
+    try:
+        dm.save(tmp_path / "m.npz")
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE((tmp_path / "m.npz").stat().st_mode) == 0o644
+    torch.testing.assert_close(DynamicMap.load(tmp_path / "m.npz").rho, dm.rho, rtol=0.0, atol=0.0)

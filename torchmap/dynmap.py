@@ -12,7 +12,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -317,16 +316,9 @@ class DynamicMap:
             "meta": np.array(meta_json),
             "history": np.array(history_json),
         }
-        directory = os.path.dirname(os.path.abspath(path))
-        fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".npz", dir=directory)
-        try:
-            with os.fdopen(fd, "wb") as f:
-                np.savez(f, **arrays)
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
+        from torchmap.io import atomic_savez
+
+        atomic_savez(path, **arrays)  # temp file + os.replace; the mode honours the umask
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "DynamicMap":
