@@ -35,6 +35,7 @@ from pathlib import Path
 import torch
 
 from torchmap.baselines import octomap_states, predict_forgetting, predict_fremen, predict_from_states, predict_imac
+from torchmap.config import SensorConfig
 from torchmap.carmen import build_window_grids, grid_for_scans, lidar_beam_model, read_carmen, step_indices
 from torchmap.evidence import Evidence
 from torchmap.forecast import chain_forecast, persistence_forecasts
@@ -138,7 +139,7 @@ def run_log(path: Path, args) -> dict:
         print(info["message"], flush=True)
     model = lidar_beam_model(max_range=args.max_range)
     grid = grid_for_scans(scans, resolution=args.resolution, margin=args.max_range)
-    L, st = build_window_grids(scans, steps, grid, model)
+    L, st = build_window_grids(scans, steps, grid, model, hit_rule=args.hit_rule)
     ev = Evidence(grid, L, st["hits"], st["passes"], {"step": info["description"]})
     states = octomap_states(scans, steps, grid, model)
     T = L.shape[0]
@@ -334,6 +335,8 @@ def main(argv=None) -> None:
     p.add_argument("--window", type=float, default=120.0, help="window length [s]")
     p.add_argument("--scans-per-step", type=int, default=40)
     p.add_argument("--resolution", type=float, default=0.25, help="cell side [m]")
+    p.add_argument("--hit-rule", default=SensorConfig().hit_rule, choices=("end", "entry"),
+                   help="which cell a hit belongs to (sensor.hit_rule; default: the config's)")
     p.add_argument("--max-range", type=float, default=15.0, help="modelling max range [m]")
     p.add_argument("--threshold", type=float, default=2.0, help="|L_t| above which a cell is a label")
     p.add_argument("--eps", type=float, default=1e-6)
