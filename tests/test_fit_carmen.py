@@ -140,3 +140,16 @@ def test_predict_bma_against_a_hand_computed_model_average():
     got = predict_bma(L, p_model, p_static).reshape(-1)
     torch.testing.assert_close(got, torch.tensor(want, dtype=torch.float64), rtol=1e-12, atol=1e-12)
     assert abs(float(got[0]) - 0.5) < 1e-15  # no past: both models weigh 1/2 and both say 1/2
+
+
+def test_too_few_steps_for_held_out_is_said_not_a_traceback(tmp_path, capsys):
+    # tests/data/carmen_small.log gives two 120 s windows: one training window, and an HMM fit
+    # needs two, so the held-out scores are skipped with a message and the map is still written.
+    log = Path(__file__).resolve().parent / "data" / "carmen_small.log"
+    out = tmp_path / "two"
+    assert main(["--config", CARMEN, "--out", str(out), "--quiet", "--set", f"input.path={json.dumps(str(log))}",
+                 "--set", "run.figures=false"]) == 0
+    assert "held-out scores skipped" in capsys.readouterr().err
+    report = json.loads((out / "report.json").read_text())
+    assert "heldout" not in report and "held-out scores skipped" in report["extra"]["heldout_skipped"]
+    assert (out / "map.npz").is_file()

@@ -24,6 +24,7 @@ import functools
 import hashlib
 import io
 import json
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -364,9 +365,17 @@ def run_source(ctx: RunContext, source: SourceRun) -> dict:
     ev = _evaluate(cfg, source, dynmap, evidence)
     if source.truth is not None or source.paper:
         lap("classify_evaluate")
-    heldout = None
+    heldout, heldout_skipped = None, None
     if source.heldout:
-        if cfg.heldout.enabled:
+        T = evidence.T
+        n_train = min(T - 1, max(1, int(T * cfg.heldout.train_fraction)))
+        if cfg.heldout.enabled and n_train < 2:
+            # An HMM fit needs two training steps: say so instead of failing inside the fit.
+            heldout_skipped = (f"held-out scores skipped: {T} steps give {n_train} training step(s) at "
+                               f"heldout.train_fraction = {cfg.heldout.train_fraction:g}; an HMM needs at least 2 "
+                               "(use shorter steps, e.g. input.window or input.scans_per_step)")
+            print(f"torchmap.fit: {heldout_skipped}", file=sys.stderr)
+        elif cfg.heldout.enabled:
             heldout = _heldout(cfg, source, evidence.log_odds, grid)
         lap("heldout")
 
@@ -391,6 +400,8 @@ def run_source(ctx: RunContext, source: SourceRun) -> dict:
     if ev["traces"] is not None:
         extra["table1_traces"] = {k: v.tolist() for k, v in ev["traces"].items()}
     entries = dict(source.report)
+    if heldout_skipped is not None:
+        extra["heldout_skipped"] = heldout_skipped
     if heldout is not None:
         extra["heldout_per_window"] = heldout["per_window"]
         extra["heldout_protocol"] = heldout["protocol"]
