@@ -122,6 +122,26 @@ class Evidence:
         out = Evidence(self.grid, pick(self.log_odds), pick(self.hits), pick(self.passes), dict(self.meta))
         return out
 
+    def crop(self, i0: int, i1: int, j0: int, j1: int) -> "Evidence":
+        """The evidence of rows ``i0:i1`` and columns ``j0:j1`` (half-open), on its own grid.
+
+        The sub-grid has the same resolution and its origin moved by ``j0`` cells in x and
+        ``i0`` cells in y, so every cell keeps its world position (used by
+        :mod:`torchmap.tiles`). Tensors are views of this evidence's tensors.
+
+        Raises:
+            ValueError: a range that is empty or not inside the grid.
+        """
+        H, W = self.grid.shape
+        i0, i1, j0, j1 = (int(v) for v in (i0, i1, j0, j1))
+        if not (0 <= i0 < i1 <= H and 0 <= j0 < j1 <= W):
+            raise ValueError(f"crop rows {i0}:{i1}, columns {j0}:{j1} must be non-empty ranges inside the {H} x {W} grid")
+        x0, y0 = self.grid.origin
+        r = self.grid.resolution
+        grid = Grid((x0 + j0 * r, y0 + i0 * r), r, (i1 - i0, j1 - j0))
+        pick = lambda x: None if x is None else x[:, i0:i1, j0:j1]  # noqa: E731
+        return Evidence(grid, pick(self.log_odds), pick(self.hits), pick(self.passes), dict(self.meta))
+
     @classmethod
     def stack(cls, grid: Grid, log_odds, hits=None, passes=None, meta: dict | None = None) -> "Evidence":
         """Evidence from per-step lists of (H, W) grids (``hits``/``passes`` lists or None)."""
