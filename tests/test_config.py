@@ -144,3 +144,23 @@ def test_resolved_config_round_trips(tmp_path):
     assert set(d) == {fl.name for fl in dataclasses.fields(Config)}
     for fl in dataclasses.fields(Config):
         assert set(d[fl.name]) == {g.name for g in dataclasses.fields(getattr(cfg, fl.name))}
+
+
+def test_library_and_cli_share_their_defaults():
+    # One set of defaults (issue 13): what python -m torchmap.fit runs is what fit_map does
+    # when called without arguments.
+    import inspect
+
+    from torchmap.config import Config
+    from torchmap.estimate import fit_map
+    from torchmap.solvers import map as map_solver
+
+    cfg = Config()
+    sig = inspect.signature(fit_map).parameters
+    assert sig["solver"].default == cfg.fit.solver == "map"
+    assert sig["mean_a11"].default == cfg.prior.mean_a11 and sig["mean_a22"].default == cfg.prior.mean_a22
+    assert sig["lengthscale"].default == cfg.prior.lengthscale and sig["variance"].default == cfg.prior.variance
+    assert sig["init_a"].default == cfg.prior.init_a
+    assert map_solver.DEFAULT_MAX_ITER == cfg.fit.map_max_iter and map_solver.DEFAULT_TOL == cfg.fit.map_tol
+    # "auto" is "learned" for evidence with counts, which every source of the CLI produces
+    assert sig["emission"].default == "auto" and cfg.emission.model == "learned"

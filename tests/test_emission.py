@@ -203,7 +203,8 @@ def test_em_optimum_is_a_fixed_point_of_both_blocks_and_map_agrees_there():
     change = float((model.q[0] - torch.tensor(q)).abs().max())
     assert change < 1e-6, f"seed {seed}: the rates moved by {change:.3e} at EM's optimum"
     # (2) MAP with the rates fixed at EM's
-    mp = fit_map(ev, grid, solver="map", emission="counts_fixed", emission_options={"init": tuple(q)}, **MEANS)
+    mp = fit_map(ev, grid, solver="map", emission="counts_fixed", emission_options={"init": tuple(q)}, max_iter=1000,
+                 tol=1e-12, **MEANS)  # run to the optimum (the default stops at 150 iterations / 1e-8)
     f_em, f_map = _objective(em), _objective(mp)
     print(f"seed {seed}: F_em = {f_em:.12f}, F_map = {f_map:.12f}, rate change {change:.2e}")
     assert abs(f_map - f_em) <= 1e-10 * abs(f_em), f"seed {seed}: F_em {f_em!r} vs F_map {f_map!r}"

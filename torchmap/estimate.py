@@ -118,11 +118,11 @@ def fit_map(
     evidence,
     grid: Grid,
     *,
-    solver: str = "em",
+    solver: str = "map",
     lengthscale: float = 3.0,
     variance: float = 25.0,
-    mean_a11: float = 0.9,
-    mean_a22: float = 0.99,
+    mean_a11: float = 0.5,
+    mean_a22: float = 0.5,
     init_a: float = 0.5,
     max_iter: int | None = None,
     tol: float | None = None,
@@ -133,7 +133,7 @@ def fit_map(
     callback: Callable[[dict], None] | None = None,
     state: dict | None = None,
     options: dict | None = None,
-    emission: str = "paper",
+    emission: str = "auto",
     emission_options: dict | None = None,
     warm_start: DynamicMap | None = None,
 ) -> DynamicMap:
@@ -147,19 +147,19 @@ def fit_map(
         evidence: a :class:`~torchmap.evidence.Evidence` (per-step hits, passes and log-odds),
             or a (T, H, W) tensor of per-loop log-odds (0 = not observed in that loop), T >= 2, finite.
         grid: the Grid, ``grid.shape == (H, W)``; its resolution and the length-scale share a unit.
-        solver: a key of ``SOLVERS``: "em" (default), "map", "paper", "independent".
+        solver: a key of ``SOLVERS``: "map" (default), "em", "paper", "independent".
         lengthscale: OU kernel length-scale l [grid unit], > 0 (the paper: 3 cells).
         variance: OU kernel signal variance sigma_f^2 [logit^2], > 0 (the paper: 25).
         mean_a11, mean_a22: prior mean of a11, a22 as probabilities in (0, 1); the GRF mean is
-            their logit. The defaults are the paper's (0.9 -> log 9, 0.99 -> log 99); at a
-            converged optimum they turn never-occupied free cells into "low dynamic", because
-            such cells carry no information on a11 (see README "What we found"). The config
-            (``torchmap.config``) and the CLI use 0.5 / 0.5; pass those for Table 2 classes.
+            their logit. Default 0.5 / 0.5 (logit 0, as the CLI): an uninformed parameter then
+            sits at Table 2's "unknown" value. The paper's (0.9, 0.99) turn never-occupied free
+            cells into "low dynamic" at a converged optimum, because such cells carry no
+            information on a11 (README "Where we depart from the paper").
         init_a: initial a11 = a22 in (0, 1) (the paper: 0.5).
-        max_iter: iteration cap; None = the solver's default (em 200, map 1000 LBFGS
-            iterations, paper 800, independent 200).
+        max_iter: iteration cap; None = the solver's default (map 150 LBFGS iterations, as the
+            CLI; em 200, paper 800, independent 200).
         tol: relative change of the objective that counts as converged; None = the solver's
-            default (em 1e-10, map 1e-12, paper 0 = run to max_iter, independent 1e-9).
+            default (map 1e-8, as the CLI; em 1e-10, paper 0 = run to max_iter, independent 1e-9).
         device, dtype: where and in what precision to compute (float64 CPU by default; float32
             on GPU works). The returned map's tensors live there too.
         progress: show a tqdm bar over iterations with the objective in the postfix; a string
@@ -173,10 +173,11 @@ def fit_map(
         state: a state from ``callback`` to resume from ("em", "map").
         options: solver-specific settings (see each solver's docstring), e.g. for "paper":
             {"trace_cells": [c1, c2, c3, c4], "halt_at": 0.995}; for "em": {"mstep_max_iter": 50}.
-        emission: the observation model (:mod:`torchmap.emission`): "paper" (the fixed
-            log-odds of the evidence, eqs 26-31), "learned" (hit rates per state learned in the
-            same objective; needs evidence with hits and passes) or "counts_fixed" (the same
-            model with the rates held at ``emission_options["init"]``).
+        emission: the observation model (:mod:`torchmap.emission`): "auto" (default: "learned"
+            when the evidence carries hits and passes, as the CLI, else "paper"), "paper" (the
+            fixed log-odds of the evidence, eqs 26-31), "learned" (hit rates per state learned
+            in the same objective; needs evidence with hits and passes) or "counts_fixed" (the
+            same model with the rates held at ``emission_options["init"]``).
         emission_options: for "learned" / "counts_fixed": ``classes`` ((H, W) int64 emission
             class of every cell, default one class), ``init`` ((q_occ, q_free), default
             (0.5, 0.01)), ``prior_occ`` / ``prior_free`` (Beta (a, b), default flat).
@@ -214,8 +215,8 @@ def fit_map(
         raise ValueError("callback must be callable (state) -> None")
     device = torch.device("cpu") if device is None else torch.device(device)
     H, W = grid.shape
-    if emission not in EMISSIONS:
-        raise ValueError(f"emission must be one of {EMISSIONS}, got {emission!r}")
+    if emission not in EMISSIONS + ("auto",):
+        raise ValueError(f"emission must be one of {EMISSIONS + ('auto',)}, got {emission!r}")
     if emission_options is not None and not isinstance(emission_options, dict):
         raise ValueError(f"emission_options must be None or a dict, got {type(emission_options).__name__}")
     if isinstance(evidence, Evidence):
@@ -233,6 +234,8 @@ def fit_map(
     log_odds = log_odds.to(device=device, dtype=dtype)
     if not torch.isfinite(log_odds).all():
         raise ValueError("log_odds must be finite (no NaN or inf); use 0 for 'not observed'")
+    if emission == "auto":
+        emission = "learned" if counts is not None else "paper"
     if emission != "paper" and counts is None:
         raise ValueError(f'emission "{emission}" needs evidence with hits and passes (a torchmap.evidence.Evidence '
                          "built with counts), not log-odds alone")

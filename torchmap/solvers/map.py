@@ -19,6 +19,14 @@ from torchmap.solvers.base import (
 __all__ = ["solve_map"]
 
 
+#: The "map" solver's defaults, shared with the CLI (config.FitConfig.map_max_iter / map_tol;
+#: tests/test_config.py checks that they agree). After 150 iterations the paper run's log
+#: posterior still rises by about 1e-6 relative per iteration; 600 iterations move it by 1.6e-4
+#: relative and change a few cells' classes near Table 2's edges (README "Speed").
+DEFAULT_MAX_ITER = 150
+DEFAULT_TOL = 1e-8
+
+
 def solve_map(p: Problem) -> Solution:
     """Direct MAP: LBFGS on (w, logit rho) through the forward algorithm, by autograd.
 
@@ -40,8 +48,8 @@ def solve_map(p: Problem) -> Solution:
     every = int(opts["emission_every"])
     if every < 1:
         raise ValueError(f"options['emission_every'] must be >= 1, got {every}")
-    max_iter = 1000 if p.max_iter is None else p.max_iter
-    tol = 1e-12 if p.tol is None else p.tol
+    max_iter = DEFAULT_MAX_ITER if p.max_iter is None else p.max_iter
+    tol = DEFAULT_TOL if p.tol is None else p.tol
     n_obs = p.obs_cells.numel()
     n_w = p.prior.n
     em = p.emission
