@@ -20,7 +20,7 @@ from torchmap.bench import synthetic_problem
 from torchmap.estimate import PRIORS, fit_map
 from torchmap.evidence import Evidence
 from torchmap.grid import Grid
-from torchmap.tiles import OVERLAP_LENGTHSCALES, _fit_tile, border_distance, fit_tiled, plan_tiles
+from torchmap.tiles import OVERLAP_LENGTHSCALES, _fit_tile, border_distance, fit_tiled, local_client, plan_tiles
 
 torch.set_num_threads(1)
 
@@ -173,12 +173,19 @@ def test_tiled_fit_equals_untiled_away_from_tile_borders(problem, untiled, tiled
 
 
 def test_tiled_fit_on_a_local_dask_cluster_equals_the_serial_one(problem, tiled):
-    distributed = pytest.importorskip("distributed")
+    pytest.importorskip("distributed")
     ev, kw = problem
-    # threads in one process: starts in ~0.05 s (worker processes take ~2.5 s to start and import torch)
-    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=False, dashboard_address=None) as cluster, \
-            distributed.Client(cluster) as client:
+    # LocalCluster(n_workers=2, threads_per_worker=1, processes=False): threads in one process,
+    # ready in ~0.05 s (worker processes take ~2.5 s to start and import torch; the scaling
+    # script uses those)
+    client = local_client(2, processes=False)
+    try:
+        assert len(client.scheduler_info()["workers"]) == 2
         m = fit_tiled(ev, ev.grid, tile_shape=TILE, client=client, **FIT, **kw)
+    finally:
+        cluster = client.cluster
+        client.close()
+        cluster.close()
     for name in ("logit_a11", "logit_a22", "rho", "logit_variance"):
         torch.testing.assert_close(getattr(m, name), getattr(tiled, name), rtol=0, atol=1e-12)
     assert m.meta["tiled"]["client"] is not None

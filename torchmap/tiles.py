@@ -65,7 +65,7 @@ from torchmap.dynmap import DynamicMap
 from torchmap.evidence import Evidence
 from torchmap.grid import Grid
 
-__all__ = ["Tile", "plan_tiles", "fit_tiled", "border_distance", "OVERLAP_LENGTHSCALES", "BLENDS", "EMISSION_RATES"]
+__all__ = ["Tile", "plan_tiles", "fit_tiled", "border_distance", "local_client", "OVERLAP_LENGTHSCALES", "BLENDS", "EMISSION_RATES"]
 
 #: Default overlap in kernel length-scales: the OU correlation exp(-d / l) is exp(-5) = 0.7 % at d = 5 l.
 OVERLAP_LENGTHSCALES = 5.0
@@ -323,6 +323,28 @@ def _require_distributed():
     return distributed
 
 
+def local_client(n_workers: int = 2, *, processes: bool = True, threads_per_worker: int = 1, **cluster_kwargs):
+    """A ``dask.distributed.Client`` on a new ``LocalCluster`` set up for torch tiles.
+
+    Dask's nanny starts worker processes with ``MALLOC_TRIM_THRESHOLD_=65536``; with it glibc
+    gives every large tensor back to the system and faults it in again, which made the tiles'
+    fits 1.6x slower here (10^5 cells, 3 EM iterations: 30 s against 19 s). This cluster's
+    workers start without it. Close the client and its cluster with ``client.close();
+    client.cluster.close()`` (or use it as a context manager and close the cluster after).
+
+    Raises:
+        ImportError: Dask distributed is not installed.
+    """
+    distributed = _require_distributed()
+    import dask
+
+    cluster_kwargs.setdefault("dashboard_address", None)
+    with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}):
+        cluster = distributed.LocalCluster(n_workers=n_workers, threads_per_worker=threads_per_worker,
+                                           processes=processes, **cluster_kwargs)
+    return distributed.Client(cluster)
+
+
 def _run(fn, payloads: list, client, extra: list | None = None, rates=None) -> list:
     """fn(payload, extra_i, rates) for every tile: here one by one, or as tasks on the client."""
     extra = [None] * len(payloads) if extra is None else extra
@@ -354,7 +376,9 @@ def fit_tiled(
             the OU correlation there is exp(-5) = 0.7 %), with the ``lengthscale`` passed on to
             fit_map (or its default).
         client: a ``dask.distributed.Client``: tiles run as its tasks; None runs them in this
-            process one after the other (the same function, :func:`_fit_tile`).
+            process one after the other (the same function, :func:`_fit_tile`). For worker
+            processes on this machine, :func:`local_client` starts them without Dask's
+            ``MALLOC_TRIM_THRESHOLD_`` (1.6x slower torch fits otherwise).
         blend: "core" (each cell from the tile whose core holds it) or "smooth" (a partition
             of unity across the seams); see the module docstring.
         emission_rates: with ``emission="learned"``: "pooled" (one set of rates for the whole
