@@ -107,6 +107,24 @@ def test_em_and_map_reach_the_same_optimum_and_em_never_decreases():
     assert bool(m_em.observed.all()) and float(m_em.logit_variance.abs().max()) == 0.0
 
 
+def test_map_converged_means_a_small_gradient():
+    """The map solver's converged flag needs the RMS gradient <= gtol, not only a flat objective."""
+    from torchmap.solvers.map import DEFAULT_GTOL
+
+    pr = _small_problem()
+    m = fit_map(pr.log_odds, pr.grid, solver="map", max_iter=2000, **pr.fit_kwargs())
+    h = m.history["map"]
+    assert m.meta["converged"] and h["gtol"] == DEFAULT_GTOL and len(h["grad_norms"]) == h["iter"]
+    assert h["grad_norms"][-1] <= DEFAULT_GTOL
+    # with gtol off, the relative change alone stops it earlier, at a larger gradient
+    loose = fit_map(pr.log_odds, pr.grid, solver="map", max_iter=2000, tol=1e-4, options={"gtol": None},
+                    **pr.fit_kwargs())
+    strict = fit_map(pr.log_odds, pr.grid, solver="map", max_iter=2000, tol=1e-4, **pr.fit_kwargs())
+    assert loose.meta["converged"] and strict.meta["converged"]
+    assert loose.meta["iterations"] < strict.meta["iterations"]
+    assert loose.history["map"]["grad_norms"][-1] > DEFAULT_GTOL >= strict.history["map"]["grad_norms"][-1]
+
+
 def _rmse(est, truth, mask):
     return float(((est - truth)[mask] ** 2).mean().sqrt())
 

@@ -94,3 +94,23 @@ def test_non_finite_value_rejected():
     m = ConvergenceMonitor()
     with pytest.raises(ValueError, match="value"):
         m.report(float("nan"))
+
+
+def test_gtol_needs_a_small_gradient_as_well_as_a_flat_objective():
+    m = ConvergenceMonitor(tol=1e-6, max_iter=10, gtol=1e-3)
+    m.report(-10.0, grad_norm=1.0)
+    assert not m.report(-10.0, grad_norm=2e-3)  # flat objective, gradient still too large
+    assert m.report(-10.0, grad_norm=1e-3)
+    assert m.grad_norms == [1.0, 2e-3, 1e-3]
+    assert not ConvergenceMonitor(tol=1e-6, gtol=1e-3).report(-1.0) and not _two(gtol=1e-3, grad=None)
+    m2 = ConvergenceMonitor.from_dict(json.loads(json.dumps(m.to_dict())))
+    assert m2.gtol == 1e-3 and m2.grad_norms == m.grad_norms and m2.converged
+    with pytest.raises(ValueError, match="gtol"):
+        ConvergenceMonitor(gtol=-1.0)
+
+
+def _two(gtol, grad):
+    """Converged after two equal values reported with ``grad`` (None: no gradient given)?"""
+    m = ConvergenceMonitor(tol=1e-6, gtol=gtol)
+    m.report(-1.0, grad_norm=grad)
+    return m.report(-1.0, grad_norm=grad)

@@ -23,7 +23,9 @@ class ConvergenceMonitor:
     """Objective history and stopping rule of one iterative run.
 
     Converged means: at least two values were reported and the last relative change
-    ``|v_k - v_{k-1}| / max(|v_{k-1}|, 1e-300)`` is below ``tol``. ``stop`` is true when the
+    ``|v_k - v_{k-1}| / max(|v_{k-1}|, 1e-300)`` is below ``tol``, and, when ``gtol`` is set,
+    the gradient size reported with the last value is at most ``gtol`` (a slow plateau of the
+    objective alone does not count as converged). ``stop`` is true when the
     run converged or reached ``max_iter`` reports.
 
     Args:
@@ -35,6 +37,8 @@ class ConvergenceMonitor:
         roundoff_rtol: a move against the expected direction smaller than
             ``roundoff_rtol * max(1, |v_{k-1}|)`` is treated as round-off and not warned
             about (1e-9 suits float64 sums over ~10^4 cells; use ~1e-4 for float32).
+        gtol: None (the relative change decides alone) or a bound on the ``grad_norm`` that
+            ``report`` receives (the solver says which norm; "map" reports the RMS gradient).
     """
 
     def __init__(
@@ -44,6 +48,7 @@ class ConvergenceMonitor:
         increasing: bool = True,
         name: str = "objective",
         roundoff_rtol: float = 1e-9,
+        gtol: float | None = None,
     ) -> None:
         if not (isinstance(tol, (int, float)) and tol >= 0 and math.isfinite(tol)):
             raise ValueError(f"tol must be a finite number >= 0, got {tol!r}")
@@ -51,7 +56,10 @@ class ConvergenceMonitor:
             raise ValueError(f"max_iter must be an integer >= 1, got {max_iter!r}")
         if not (isinstance(roundoff_rtol, (int, float)) and roundoff_rtol >= 0):
             raise ValueError(f"roundoff_rtol must be a number >= 0, got {roundoff_rtol!r}")
+        if gtol is not None and not (isinstance(gtol, (int, float)) and gtol >= 0 and math.isfinite(gtol)):
+            raise ValueError(f"gtol must be None or a finite number >= 0, got {gtol!r}")
         self.tol = float(tol)
+        self.gtol = None if gtol is None else float(gtol)
         self.max_iter = int(max_iter)
         self.increasing = bool(increasing)
         self.name = str(name)
@@ -61,6 +69,7 @@ class ConvergenceMonitor:
     def reset(self) -> None:
         """Start a new run: clear the history and re-arm the (once per run) warning."""
         self.history: list[float] = []
+        self.grad_norms: list[float] = []  # |gradient|_2 per report, where the solver gives it
         self.converged: bool = False
         self.n_wrong_way: int = 0  # moves against the expected direction beyond round-off
         self.max_wrong_way: float = 0.0  # largest such move (absolute size)
@@ -76,11 +85,13 @@ class ConvergenceMonitor:
         """True when the run converged or used up ``max_iter`` reports."""
         return self.converged or self.iter >= self.max_iter
 
-    def report(self, value: float) -> bool:
+    def report(self, value: float, grad_norm: float | None = None) -> bool:
         """Record one iteration's objective.
 
         Args:
             value: the objective after this iteration (a finite float or 0-d tensor).
+            grad_norm: the size of the objective's gradient there (kept in ``grad_norms``;
+                needed for convergence when ``gtol`` is set).
         Returns:
             ``self.converged`` after recording ``value``.
         Raises:
@@ -107,8 +118,12 @@ class ConvergenceMonitor:
                         ObjectiveDecreaseWarning,
                         stacklevel=2,
                     )
-            self.converged = abs(change) < self.tol * max(abs(prev), 1e-300)
+            self.converged = abs(change) < self.tol * max(abs(prev), 1e-300) and (
+                self.gtol is None or (grad_norm is not None and float(grad_norm) <= self.gtol)
+            )
         self.history.append(value)
+        if grad_norm is not None:
+            self.grad_norms.append(float(grad_norm))
         return self.converged
 
     def to_dict(self) -> dict:
@@ -116,10 +131,12 @@ class ConvergenceMonitor:
         return {
             "name": self.name,
             "tol": self.tol,
+            "gtol": self.gtol,
             "max_iter": self.max_iter,
             "increasing": self.increasing,
             "roundoff_rtol": self.roundoff_rtol,
             "history": list(self.history),
+            "grad_norms": list(self.grad_norms),
             "iter": self.iter,
             "converged": self.converged,
             "n_wrong_way": self.n_wrong_way,
@@ -135,8 +152,10 @@ class ConvergenceMonitor:
             increasing=d["increasing"],
             name=d["name"],
             roundoff_rtol=d.get("roundoff_rtol", 1e-9),
+            gtol=d.get("gtol"),
         )
         m.history = [float(v) for v in d["history"]]
+        m.grad_norms = [float(v) for v in d.get("grad_norms", [])]
         m.converged = bool(d["converged"])
         m.n_wrong_way = int(d.get("n_wrong_way", 0))
         m.max_wrong_way = float(d.get("max_wrong_way", 0.0))

@@ -6,6 +6,8 @@ The forward algorithm (``hmm.log_likelihood``) is differentiated by autograd; sa
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch.nn.functional import logsigmoid
 
@@ -25,6 +27,13 @@ __all__ = ["solve_map"]
 #: relative and change a few cells' classes near Table 2's edges (README "Speed").
 DEFAULT_MAX_ITER = 150
 DEFAULT_TOL = 1e-8
+#: Convergence also needs the RMS gradient of F over (w, logit rho) at most this. In the
+#: whitened coordinates the prior's Hessian is the identity, so near a (local) optimum where
+#: the data's Hessian is positive semi-definite the Newton step to it is at most |grad|_2 in
+#: the posterior's Mahalanobis norm: RMS <= 1e-3 bounds the remaining step at 1e-3 posterior
+#: standard deviations per parameter (root mean square), and the remaining gain of F at
+#: n * 1e-6 / 2 nats. A flat stretch of F alone (relative change < tol) is not convergence.
+DEFAULT_GTOL = 1e-3
 
 
 def solve_map(p: Problem) -> Solution:
@@ -41,13 +50,23 @@ def solve_map(p: Problem) -> Solution:
     history (the function changed). Convergence is accepted only when an emission update
     right after LBFGS converged changes F by less than ``tol`` as well.
 
+    Converged: the relative change of F below ``tol`` and the RMS gradient at most ``gtol``
+    (``DEFAULT_GTOL``); the monitor keeps the RMS gradient of every iteration (``grad_norms``).
+    F, its gradient and LBFGS's own first evaluation of each step are one evaluation: the line
+    search's accepted point, cached.
+
     Options:
         emission_every (int, 10): LBFGS iterations between emission updates.
+        gtol (float or None, ``DEFAULT_GTOL``): RMS gradient bound of convergence; None = the
+            relative change alone (the rule before issue 13).
     """
-    opts = pop_options(p.options, {"emission_every": 10}, "map")
+    opts = pop_options(p.options, {"emission_every": 10, "gtol": DEFAULT_GTOL}, "map")
     every = int(opts["emission_every"])
     if every < 1:
         raise ValueError(f"options['emission_every'] must be >= 1, got {every}")
+    gtol = opts["gtol"]
+    if gtol is not None and not (isinstance(gtol, (int, float)) and gtol >= 0 and math.isfinite(gtol)):
+        raise ValueError(f"options['gtol'] must be None or a finite number >= 0, got {gtol!r}")
     max_iter = DEFAULT_MAX_ITER if p.max_iter is None else p.max_iter
     tol = DEFAULT_TOL if p.tol is None else p.tol
     n_obs = p.obs_cells.numel()
@@ -60,11 +79,12 @@ def solve_map(p: Problem) -> Solution:
         if p.warm is not None:
             lr = warm_log_rho(p)
             logit_rho = (lr[:, 0] - lr[:, 1]).clamp(-MAX_LOGIT, MAX_LOGIT)
-        monitor = ConvergenceMonitor(tol=tol, max_iter=max_iter, name="log_posterior", roundoff_rtol=roundoff(p))
+        monitor = ConvergenceMonitor(tol=tol, max_iter=max_iter, name="log_posterior", roundoff_rtol=roundoff(p),
+                                     gtol=gtol)
     else:
         w, log_rho, monitor = resumed
         logit_rho = (log_rho[:, 0] - log_rho[:, 1]).clamp(-MAX_LOGIT, MAX_LOGIT)
-        monitor.tol, monitor.max_iter = tol, max_iter
+        monitor.tol, monitor.max_iter, monitor.gtol = tol, max_iter, gtol
 
     x = torch.cat([w.reshape(-1), logit_rho]).detach().requires_grad_(True)
     log_em = em.log_emission()
@@ -85,18 +105,34 @@ def solve_map(p: Problem) -> Solution:
         )
 
     opt = new_optimiser()
+    # The last evaluation (point, -F, gradient). LBFGS's step() starts by evaluating the point
+    # where its previous line search ended, and the monitor needs F and the gradient there too:
+    # both are that line search's accepted evaluation (the same floating-point x), so the
+    # cache turns two of the three evaluations per iteration into lookups.
+    cache: dict = {}
 
     def closure():
+        xd = x.detach()
+        if cache and torch.equal(xd, cache["x"]):
+            x.grad = cache["grad"].clone()
+            return cache["loss"]
         opt.zero_grad()
         loss = -objective(x)
         loss.backward()
+        cache.update(x=xd.clone(), loss=loss.detach(), grad=x.grad.detach().clone())
         return loss
+
+    def current() -> tuple[float, float]:
+        """(F, RMS of grad F over (w, logit rho)) at x, from the cache where x was just evaluated."""
+        loss = closure()
+        g = cache["grad"]
+        return -float(loss.detach()), float(g.norm()) / math.sqrt(max(g.numel(), 1))
 
     bar = progress_bar(p, max_iter, "MAP")
     converged = monitor.converged
     if monitor.iter == 0:
-        with torch.no_grad():
-            converged = monitor.report(objective(x))
+        f0, g0 = current()
+        converged = monitor.report(f0, grad_norm=g0)
     def emission_step() -> None:
         """Closed-form EM steps of the emission and of rho at the current transitions."""
         nonlocal log_em, opt
@@ -109,6 +145,7 @@ def solve_map(p: Problem) -> Solution:
             x[2 * n_w :] = (log_rho[:, 0] - log_rho[:, 1]).clamp(-MAX_LOGIT, MAX_LOGIT)
         log_em = em.log_emission()
         opt = new_optimiser()
+        cache.clear()  # the function changed
 
     since_update = 0
     while not monitor.stop:
@@ -117,15 +154,14 @@ def solve_map(p: Problem) -> Solution:
             since_update = 0
         opt.step(closure)  # one LBFGS iteration (direction + strong-Wolfe line search)
         since_update += 1
-        with torch.no_grad():
-            converged = monitor.report(objective(x))
+        f, g = current()
+        converged = monitor.report(f, grad_norm=g)
         if converged and em.learned and since_update > 1:
             # LBFGS settled for these rates; converged only if updating them changes nothing.
             emission_step()
             since_update = 0
-            with torch.no_grad():
-                before = monitor.history[-1]
-                after = float(objective(x))
+            before = monitor.history[-1]
+            after, _ = current()
             if abs(after - before) >= monitor.tol * max(abs(before), 1e-300):
                 monitor.converged = converged = False
         if bar is not None:
