@@ -212,7 +212,7 @@ def test_sigint_during_a_fit(tmp_path):
                          120.0, "the first fit checkpoint")
         assert proc.poll() is None, proc.communicate()
         proc.send_signal(signal.SIGINT)
-        _, err = proc.communicate(timeout=60)
+        _, err = proc.communicate(timeout=120)  # a swallowed SIGINT stops at the next iteration (torchmap.interrupt)
     finally:
         if proc.poll() is None:
             proc.kill()

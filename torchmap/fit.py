@@ -36,6 +36,7 @@ from pathlib import Path
 import torch
 
 from torchmap.config import Config, ConfigError, load_config
+from torchmap.interrupt import sigint_guard
 from torchmap.io import atomic_write_bytes
 from torchmap.pipeline import prior_name, run
 from torchmap.sources import SOURCES, InputError
@@ -173,7 +174,8 @@ def main(argv: list[str] | None = None) -> int:
         _resume_notice(cfg.run.out)
     guard = _OutputGuard(cfg.run.out)
     try:
-        report = run(cfg, resume=args.resume)
+        with sigint_guard():
+            report = run(cfg, resume=args.resume)
     except (ConfigError, InputError) as err:
         guard.undo()
         kind = "config error" if isinstance(err, ConfigError) else "input error"

@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from torchmap import interrupt
 from torchmap.config import Config, ConfigError, config_to_dict, config_to_toml
 from torchmap.io import atomic_savez, atomic_write_bytes, atomic_write_text
 from torchmap.sources import SOURCES, RunContext, SourceRun
@@ -179,6 +180,7 @@ def fit_with_checkpoints(ctx: RunContext, evidence, *, prior=None, state_name: s
             buf = io.BytesIO()
             torch.save({"fingerprint": fingerprint, "state": st}, buf)
             atomic_write_bytes(state_path, buf.getvalue())
+        interrupt.check()  # a Ctrl-C that Python swallowed (torchmap.interrupt) stops the fit here
 
     dtype = {"float64": torch.float64, "float32": torch.float32}[cfg.run.dtype]
     q = cfg.prior
