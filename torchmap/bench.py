@@ -12,8 +12,11 @@ Sections (issue 6, item 4):
    with the FFT prior to reach the log posterior that ``solver="paper"`` reaches (within 1e-6
    relative), on a paper-sized synthetic problem (about 7,000 cells, 100 loops). The paper
    solver runs with ``fake_n = 0`` so that all solvers maximise the same function of the same
-   data (the fake 'unknown' observations change the data). Then dense against FFT at 10^4
-   cells: time to convergence and the relative difference of the final objectives.
+   data (the fake 'unknown' observations change the data).
+   ``dense_vs_fft``: dense against FFT at 10^4 cells, the same EM iterations each: the whole
+   ``fit_map`` time (predictive variance included) and without the variance, the relative
+   difference of the objectives, and the FFT prior's local-kriging variance against the dense
+   eq 67 relative to sigma_f^2.
 3. ``scaling``: wall time and peak resident memory (VmHWM of a fresh subprocess per size,
    since tracemalloc does not see torch's allocations) of ``fit_map(solver="em",
    prior="fft")`` as N grows at T = 100 loops; ratios to the smallest size.
@@ -258,7 +261,9 @@ def _fit_only(dynmap) -> float:
 def bench_dense_vs_fft(H: int, W: int, T: int, *, n_iter: int, seed: int = 0) -> dict:
     """Dense against FFT prior, both ``fit_map(solver="em")`` for the same ``n_iter`` EM iterations.
 
-    Same iteration count, so the time ratio is the cost ratio (setup + per-iteration). The
+    Same iteration count, so the time ratio is the cost ratio (setup + per-iteration + the
+    predictive variance of the unobserved cells: eq 67 in closed form for dense, local kriging
+    for FFT, whose gap to eq 67 is reported relative to sigma_f^2). The
     objectives differ before convergence because the FFT start also puts the unobserved cells
     at ``init_a`` (a larger |w|^2 than their conditional mean); the difference is reported
     and shrinks to 0 at the joint optimum (tests/test_fftprior.py checks equality there).
@@ -270,14 +275,21 @@ def bench_dense_vs_fft(H: int, W: int, T: int, *, n_iter: int, seed: int = 0) ->
     fft = _timed_fit(log_odds, grid, kw, solver="em", prior="fft", max_iter=n_iter, tol=0.0)
     fd, ff = dense["history"][-1], fft["history"][-1]
     obs = dense["map"].observed
+    # The dense map's variance of the unobserved cells is eq 67 itself (grf.predict on every
+    # observed cell); the FFT prior's is its local-kriging upper bound (fftprior.LOCAL_VARIANCE_ATOL).
+    gap = ((fft["map"].logit_variance[0] - dense["map"].logit_variance[0]) / kw["variance"])[~obs]
     return {
         "cells": H * W, "observed_cells": int(obs.sum()), "T": T, "iterations": n_iter,
+        # whole fit_map calls, predictive variance included
         "dense_time_s": dense["total_s"], "fft_time_s": fft["total_s"], "fft_speedup": dense["total_s"] / fft["total_s"],
-        # without the last step (predictive variance: dense eq 67 vs pathwise samples with CG),
-        # i.e. the prior set-up plus the optimisation itself
+        # without the last step (predictive variance: dense eq 67 vs the FFT prior's local
+        # kriging), i.e. the prior set-up plus the optimisation itself
         "fft_speedup_fit_only": _fit_only(dense["map"]) / _fit_only(fft["map"]),
         "dense_variance_s": dense["map"].meta["timings"]["assemble_s"],
         "fft_variance_s": fft["map"].meta["timings"]["assemble_s"],
+        "fft_variance_share_of_fit": fft["map"].meta["timings"]["assemble_s"] / fft["total_s"],
+        "fft_minus_dense_variance_max_over_sigma2": float(gap.max()),
+        "fft_minus_dense_variance_min_over_sigma2": float(gap.min()),
         "dense_objective": fd, "fft_objective": ff, "objective_relative_difference": (ff - fd) / abs(fd),
         "max_abs_logit_a11_difference_observed": float((dense["map"].logit_a11 - fft["map"].logit_a11)[obs].abs().max()),
     }
@@ -412,10 +424,13 @@ def _report(results: dict) -> None:
         _print_table("dense vs FFT prior", [("skipped", d["skipped"])])
     else:
         _print_table(f"dense vs FFT prior, EM, {d['cells']} cells ({d['observed_cells']} observed), {d['iterations']} iterations each", [
-            ("FFT speedup (dense time / FFT time)", d["fft_speedup"]),
+            ("FFT speedup, whole fit_map with variance (dense time / FFT time)", d["fft_speedup"]),
             ("dense / FFT time [s]", f"{d['dense_time_s']:.4g} / {d['fft_time_s']:.4g}"),
             ("FFT speedup, set-up + optimisation only", d["fft_speedup_fit_only"]),
-            ("predictive variance, dense / FFT [s]", f"{d['dense_variance_s']:.4g} / {d['fft_variance_s']:.4g}"),
+            ("predictive variance, dense eq 67 / FFT local [s]", f"{d['dense_variance_s']:.4g} / {d['fft_variance_s']:.4g}"),
+            ("FFT variance share of the FFT fit", d.get("fft_variance_share_of_fit")),
+            ("(FFT - dense variance) / sigma_f^2, max / min over unobserved",
+             f"{d['fft_minus_dense_variance_max_over_sigma2']:.3g} / {d['fft_minus_dense_variance_min_over_sigma2']:.3g}"),
             ("(FFT - dense objective) / |dense|", d["objective_relative_difference"]),
             ("max |logit a11 difference| observed", d["max_abs_logit_a11_difference_observed"])])
     sc = results["scaling"]
