@@ -72,6 +72,22 @@ def test_embedding_reproduces_kernel_exactly(shape, resolution, lengthscale, pad
     torch.testing.assert_close(_embedding_gram(prior), K, rtol=0.0, atol=1e-11 * kernel.variance)
 
 
+def test_a_large_grid_gets_the_short_torus_and_still_reproduces_the_kernel():
+    """H + 36 l < 2H - 2 here: pairs whose offsets wrap lie >= 36 l apart on the torus, so the
+    embedding equals K to float64 round-off (EXACT_PAD_LENGTHSCALES), not exactly."""
+    from torchmap.fftprior import EXACT_PAD_LENGTHSCALES
+
+    grid = Grid((0.0, 0.0), 1.0, (60, 45))
+    kernel = OUKernel(0.5, 25.0)
+    prior = FFTGRFPrior(grid, kernel, 0.0)
+    P, Q = prior.torus_shape
+    assert P < 2 * 60 - 2 and Q < 2 * 45 - 2  # the short torus, not the exact one
+    assert P >= 60 + EXACT_PAD_LENGTHSCALES * 0.5 and Q >= 45 + EXACT_PAD_LENGTHSCALES * 0.5
+    K = kernel(grid.centers(), grid.centers())
+    # every in-grid pair, the wrapping ones included (offsets up to 59 rows > P / 2)
+    torch.testing.assert_close(_embedding_gram(prior), K, rtol=0.0, atol=1e-14 * kernel.variance)
+
+
 def test_eigenvalues_match_dense_circulant_and_are_positive():
     grid = Grid((0.0, 0.0), 1.0, (5, 6))
     kernel = OUKernel(2.0, 25.0)

@@ -5,7 +5,10 @@ covariance K of the field over all H x W cells is block-Toeplitz. Wrapping the l
 periodic P x Q torus (P >= 2H - 2, Q >= 2W - 2) gives a block-circulant matrix C whose
 restriction to the original cells is K *exactly*: for two in-grid cells the row offset
 d in [0, H - 1] has torus distance min(d, P - d) = d because P - d >= 2H - 2 - (H - 1) >= d,
-and likewise for columns, so every in-grid pair sees its true Euclidean distance. C is
+and likewise for columns, so every in-grid pair sees its true Euclidean distance. On grids
+much larger than the length-scale l the torus is only H + 36 l (``EXACT_PAD_LENGTHSCALES``):
+a pair that wraps is then >= 36 l apart on the torus, where the kernel is below 2.3e-16
+sigma_f^2, so the restriction is K to float64 round-off. C is
 diagonalised by the 2-D FFT; its eigenvalues are the FFT of its first row (the kernel evaluated
 at wrapped distances). When every eigenvalue is positive, C^(1/2) = F^-1 diag(sqrt(lambda)) F
 is real and symmetric, and
@@ -92,6 +95,12 @@ LOCAL_VARIANCE_ATOL = 2e-3
 #: eigenvalue of the OU embedding positive for l = 3, 10, 30 cells).
 DEFAULT_PAD_LENGTHSCALES = 10.0
 
+#: The torus is at least H + 36 l (and W + 36 l) cells, or (2H - 2) x (2W - 2) where that is
+#: smaller. Two in-grid cells whose row offset d wraps (d > P / 2) are then at torus distance
+#: >= P - d >= 36 l + 1 cells, so C and K differ there by at most sigma_f^2 exp(-36) = 2.3e-16
+#: sigma_f^2: K to float64 round-off, with (H + 36 l)^2 instead of (2H)^2 torus points.
+EXACT_PAD_LENGTHSCALES = 36.0
+
 
 def next_fast_len(n: int) -> int:
     """Smallest integer >= n whose only prime factors are 2, 3 and 5 (fast FFT sizes)."""
@@ -137,7 +146,8 @@ class FFTGRFPrior:
             (e.g. shape (2, 1) for the two fields a11, a22 optimised as one batch)
         pad: cells added beyond the grid on each axis before rounding up to a fast FFT size:
             None = ceil(10 length-scales / resolution); an int or (pad_rows, pad_cols). The torus
-            is never smaller than (2H - 2) x (2W - 2), the minimal exact embedding.
+            is never smaller than min(2H - 2, H + 36 l) x min(2W - 2, W + 36 l): the minimal
+            exact embedding, or one exact to float64 round-off (``EXACT_PAD_LENGTHSCALES``).
         eig_rtol: every eigenvalue must exceed ``eig_rtol * max eigenvalue``; otherwise the
             torus grows by about 1.5x per axis until it does (``extra_pad`` reports how much)
         max_grow: at most this many growth steps before giving up with ``ValueError``
@@ -205,8 +215,12 @@ class FFTGRFPrior:
         H, W = grid.shape
         n_cells = H * W
         pad_y, pad_x = _parse_pad(pad, kernel, grid.resolution)
-        P0 = next_fast_len(max(H + pad_y, 2 * H - 2, 1))
-        Q0 = next_fast_len(max(W + pad_x, 2 * W - 2, 1))
+        # The torus needs (2H - 2) x (2W - 2) for an exact restriction, but only H + 36 l for
+        # one exact to float64 round-off (EXACT_PAD_LENGTHSCALES): on large grids 3-4x fewer
+        # parameters w, FFT work and LBFGS memory.
+        ex_y, ex_x = (int(math.ceil(EXACT_PAD_LENGTHSCALES * kernel.lengthscale / grid.resolution)),) * 2
+        P0 = next_fast_len(max(H + pad_y, min(2 * H - 2, H + ex_y), 1))
+        Q0 = next_fast_len(max(W + pad_x, min(2 * W - 2, W + ex_x), 1))
         P, Q = P0, Q0
         for step in range(max_grow + 1):
             lam = self._spectrum(P, Q)
