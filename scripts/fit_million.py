@@ -1,11 +1,16 @@
-"""Fit a 10^6-cell, 100-loop synthetic problem and print time and peak memory (issue 6 target).
+"""Fit a large synthetic problem (10^6 cells x 100 loops by default) and print time and peak memory.
 
-EM with the matrix-free FFT prior, a fixed number of EM iterations, no predictive variance
-(``variance_samples=0``: the pathwise variance costs more than the fit at this size). Peak
-memory is this process's own VmHWM. Usage: ``python scripts/fit_million.py [side] [iterations]``.
+Issue 13's target: ``fit_map`` with its defaults (solver "map", its default iteration cap and
+stopping rule) on 10^6 cells x 100 loops in under 5 minutes and 4 GiB. The prior is the
+matrix-free FFT prior ("fft"); its predictive variance is left out here (``variance_samples=0``)
+and measured by ``python -m torchmap.bench --sections dense_vs_fft``. Peak memory is this
+process's own VmHWM; one torch thread.
+
+Usage: ``python scripts/fit_million.py [side] [--solver map] [--max-iter N] [--dtype float64]``
+(``--max-iter`` unset: the solver's default).
 """
 
-import sys
+import argparse
 import time
 
 import torch
@@ -17,15 +22,31 @@ from torchmap.estimate import fit_map  # noqa: E402
 from torchmap.fftprior import FFTGRFPrior  # noqa: E402
 from torchmap.grf import OUKernel  # noqa: E402
 
-side = int(sys.argv[1]) if len(sys.argv) > 1 else 1000
-iters = int(sys.argv[2]) if len(sys.argv) > 2 else 10
+
+def _hwm_gib() -> float:
+    return [int(line.split()[1]) for line in open("/proc/self/status") if line.startswith("VmHWM:")][0] / 2**20
+
+
+ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+ap.add_argument("side", nargs="?", type=int, default=1000, help="grid side (side x side cells)")
+ap.add_argument("--T", type=int, default=100, help="loops")
+ap.add_argument("--solver", default="map")
+ap.add_argument("--max-iter", type=int, default=None)
+ap.add_argument("--dtype", choices=("float64", "float32"), default="float64")
+a = ap.parse_args()
+dtype = getattr(torch, a.dtype)
 t0 = time.perf_counter()
-grid, log_odds, kw = synthetic_problem(side, side, 100, seed=0)
+grid, log_odds, kw = synthetic_problem(a.side, a.side, a.T, seed=0)
 t_problem = time.perf_counter() - t0
-prior = FFTGRFPrior(grid, OUKernel(kw.get("lengthscale", 3.0), kw.get("variance", 25.0)), 0.0, variance_samples=0)
+hwm_problem = _hwm_gib()
+prior = FFTGRFPrior(grid, OUKernel(kw.get("lengthscale", 3.0), kw.get("variance", 25.0)), 0.0, variance_samples=0,
+                    dtype=dtype)
 t0 = time.perf_counter()
-m = fit_map(log_odds, grid, solver="em", prior=prior, max_iter=iters, tol=0.0, **kw)
+m = fit_map(log_odds, grid, solver=a.solver, prior=prior, max_iter=a.max_iter, dtype=dtype, **kw)
 t_fit = time.perf_counter() - t0
-hwm_kib = [int(line.split()[1]) for line in open("/proc/self/status") if line.startswith("VmHWM:")][0]
-print(f"cells {grid.n_cells}, loops {log_odds.shape[0]}, observed {int(m.observed.sum())}, EM iterations {m.meta['iterations']}")
-print(f"problem generation {t_problem:.1f} s; fit_map {t_fit:.1f} s ({m.meta['timings']}); peak RSS {hwm_kib / 2**20:.2f} GiB")
+h = next(iter(m.history.values()))
+g = h.get("grad_norms") or [float("nan")]
+print(f"cells {grid.n_cells}, loops {log_odds.shape[0]}, observed {int(m.observed.sum())}, solver {a.solver}, "
+      f"{a.dtype}, iterations {m.meta['iterations']}, converged {m.meta['converged']}, final RMS gradient {g[-1]:.3g}")
+print(f"problem generation {t_problem:.1f} s (peak {hwm_problem:.2f} GiB); fit_map {t_fit:.1f} s "
+      f"({ {k: round(v, 1) for k, v in m.meta['timings'].items()} }); peak RSS {_hwm_gib():.2f} GiB")

@@ -22,9 +22,9 @@ __all__ = ["solve_map"]
 
 
 #: The "map" solver's defaults, shared with the CLI (config.FitConfig.map_max_iter / map_tol;
-#: tests/test_config.py checks that they agree). After 150 iterations the paper run's log
-#: posterior still rises by about 1e-6 relative per iteration; 600 iterations move it by 1.6e-4
-#: relative and change a few cells' classes near Table 2's edges (README "Speed").
+#: tests/test_config.py checks that they agree). 150 iterations do not converge on the paper
+#: run or on 10^4 synthetic cells (582 iterations there); the default run's recall moves by at
+#: most 0.011 per class with 1000 (README "Speed": when the map solver stops).
 DEFAULT_MAX_ITER = 150
 DEFAULT_TOL = 1e-8
 #: Convergence also needs the RMS gradient of F over (w, logit rho) at most this. In the
