@@ -336,13 +336,15 @@ def test_paper_hit_rates_reproduce_the_papers_log_odds():
     torch.testing.assert_close(le[..., 0] - le[..., 1], h * HIT + m * PASS, rtol=1e-13, atol=1e-12)
 
 
-@pytest.mark.parametrize("solver,atol", [("independent", 1e-10), ("em", 1e-6), ("map", 1e-9)])
+@pytest.mark.parametrize("solver,atol", [("independent", 1e-10), ("em", 1e-5), ("map", 1e-9)])
 def test_counts_fixed_keeps_its_rates_and_at_the_papers_rates_is_the_paper(solver, atol):
     """With the rates fixed at paper_hit_rates() the emission has the paper's per-step log-odds,
     so the posteriors, and every EM step, are the paper emission's (the two differ only by a
     per-step constant in the likelihood): same logits after the same number of iterations
     (tol = 0). Measured max logit differences after 15 iterations: independent 2e-13, map 3e-12,
-    em 1.3e-7 (round-off in xi changes where an M-step's inner LBFGS stops)."""
+    em 2.7e-6 (round-off in xi changes where an M-step's inner LBFGS stops: 1.3e-7 with plain
+    EM, options={"accelerate": "none"}; SQUAREM, the default, extrapolates that difference
+    along the directions in which F is flat)."""
     seed = 16
     ev, grid, *_ = simulate(seed, side=4, T=30)
     kw = dict(solver=solver, max_iter=15, tol=0.0, **MEANS)

@@ -212,7 +212,8 @@ def test_callback_and_resume_equal_an_uninterrupted_run():
                                torch.tensor(straight.history["em"]["history"]), rtol=1e-12, atol=0.0)
     torch.testing.assert_close(resumed.logit_a11, straight.logit_a11, rtol=1e-12, atol=1e-12)
     s = states[-1]
-    assert set(s) == {"solver", "iteration", "w", "rho", "log_rho", "history", "emission"} and s["w"].shape[0] == 2
+    # "accel": the em solver's step control and counters (SQUAREM; tests/test_em_accel.py)
+    assert set(s) == {"solver", "iteration", "w", "rho", "log_rho", "history", "emission", "accel"} and s["w"].shape[0] == 2
 
 
 def test_progress_bar_and_meta():

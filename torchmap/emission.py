@@ -27,6 +27,9 @@ states (0 = occupied, 1 = free), the (n, T, 2) tensor the forward-backward recur
 Both share one interface (:class:`Emission`): ``log_emission()`` at the current parameters,
 ``update(gamma_occ)`` (the closed-form M-step; a no-op for the fixed model), ``log_prior()``
 (the emission parameters' prior term of the log posterior) and ``state()`` for checkpoints.
+A learned model also exposes its parameters as one tensor, ``get_rates()`` / ``set_rates(q)``
+(the "em" solver's SQUAREM acceleration extrapolates them; ``update(..., record=False)`` and
+``set_rates(..., record=False)`` leave the rate history alone for such trial steps).
 """
 
 from __future__ import annotations
@@ -172,7 +175,8 @@ class LearnedHitRate:
         q = self.q[self.classes]  # (n, 2)
         return self.hits[..., None] * torch.log(q)[:, None, :] + self.passes[..., None] * torch.log1p(-q)[:, None, :]
 
-    def update(self, gamma_occ: torch.Tensor) -> None:
+    def update(self, gamma_occ: torch.Tensor, *, record: bool = True) -> None:
+        """Closed-form M-step; ``record=False``: do not append the new rates to ``history``."""
         if not self.learned:
             return
         g = torch.stack([gamma_occ, 1.0 - gamma_occ], dim=-1)  # (n, T, 2)
@@ -187,7 +191,21 @@ class LearnedHitRate:
         # A class with no reading and a flat prior has no information: keep its rates.
         q_new = torch.where(den > 0, num / den.clamp_min(1e-300), self.q)
         self.q = q_new.clamp(1e-9, 1.0 - 1e-9)
-        self.history.append(self.q.tolist())
+        if record:
+            self.history.append(self.q.tolist())
+
+    def get_rates(self) -> torch.Tensor:
+        """(K, 2) copy of the current rates [q_occ, q_free] per class."""
+        return self.q.clone()
+
+    def set_rates(self, q: torch.Tensor, *, record: bool = True) -> None:
+        """Set the (K, 2) rates (clamped to [1e-9, 1 - 1e-9] as ``update``'s); ``record``: append to ``history``."""
+        q = torch.as_tensor(q, dtype=self.q.dtype, device=self.q.device)
+        if q.shape != self.q.shape:
+            raise ValueError(f"rates must have shape {tuple(self.q.shape)}, got {tuple(q.shape)}")
+        self.q = q.clamp(1e-9, 1.0 - 1e-9).contiguous()
+        if record:
+            self.history.append(self.q.tolist())
 
     def log_prior(self) -> torch.Tensor:
         a, b = self.prior[:, 0], self.prior[:, 1]

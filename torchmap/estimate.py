@@ -157,7 +157,7 @@ def fit_map(
             information on a11 (README "Where we depart from the paper").
         init_a: initial a11 = a22 in (0, 1) (the paper: 0.5).
         max_iter: iteration cap; None = the solver's default (map 150 LBFGS iterations, as the
-            CLI; em 200, paper 800, independent 200).
+            CLI; em 200 SQUAREM cycles of up to 3 EM steps each, paper 800, independent 200).
         tol: relative change of the objective that counts as converged; None = the solver's
             default (map 1e-8, as the CLI; em 1e-10, paper 0 = run to max_iter, independent 1e-9).
         device, dtype: where and in what precision to compute (float64 CPU by default; float32
@@ -169,10 +169,12 @@ def fit_map(
             every observed cell).
         callback: called as ``callback(state)`` after each iteration; "em" and "map" states are
             dicts {"solver", "iteration", "w" (2, n), "rho" (n_obs,), "log_rho" (n_obs, 2), "history"} of plain
-            tensors and lists that can be passed back as ``state=`` to resume.
+            tensors and lists that can be passed back as ``state=`` to resume ("em" adds "accel",
+            its SQUAREM step control and counters).
         state: a state from ``callback`` to resume from ("em", "map").
         options: solver-specific settings (see each solver's docstring), e.g. for "paper":
-            {"trace_cells": [c1, c2, c3, c4], "halt_at": 0.995}; for "em": {"mstep_max_iter": 50}.
+            {"trace_cells": [c1, c2, c3, c4], "halt_at": 0.995}; for "em": {"mstep_max_iter": 50,
+            "accelerate": "squarem"} ("none": plain EM).
         emission: the observation model (:mod:`torchmap.emission`): "auto" (default: "learned"
             when the evidence carries hits and passes, as the CLI, else "paper"), "paper" (the
             fixed log-odds of the evidence, eqs 26-31), "learned" (hit rates per state learned
