@@ -6,16 +6,14 @@ error here), and an uninterrupted run (a resumed run must repeat it exactly). fl
 seeds, one thread.
 """
 
-import math
 import warnings
 
 import pytest
 import torch
 
 from reference_problems import make_reference_problem
+from test_emission import simulate
 from torchmap.estimate import fit_map
-from torchmap.evidence import Evidence
-from torchmap.grid import Grid
 from torchmap.monitor import ObjectiveDecreaseWarning
 
 MEANS = dict(mean_a11=0.5, mean_a22=0.5)
@@ -42,25 +40,11 @@ def _assert_monotone(dm, label):
     assert dm.history["em"]["n_wrong_way"] == 0, label
 
 
-def _counts_problem(seed, side=5, T=30, a11=0.8, a22=0.9, q_occ=0.7, q_free=0.05):
-    """side x side two-state chains with Poisson(4) readings per step and Bernoulli hits (as
-    tests/test_emission.py's ``simulate``): Evidence with hits, passes and the paper's log-odds."""
-    g = torch.Generator().manual_seed(seed)
-    n = side * side
-    p_occ = (1 - a22) / ((1 - a11) + (1 - a22))
-    s = torch.empty(n, T, dtype=torch.int64)
-    s[:, 0] = (torch.rand(n, generator=g, dtype=torch.float64) >= p_occ).long()
-    stay = torch.tensor([a11, a22], dtype=torch.float64)
-    for t in range(1, T):
-        u = torch.rand(n, generator=g, dtype=torch.float64)
-        s[:, t] = torch.where(u < stay[s[:, t - 1]], s[:, t - 1], 1 - s[:, t - 1])
-    N = torch.poisson(torch.full((n, T), 4.0, dtype=torch.float64), generator=g)
-    h = torch.binomial(N, torch.where(s == 0, q_occ, q_free).to(torch.float64), generator=g)
-    m = N - h
-    grid = Grid(origin=(0.0, 0.0), resolution=1.0, shape=(side, side))
-    steps = lambda x: x.T.reshape(T, side, side).contiguous()  # noqa: E731
-    lo = h * math.log(0.998 / 0.002) + m * math.log(0.008 / 0.992)
-    return Evidence(grid, steps(lo), steps(h), steps(m), {"source": f"_counts_problem({seed})"}), grid
+def _counts_problem(seed, side=5, T=30):
+    """side x side chains with Poisson(4) readings per step and Bernoulli hits: test_emission's
+    ``simulate`` (the same draws), as (evidence, grid)."""
+    ev, grid, *_ = simulate(seed, side=side, T=T)
+    return ev, grid
 
 
 # --------------------------------------------------------------------------------------
