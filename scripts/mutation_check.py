@@ -26,9 +26,8 @@ Usage::
 Exit status: 1 if any mutation survived, 2 if none survived but some are invalid, errored or
 have a failing baseline, 0 when every selected mutation was killed.
 
-Last full run (59 mutations, 2-core development machine with other jobs running): 59 killed,
-0 survived, in 261 s (80 s of baselines over 14 test files, 181 s of mutated runs; the longest,
-plot-list-needs-run, 27 s, is test_plot.py's fit fixture). Too long for every CI run at
+Last full run (73 mutations, 2-core development machine, issue 13's session): "73 killed, 0
+survived, 0 invalid, 0 error, 0 baseline-fails of 73 in 732 s". Too long for every CI run at
 present; run it by hand after changing a listed module or its tests.
 """
 
