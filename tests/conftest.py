@@ -13,6 +13,12 @@ torch.set_num_threads(1)
 
 
 @pytest.fixture(autouse=True)
+def _one_torch_thread():
+    # Again before every test: an in-process CLI run (run.threads) may have changed it.
+    torch.set_num_threads(1)
+
+
+@pytest.fixture(autouse=True)
 def _float64_default():
     old = torch.get_default_dtype()
     torch.set_default_dtype(torch.float64)

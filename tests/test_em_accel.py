@@ -19,14 +19,6 @@ from torchmap.monitor import ObjectiveDecreaseWarning
 MEANS = dict(mean_a11=0.5, mean_a22=0.5)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def _max_diff(a, b) -> float:
     """Max |a11 - a11'| and |a22 - a22'| (probabilities) over the observed cells."""
     obs = b.observed

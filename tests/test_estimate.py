@@ -14,15 +14,6 @@ from torchmap.grid import Grid
 from torchmap.monitor import ObjectiveDecreaseWarning
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    # The test machine is shared; many intra-op threads make these small problems slower.
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def _brute_force_loglik(L, a11, a22, rho):
     """log p(y) of one two-state chain with normalised emissions, by summing all 2^T paths."""
     T = len(L)
