@@ -49,17 +49,26 @@ def test_estep_agrees_with_hmmlearn_on_the_subset(monkeypatch):
     assert r["baseline_cells"] == 25 and r["cells"] == 17 * 17 and r["T"] == 12  # H = 17, W = 300 // 17
     # the baseline and the candidate compute the same answer on the subset
     assert r["max_abs_xi_difference"] < 1e-9
-    # throughputs from the separately timed spans: forward_backward [t1 - t0], the torch
-    # recursions [t3 - t2], the input copy [t5 - t4], hmmlearn [t7 - t6]
-    assert clock.calls == 8
-    t_torch, t_rec = clock.t(1) - clock.t(0), clock.t(3) - clock.t(2)
-    t_copy, t_ref = clock.t(5) - clock.t(4), clock.t(7) - clock.t(6)
+    # throughputs from the separately timed spans (best of three: the clock's spans grow, so
+    # the first of each three): forward_backward [t1 - t0], the torch recursions [t7 - t6],
+    # the input copy [t9 - t8], scaling [t15 - t14], the scaled pass [t21 - t20], the ratio
+    # copy [t27 - t26], hmmlearn [t33 - t32]
+    assert clock.calls == 34
+    t_torch, t_rec = clock.t(1) - clock.t(0), clock.t(7) - clock.t(6)
+    t_copy, t_ref = clock.t(9) - clock.t(8), clock.t(33) - clock.t(32)
+    t_scale, t_scaled, t_copy_r = clock.t(15) - clock.t(14), clock.t(21) - clock.t(20), clock.t(27) - clock.t(26)
     assert r["torchmap_cell_loops_per_s"] == pytest.approx(289 * 12 / t_torch, rel=1e-12)
     assert r["hmmlearn_cell_loops_per_s"] == pytest.approx(25 * 12 / t_ref, rel=1e-12)
     assert r["speedup"] == pytest.approx((289 / t_torch) / (25 / t_ref), rel=1e-12)
     assert r["torch_recursions_cell_loops_per_s"] == pytest.approx(289 * 12 / t_rec, rel=1e-12)
     assert r["native_vs_torch_recursions"] == pytest.approx(t_rec / t_torch, rel=1e-12)
     assert r["time_over_input_copy"] == pytest.approx(t_torch / t_copy, rel=1e-12)
+    assert r["scaled_cell_loops_per_s"] == pytest.approx(289 * 12 / t_scaled, rel=1e-12)
+    assert r["scaled_vs_torch_recursions"] == pytest.approx(t_rec / t_scaled, rel=1e-12)
+    assert r["scaled_time_over_input_copy"] == pytest.approx(t_scaled / t_copy, rel=1e-12)
+    assert r["scaled_time_over_ratio_copy"] == pytest.approx(t_scaled / t_copy_r, rel=1e-12)
+    assert r["scaling_time_over_scaled_pass"] == pytest.approx(t_scale / t_scaled, rel=1e-12)
+    assert r["max_abs_xi_difference_scaled_vs_torch"] < 1e-9
     assert r["max_abs_xi_difference_native_vs_torch"] < 1e-9  # the two E-steps agree
 
 
@@ -156,15 +165,19 @@ def test_main_writes_json(tmp_path, capsys, monkeypatch):
     assert set(loaded["estep"]) == {"cells", "T", "baseline_cells", "torchmap_cell_loops_per_s",
                                     "hmmlearn_cell_loops_per_s", "speedup", "max_abs_xi_difference", "native",
                                     "torch_recursions_cell_loops_per_s", "native_vs_torch_recursions",
-                                    "time_over_input_copy", "max_abs_xi_difference_native_vs_torch"}
+                                    "time_over_input_copy", "max_abs_xi_difference_native_vs_torch",
+                                    "scaled_cell_loops_per_s", "scaled_vs_torch_recursions",
+                                    "scaled_time_over_input_copy", "scaled_time_over_ratio_copy",
+                                    "scaling_time_over_scaled_pass", "max_abs_xi_difference_scaled_vs_torch"}
     assert loaded["estep"]["cells"] == 70 * 71 and loaded["estep"]["baseline_cells"] == 200  # --quick sizes
     assert loaded["pipeline"] == {"config": "paper (10 loops, no figures)", "total [s]": 8.0, "fit [s]": 2.0,
                                   "poses_and_grids [s]": 5.0, "fit share of total": 0.25}
     cfg = seen["cfg"]  # the quick run: the paper config, 10 loops, no figures, no progress bar
     assert cfg.run.loops == 10 and cfg.run.figures is False and cfg.run.progress is False
     assert cfg.sim.world == load_config(None, []).sim.world
-    # main's own span: call 0 (start) to its last call, after the estep section's eight
-    assert clock.calls == 10 and loaded["wall_s"] == pytest.approx(clock.t(9) - clock.t(0), rel=1e-12)
+    # main's own span: call 0 (start) to its last call, after the estep section's 34 (two per
+    # timed call: five best-of-three timings, the torch recursions once, the hmmlearn loop)
+    assert clock.calls == 36 and loaded["wall_s"] == pytest.approx(clock.t(35) - clock.t(0), rel=1e-12)
     text = capsys.readouterr().out
     assert "pipeline" in text and "E-step throughput" in text and f"wrote {out}" in text
     with pytest.raises(SystemExit):

@@ -1,6 +1,7 @@
 """The compiled forward-backward (torchmap.native) against the torch recursions and enumeration."""
 
 import itertools
+import math
 
 import pytest
 import torch
@@ -95,3 +96,140 @@ def test_disabled_kernel_falls_back(monkeypatch):
     torch.testing.assert_close(fb.gamma, ref[0], rtol=0.0, atol=0.0)
     with pytest.raises(RuntimeError, match="not available"):
         native.forward_backward(le, la, li, True)
+
+
+# --- scaled emissions (hmm.ScaledEmission): the kernel's own input ---------------------------
+
+@pytest.mark.parametrize("N", [1, 3, 4, 7, 501])  # not multiples of four: the padded last block
+def test_scaled_kernel_equals_the_log_space_recursions(N):
+    seed = 11
+    le, la, li = _problem(seed, N, 29)
+    ref = hmm._forward_backward(le, la, li, True)  # the torch recursions, log space
+    fb = hmm.forward_backward(hmm.scale_emission(le), la, li)
+    torch.testing.assert_close(fb.gamma, ref[0], rtol=0.0, atol=1e-12, msg=f"seed {seed}")
+    torch.testing.assert_close(fb.xi, ref[1], rtol=1e-10, atol=1e-12, msg=f"seed {seed}")
+    torch.testing.assert_close(fb.log_likelihood, ref[2], rtol=1e-13, atol=1e-9, msg=f"seed {seed}")
+    g0 = hmm.forward_backward(hmm.scale_emission(le), la, li, full_gamma=False).gamma
+    torch.testing.assert_close(g0[..., 0, :], fb.gamma[..., 0, :], rtol=0.0, atol=0.0)
+
+
+def test_scaled_kernel_against_enumeration_of_all_paths():
+    seed = 12
+    le, la, li = _problem(seed, 5, 6)
+    le = le / 50.0
+    fb = hmm.forward_backward(hmm.scale_emission(le), la, li)
+    for c in range(5):
+        Z = torch.zeros((), dtype=torch.float64)
+        post = torch.zeros(6, dtype=torch.float64)
+        trans = torch.zeros(2, 2, dtype=torch.float64)
+        for path in itertools.product((0, 1), repeat=6):
+            lp = li[c, path[0]] + sum(la[c, path[i - 1], path[i]] for i in range(1, 6)) + sum(le[c, i, path[i]] for i in range(6))
+            w = lp.exp()
+            Z += w
+            post += w * torch.tensor([1.0 if s == 0 else 0.0 for s in path], dtype=torch.float64)
+            for i in range(1, 6):
+                trans[path[i - 1], path[i]] += w
+        torch.testing.assert_close(fb.log_likelihood[c], Z.log(), rtol=0.0, atol=1e-12)
+        torch.testing.assert_close(fb.gamma[c, :, 0], post / Z, rtol=0.0, atol=1e-12)
+        torch.testing.assert_close(fb.xi[c], trans / Z, rtol=1e-12, atol=1e-14)
+
+
+def test_scaled_kernel_rescales_long_chains_without_underflow():
+    # 3000 steps of strong evidence: the unnormalised messages pass 2^-300 many times over
+    seed = 13
+    le, la, li = _problem(seed, 9, 3000)
+    ref = hmm._forward_backward(le, la, li, True)
+    se = hmm.scale_emission(le)
+    # the kernel's messages carry p(y) / exp(log_scale): every cell is rescaled at least 4 times
+    assert float((ref[2] - se.log_scale).max()) < -4 * 300 * math.log(2.0)
+    fb = hmm.forward_backward(se, la, li)
+    torch.testing.assert_close(fb.gamma, ref[0], rtol=0.0, atol=1e-10)
+    torch.testing.assert_close(fb.xi, ref[1], rtol=1e-9, atol=1e-10)
+    torch.testing.assert_close(fb.log_likelihood, ref[2], rtol=1e-12, atol=1e-8)
+
+
+def test_an_impossible_state_keeps_its_sign():
+    # e_occ = -inf (ratio -0.0) and e_free = -inf (ratio +0.0) force the state of that step
+    le = torch.log(torch.full((2, 5, 2), 0.5, dtype=torch.float64))
+    le[0, 2, 0] = -math.inf  # cell 0: free at t = 2
+    le[1, 3, 1] = -math.inf  # cell 1: occupied at t = 3
+    se = hmm.scale_emission(le)
+    assert bool(torch.signbit(se.ratio[0, 2])) and float(se.ratio[0, 2]) == 0.0
+    assert not bool(torch.signbit(se.ratio[1, 3])) and float(se.ratio[1, 3]) == 0.0
+    la = hmm.log_transition_from_logits(torch.tensor([1.0, -0.5], dtype=torch.float64), torch.tensor([0.3, 2.0], dtype=torch.float64))
+    li = torch.log(torch.full((2, 2), 0.5, dtype=torch.float64))
+    fb = hmm.forward_backward(se, la, li)
+    assert float(fb.gamma[0, 2, 0]) == 0.0 and float(fb.gamma[1, 3, 0]) == 1.0
+    ref = hmm._forward_backward(le, la, li, True)
+    torch.testing.assert_close(fb.gamma, ref[0], rtol=0.0, atol=1e-14)
+    torch.testing.assert_close(fb.log_likelihood, ref[2], rtol=0.0, atol=1e-14)
+    with pytest.raises(ValueError, match="both states are impossible"):
+        hmm.scale_emission(torch.full((1, 2, 2), -math.inf, dtype=torch.float64))
+
+
+def test_float32_ratios_are_the_likelihood_of_rounded_emissions():
+    seed = 14
+    le, la, li = _problem(seed, 300, 50)
+    se32 = hmm.scale_emission(le, dtype=torch.float32)
+    assert se32.ratio.dtype == torch.float32
+    fb = hmm.forward_backward(se32, la, li)
+    # the exact answer for the emissions the float32 ratios stand for
+    r = se32.ratio.double()
+    neg = torch.signbit(r)
+    pairs = torch.stack([torch.where(neg, torch.log(-r), 0.0), torch.where(neg, 0.0, torch.log(r))], -1)
+    ref = hmm._forward_backward(pairs, la, li, True)
+    torch.testing.assert_close(fb.gamma, ref[0], rtol=0.0, atol=1e-12)
+    torch.testing.assert_close(fb.log_likelihood, ref[2] + se32.log_scale, rtol=1e-13, atol=1e-9)
+    # and within float32 rounding of the float64 emissions
+    exact = hmm._forward_backward(le, la, li, True)
+    assert float((fb.gamma - exact[0]).abs().max()) < 1e-6
+
+
+def test_scaled_log_likelihood_gradient_equals_the_pairs():
+    seed = 15
+    le, la, li = _problem(seed, 40, 12)
+    l11 = torch.randn(40, dtype=torch.float64, generator=torch.Generator().manual_seed(seed)).requires_grad_(True)
+    l22 = (l11.detach() * 0.5 + 1.0).requires_grad_(True)
+    grads = []
+    for em in (le, hmm.scale_emission(le)):
+        ll = hmm.log_likelihood(em, hmm.log_transition_from_logits(l11, l22), li).sum()
+        g = torch.autograd.grad(ll, (l11, l22))
+        grads.append((ll.detach(), g))
+    torch.testing.assert_close(grads[1][0], grads[0][0], rtol=1e-13, atol=1e-9)
+    for a, b in zip(grads[1][1], grads[0][1]):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
+
+
+def test_scaled_torch_fallback_equals_the_kernel(monkeypatch):
+    le, la, li = _problem(16, 33, 10)
+    se = hmm.scale_emission(le)
+    fast = hmm.forward_backward(se, la, li)
+    monkeypatch.setitem(native._state, "lib", None)
+    monkeypatch.setitem(native._state, "why", "disabled in this test")
+    slow = hmm.forward_backward(se, la, li)
+    torch.testing.assert_close(slow.gamma, fast.gamma, rtol=0.0, atol=1e-12)
+    torch.testing.assert_close(slow.xi, fast.xi, rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(slow.log_likelihood, fast.log_likelihood, rtol=1e-13, atol=1e-9)
+
+
+def test_scale_log_odds_matches_the_pairs_and_the_hit_rate_model():
+    from torchmap.emission import LearnedHitRate
+
+    g = torch.Generator().manual_seed(17)
+    L = torch.randn(70, 20, generator=g, dtype=torch.float64) * 4
+    L[torch.rand(70, 20, generator=g) < 0.4] = 0.0
+    a = hmm.scale_log_odds(L)
+    b = hmm.scale_emission(hmm.log_emission_from_log_odds(L))
+    torch.testing.assert_close(a.ratio, b.ratio, rtol=1e-15, atol=0.0)
+    torch.testing.assert_close(a.log_scale, b.log_scale, rtol=1e-14, atol=1e-13)
+    hits = torch.poisson(torch.full((70, 20), 0.7, dtype=torch.float64), generator=g)
+    passes = torch.poisson(torch.full((70, 20), 1.3, dtype=torch.float64), generator=g)
+    model = LearnedHitRate(hits, passes, torch.arange(70) % 3, init=(0.6, 0.05))
+    s1 = model.scaled()
+    s2 = hmm.scale_emission(model.log_emission())
+    torch.testing.assert_close(s1.ratio, s2.ratio, rtol=1e-12, atol=1e-300)
+    torch.testing.assert_close(s1.log_scale, s2.log_scale, rtol=1e-13, atol=1e-11)
+    model.set_rates(torch.tensor([[0.7, 0.02]] * 3, dtype=torch.float64))  # the cache follows the rates
+    torch.testing.assert_close(model.scaled().ratio, hmm.scale_emission(model.log_emission()).ratio, rtol=1e-12, atol=1e-300)
+    with pytest.raises(ValueError, match="NaN"):
+        hmm.scale_log_odds(torch.tensor([[0.0, math.nan]]))

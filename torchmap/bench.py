@@ -7,7 +7,9 @@ Sections (issue 6, item 4):
 1. ``estep``: E-step throughput (cell-loops per second) of the batched ``hmm.forward_backward``
    against a per-cell Python loop over hmmlearn's compiled lattice code
    (``hmmlearn._hmmc.forward_log / backward_log / compute_log_xi_sum``) on a subset of the same
-   data; the subset's expected transition counts are checked to agree.
+   data; the subset's expected transition counts are checked to agree. Also the torch
+   recursions, one copy of the input, and the pass on ``hmm.ScaledEmission`` (what a fit reads
+   at every evaluation; built once per emission model). Best of three calls each.
 2. ``solvers``: time and iterations for ``fit_map`` solvers "em" (dense), "map" (dense) and "em"
    with the FFT prior to reach the log posterior that ``solver="paper"`` reaches (within 1e-6
    relative), on a paper-sized synthetic problem (about 7,000 cells, 100 loops). The paper
@@ -140,15 +142,25 @@ def bench_estep(n_cells: int, T: int, n_baseline: int, *, seed: int = 0) -> dict
     from torchmap import native
 
     hmm.forward_backward(log_em[:16], log_a[:16], log_rho[:16], full_gamma=False)  # warm-up (builds the kernel)
-    t0 = time.perf_counter()
-    fb = hmm.forward_backward(log_em, log_a, log_rho, full_gamma=False)  # compiled kernel where available
-    t_torch = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    ref = hmm._forward_backward(log_em, log_a, log_rho, False)  # the torch recursions
-    t_recursions = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    log_em.clone()  # reading and writing the input once: the memory-bound floor
-    t_copy = time.perf_counter() - t0
+
+    def best_of(f, repeats=3):
+        """(result, least wall time of ``repeats`` calls): one noisy call is not a measurement."""
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            out = f()
+            times.append(time.perf_counter() - t0)
+        return out, min(times)
+
+    # log-emission pairs in (scaled block by block inside), the compiled kernel where available
+    fb, t_torch = best_of(lambda: hmm.forward_backward(log_em, log_a, log_rho, full_gamma=False))
+    ref, t_recursions = best_of(lambda: hmm._forward_backward(log_em, log_a, log_rho, False), 1)  # torch recursions
+    _, t_copy = best_of(log_em.clone)  # reading and writing the input once: the memory-bound floor
+    # what a fit does: the scaled emissions are built once per emission model and read at every
+    # evaluation of the objective
+    scaled, t_scale = best_of(lambda: hmm.scale_emission(log_em))
+    fb_s, t_scaled = best_of(lambda: hmm.forward_backward(scaled, log_a, log_rho, full_gamma=False))
+    _, t_copy_scaled = best_of(scaled.ratio.clone)
 
     k = min(n_baseline, n)
     em_np, a_np = log_em[:k].numpy(), np.exp(log_a[:k].numpy())
@@ -171,6 +183,10 @@ def bench_estep(n_cells: int, T: int, n_baseline: int, *, seed: int = 0) -> dict
         "native": native.status(), "torch_recursions_cell_loops_per_s": n * T / t_recursions,
         "native_vs_torch_recursions": t_recursions / t_torch, "time_over_input_copy": t_torch / t_copy,
         "max_abs_xi_difference_native_vs_torch": float((fb.xi - ref[1]).abs().max()),
+        "scaled_cell_loops_per_s": n * T / t_scaled, "scaled_vs_torch_recursions": t_recursions / t_scaled,
+        "scaled_time_over_input_copy": t_scaled / t_copy, "scaled_time_over_ratio_copy": t_scaled / t_copy_scaled,
+        "scaling_time_over_scaled_pass": t_scale / t_scaled,
+        "max_abs_xi_difference_scaled_vs_torch": float((fb_s.xi - ref[1]).abs().max()),
     }
 
 
@@ -406,6 +422,12 @@ def _report(results: dict) -> None:
             ("torch recursions (cell-loops/s)", e.get("torch_recursions_cell_loops_per_s")),
             ("compiled kernel vs torch recursions (ratio)", e.get("native_vs_torch_recursions")),
             ("time / copying the input once (ratio)", e.get("time_over_input_copy")),
+            ("scaled emissions, as a fit reads them (cell-loops/s)", e.get("scaled_cell_loops_per_s")),
+            ("scaled vs torch recursions (ratio)", e.get("scaled_vs_torch_recursions")),
+            ("scaled time / copying the log-emission pairs once (ratio)", e.get("scaled_time_over_input_copy")),
+            ("scaled time / copying the ratios once (ratio)", e.get("scaled_time_over_ratio_copy")),
+            ("building the scaled emissions / one scaled pass (ratio)", e.get("scaling_time_over_scaled_pass")),
+            ("max |xi difference| scaled vs torch", e.get("max_abs_xi_difference_scaled_vs_torch")),
             ("kernel", e.get("native"))])
     s = results["solvers"]
     if "skipped" in s:

@@ -25,7 +25,8 @@ states (0 = occupied, 1 = free), the (n, T, 2) tensor the forward-backward recur
   q_f = 0.00199 (:func:`paper_hit_rates`).
 
 Both share one interface (:class:`Emission`): ``log_emission()`` at the current parameters,
-``update(gamma_occ)`` (the closed-form M-step; a no-op for the fixed model), ``log_prior()``
+``scaled()`` (the same emissions as :class:`torchmap.hmm.ScaledEmission`, the compiled
+E-step's compact input, built without the (n, T, 2) pairs), ``update(gamma_occ)`` (the closed-form M-step; a no-op for the fixed model), ``log_prior()``
 (the emission parameters' prior term of the log posterior) and ``state()`` for checkpoints.
 A learned model also exposes its parameters as one tensor, ``get_rates()`` / ``set_rates(q)``
 (the "em" solver's SQUAREM acceleration extrapolates them; ``update(..., record=False)`` and
@@ -55,6 +56,10 @@ class Emission(Protocol):
         """(n, T, 2) log p(y_t | s) (or a normalised version with the same ratios)."""
         ...
 
+    def scaled(self) -> hmm.ScaledEmission:
+        """The emissions at the current parameters as :class:`torchmap.hmm.ScaledEmission`."""
+        ...
+
     def update(self, gamma_occ: torch.Tensor) -> None:
         """M-step of the emission parameters given (n, T) posteriors p(m_t = occupied | y)."""
         ...
@@ -72,22 +77,63 @@ class FixedLogOdds:
     """The paper's emission: normalised pairs from per-step log-odds (eqs 26-31).
 
     Args:
-        log_odds: (n, T) per-step log-odds of the cells, 0 = not observed
+        log_odds: (n, T) per-step log-odds of the cells, 0 = not observed; or, with ``cells``,
+            (T, N) log-odds of a whole grid of which the model's n cells are ``cells``
+        cells: (n,) int64 column indices into a (T, N) ``log_odds``, or None. The columns
+            are gathered on demand, block by block, so a fit that only needs :meth:`scaled`
+            never holds an (n, T) copy of the evidence.
     """
 
     learned = False
 
-    def __init__(self, log_odds: torch.Tensor) -> None:
-        self._log_emission = hmm.log_emission_from_log_odds(log_odds)  # (n, T, 2)
+    def __init__(self, log_odds: torch.Tensor, cells: torch.Tensor | None = None) -> None:
+        L = torch.as_tensor(log_odds)
+        if not torch.is_floating_point(L):
+            L = L.to(torch.get_default_dtype())
+        if L.ndim != 2:
+            raise ValueError(f"log_odds must be 2-D ((n, T), or (T, N) with cells), got {tuple(L.shape)}")
+        if cells is not None:
+            cells = torch.as_tensor(cells, device=L.device).to(torch.int64)
+            if cells.ndim != 1 or (cells.numel() and (int(cells.min()) < 0 or int(cells.max()) >= L.shape[1])):
+                raise ValueError(f"cells must be (n,) indices into the {L.shape[1]} columns of log_odds")
+        self._source, self._cells = L, cells
+        # Both forms are built on first use: a fit with the compiled E-step never needs the
+        # (n, T, 2) pairs (twice the log-odds' memory).
+        self._log_odds: torch.Tensor | None = None if cells is not None else L
+        self._log_emission: torch.Tensor | None = None
+        self._scaled: hmm.ScaledEmission | None = None
+
+    @property
+    def log_odds(self) -> torch.Tensor:
+        """(n, T) log-odds of the model's cells (gathered and kept on first access)."""
+        if self._log_odds is None:
+            self._log_odds = self._source[:, self._cells].T
+        return self._log_odds
 
     def log_emission(self) -> torch.Tensor:
+        if self._log_emission is None:
+            self._log_emission = hmm.log_emission_from_log_odds(self.log_odds)  # (n, T, 2)
         return self._log_emission
+
+    def scaled(self) -> hmm.ScaledEmission:
+        if self._scaled is None:
+            if self._log_odds is not None:
+                self._scaled = hmm.scale_log_odds(self._log_odds)
+            else:  # block by block from the source's columns
+                n, T = self._cells.numel(), self._source.shape[0]
+                ratio = torch.empty((n, T), dtype=self._source.dtype, device=self._source.device)
+                scale = torch.empty((n,), dtype=self._source.dtype, device=self._source.device)
+                for i in range(0, n, hmm._SCALE_BLOCK):
+                    part = hmm.scale_log_odds(self._source[:, self._cells[i : i + hmm._SCALE_BLOCK]].T)
+                    ratio[i : i + hmm._SCALE_BLOCK], scale[i : i + hmm._SCALE_BLOCK] = part.ratio, part.log_scale
+                self._scaled = hmm.ScaledEmission(ratio, scale)
+        return self._scaled
 
     def update(self, gamma_occ: torch.Tensor) -> None:
         return None
 
     def log_prior(self) -> torch.Tensor:
-        return torch.zeros((), dtype=self._log_emission.dtype, device=self._log_emission.device)
+        return torch.zeros((), dtype=self._source.dtype, device=self._source.device)
 
     def state(self) -> dict:
         return {"name": "paper"}
@@ -174,6 +220,31 @@ class LearnedHitRate:
     def log_emission(self) -> torch.Tensor:
         q = self.q[self.classes]  # (n, 2)
         return self.hits[..., None] * torch.log(q)[:, None, :] + self.passes[..., None] * torch.log1p(-q)[:, None, :]
+
+    def scaled(self) -> hmm.ScaledEmission:
+        """The current emissions as :class:`torchmap.hmm.ScaledEmission`, block by block.
+
+        L = h log(q_o / q_f) + m log((1 - q_o) / (1 - q_f)) and e_free = h log q_f + m log(1 - q_f)
+        per step; cached until the rates change.
+        """
+        cached = getattr(self, "_scaled_cache", None)
+        if cached is not None and torch.equal(cached[0], self.q):
+            return cached[1]
+        lq, l1q = torch.log(self.q), torch.log1p(-self.q)  # (K, 2)
+        w_hit = (lq[:, 0] - lq[:, 1])[self.classes][:, None]  # (n, 1)
+        w_pass = (l1q[:, 0] - l1q[:, 1])[self.classes][:, None]
+        f_hit, f_pass = lq[self.classes, 1][:, None], l1q[self.classes, 1][:, None]
+        n, T = self.hits.shape
+        ratio = torch.empty((n, T), dtype=self.hits.dtype, device=self.hits.device)
+        scale = torch.empty((n,), dtype=self.hits.dtype, device=self.hits.device)
+        for i in range(0, n, hmm._SCALE_BLOCK):
+            j = min(n, i + hmm._SCALE_BLOCK)
+            h, m = self.hits[i:j], self.passes[i:j]
+            part = hmm.scale_log_odds(h * w_hit[i:j] + m * w_pass[i:j], h * f_hit[i:j] + m * f_pass[i:j])
+            ratio[i:j], scale[i:j] = part.ratio, part.log_scale
+        out = hmm.ScaledEmission(ratio, scale)
+        self._scaled_cache = (self.q.clone(), out)
+        return out
 
     def update(self, gamma_occ: torch.Tensor, *, record: bool = True) -> None:
         """Closed-form M-step; ``record=False``: do not append the new rates to ``history``."""

@@ -70,13 +70,20 @@ def _try_import_fftprior() -> None:
 # --------------------------------------------------------------------------------------
 # The public entry point
 # --------------------------------------------------------------------------------------
-def _build_emission(name: str, opts: dict, log_odds: torch.Tensor, counts, obs_cells: torch.Tensor, grid: Grid):
-    """The emission model over the observed cells (rows in ``obs_cells`` order)."""
+def _build_emission(name: str, opts: dict, log_odds: torch.Tensor, counts, obs_cells: torch.Tensor, grid: Grid,
+                    shared: bool = False):
+    """The emission model over the observed cells (rows in ``obs_cells`` order).
+
+    ``shared``: ``log_odds`` is the caller's tensor (not a converted copy), which the model
+    may then reference instead of copying its observed cells.
+    """
     T = log_odds.shape[0]
     if name == "paper":
         if opts:
             raise ValueError(f'emission_options: the "paper" emission takes none, got {sorted(opts)}')
-        return FixedLogOdds(log_odds.reshape(T, -1)[:, obs_cells].T)
+        if shared:  # the caller's own tensor: read its columns block by block, no (n, T) copy
+            return FixedLogOdds(log_odds.reshape(T, -1), cells=obs_cells)
+        return FixedLogOdds(log_odds.reshape(T, -1)[:, obs_cells].T)  # a converted copy: keep only these cells
     known = {"classes", "init", "prior_occ", "prior_free"}
     unknown = set(opts) - known
     if unknown:
@@ -233,8 +240,10 @@ def fit_map(
             raise ValueError(f"log_odds must be a real tensor, got dtype {log_odds.dtype}")
     if log_odds.shape[0] < 2:
         raise ValueError(f"log_odds must hold at least two loops (T >= 2), got T = {log_odds.shape[0]}")
+    given = log_odds
     log_odds = log_odds.to(device=device, dtype=dtype)
-    if not torch.isfinite(log_odds).all():
+    # loop by loop: isfinite makes a full-size temporary (0.8 GB at 10^6 cells x 100 loops)
+    if not all(bool(torch.isfinite(lo).all()) for lo in log_odds):
         raise ValueError("log_odds must be finite (no NaN or inf); use 0 for 'not observed'")
     if emission == "auto":
         emission = "learned" if counts is not None else "paper"
@@ -263,7 +272,8 @@ def fit_map(
     n_obs = int(obs_cells.numel())
     if n_obs == 0:
         raise ValueError("log_odds has no observed cell (every entry is 0); at least one L != 0 is needed")
-    emission_model = _build_emission(emission, dict(emission_options or {}), log_odds, counts, obs_cells, grid)
+    emission_model = _build_emission(emission, dict(emission_options or {}), log_odds, counts, obs_cells, grid,
+                                     shared=log_odds is given)
     kernel = grf.OUKernel(lengthscale=lengthscale, variance=variance)
     mean_logit = torch.tensor(
         [math.log(mean_a11) - math.log1p(-mean_a11), math.log(mean_a22) - math.log1p(-mean_a22)], dtype=dtype, device=device

@@ -15,6 +15,7 @@ not depend on the chain's parameters, so it can be maximised in their place.
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import torch
@@ -22,6 +23,9 @@ import torch.nn.functional as F
 
 __all__ = [
     "FBResult",
+    "ScaledEmission",
+    "scale_emission",
+    "scale_log_odds",
     "forward_backward",
     "log_likelihood",
     "forward_filter",
@@ -60,6 +64,105 @@ def log_emission_from_log_odds(log_odds: torch.Tensor) -> torch.Tensor:
     if not torch.is_floating_point(log_odds):
         log_odds = log_odds.to(torch.get_default_dtype())
     return torch.stack([F.logsigmoid(log_odds), F.logsigmoid(-log_odds)], dim=-1)
+
+
+class ScaledEmission(NamedTuple):
+    """Emissions in the compact form the compiled E-step reads: one signed ratio per step.
+
+    For cell n and step t with log emissions (e0, e1) = (occupied, free), only the ratio of
+    the two enters gamma and xi; their larger one is a per-cell constant of the likelihood:
+
+    - ``ratio[n, t] = exp(e1 - e0) >= +0`` where e0 >= e1 (occupied the likelier state; the
+      emission pair is (1, ratio) times exp(e0)), ``-exp(e0 - e1) <= -0`` (sign bit set) where
+      e0 < e1 (pair (-ratio, 1) times exp(e1)). An unobserved step is +1 (the pair (1, 1)).
+    - ``log_scale[n] = sum_t max(e0, e1)``, added back to the log-likelihood.
+
+    The same chain as the log-emission pairs, to round-off of the ratio (float64: exact to
+    1e-16 relative; float32: 6e-8 relative per step, i.e. the likelihood of emissions that
+    differ from the given ones by that much). Built once per emission and read at every
+    E-step of a fit: 8 or 4 bytes per cell-step against 16 (or 32) for the pairs, and no
+    ``exp`` per step. Made by :func:`scale_emission` or :func:`scale_log_odds`; accepted by
+    :func:`forward_backward` and :func:`log_likelihood` in place of ``log_emission``
+    (not differentiable with respect to the emission).
+
+    Attributes:
+        ratio: (..., T) float32 or float64
+        log_scale: (...) float64 (or the dtype of the emissions it came from)
+    """
+
+    ratio: torch.Tensor
+    log_scale: torch.Tensor
+
+
+#: Cells per block when scaling: the temporaries stay at a few (block, T) tensors.
+_SCALE_BLOCK = 1 << 16
+
+
+def scale_log_odds(log_odds: torch.Tensor, log_free: torch.Tensor | None = None, *,
+                   dtype: torch.dtype | None = None) -> ScaledEmission:
+    """Scaled emissions from per-step log-odds L = e0 - e1 (and optionally e1 itself).
+
+    Args:
+        log_odds: (..., T) L = log p(y_t | occ) - log p(y_t | free); 0 = not observed
+        log_free: (..., T) e1 = log p(y_t | free), or None for the normalised pair
+            (e0, e1) = (log sigmoid(L), log sigmoid(-L)) of :func:`log_emission_from_log_odds`
+        dtype: the ratio's dtype (default: that of ``log_odds``); the log_scale keeps
+            ``log_odds``'s dtype
+    Returns:
+        :class:`ScaledEmission` with ratio (..., T) and log_scale (...)
+    Raises:
+        ValueError: NaN in the inputs, or shapes that differ.
+    """
+    L = torch.as_tensor(log_odds)
+    if not torch.is_floating_point(L):
+        L = L.to(torch.get_default_dtype())
+    if L.ndim < 1 or L.shape[-1] < 1:
+        raise ValueError(f"log_odds must have shape (..., T) with T >= 1, got {tuple(L.shape)}")
+    if log_free is not None and tuple(torch.as_tensor(log_free).shape) != tuple(L.shape):
+        raise ValueError(f"log_free must have the shape of log_odds {tuple(L.shape)}, got {tuple(log_free.shape)}")
+    rdtype = L.dtype if dtype is None else dtype
+    batch, T = L.shape[:-1], L.shape[-1]
+    # a 2-D input is read block by block as it is (a transposed view is not copied whole)
+    Lf = L if L.ndim == 2 else L.reshape(-1, T)
+    Ef = None if log_free is None else torch.as_tensor(log_free).to(L.dtype)
+    Ef = None if Ef is None else (Ef if Ef.ndim == 2 else Ef.reshape(-1, T))
+    ratio = torch.empty(Lf.shape, dtype=rdtype, device=L.device)
+    scale = torch.empty(Lf.shape[0], dtype=L.dtype, device=L.device)
+    for i in range(0, Lf.shape[0], _SCALE_BLOCK):
+        x = Lf[i : i + _SCALE_BLOCK]
+        if bool(torch.isnan(x).any()) or (Ef is not None and bool(torch.isnan(Ef[i : i + _SCALE_BLOCK]).any())):
+            raise ValueError("log_odds (or log_free) contains NaN")
+        q = torch.exp(-x.abs())  # the smaller pair member over the larger
+        # -q, not -1 * q: a q that underflowed must keep its sign bit (-0.0 = "occupied impossible")
+        ratio[i : i + _SCALE_BLOCK] = torch.where(x >= 0, q, -q).to(rdtype)
+        if Ef is None:
+            top = -F.softplus(-x.abs())  # max(log sigmoid(L), log sigmoid(-L))
+        else:
+            top = Ef[i : i + _SCALE_BLOCK] + x.clamp_min(0.0)  # max(e0, e1) = e1 + max(L, 0)
+        scale[i : i + _SCALE_BLOCK] = top.sum(dim=-1)
+    return ScaledEmission(ratio.reshape(*batch, T), scale.reshape(batch))
+
+
+def scale_emission(log_emission: torch.Tensor, *, dtype: torch.dtype | None = None) -> ScaledEmission:
+    """Scaled emissions of (..., T, 2) log-emission pairs (see :class:`ScaledEmission`).
+
+    A state with log emission -inf gets ratio +0 (free impossible) or -0 (occupied impossible).
+
+    Raises:
+        ValueError: a wrong shape, NaN, or a step where both states are impossible.
+    """
+    le = torch.as_tensor(log_emission)
+    if le.ndim < 2 or le.shape[-1] != 2:
+        raise ValueError(f"log_emission must have shape (..., T, 2), got {tuple(le.shape)}")
+    if bool(torch.isnan(le).any()):
+        raise ValueError("log_emission contains NaN")
+    e0, e1 = le[..., 0], le[..., 1]
+    top = torch.maximum(e0, e1)
+    if bool(torch.isneginf(top).any()):
+        raise ValueError("log_emission has a step where both states are impossible (-inf, -inf)")
+    q = torch.exp(torch.minimum(e0, e1) - top)
+    ratio = torch.where(e0 >= e1, q, -q).to(le.dtype if dtype is None else dtype)
+    return ScaledEmission(ratio, top.sum(dim=-1))
 
 
 def log_transition_from_logits(logit_a11: torch.Tensor, logit_a22: torch.Tensor) -> torch.Tensor:
@@ -192,6 +295,65 @@ def _fb(log_emission, log_transition, log_initial, full_gamma: bool):
     return gamma, xi.reshape(*batch, 2, 2), ll.reshape(batch)
 
 
+def _check_scaled(emission: ScaledEmission, log_transition, log_initial):
+    """Shapes of a scaled emission and the chain parameters, broadcast to one batch."""
+    ratio, scale = torch.as_tensor(emission.ratio), torch.as_tensor(emission.log_scale)
+    log_transition = torch.as_tensor(log_transition)
+    log_initial = torch.as_tensor(log_initial)
+    if ratio.ndim < 1 or ratio.shape[-1] < 1:
+        raise ValueError(f"ScaledEmission.ratio must have shape (..., T) with T >= 1, got {tuple(ratio.shape)}")
+    if tuple(scale.shape) != tuple(ratio.shape[:-1]):
+        raise ValueError(f"ScaledEmission.log_scale must have shape {tuple(ratio.shape[:-1])}, got {tuple(scale.shape)}")
+    if ratio.requires_grad:
+        raise ValueError("a ScaledEmission is not differentiable; pass the log emissions to differentiate them")
+    if log_transition.ndim < 2 or log_transition.shape[-2:] != (2, 2):
+        raise ValueError(f"log_transition must have shape (..., 2, 2), got {tuple(log_transition.shape)}")
+    if log_initial.ndim < 1 or log_initial.shape[-1] != 2:
+        raise ValueError(f"log_initial must have shape (..., 2), got {tuple(log_initial.shape)}")
+    batch = torch.broadcast_shapes(ratio.shape[:-1], log_transition.shape[:-2], log_initial.shape[:-1])
+    T = ratio.shape[-1]
+    return (ratio.expand(*batch, T), scale.expand(batch), log_transition.expand(*batch, 2, 2),
+            log_initial.expand(*batch, 2))
+
+
+def _fb_scaled(ratio, scale, log_transition, log_initial, full_gamma: bool):
+    """(gamma, xi, loglik) of broadcast scaled inputs, in the transition's dtype."""
+    batch, T = ratio.shape[:-1], ratio.shape[-1]
+    dtype = log_transition.dtype
+    if _use_native(ratio, log_transition, log_initial):
+        from torchmap import native
+
+        occ, xi, ll = native.forward_backward_scaled(ratio.reshape(-1, T), log_transition.reshape(-1, 2, 2),
+                                                     log_initial.to(dtype).reshape(-1, 2), full_gamma)
+        occ, xi, ll = occ.reshape(*batch, occ.shape[-1]), xi.reshape(*batch, 2, 2), ll.reshape(batch)
+        gamma = torch.stack([occ, 1.0 - occ], dim=-1)
+    else:  # the pairs (log q_occ, log q_free) of the ratio, through the torch recursions
+        r = ratio.to(dtype)
+        neg = torch.signbit(r)
+        zero = torch.zeros((), dtype=dtype, device=r.device)
+        le = torch.stack([torch.where(neg, torch.log(-r), zero), torch.where(neg, zero, torch.log(r))], dim=-1)
+        gamma, xi, ll = _forward_backward(le, log_transition, log_initial.to(dtype), full_gamma)
+    return gamma, xi, ll + scale.to(dtype)
+
+
+class _ScaledLogLikelihood(torch.autograd.Function):
+    """log p(y) of scaled emissions, with the gradient of :class:`_LogLikelihood` (no emission grad)."""
+
+    @staticmethod
+    def forward(ctx, ratio, scale, log_transition, log_initial):
+        gamma, xi, loglik = _fb_scaled(ratio, scale, log_transition, log_initial, full_gamma=False)
+        ctx.save_for_backward(gamma, xi)
+        return loglik
+
+    @staticmethod
+    def backward(ctx, grad):
+        gamma, xi = ctx.saved_tensors
+        g_s = grad if ctx.needs_input_grad[1] else None
+        g_a = grad[..., None, None] * xi if ctx.needs_input_grad[2] else None
+        g_p = grad[..., None] * gamma[..., 0, :] if ctx.needs_input_grad[3] else None
+        return None, g_s, g_a, g_p
+
+
 class _LogLikelihood(torch.autograd.Function):
     """log p(y) with its exact gradient from one forward-backward pass.
 
@@ -225,11 +387,17 @@ def log_likelihood(log_emission, log_transition, log_initial) -> torch.Tensor:
     Double backward is not supported.
 
     Args:
-        log_emission: (..., T, 2); log_transition: (..., 2, 2) rows = from-state;
-        log_initial: (..., 2) log rho
+        log_emission: (..., T, 2), or a :class:`ScaledEmission` (the compiled kernel's compact
+            input; no gradient with respect to it); log_transition: (..., 2, 2) rows =
+            from-state; log_initial: (..., 2) log rho
     Returns:
         (...) log p(y_0..y_{T-1})
     """
+    if isinstance(log_emission, ScaledEmission):
+        args = _check_scaled(log_emission, log_transition, log_initial)
+        if not torch.is_grad_enabled() or not any(x.requires_grad for x in args):
+            return _fb_scaled(*args, full_gamma=False)[2]
+        return _ScaledLogLikelihood.apply(*args)
     log_emission, log_transition, log_initial = _check(log_emission, log_transition, log_initial)
     if not torch.is_grad_enabled() or not any(x.requires_grad for x in (log_emission, log_transition, log_initial)):
         f0, f1 = _forward(log_emission, log_transition, log_initial)
@@ -289,7 +457,8 @@ def forward_backward(log_emission, log_transition, log_initial, *, full_gamma: b
     """Posterior state probabilities and expected transition counts (E-step, eqs 20-31).
 
     Args:
-        log_emission: (..., T, 2) log emission probabilities (normalised or not)
+        log_emission: (..., T, 2) log emission probabilities (normalised or not), or a
+            :class:`ScaledEmission` of them (read by the kernel as it is; no autograd)
         log_transition: (..., 2, 2) log transition matrix, rows = from-state
         log_initial: (..., 2) log initial state probabilities rho
         full_gamma: return gamma for every t (True) or for t = 0 only (False, saves the
@@ -300,6 +469,12 @@ def forward_backward(log_emission, log_transition, log_initial, *, full_gamma: b
         the CPU, the compiled kernel of :mod:`torchmap.native` computes the same quantities
         (scaled recursions in float64, equal to round-off) when it is available.
     """
+    if isinstance(log_emission, ScaledEmission):
+        args = _check_scaled(log_emission, log_transition, log_initial)
+        if torch.is_grad_enabled() and any(x.requires_grad for x in args):
+            raise ValueError("forward_backward on a ScaledEmission does not record gradients; use log_likelihood")
+        gamma, xi, loglik = _fb_scaled(*args, full_gamma)
+        return FBResult(gamma=gamma, xi=xi, log_likelihood=loglik)
     log_emission, log_transition, log_initial = _check(log_emission, log_transition, log_initial)
     gamma, xi, loglik = _fb(log_emission, log_transition, log_initial, full_gamma)
     return FBResult(gamma=gamma, xi=xi, log_likelihood=loglik)

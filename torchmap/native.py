@@ -1,17 +1,25 @@
-"""A compiled two-state forward-backward pass: one fused loop per cell (issue 13, E-step speed).
+"""A compiled two-state forward-backward pass: four cells per vector (issue 13, E-step speed).
 
 The torch recursions in :mod:`torchmap.hmm` make about twenty passes over (N,)-sized tensors
 per time step (each ``logaddexp`` is several kernels), so at 10^5-10^6 cells the E-step runs
-at tens of times the cost of reading its input once. Here each cell's chain is one C loop over
-time with everything in registers and the forward messages in a per-thread buffer:
+at tens of times the cost of reading its input once. Here the chains run in one C loop over
+time, four cells to a vector, with the forward messages in a per-thread buffer:
 
-- the recursions are the scaled (Rabiner) form in probability space: emissions are divided
-  by the larger of the two states (one ``exp`` per step), every forward message is normalised
-  and its normaliser's log accumulated, and the backward pass reuses the same normalisers.
-  This is the same quantity as the log-space recursions, to round-off;
+- the input is :class:`torchmap.hmm.ScaledEmission`: one signed likelihood ratio per
+  cell-step (which state is likelier, and by how much), so a step costs no ``exp``;
+- the recursions are in probability space without per-step normalisation: a message is
+  multiplied by 2^300 when it falls below 2^-300 (exact, counted for the log-likelihood), and
+  each step's four xi terms are normalised by their own sum, which is p(y) times that step's
+  scale factors. No ``exp``, ``log``, division or data-dependent branch sits on a chain, and
+  four independent chains share each instruction (AVX2 where the CPU has it, picked at run
+  time; SSE2 otherwise). This is the same quantity as the log-space recursions, to round-off;
 - arithmetic is double precision whatever the input dtype (float32 inputs get float64
   accumulation and float32 outputs);
 - cells are split over OpenMP threads (``torch.get_num_threads()`` of them).
+
+Log-emission pairs (:func:`forward_backward`) are scaled block by block on the way in.
+Earlier versions normalised every step and branched on the likelier state per step: 4 to 8
+times slower (``python -m torchmap.bench --sections estep``).
 
 The C source is compiled once per machine with the system C compiler (``cc``/``gcc``,
 ``-O3 -fopenmp``, under a second) into ``$TORCHMAP_CACHE`` (default
@@ -33,59 +41,139 @@ from pathlib import Path
 
 import torch
 
-__all__ = ["available", "forward_backward", "status"]
+__all__ = ["available", "forward_backward", "forward_backward_scaled", "status"]
 
 _SRC = r"""
 #include <math.h>
 #include <stdlib.h>
 #include <stdint.h>
 
-#define FB(NAME, S)                                                                              \
-void NAME(const S* e, const S* lA, const S* lp, S* gam, S* xi, S* ll,                             \
+#if defined(__x86_64__) && (defined(__GNUC__) || defined(__clang__))
+#define TM_AVX2 __attribute__((target("avx2,fma")))
+static int tm_has_avx2(void) { __builtin_cpu_init(); return __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma"); }
+#else
+#define TM_AVX2
+static int tm_has_avx2(void) { return 0; }
+#endif
+
+/* The forward-backward pass on scaled emissions (hmm.ScaledEmission): one number per step, */
+/* r >= +0: q_occ = 1, q_free = r; r <= -0 (sign bit set): q_occ = -r, q_free = 1.          */
+/* - no exp, log, division or branch on the recursions' dependency chains: the messages are */
+/*   not normalised per step but multiplied by 2^300 when they fall below 2^-300 (exact;     */
+/*   counted for the likelihood), and each step's xi terms are normalised by their own sum   */
+/*   (p(y) times that step's scale factors, so no scale needs to be remembered);             */
+/* - four cells per vector (GCC/Clang vector extensions, AVX2 where the CPU has it, chosen   */
+/*   at run time), so the four chains run side by side.                                      */
+/* ll excludes the emissions' log_scale, which the caller adds.                              */
+typedef double tm_v4 __attribute__((vector_size(32)));
+typedef int64_t tm_v4i __attribute__((vector_size(32)));
+#define TM_TINY 0x1p-300
+#define TM_LIFT 0x1p300
+/* blend: where mask (all ones) take A else B, bitwise, exact */
+#define TM_SEL(M, A, B) ((tm_v4)(((M) & (tm_v4i)(A)) | (~(M) & (tm_v4i)(B))))
+/* (q_occ, q_free) of four ratios: m = sign-bit mask, a = |v| */
+#define TM_Q(V, Q0, Q1) do { const tm_v4i b_ = (tm_v4i)(V); const tm_v4i m_ = b_ >> 63;           \
+    const tm_v4 a_ = (tm_v4)(b_ & (tm_v4i){INT64_MAX, INT64_MAX, INT64_MAX, INT64_MAX});          \
+    const tm_v4 one_ = {1.0, 1.0, 1.0, 1.0}; Q0 = TM_SEL(m_, a_, one_); Q1 = TM_SEL(m_, one_, a_); } while (0)
+
+#define FBR_V4(NAME, R, S, ATTR)                                                                 \
+ATTR static void NAME(const R* r, const S* lA, const S* lp, S* gam, S* xi, S* ll,                 \
+                      int64_t n0, int64_t T, int full, tm_v4* a0, tm_v4* a1) {                     \
+  const R *r0 = r + n0 * T, *r1 = r0 + T, *r2 = r1 + T, *r3 = r2 + T;                             \
+  const tm_v4 one = {1.0, 1.0, 1.0, 1.0}, tiny = {TM_TINY, TM_TINY, TM_TINY, TM_TINY};             \
+  const tm_v4 lift = {TM_LIFT, TM_LIFT, TM_LIFT, TM_LIFT};                                         \
+  tm_v4 A00, A01, A10, A11, x0, x1, q0, q1;                                                        \
+  for (int k = 0; k < 4; ++k) {                                                                   \
+    const int64_t n = n0 + k;                                                                     \
+    A00[k] = exp((double)lA[n * 4]); A01[k] = exp((double)lA[n * 4 + 1]);                         \
+    A10[k] = exp((double)lA[n * 4 + 2]); A11[k] = exp((double)lA[n * 4 + 3]);                     \
+    x0[k] = exp((double)lp[n * 2]); x1[k] = exp((double)lp[n * 2 + 1]);                           \
+  }                                                                                               \
+  tm_v4i cnt = {0, 0, 0, 0};                                                                      \
+  TM_Q(((tm_v4){r0[0], r1[0], r2[0], r3[0]}), q0, q1);                                            \
+  x0 *= q0; x1 *= q1;                                                                             \
+  for (int64_t t = 0;;) {                                                                         \
+    const tm_v4i low = (x0 + x1) < tiny;                                                          \
+    const tm_v4 f = TM_SEL(low, lift, one);                                                       \
+    cnt -= low; x0 *= f; x1 *= f;                                                                 \
+    a0[t] = x0; a1[t] = x1;                                                                       \
+    if (++t == T) break;                                                                          \
+    TM_Q(((tm_v4){r0[t], r1[t], r2[t], r3[t]}), q0, q1);                                          \
+    const tm_v4 y0 = (x0 * A00 + x1 * A10) * q0, y1 = (x0 * A01 + x1 * A11) * q1;                 \
+    x0 = y0; x1 = y1;                                                                             \
+  }                                                                                               \
+  for (int k = 0; k < 4; ++k)                                                                     \
+    ll[n0 + k] = (S)(log(x0[k] + x1[k]) - (double)cnt[k] * (300.0 * 0.69314718055994530942));     \
+  tm_v4 b0 = one, b1 = one, X00 = one - one, X01 = X00, X10 = X00, X11 = X00;                     \
+  for (int64_t t = T - 1; t >= 1; --t) {                                                          \
+    if (full) {                                                                                   \
+      const tm_v4 g0 = a0[t] * b0, g = g0 / (g0 + a1[t] * b1);                                    \
+      for (int k = 0; k < 4; ++k) gam[(n0 + k) * T + t] = (S)g[k];                                \
+    }                                                                                             \
+    TM_Q(((tm_v4){r0[t], r1[t], r2[t], r3[t]}), q0, q1);                                          \
+    const tm_v4 u0 = q0 * b0, u1 = q1 * b1, f0 = a0[t - 1], f1 = a1[t - 1];                       \
+    const tm_v4 t00 = f0 * A00 * u0, t01 = f0 * A01 * u1, t10 = f1 * A10 * u0, t11 = f1 * A11 * u1; \
+    const tm_v4 iz = one / ((t00 + t01) + (t10 + t11));                                           \
+    X00 += t00 * iz; X01 += t01 * iz; X10 += t10 * iz; X11 += t11 * iz;                           \
+    const tm_v4 c0 = A00 * u0 + A01 * u1, c1 = A10 * u0 + A11 * u1;                               \
+    const tm_v4 f = TM_SEL(TM_SEL(c0 > c1, c0, c1) < tiny, lift, one);                            \
+    b0 = c0 * f; b1 = c1 * f;                                                                     \
+  }                                                                                               \
+  const tm_v4 g0 = a0[0] * b0, g = g0 / (g0 + a1[0] * b1);                                        \
+  for (int k = 0; k < 4; ++k) {                                                                   \
+    const int64_t n = n0 + k;                                                                     \
+    gam[full ? n * T : n] = (S)g[k];                                                              \
+    xi[n * 4] = (S)X00[k]; xi[n * 4 + 1] = (S)X01[k]; xi[n * 4 + 2] = (S)X10[k]; xi[n * 4 + 3] = (S)X11[k]; \
+  }                                                                                               \
+}
+
+/* Cells not a multiple of four: copied into a padded block of four (the padding repeats the */
+/* last cell) and run through the same code.                                                 */
+#define FBR(NAME, R, S)                                                                          \
+FBR_V4(NAME##_v4, R, S, )                                                                         \
+FBR_V4(NAME##_v4avx2, R, S, TM_AVX2)                                                              \
+void NAME(const R* r, const S* lA, const S* lp, S* gam, S* xi, S* ll,                             \
           int64_t N, int64_t T, int full, int nthreads) {                                         \
+  const int64_t nb = (N + 3) / 4;                                                                 \
+  const int avx2 = tm_has_avx2();                                                                 \
   _Pragma("omp parallel num_threads(nthreads)")                                                   \
   {                                                                                               \
-    double* buf = (double*)malloc(sizeof(double) * 5 * (size_t)T);                               \
-    double *a0 = buf, *a1 = buf + T, *c = buf + 2 * T, *q0 = buf + 3 * T, *q1 = buf + 4 * T;      \
+    tm_v4* buf = (tm_v4*)aligned_alloc(32, sizeof(tm_v4) * 2 * (size_t)T);                        \
     _Pragma("omp for schedule(static)")                                                           \
-    for (int64_t n = 0; n < N; ++n) {                                                             \
-      const S* en = e + n * T * 2;                                                                \
-      const double A00 = exp((double)lA[n * 4]), A01 = exp((double)lA[n * 4 + 1]);                \
-      const double A10 = exp((double)lA[n * 4 + 2]), A11 = exp((double)lA[n * 4 + 3]);            \
-      double logc = 0.0;                                                                          \
-      for (int64_t t = 0; t < T; ++t) {                                                           \
-        const double e0 = en[2 * t], e1 = en[2 * t + 1];                                          \
-        if (e0 >= e1) { q0[t] = 1.0; q1[t] = exp(e1 - e0); logc += e0; }                          \
-        else { q1[t] = 1.0; q0[t] = exp(e0 - e1); logc += e1; }                                   \
+    for (int64_t b = 0; b < nb; ++b) {                                                            \
+      if (4 * b + 4 <= N) {                                                                       \
+        if (avx2) NAME##_v4avx2(r, lA, lp, gam, xi, ll, 4 * b, T, full, buf, buf + T);            \
+        else NAME##_v4(r, lA, lp, gam, xi, ll, 4 * b, T, full, buf, buf + T);                     \
+      } else {                                                                                    \
+        R* pr = (R*)malloc(sizeof(R) * 4 * (size_t)T);                                            \
+        S pA[16], pp[8], pg_small[4], pxi[16], pll[4];                                            \
+        S* pg = full ? (S*)malloc(sizeof(S) * 4 * (size_t)T) : pg_small;                          \
+        for (int k = 0; k < 4; ++k) {                                                             \
+          const int64_t n = (4 * b + k < N) ? 4 * b + k : N - 1;                                  \
+          for (int64_t t = 0; t < T; ++t) pr[k * T + t] = r[n * T + t];                           \
+          for (int j = 0; j < 4; ++j) pA[k * 4 + j] = lA[n * 4 + j];                              \
+          pp[k * 2] = lp[n * 2]; pp[k * 2 + 1] = lp[n * 2 + 1];                                   \
+        }                                                                                         \
+        NAME##_v4(pr, pA, pp, pg, pxi, pll, 0, T, full, buf, buf + T);                            \
+        for (int64_t n = 4 * b; n < N; ++n) {                                                     \
+          const int k = (int)(n - 4 * b);                                                         \
+          if (full) for (int64_t t = 0; t < T; ++t) gam[n * T + t] = pg[k * T + t];               \
+          else gam[n] = pg[k];                                                                    \
+          for (int j = 0; j < 4; ++j) xi[n * 4 + j] = pxi[k * 4 + j];                             \
+          ll[n] = pll[k];                                                                         \
+        }                                                                                         \
+        if (full) free(pg);                                                                       \
+        free(pr);                                                                                 \
       }                                                                                           \
-      double x0 = exp((double)lp[n * 2]) * q0[0], x1 = exp((double)lp[n * 2 + 1]) * q1[0];        \
-      double s = x0 + x1;                                                                         \
-      c[0] = s; a0[0] = x0 / s; a1[0] = x1 / s; logc += log(s);                                  \
-      for (int64_t t = 1; t < T; ++t) {                                                           \
-        x0 = (a0[t - 1] * A00 + a1[t - 1] * A10) * q0[t];                                         \
-        x1 = (a0[t - 1] * A01 + a1[t - 1] * A11) * q1[t];                                         \
-        s = x0 + x1;                                                                              \
-        c[t] = s; a0[t] = x0 / s; a1[t] = x1 / s; logc += log(s);                                \
-      }                                                                                           \
-      double b0 = 1.0, b1 = 1.0, x00 = 0.0, x01 = 0.0, x10 = 0.0, x11 = 0.0;                      \
-      for (int64_t t = T - 1; t >= 1; --t) {                                                      \
-        if (full) { const double g0 = a0[t] * b0, g1 = a1[t] * b1; gam[n * T + t] = (S)(g0 / (g0 + g1)); } \
-        const double u0 = q0[t] * b0 / c[t], u1 = q1[t] * b1 / c[t];                              \
-        x00 += a0[t - 1] * A00 * u0; x01 += a0[t - 1] * A01 * u1;                                 \
-        x10 += a1[t - 1] * A10 * u0; x11 += a1[t - 1] * A11 * u1;                                 \
-        b0 = A00 * u0 + A01 * u1; b1 = A10 * u0 + A11 * u1;                                       \
-      }                                                                                           \
-      const double g0 = a0[0] * b0, g1 = a1[0] * b1;                                              \
-      gam[full ? n * T : n] = (S)(g0 / (g0 + g1));                                                \
-      xi[n * 4] = (S)x00; xi[n * 4 + 1] = (S)x01; xi[n * 4 + 2] = (S)x10; xi[n * 4 + 3] = (S)x11; \
-      ll[n] = (S)logc;                                                                            \
     }                                                                                             \
     free(buf);                                                                                    \
   }                                                                                               \
 }
 
-FB(torchmap_fb_f64, double)
-FB(torchmap_fb_f32, float)
+FBR(torchmap_fbr_r64_s64, double, double)
+FBR(torchmap_fbr_r32_s64, float, double)
+FBR(torchmap_fbr_r64_s32, double, float)
+FBR(torchmap_fbr_r32_s32, float, float)
 """
 
 _lock = threading.Lock()
@@ -114,7 +202,7 @@ def _build() -> ctypes.CDLL | None:
                 src = Path(tmp) / "fb.c"
                 src.write_text(_SRC)
                 out = Path(tmp) / "fb.so"
-                subprocess.run([cc, "-O3", "-fopenmp", "-fPIC", "-shared", "-std=c99", str(src), "-o", str(out), "-lm"],
+                subprocess.run([cc, "-O3", "-fopenmp", "-fPIC", "-shared", "-std=gnu11", str(src), "-o", str(out), "-lm"],
                                check=True, capture_output=True, timeout=120)
                 os.replace(out, target)  # atomic: a concurrent build loses nothing
         except (OSError, subprocess.SubprocessError) as err:
@@ -126,7 +214,7 @@ def _build() -> ctypes.CDLL | None:
         _state["why"] = f"loading {target} failed: {err}"
         return None
     p, i64, i32 = ctypes.c_void_p, ctypes.c_int64, ctypes.c_int
-    for name in ("torchmap_fb_f64", "torchmap_fb_f32"):
+    for name in ("torchmap_fbr_r64_s64", "torchmap_fbr_r32_s64", "torchmap_fbr_r64_s32", "torchmap_fbr_r32_s32"):
         fn = getattr(lib, name)
         fn.argtypes = [p, p, p, p, p, p, i64, i64, i32, i32]
         fn.restype = None
@@ -152,9 +240,16 @@ def status() -> str:
     return _state.get("why", "")
 
 
+#: Cells per block when :func:`forward_backward` scales log-emission pairs for the kernel.
+_PAIR_BLOCK = 1 << 15
+
+
 def forward_backward(log_emission: torch.Tensor, log_transition: torch.Tensor, log_initial: torch.Tensor,
                      full_gamma: bool) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """The compiled E-step on CPU float32/float64 tensors (no autograd).
+    """The compiled E-step on log-emission pairs (CPU float32/float64 tensors, no autograd).
+
+    Blocks of cells are turned into scaled emissions (``hmm.scale_emission``, in float64) and
+    run through :func:`forward_backward_scaled`; the extra memory is one block's.
 
     Args:
         log_emission: (N, T, 2); log_transition: (N, 2, 2) rows = from-state; log_initial: (N, 2)
@@ -163,19 +258,59 @@ def forward_backward(log_emission: torch.Tensor, log_transition: torch.Tensor, l
         (gamma_occ (N, T) or (N, 1), xi (N, 2, 2), log_likelihood (N,)) in the input dtype
     Raises:
         RuntimeError: the kernel is not available (check :func:`available` first).
+        ValueError: a step where both states have log emission -inf.
+    """
+    from torchmap.hmm import scale_emission
+
+    if _library() is None:
+        raise RuntimeError(f"the compiled forward-backward is not available: {status()}")
+    dtype = log_emission.dtype
+    N, T = int(log_emission.shape[0]), int(log_emission.shape[1])
+    gam = torch.empty((N, T if full_gamma else 1), dtype=dtype)
+    xi = torch.empty((N, 2, 2), dtype=dtype)
+    ll = torch.empty((N,), dtype=dtype)
+    A = log_transition.to(dtype)
+    p = log_initial.to(dtype)
+    for i in range(0, N, _PAIR_BLOCK):
+        j = min(N, i + _PAIR_BLOCK)
+        se = scale_emission(log_emission[i:j].to(torch.float64))
+        g, x, lb = forward_backward_scaled(se.ratio, A[i:j].double(), p[i:j].double(), full_gamma)
+        gam[i:j], xi[i:j], ll[i:j] = g, x, lb + se.log_scale
+    return gam, xi, ll
+
+
+def forward_backward_scaled(ratio: torch.Tensor, log_transition: torch.Tensor, log_initial: torch.Tensor,
+                            full_gamma: bool) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The compiled E-step on scaled emissions (``hmm.ScaledEmission.ratio``), no autograd.
+
+    Reads one number per cell-step (4 or 8 bytes, against 16 or 32 for the log-emission pairs)
+    and evaluates no ``exp`` or ``log`` per step; arithmetic in float64.
+
+    Args:
+        ratio: (N, T) float32 or float64 signed likelihood ratios (see ``hmm.ScaledEmission``)
+        log_transition: (N, 2, 2) rows = from-state; log_initial: (N, 2); both float32 or
+            float64, which is the outputs' dtype
+        full_gamma: gamma for every t or for t = 0 only
+    Returns:
+        (gamma_occ (N, T) or (N, 1), xi (N, 2, 2), log-likelihood *without* the emissions'
+        log_scale (N,)) in the dtype of ``log_transition``
+    Raises:
+        RuntimeError: the kernel is not available (check :func:`available` first).
     """
     lib = _library()
     if lib is None:
         raise RuntimeError(f"the compiled forward-backward is not available: {status()}")
-    e = log_emission.contiguous()
-    dtype = e.dtype
+    r = ratio.contiguous()
+    if r.dtype not in (torch.float32, torch.float64):
+        raise TypeError(f"ratio must be float32 or float64, got {r.dtype}")
+    dtype = log_transition.dtype if log_transition.dtype in (torch.float32, torch.float64) else torch.float64
     A = log_transition.to(dtype).contiguous()
     p = log_initial.to(dtype).contiguous()
-    N, T = int(e.shape[0]), int(e.shape[1])
+    N, T = int(r.shape[0]), int(r.shape[1])
     gam = torch.empty((N, T if full_gamma else 1), dtype=dtype)
     xi = torch.empty((N, 2, 2), dtype=dtype)
     ll = torch.empty((N,), dtype=dtype)
-    fn = lib.torchmap_fb_f64 if dtype == torch.float64 else lib.torchmap_fb_f32
-    fn(e.data_ptr(), A.data_ptr(), p.data_ptr(), gam.data_ptr(), xi.data_ptr(), ll.data_ptr(), N, T, int(full_gamma),
-       max(1, torch.get_num_threads()))
+    name = f"torchmap_fbr_r{64 if r.dtype == torch.float64 else 32}_s{64 if dtype == torch.float64 else 32}"
+    getattr(lib, name)(r.data_ptr(), A.data_ptr(), p.data_ptr(), gam.data_ptr(), xi.data_ptr(), ll.data_ptr(), N, T,
+                       int(full_gamma), max(1, torch.get_num_threads()))
     return gam, xi, ll

@@ -109,6 +109,12 @@ def roundoff(p: Problem) -> float:
 # --------------------------------------------------------------------------------------
 # The objective (shared by "em", "map" and the tests)
 # --------------------------------------------------------------------------------------
+def scaled_emission(emission) -> hmm.ScaledEmission:
+    """The emission model's ``scaled()`` form, or one built from its ``log_emission()``."""
+    scaled = getattr(emission, "scaled", None)
+    return scaled() if scaled is not None else hmm.scale_emission(emission.log_emission())
+
+
 def map_objective(
     log_emission: torch.Tensor,
     logit_a11: torch.Tensor,
@@ -121,7 +127,8 @@ def map_objective(
     Differentiable (forward algorithm only, ``hmm.log_likelihood``).
 
     Args:
-        log_emission: (n, T, 2) normalised log emissions of the observed cells
+        log_emission: (n, T, 2) log emissions of the observed cells, or their
+            ``hmm.ScaledEmission``
         logit_a11, logit_a22: (n,) logits at the observed cells (= mean + K^(1/2) w there)
         logit_rho: (n,) logit of p(m_0 = occupied)
         w: (2, n_w) whitened parameters of both fields

@@ -57,7 +57,7 @@ from torchmap import hmm
 from torchmap.monitor import ConvergenceMonitor
 from torchmap.solvers.base import (
     MAX_LOGIT, Problem, Solution, check_state, checkpoint_state, field_logits, initial_w, log_rho_from_gamma,
-    pop_options, progress_bar, roundoff, warm_log_rho,
+    pop_options, progress_bar, roundoff, scaled_emission, warm_log_rho,
 )
 
 __all__ = ["solve_em", "ACCELERATIONS"]
@@ -205,7 +205,7 @@ def solve_em(p: Problem) -> Solution:
         with torch.no_grad():
             l_obs = field_logits(p, pt.w)[:, p.obs_pos]  # (2, n_obs)
             fb = hmm.forward_backward(
-                em.log_emission(), hmm.log_transition_from_logits(l_obs[0], l_obs[1]), pt.log_rho,
+                scaled_emission(em), hmm.log_transition_from_logits(l_obs[0], l_obs[1]), pt.log_rho,
                 full_gamma=em.learned,
             )
             objective = fb.log_likelihood.sum() + em.log_prior() - 0.5 * (pt.w * pt.w).sum()

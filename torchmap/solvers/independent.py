@@ -9,7 +9,7 @@ import torch
 from torchmap import hmm
 from torchmap.monitor import ConvergenceMonitor
 from torchmap.solvers.base import (
-    MAX_LOGIT, Problem, Solution, log_rho_from_gamma, pop_options, progress_bar, roundoff,
+    MAX_LOGIT, Problem, Solution, log_rho_from_gamma, pop_options, progress_bar, roundoff, scaled_emission,
 )
 
 __all__ = ["solve_independent"]
@@ -39,7 +39,7 @@ def solve_independent(p: Problem) -> Solution:
     monitor = ConvergenceMonitor(tol=tol, max_iter=max_iter, name="log_likelihood", roundoff_rtol=roundoff(p))
     bar = progress_bar(p, max_iter, "independent EM")
     while True:
-        fb = hmm.forward_backward(em.log_emission(), hmm.log_transition_from_logits(l11, l22), log_rho,
+        fb = hmm.forward_backward(scaled_emission(em), hmm.log_transition_from_logits(l11, l22), log_rho,
                                   full_gamma=em.learned)
         converged = monitor.report(fb.log_likelihood.sum() + em.log_prior())
         if bar is not None:

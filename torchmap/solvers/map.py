@@ -15,7 +15,7 @@ from torchmap import hmm
 from torchmap.monitor import ConvergenceMonitor
 from torchmap.solvers.base import (
     MAX_LOGIT, Problem, Solution, check_state, checkpoint_state, field_logits, initial_w, log_initial,
-    log_rho_from_gamma, map_objective, pop_options, progress_bar, roundoff, warm_log_rho,
+    log_rho_from_gamma, map_objective, pop_options, progress_bar, roundoff, scaled_emission, warm_log_rho,
 )
 
 __all__ = ["solve_map"]
@@ -34,6 +34,9 @@ DEFAULT_TOL = 1e-8
 #: standard deviations per parameter (root mean square), and the remaining gain of F at
 #: n * 1e-6 / 2 nats. A flat stretch of F alone (relative change < tol) is not convergence.
 DEFAULT_GTOL = 1e-3
+#: LBFGS curvature pairs kept: each pair is two vectors of (2 n_points + n_observed) numbers,
+#: so at 10^6 cells 30 pairs hold 1.3 GB (option ``history_size``).
+DEFAULT_HISTORY = 30
 
 
 def solve_map(p: Problem) -> Solution:
@@ -59,11 +62,16 @@ def solve_map(p: Problem) -> Solution:
         emission_every (int, 10): LBFGS iterations between emission updates.
         gtol (float or None, ``DEFAULT_GTOL``): RMS gradient bound of convergence; None = the
             relative change alone (the rule before issue 13).
+        history_size (int, ``DEFAULT_HISTORY``): LBFGS curvature pairs kept (memory: two
+            parameter-sized vectors each).
     """
-    opts = pop_options(p.options, {"emission_every": 10, "gtol": DEFAULT_GTOL}, "map")
+    opts = pop_options(p.options, {"emission_every": 10, "gtol": DEFAULT_GTOL, "history_size": DEFAULT_HISTORY}, "map")
     every = int(opts["emission_every"])
     if every < 1:
         raise ValueError(f"options['emission_every'] must be >= 1, got {every}")
+    history = opts["history_size"]
+    if isinstance(history, bool) or not isinstance(history, int) or history < 1:
+        raise ValueError(f"options['history_size'] must be an int >= 1, got {history!r}")
     gtol = opts["gtol"]
     if gtol is not None and not (isinstance(gtol, (int, float)) and gtol >= 0 and math.isfinite(gtol)):
         raise ValueError(f"options['gtol'] must be None or a finite number >= 0, got {gtol!r}")
@@ -87,7 +95,9 @@ def solve_map(p: Problem) -> Solution:
         monitor.tol, monitor.max_iter, monitor.gtol = tol, max_iter, gtol
 
     x = torch.cat([w.reshape(-1), logit_rho]).detach().requires_grad_(True)
-    log_em = em.log_emission()
+    # The compiled E-step's compact form (one ratio per cell-step, no exp per step): built
+    # once per emission, read at every evaluation.
+    log_em = scaled_emission(em)
 
     def parts(x_):
         w_ = x_[: 2 * n_w].reshape(2, n_w)
@@ -100,7 +110,7 @@ def solve_map(p: Problem) -> Solution:
 
     def new_optimiser():
         return torch.optim.LBFGS(
-            [x], lr=1.0, max_iter=1, max_eval=30, history_size=30, line_search_fn="strong_wolfe",
+            [x], lr=1.0, max_iter=1, max_eval=30, history_size=history, line_search_fn="strong_wolfe",
             tolerance_grad=1e-12, tolerance_change=1e-15,
         )
 
@@ -142,8 +152,9 @@ def solve_map(p: Problem) -> Solution:
             fb = hmm.forward_backward(log_em, hmm.log_transition_from_logits(l_[0], l_[1]), log_init)
             em.update(fb.gamma[..., 0])
             log_rho = log_rho_from_gamma(fb.gamma)
+            del fb  # the (n, T, 2) gamma: freed before the new emissions are built
             x[2 * n_w :] = (log_rho[:, 0] - log_rho[:, 1]).clamp(-MAX_LOGIT, MAX_LOGIT)
-        log_em = em.log_emission()
+        log_em = scaled_emission(em)
         opt = new_optimiser()
         cache.clear()  # the function changed
 
