@@ -6,8 +6,10 @@ matrix-free FFT prior ("fft"); its predictive variance is left out here (``varia
 and measured by ``python -m torchmap.bench --sections dense_vs_fft``. Peak memory is this
 process's own VmHWM; one torch thread.
 
-Usage: ``python scripts/fit_million.py [side] [--solver map] [--max-iter N] [--dtype float64]``
-(``--max-iter`` unset: the solver's default).
+Usage: ``python scripts/fit_million.py [side] [--solver map] [--max-iter N] [--dtype float64]
+[--history K] [--threads N]`` (``--max-iter`` / ``--history`` unset: the solver's defaults;
+``--history`` is the map solver's LBFGS ``history_size``; ``--threads``: torch and kernel threads,
+default 1).
 """
 
 import argparse
@@ -15,12 +17,10 @@ import time
 
 import torch
 
-torch.set_num_threads(1)
-
-from torchmap.bench import synthetic_problem  # noqa: E402
-from torchmap.estimate import fit_map  # noqa: E402
-from torchmap.fftprior import FFTGRFPrior  # noqa: E402
-from torchmap.grf import OUKernel  # noqa: E402
+from torchmap.bench import synthetic_problem
+from torchmap.estimate import fit_map
+from torchmap.fftprior import FFTGRFPrior
+from torchmap.grf import OUKernel
 
 
 def _hwm_gib() -> float:
@@ -33,7 +33,11 @@ ap.add_argument("--T", type=int, default=100, help="loops")
 ap.add_argument("--solver", default="map")
 ap.add_argument("--max-iter", type=int, default=None)
 ap.add_argument("--dtype", choices=("float64", "float32"), default="float64")
+ap.add_argument("--history", type=int, default=None, help="map solver: LBFGS history_size")
+ap.add_argument("--threads", type=int, default=1)
 a = ap.parse_args()
+torch.set_num_threads(a.threads)
+options = {} if a.history is None else {"history_size": a.history}
 dtype = getattr(torch, a.dtype)
 t0 = time.perf_counter()
 grid, log_odds, kw = synthetic_problem(a.side, a.side, a.T, seed=0)
@@ -42,11 +46,11 @@ hwm_problem = _hwm_gib()
 prior = FFTGRFPrior(grid, OUKernel(kw.get("lengthscale", 3.0), kw.get("variance", 25.0)), 0.0, variance_samples=0,
                     dtype=dtype)
 t0 = time.perf_counter()
-m = fit_map(log_odds, grid, solver=a.solver, prior=prior, max_iter=a.max_iter, dtype=dtype, **kw)
+m = fit_map(log_odds, grid, solver=a.solver, prior=prior, max_iter=a.max_iter, dtype=dtype, options=options, **kw)
 t_fit = time.perf_counter() - t0
 h = next(iter(m.history.values()))
 g = h.get("grad_norms") or [float("nan")]
 print(f"cells {grid.n_cells}, loops {log_odds.shape[0]}, observed {int(m.observed.sum())}, solver {a.solver}, "
-      f"{a.dtype}, iterations {m.meta['iterations']}, converged {m.meta['converged']}, final RMS gradient {g[-1]:.3g}")
+      f"{a.dtype}, {a.threads} thread(s), history {a.history or 'default'}, iterations {m.meta['iterations']}, converged {m.meta['converged']}, final RMS gradient {g[-1]:.3g}")
 print(f"problem generation {t_problem:.1f} s (peak {hwm_problem:.2f} GiB); fit_map {t_fit:.1f} s "
       f"({ {k: round(v, 1) for k, v in m.meta['timings'].items()} }); peak RSS {_hwm_gib():.2f} GiB")

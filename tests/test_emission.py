@@ -153,14 +153,16 @@ def test_two_emission_classes_are_learned_separately():
 # --------------------------------------------------------------------------------------
 # The objective never decreases
 # --------------------------------------------------------------------------------------
-@pytest.mark.parametrize("solver,max_iter", [("independent", 200), ("em", 40), ("map", 120)])
-def test_objective_history_never_decreases(solver, max_iter):
+@pytest.mark.parametrize("solver,max_iter,options", [("independent", 200, {}), ("em", 40, {}), ("map", 120, {}),
+                                                     ("map", 120, {"keep_curvature": False})])
+def test_objective_history_never_decreases(solver, max_iter, options):
     seed = 11
     ev, grid, *_ = simulate(seed, side=4, T=30)
     opts = {"prior_occ": (3.0, 2.0), "prior_free": (1.5, 20.0), "init": (0.6, 0.02)}  # informative Beta priors
     with warnings.catch_warnings():
         warnings.simplefilter("error", ObjectiveDecreaseWarning)
-        dm = fit_map(ev, grid, solver=solver, emission="learned", emission_options=opts, max_iter=max_iter, **MEANS)
+        dm = fit_map(ev, grid, solver=solver, emission="learned", emission_options=opts, max_iter=max_iter,
+                     options=options, **MEANS)
     hist = np.array(dm.history[solver]["history"])
     steps = np.diff(hist)
     print(f"seed {seed}, {solver}: {len(hist)} values, smallest step {steps.min():.3e}")
@@ -212,10 +214,12 @@ def test_em_optimum_is_a_fixed_point_of_both_blocks_and_map_agrees_there():
     torch.testing.assert_close(mp.logit_a22, em.logit_a22, rtol=0, atol=2e-3, msg=f"seed {seed}")
 
 
-def test_map_with_learned_emission_reaches_the_em_optimum():
+@pytest.mark.parametrize("keep_curvature", [True, False])  # LBFGS's pairs kept across emission updates, or restarted
+def test_map_with_learned_emission_reaches_the_em_optimum(keep_curvature):
     seed = 12
     ev, grid, em = _em_optimum(seed)
-    mp = fit_map(ev, grid, solver="map", emission="learned", max_iter=300, **MEANS)
+    mp = fit_map(ev, grid, solver="map", emission="learned", max_iter=300, options={"keep_curvature": keep_curvature},
+                 **MEANS)
     f_em, f_map = _objective(em), _objective(mp)
     assert abs(f_map - f_em) <= 1e-6 * abs(f_em), f"seed {seed}: F_em {f_em!r}, F_map {f_map!r}"
     torch.testing.assert_close(mp.logit_a11, em.logit_a11, rtol=0, atol=1e-2)

@@ -116,6 +116,19 @@ def test_map_converged_means_a_small_gradient():
     assert loose.history["map"]["grad_norms"][-1] > DEFAULT_GTOL >= strict.history["map"]["grad_norms"][-1]
 
 
+def test_map_history_size_is_validated_and_used():
+    pr = _small_problem()
+    for bad in (0, -3, 2.5, True, "30"):
+        with pytest.raises(ValueError, match="history_size"):
+            fit_map(pr.log_odds, pr.grid, solver="map", max_iter=3, options={"history_size": bad}, **pr.fit_kwargs())
+    # a one-pair memory is a worse quasi-Newton model: more iterations to the same optimum
+    short = fit_map(pr.log_odds, pr.grid, solver="map", max_iter=3000, options={"history_size": 1}, **pr.fit_kwargs())
+    full = fit_map(pr.log_odds, pr.grid, solver="map", max_iter=3000, **pr.fit_kwargs())
+    assert short.meta["converged"] and full.meta["converged"]
+    assert short.meta["iterations"] > full.meta["iterations"]
+    torch.testing.assert_close(short.logit_a11, full.logit_a11, rtol=0.0, atol=1e-2)
+
+
 def _rmse(est, truth, mask):
     return float(((est - truth)[mask] ** 2).mean().sqrt())
 

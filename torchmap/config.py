@@ -260,11 +260,13 @@ class FitConfig:
     # EM, whose rate is slow for the nearly uninformed a11 of free cells. "paper" reproduces
     # the paper's optimiser.
     solver: str = "map"  # "em", "map", "paper" or "independent"
-    max_iter: int = 0  # iteration cap; 0 = the solver's default (em 200, map 1000, paper 800 (paper), independent 200)
-    tol: float = -1.0  # relative objective change to stop; < 0 = the solver's default (em 1e-10, map 1e-12, paper 0)
+    max_iter: int = 0  # iteration cap; 0 = the solver's (map: map_max_iter; em 200, paper 800 (paper), independent 200)
+    tol: float = -1.0  # relative objective change to stop; < 0 = the solver's (map: map_tol; em 1e-10, paper 0)
     em_mstep_max_iter: int = 50  # LBFGS iterations per M-step of "em" (ours)
     map_max_iter: int = 150  # "map" with max_iter = 0: LBFGS iterations (ours; the classes settle well before)
     map_tol: float = 1e-8  # "map" with tol < 0: relative change of the log posterior to stop (ours)
+    map_history_size: int = 30  # "map": LBFGS curvature pairs (memory: 2 parameter vectors each) (ours)
+    map_keep_curvature: bool = False  # "map": keep LBFGS's pairs across emission updates (ours; README "Speed")
     paper_halt_at: float = 0.995  # "paper": a cell stops being searched when its a reaches this (paper)
     paper_fake_more_than: int = 95  # "paper": cells with more free observations than this ... (paper)
     paper_fake_n: int = 45  # ... get this many of them replaced by 'unknown' (paper)
@@ -557,6 +559,7 @@ def validate(cfg: Config) -> Config:
     need(finite(f.tol), "fit.tol", "a finite number (>= 0, or < 0 for the solver's default)")
     need(f.em_mstep_max_iter >= 1, "fit.em_mstep_max_iter", "an integer >= 1")
     need(f.map_max_iter >= 1, "fit.map_max_iter", "an integer >= 1")
+    need(f.map_history_size >= 1, "fit.map_history_size", "an integer >= 1")
     need(finite(f.map_tol) and f.map_tol >= 0, "fit.map_tol", "a finite number >= 0")
     need(0.5 < f.paper_halt_at <= 1, "fit.paper_halt_at", "a probability in (0.5, 1]")
     need(f.paper_fake_more_than >= 0, "fit.paper_fake_more_than", "a count >= 0")

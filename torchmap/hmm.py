@@ -11,6 +11,12 @@ which leaves the posterior unchanged, exactly as the paper's "emission = 1" (end
 The normalising constants cancel in gamma and xi; ``log_likelihood`` is therefore the
 likelihood of the normalised emissions, which differs from log p(O) by a constant that does
 not depend on the chain's parameters, so it can be maximised in their place.
+
+:class:`ScaledEmission` is the same emissions in the compact form the compiled E-step
+(:mod:`torchmap.native`) reads: one signed likelihood ratio per cell-step and one log scale
+per cell. A fit builds it once per emission model (:func:`scale_log_odds`,
+:func:`scale_emission`, or the model's ``scaled()``) and passes it to :func:`log_likelihood`
+and :func:`forward_backward` in place of the (..., T, 2) pairs.
 """
 
 from __future__ import annotations

@@ -109,6 +109,36 @@ def roundoff(p: Problem) -> float:
 # --------------------------------------------------------------------------------------
 # The objective (shared by "em", "map" and the tests)
 # --------------------------------------------------------------------------------------
+_TRIM: list = []
+
+
+def release_freed_memory() -> None:
+    """Give the pages of freed heap memory back to the OS (glibc ``malloc_trim``; else a no-op).
+
+    glibc serves parameter-sized temporaries (5-22 MB at 10^6 cells) from its heap once its
+    dynamic mmap threshold has grown past them, and keeps their pages after they are freed,
+    so the resident set of a long LBFGS run grows with fragments. Measured at 10^6 cells x
+    100 loops, 31 map-solver iterations: 4.42 GiB resident without trimming, 3.34 GiB with one
+    trim per iteration (the LBFGS history is 1.3 GB of it), in the same time (79 against
+    81 s); serving them by mmap instead (``MALLOC_MMAP_THRESHOLD_``) took 150 s.
+    """
+    if not _TRIM:
+        import ctypes
+        import ctypes.util
+
+        fn = None
+        try:
+            libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+            fn = getattr(libc, "malloc_trim", None)
+            if fn is not None:
+                fn.argtypes, fn.restype = [ctypes.c_size_t], ctypes.c_int
+        except OSError:
+            fn = None
+        _TRIM.append(fn)
+    if _TRIM[0] is not None:
+        _TRIM[0](0)
+
+
 def scaled_emission(emission) -> hmm.ScaledEmission:
     """The emission model's ``scaled()`` form, or one built from its ``log_emission()``."""
     scaled = getattr(emission, "scaled", None)

@@ -15,7 +15,8 @@ from torchmap import hmm
 from torchmap.monitor import ConvergenceMonitor
 from torchmap.solvers.base import (
     MAX_LOGIT, Problem, Solution, check_state, checkpoint_state, field_logits, initial_w, log_initial,
-    log_rho_from_gamma, map_objective, pop_options, progress_bar, roundoff, scaled_emission, warm_log_rho,
+    log_rho_from_gamma, map_objective, pop_options, progress_bar, release_freed_memory, roundoff, scaled_emission,
+    warm_log_rho,
 )
 
 __all__ = ["solve_map"]
@@ -37,6 +38,13 @@ DEFAULT_GTOL = 1e-3
 #: LBFGS curvature pairs kept: each pair is two vectors of (2 n_points + n_observed) numbers,
 #: so at 10^6 cells 30 pairs hold 1.3 GB (option ``history_size``).
 DEFAULT_HISTORY = 30
+#: Restart LBFGS after each emission update (False) or keep its curvature pairs (True). Keeping
+#: them is the better optimiser (on the paper run's evidence: converged in 642-692 iterations
+#: at a higher F, against not converged after 1000 with restarts) and the worse map: at 150
+#: iterations the default command's mean object recall fell on all four worlds (paper 0.790 ->
+#: 0.770, hall 0.693 -> 0.674, ell 0.706 -> 0.651, slant 0.677 -> 0.640), as it does when
+#: the fit is run to convergence. The early stop is a regulariser here (README "Speed").
+DEFAULT_KEEP_CURVATURE = False
 
 
 def solve_map(p: Problem) -> Solution:
@@ -49,9 +57,13 @@ def solve_map(p: Problem) -> Solution:
     ``emission_every`` LBFGS iterations one forward-backward pass gives the state posteriors
     and the emission takes its closed-form M-step, and rho its closed form gamma(0) (eq 62;
     LBFGS moves the rho logits, which go to +-inf for a cell whose first state is certain,
-    only slowly). Both are exact EM steps, so F cannot drop; LBFGS then restarts its curvature
-    history (the function changed). Convergence is accepted only when an emission update
-    right after LBFGS converged changes F by less than ``tol`` as well.
+    only slowly). Both are exact EM steps, so F cannot drop. By default LBFGS then restarts
+    (the function changed), so it never holds more than ``emission_every`` curvature pairs;
+    ``keep_curvature=True`` keeps them across the update (a few shared rates hardly change
+    the Hessian in (w, rho)) and drops only the pair that would straddle it: it converges
+    sooner and higher, and gives worse maps at the default cap (``DEFAULT_KEEP_CURVATURE``).
+    Convergence is accepted only when an emission update right after LBFGS converged changes
+    F by less than ``tol`` as well.
 
     Converged: the relative change of F below ``tol`` and the RMS gradient at most ``gtol``
     (``DEFAULT_GTOL``); the monitor keeps the RMS gradient of every iteration (``grad_norms``).
@@ -64,11 +76,15 @@ def solve_map(p: Problem) -> Solution:
             relative change alone (the rule before issue 13).
         history_size (int, ``DEFAULT_HISTORY``): LBFGS curvature pairs kept (memory: two
             parameter-sized vectors each).
+        keep_curvature (bool, ``DEFAULT_KEEP_CURVATURE``): keep LBFGS's pairs across
+            emission updates instead of restarting it.
     """
-    opts = pop_options(p.options, {"emission_every": 10, "gtol": DEFAULT_GTOL, "history_size": DEFAULT_HISTORY}, "map")
+    opts = pop_options(p.options, {"emission_every": 10, "gtol": DEFAULT_GTOL, "history_size": DEFAULT_HISTORY,
+                                        "keep_curvature": DEFAULT_KEEP_CURVATURE}, "map")
     every = int(opts["emission_every"])
     if every < 1:
         raise ValueError(f"options['emission_every'] must be >= 1, got {every}")
+    keep_curvature = bool(opts["keep_curvature"])
     history = opts["history_size"]
     if isinstance(history, bool) or not isinstance(history, int) or history < 1:
         raise ValueError(f"options['history_size'] must be an int >= 1, got {history!r}")
@@ -155,8 +171,17 @@ def solve_map(p: Problem) -> Solution:
             del fb  # the (n, T, 2) gamma: freed before the new emissions are built
             x[2 * n_w :] = (log_rho[:, 0] - log_rho[:, 1]).clamp(-MAX_LOGIT, MAX_LOGIT)
         log_em = scaled_emission(em)
-        opt = new_optimiser()
         cache.clear()  # the function changed
+        st = opt.state.get(x) if keep_curvature else None
+        if not st or st.get("prev_flat_grad") is None:
+            opt = new_optimiser()
+            return
+        # Keep LBFGS's curvature pairs: the Hessian in (w, rho) hardly changes when a few
+        # shared rates move. Only the pair that would straddle the change must go: LBFGS's
+        # next pair is y = grad(x) - prev_flat_grad; with prev_flat_grad = the new
+        # function's gradient at x, y = 0 and LBFGS skips it (y's <= 1e-10).
+        closure()  # F and its gradient at x, cached for the next step
+        st["prev_flat_grad"].copy_(cache["grad"].reshape(-1))
 
     since_update = 0
     while not monitor.stop:
@@ -165,6 +190,7 @@ def solve_map(p: Problem) -> Solution:
             since_update = 0
         opt.step(closure)  # one LBFGS iteration (direction + strong-Wolfe line search)
         since_update += 1
+        release_freed_memory()  # the line search's temporaries (README "Speed": peak memory)
         f, g = current()
         converged = monitor.report(f, grad_norm=g)
         if converged and em.learned and since_update > 1:
