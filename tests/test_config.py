@@ -162,6 +162,6 @@ def test_library_and_cli_share_their_defaults():
     assert sig["lengthscale"].default == cfg.prior.lengthscale and sig["variance"].default == cfg.prior.variance
     assert sig["init_a"].default == cfg.prior.init_a
     assert map_solver.DEFAULT_MAX_ITER == cfg.fit.map_max_iter and map_solver.DEFAULT_TOL == cfg.fit.map_tol
-    assert map_solver.DEFAULT_HISTORY == cfg.fit.map_history_size and map_solver.DEFAULT_KEEP_CURVATURE == cfg.fit.map_keep_curvature is False
+    assert cfg.fit.map_history_size == 0 and map_solver.auto_history(10**4) == map_solver.DEFAULT_HISTORY and map_solver.DEFAULT_KEEP_CURVATURE == cfg.fit.map_keep_curvature is False
     # "auto" is "learned" for evidence with counts, which every source of the CLI produces
     assert sig["emission"].default == "auto" and cfg.emission.model == "learned"

@@ -117,6 +117,14 @@ def test_map_converged_means_a_small_gradient():
 
 
 def test_map_history_size_is_validated_and_used():
+    from torchmap.solvers.map import DEFAULT_HISTORY, HISTORY_BUDGET_BYTES, MIN_HISTORY, auto_history
+
+    # None (the default): DEFAULT_HISTORY pairs unless they would pass the memory budget
+    assert auto_history(10**4) == DEFAULT_HISTORY == 30
+    assert auto_history(2_677_228) == 12  # 10^6 synthetic cells: 2 x 10^6 + 677,228 parameters
+    assert auto_history(10**9) == MIN_HISTORY
+    n = HISTORY_BUDGET_BYTES // (2 * 8 * 20)
+    assert auto_history(n) == 20 and 2 * 8 * n * auto_history(n) <= HISTORY_BUDGET_BYTES < 2 * 8 * n * 21
     pr = _small_problem()
     for bad in (0, -3, 2.5, True, "30"):
         with pytest.raises(ValueError, match="history_size"):

@@ -163,7 +163,7 @@ def fit_with_checkpoints(ctx: RunContext, evidence, *, prior=None, state_name: s
     elif f.solver == "paper":
         options.update(halt_at=f.paper_halt_at, fake_more_than=f.paper_fake_more_than, fake_n=f.paper_fake_n)
     elif f.solver == "map":
-        options.update(emission_every=cfg.emission.every, history_size=f.map_history_size,
+        options.update(emission_every=cfg.emission.every, history_size=f.map_history_size or None,
                        keep_curvature=f.map_keep_curvature)
     if max_iter is None:
         max_iter = f.max_iter or (f.map_max_iter if f.solver == "map" else None)  # None: the solver's default

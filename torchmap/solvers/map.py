@@ -35,9 +35,23 @@ DEFAULT_TOL = 1e-8
 #: standard deviations per parameter (root mean square), and the remaining gain of F at
 #: n * 1e-6 / 2 nats. A flat stretch of F alone (relative change < tol) is not convergence.
 DEFAULT_GTOL = 1e-3
-#: LBFGS curvature pairs kept: each pair is two vectors of (2 n_points + n_observed) numbers,
-#: so at 10^6 cells 30 pairs hold 1.3 GB (option ``history_size``).
+#: LBFGS curvature pairs kept (option ``history_size``; None = this many, fewer where they
+#: would hold more than ``HISTORY_BUDGET_BYTES``). Each pair is two vectors of
+#: (2 n_points + n_observed) numbers: at 10^6 cells 30 pairs hold 1.3 GB.
 DEFAULT_HISTORY = 30
+#: Memory for the LBFGS pairs when ``history_size`` is None: 30 pairs up to about 4 x 10^5
+#: cells (2.7 parameters per cell), 12 at 10^6 (issue 13's target there: 4 GiB in all).
+#: With a learned emission and the default restarts, LBFGS never holds more than
+#: ``emission_every`` (10) pairs anyway.
+HISTORY_BUDGET_BYTES = 512 * 2**20
+#: The fewest pairs the budget rule gives.
+MIN_HISTORY = 3
+
+
+def auto_history(n_params: int, itemsize: int = 8) -> int:
+    """LBFGS pairs for ``n_params`` parameters: ``DEFAULT_HISTORY`` within ``HISTORY_BUDGET_BYTES``."""
+    pair_bytes = 2 * max(int(n_params), 1) * int(itemsize)
+    return int(min(DEFAULT_HISTORY, max(MIN_HISTORY, HISTORY_BUDGET_BYTES // pair_bytes)))
 #: Restart LBFGS after each emission update (False) or keep its curvature pairs (True). Keeping
 #: them is the better optimiser (on the paper run's evidence: converged in 642-692 iterations
 #: at a higher F, against not converged after 1000 with restarts) and the worse map: at 150
@@ -45,6 +59,10 @@ DEFAULT_HISTORY = 30
 #: 0.770, hall 0.693 -> 0.674, ell 0.706 -> 0.651, slant 0.677 -> 0.640), as it does when
 #: the fit is run to convergence. The early stop is a regulariser here (README "Speed").
 DEFAULT_KEEP_CURVATURE = False
+#: LBFGS iterations between returns of freed heap pages to the OS (``release_freed_memory``):
+#: every iteration re-faults the ~0.6 GB of temporaries an iteration allocates at 10^6 cells
+#: (measured +61 s of system time over 150 iterations), never lets glibc's fragments grow.
+TRIM_EVERY = 10
 
 
 def solve_map(p: Problem) -> Solution:
@@ -74,20 +92,21 @@ def solve_map(p: Problem) -> Solution:
         emission_every (int, 10): LBFGS iterations between emission updates.
         gtol (float or None, ``DEFAULT_GTOL``): RMS gradient bound of convergence; None = the
             relative change alone (the rule before issue 13).
-        history_size (int, ``DEFAULT_HISTORY``): LBFGS curvature pairs kept (memory: two
-            parameter-sized vectors each).
+        history_size (int or None): LBFGS curvature pairs kept (memory: two parameter-sized
+            vectors each); None = :func:`auto_history` (``DEFAULT_HISTORY`` within
+            ``HISTORY_BUDGET_BYTES``).
         keep_curvature (bool, ``DEFAULT_KEEP_CURVATURE``): keep LBFGS's pairs across
             emission updates instead of restarting it.
     """
-    opts = pop_options(p.options, {"emission_every": 10, "gtol": DEFAULT_GTOL, "history_size": DEFAULT_HISTORY,
+    opts = pop_options(p.options, {"emission_every": 10, "gtol": DEFAULT_GTOL, "history_size": None,
                                         "keep_curvature": DEFAULT_KEEP_CURVATURE}, "map")
     every = int(opts["emission_every"])
     if every < 1:
         raise ValueError(f"options['emission_every'] must be >= 1, got {every}")
     keep_curvature = bool(opts["keep_curvature"])
     history = opts["history_size"]
-    if isinstance(history, bool) or not isinstance(history, int) or history < 1:
-        raise ValueError(f"options['history_size'] must be an int >= 1, got {history!r}")
+    if history is not None and (isinstance(history, bool) or not isinstance(history, int) or history < 1):
+        raise ValueError(f"options['history_size'] must be None or an int >= 1, got {history!r}")
     gtol = opts["gtol"]
     if gtol is not None and not (isinstance(gtol, (int, float)) and gtol >= 0 and math.isfinite(gtol)):
         raise ValueError(f"options['gtol'] must be None or a finite number >= 0, got {gtol!r}")
@@ -111,6 +130,8 @@ def solve_map(p: Problem) -> Solution:
         monitor.tol, monitor.max_iter, monitor.gtol = tol, max_iter, gtol
 
     x = torch.cat([w.reshape(-1), logit_rho]).detach().requires_grad_(True)
+    if history is None:
+        history = auto_history(x.numel(), x.element_size())
     # The compiled E-step's compact form (one ratio per cell-step, no exp per step): built
     # once per emission, read at every evaluation.
     log_em = scaled_emission(em)
@@ -190,7 +211,8 @@ def solve_map(p: Problem) -> Solution:
             since_update = 0
         opt.step(closure)  # one LBFGS iteration (direction + strong-Wolfe line search)
         since_update += 1
-        release_freed_memory()  # the line search's temporaries (README "Speed": peak memory)
+        if monitor.iter % TRIM_EVERY == 0:
+            release_freed_memory()  # the line searches' temporaries (README "Speed": peak memory)
         f, g = current()
         converged = monitor.report(f, grad_norm=g)
         if converged and em.learned and since_update > 1:
