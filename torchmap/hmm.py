@@ -160,6 +160,16 @@ def scale_emission(log_emission: torch.Tensor, *, dtype: torch.dtype | None = No
     le = torch.as_tensor(log_emission)
     if le.ndim < 2 or le.shape[-1] != 2:
         raise ValueError(f"log_emission must have shape (..., T, 2), got {tuple(le.shape)}")
+    if _use_native(le) and le.numel() > 0:  # one pass of C; the same numbers as below
+        from torchmap import native
+
+        try:
+            ratio, scale = native.scale_pairs(le.reshape(-1, le.shape[-2], 2))
+        except ValueError:
+            ratio = None  # let the checks below say which
+        if ratio is not None:
+            out_dtype = le.dtype if dtype is None else dtype
+            return ScaledEmission(ratio.to(out_dtype).reshape(le.shape[:-1]), scale.to(le.dtype).reshape(le.shape[:-2]))
     if bool(torch.isnan(le).any()):
         raise ValueError("log_emission contains NaN")
     e0, e1 = le[..., 0], le[..., 1]

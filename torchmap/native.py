@@ -41,7 +41,7 @@ from pathlib import Path
 
 import torch
 
-__all__ = ["available", "forward_backward", "forward_backward_scaled", "status"]
+__all__ = ["available", "forward_backward", "forward_backward_scaled", "scale_pairs", "status"]
 
 _SRC = r"""
 #include <math.h>
@@ -170,6 +170,32 @@ void NAME(const R* r, const S* lA, const S* lp, S* gam, S* xi, S* ll,           
   }                                                                                               \
 }
 
+/* Log-emission pairs (N, T, 2) -> scaled emissions: ratio = +-exp(-|e0 - e1|) with the sign  */
+/* of e0 - e1 (copysign keeps -0 for an impossible occupied state), log_scale = sum max(e0, e1). */
+/* No branch; returns the number of NaN ratios (NaN input, or both states -inf).                */
+#define SCALE(NAME, S)                                                                           \
+int64_t NAME(const S* e, double* r, double* ls, int64_t N, int64_t T, int nthreads) {              \
+  int64_t bad = 0;                                                                                \
+  _Pragma("omp parallel for schedule(static) reduction(+:bad) num_threads(nthreads)")             \
+  for (int64_t n = 0; n < N; ++n) {                                                               \
+    const S* en = e + n * T * 2;                                                                  \
+    double* rn = r + n * T;                                                                       \
+    double acc = 0.0;                                                                             \
+    for (int64_t t = 0; t < T; ++t) {                                                             \
+      const double e0 = (double)en[2 * t], e1 = (double)en[2 * t + 1], d = e0 - e1;                \
+      const double v = copysign(exp(-fabs(d)), d);                                                \
+      acc += e0 >= e1 ? e0 : e1;                                                                  \
+      rn[t] = v;                                                                                  \
+      bad += (v != v);                                                                            \
+    }                                                                                             \
+    ls[n] = acc;                                                                                  \
+  }                                                                                               \
+  return bad;                                                                                     \
+}
+
+SCALE(torchmap_scale_f64, double)
+SCALE(torchmap_scale_f32, float)
+
 FBR(torchmap_fbr_r64_s64, double, double)
 FBR(torchmap_fbr_r32_s64, float, double)
 FBR(torchmap_fbr_r64_s32, double, float)
@@ -218,6 +244,10 @@ def _build() -> ctypes.CDLL | None:
         fn = getattr(lib, name)
         fn.argtypes = [p, p, p, p, p, p, i64, i64, i32, i32]
         fn.restype = None
+    for name in ("torchmap_scale_f64", "torchmap_scale_f32"):
+        fn = getattr(lib, name)
+        fn.argtypes = [p, p, p, i64, i64, i32]
+        fn.restype = i64
     _state["why"] = f"loaded {target}"
     return lib
 
@@ -248,8 +278,9 @@ def forward_backward(log_emission: torch.Tensor, log_transition: torch.Tensor, l
                      full_gamma: bool) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The compiled E-step on log-emission pairs (CPU float32/float64 tensors, no autograd).
 
-    Blocks of cells are turned into scaled emissions (``hmm.scale_emission``, in float64) and
-    run through :func:`forward_backward_scaled`; the extra memory is one block's.
+    Blocks of cells are turned into scaled emissions (in C, float64: the ratio of the pair and
+    the sum of its larger member) and run through :func:`forward_backward_scaled`; the extra
+    memory is one block's.
 
     Args:
         log_emission: (N, T, 2); log_transition: (N, 2, 2) rows = from-state; log_initial: (N, 2)
@@ -260,22 +291,28 @@ def forward_backward(log_emission: torch.Tensor, log_transition: torch.Tensor, l
         RuntimeError: the kernel is not available (check :func:`available` first).
         ValueError: a step where both states have log emission -inf.
     """
-    from torchmap.hmm import scale_emission
-
-    if _library() is None:
+    lib = _library()
+    if lib is None:
         raise RuntimeError(f"the compiled forward-backward is not available: {status()}")
-    dtype = log_emission.dtype
-    N, T = int(log_emission.shape[0]), int(log_emission.shape[1])
+    e = log_emission.contiguous()
+    dtype = e.dtype
+    N, T = int(e.shape[0]), int(e.shape[1])
     gam = torch.empty((N, T if full_gamma else 1), dtype=dtype)
     xi = torch.empty((N, 2, 2), dtype=dtype)
     ll = torch.empty((N,), dtype=dtype)
     A = log_transition.to(dtype)
     p = log_initial.to(dtype)
+    scale = lib.torchmap_scale_f64 if dtype == torch.float64 else lib.torchmap_scale_f32
+    threads = max(1, torch.get_num_threads())
+    ratio = torch.empty((min(N, _PAIR_BLOCK), T), dtype=torch.float64)
+    log_scale = torch.empty((min(N, _PAIR_BLOCK),), dtype=torch.float64)
     for i in range(0, N, _PAIR_BLOCK):
         j = min(N, i + _PAIR_BLOCK)
-        se = scale_emission(log_emission[i:j].to(torch.float64))
-        g, x, lb = forward_backward_scaled(se.ratio, A[i:j].double(), p[i:j].double(), full_gamma)
-        gam[i:j], xi[i:j], ll[i:j] = g, x, lb + se.log_scale
+        r, s = ratio[: j - i], log_scale[: j - i]
+        if scale(e[i:j].data_ptr(), r.data_ptr(), s.data_ptr(), j - i, T, threads):
+            raise ValueError("log_emission contains NaN, or a step where both states are impossible (-inf, -inf)")
+        g, x, lb = forward_backward_scaled(r, A[i:j].double(), p[i:j].double(), full_gamma)
+        gam[i:j], xi[i:j], ll[i:j] = g, x, lb + s
     return gam, xi, ll
 
 
@@ -314,3 +351,23 @@ def forward_backward_scaled(ratio: torch.Tensor, log_transition: torch.Tensor, l
     getattr(lib, name)(r.data_ptr(), A.data_ptr(), p.data_ptr(), gam.data_ptr(), xi.data_ptr(), ll.data_ptr(), N, T,
                        int(full_gamma), max(1, torch.get_num_threads()))
     return gam, xi, ll
+
+
+def scale_pairs(log_emission: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(ratio (N, T), log_scale (N,)) in float64 of (N, T, 2) CPU log-emission pairs (see
+    ``hmm.ScaledEmission``), in one pass of C.
+
+    Raises:
+        RuntimeError: the kernel is not available. ValueError: NaN, or both states -inf.
+    """
+    lib = _library()
+    if lib is None:
+        raise RuntimeError(f"the compiled forward-backward is not available: {status()}")
+    e = log_emission.contiguous()
+    N, T = int(e.shape[0]), int(e.shape[1])
+    ratio = torch.empty((N, T), dtype=torch.float64)
+    log_scale = torch.empty((N,), dtype=torch.float64)
+    fn = lib.torchmap_scale_f64 if e.dtype == torch.float64 else lib.torchmap_scale_f32
+    if fn(e.data_ptr(), ratio.data_ptr(), log_scale.data_ptr(), N, T, max(1, torch.get_num_threads())):
+        raise ValueError("log_emission contains NaN, or a step where both states are impossible (-inf, -inf)")
+    return ratio, log_scale
