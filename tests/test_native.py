@@ -36,25 +36,32 @@ def test_native_equals_the_torch_recursions_in_float64():
     torch.testing.assert_close(g0[:, 0], gam[:, 0], rtol=0.0, atol=0.0)
 
 
+def _enumerate(le, la, li):
+    """Brute force over all 2^T state paths of one chain: (log p(y), p(occupied at t) (T,), xi (2, 2))."""
+    T = le.shape[0]
+    Z = torch.zeros((), dtype=torch.float64)
+    post = torch.zeros(T, dtype=torch.float64)
+    trans = torch.zeros(2, 2, dtype=torch.float64)
+    for path in itertools.product((0, 1), repeat=T):
+        lp = li[path[0]] + sum(la[path[i - 1], path[i]] for i in range(1, T)) + sum(le[i, path[i]] for i in range(T))
+        w = lp.exp()
+        Z += w
+        post += w * torch.tensor([1.0 if s == 0 else 0.0 for s in path], dtype=torch.float64)
+        for i in range(1, T):
+            trans[path[i - 1], path[i]] += w
+    return Z.log(), post / Z, trans / Z
+
+
 def test_native_against_enumeration_of_all_paths():
     seed = 4
     le, la, li = _problem(seed, 3, 6)
     le = le / 50.0  # moderate evidence so every path matters
     gam, xi, ll = native.forward_backward(le, la, li, True)
     for c in range(3):
-        Z = torch.zeros((), dtype=torch.float64)
-        post = torch.zeros(6, dtype=torch.float64)
-        trans = torch.zeros(2, 2, dtype=torch.float64)
-        for path in itertools.product((0, 1), repeat=6):
-            lp = li[c, path[0]] + sum(la[c, path[i - 1], path[i]] for i in range(1, 6)) + sum(le[c, i, path[i]] for i in range(6))
-            w = lp.exp()
-            Z += w
-            post += w * torch.tensor([1.0 if s == 0 else 0.0 for s in path], dtype=torch.float64)
-            for i in range(1, 6):
-                trans[path[i - 1], path[i]] += w
-        torch.testing.assert_close(ll[c], Z.log(), rtol=0.0, atol=1e-12)
-        torch.testing.assert_close(gam[c], post / Z, rtol=0.0, atol=1e-12)
-        torch.testing.assert_close(xi[c], trans / Z, rtol=1e-12, atol=1e-14)
+        log_z, post, trans = _enumerate(le[c], la[c], li[c])
+        torch.testing.assert_close(ll[c], log_z, rtol=0.0, atol=1e-12)
+        torch.testing.assert_close(gam[c], post, rtol=0.0, atol=1e-12)
+        torch.testing.assert_close(xi[c], trans, rtol=1e-12, atol=1e-14)
 
 
 def test_float32_inputs_get_float64_accuracy():
@@ -118,20 +125,11 @@ def test_scaled_kernel_against_enumeration_of_all_paths():
     le, la, li = _problem(seed, 5, 6)
     le = le / 50.0
     fb = hmm.forward_backward(hmm.scale_emission(le), la, li)
-    for c in range(5):
-        Z = torch.zeros((), dtype=torch.float64)
-        post = torch.zeros(6, dtype=torch.float64)
-        trans = torch.zeros(2, 2, dtype=torch.float64)
-        for path in itertools.product((0, 1), repeat=6):
-            lp = li[c, path[0]] + sum(la[c, path[i - 1], path[i]] for i in range(1, 6)) + sum(le[c, i, path[i]] for i in range(6))
-            w = lp.exp()
-            Z += w
-            post += w * torch.tensor([1.0 if s == 0 else 0.0 for s in path], dtype=torch.float64)
-            for i in range(1, 6):
-                trans[path[i - 1], path[i]] += w
-        torch.testing.assert_close(fb.log_likelihood[c], Z.log(), rtol=0.0, atol=1e-12)
-        torch.testing.assert_close(fb.gamma[c, :, 0], post / Z, rtol=0.0, atol=1e-12)
-        torch.testing.assert_close(fb.xi[c], trans / Z, rtol=1e-12, atol=1e-14)
+    for c in range(5):  # five cells: one full block of four and a padded one
+        log_z, post, trans = _enumerate(le[c], la[c], li[c])
+        torch.testing.assert_close(fb.log_likelihood[c], log_z, rtol=0.0, atol=1e-12)
+        torch.testing.assert_close(fb.gamma[c, :, 0], post, rtol=0.0, atol=1e-12)
+        torch.testing.assert_close(fb.xi[c], trans, rtol=1e-12, atol=1e-14)
 
 
 def test_scaled_kernel_rescales_long_chains_without_underflow():
