@@ -21,7 +21,6 @@ and :func:`forward_backward` in place of the (..., T, 2) pairs.
 
 from __future__ import annotations
 
-import math
 from typing import NamedTuple
 
 import torch
