@@ -26,7 +26,8 @@ states (0 = occupied, 1 = free), the (n, T, 2) tensor the forward-backward recur
 
 Both share one interface (:class:`Emission`): ``log_emission()`` at the current parameters,
 ``scaled()`` (the same emissions as :class:`torchmap.hmm.ScaledEmission`, the compiled
-E-step's compact input, built without the (n, T, 2) pairs), ``update(gamma_occ)`` (the closed-form M-step; a no-op for the fixed model), ``log_prior()``
+E-step's compact input, built without the (n, T, 2) pairs), ``update(gamma_occ)`` (the
+closed-form M-step; a no-op for the fixed model), ``log_prior()``
 (the emission parameters' prior term of the log posterior) and ``state()`` for checkpoints.
 A learned model also exposes its parameters as one tensor, ``get_rates()`` / ``set_rates(q)``
 (the "em" solver's SQUAREM acceleration extrapolates them; ``update(..., record=False)`` and
@@ -71,6 +72,20 @@ class Emission(Protocol):
     def state(self) -> dict:
         """JSON-able parameters (for the report and checkpoints)."""
         ...
+
+
+def _scaled_by_blocks(n: int, T: int, like: torch.Tensor, part) -> hmm.ScaledEmission:
+    """(n, T) scaled emissions assembled from ``part(i, j)`` = the ScaledEmission of rows i:j.
+
+    Blocks of ``hmm._SCALE_BLOCK`` rows, so no (n, T) temporary other than the result exists.
+    """
+    ratio = torch.empty((n, T), dtype=like.dtype, device=like.device)
+    scale = torch.empty((n,), dtype=like.dtype, device=like.device)
+    for i in range(0, n, hmm._SCALE_BLOCK):
+        j = min(n, i + hmm._SCALE_BLOCK)
+        block = part(i, j)
+        ratio[i:j], scale[i:j] = block.ratio, block.log_scale
+    return hmm.ScaledEmission(ratio, scale)
 
 
 class FixedLogOdds:
@@ -120,13 +135,9 @@ class FixedLogOdds:
             if self._log_odds is not None:
                 self._scaled = hmm.scale_log_odds(self._log_odds)
             else:  # block by block from the source's columns
-                n, T = self._cells.numel(), self._source.shape[0]
-                ratio = torch.empty((n, T), dtype=self._source.dtype, device=self._source.device)
-                scale = torch.empty((n,), dtype=self._source.dtype, device=self._source.device)
-                for i in range(0, n, hmm._SCALE_BLOCK):
-                    part = hmm.scale_log_odds(self._source[:, self._cells[i : i + hmm._SCALE_BLOCK]].T)
-                    ratio[i : i + hmm._SCALE_BLOCK], scale[i : i + hmm._SCALE_BLOCK] = part.ratio, part.log_scale
-                self._scaled = hmm.ScaledEmission(ratio, scale)
+                src, cells = self._source, self._cells
+                self._scaled = _scaled_by_blocks(cells.numel(), src.shape[0], src,
+                                                 lambda i, j: hmm.scale_log_odds(src[:, cells[i:j]].T))
         return self._scaled
 
     def update(self, gamma_occ: torch.Tensor) -> None:
@@ -216,6 +227,7 @@ class LearnedHitRate:
         self.q = torch.tensor([[q_occ, q_free]] * n_classes, dtype=h.dtype, device=h.device)  # (K, 2)
         self.learned = not fixed
         self.history: list[list[list[float]]] = [self.q.tolist()]
+        self._scaled_cache: tuple[torch.Tensor, hmm.ScaledEmission] | None = None  # (rates, scaled()) at them
 
     def log_emission(self) -> torch.Tensor:
         q = self.q[self.classes]  # (n, 2)
@@ -227,22 +239,19 @@ class LearnedHitRate:
         L = h log(q_o / q_f) + m log((1 - q_o) / (1 - q_f)) and e_free = h log q_f + m log(1 - q_f)
         per step; cached until the rates change.
         """
-        cached = getattr(self, "_scaled_cache", None)
+        cached = self._scaled_cache
         if cached is not None and torch.equal(cached[0], self.q):
             return cached[1]
         lq, l1q = torch.log(self.q), torch.log1p(-self.q)  # (K, 2)
         w_hit = (lq[:, 0] - lq[:, 1])[self.classes][:, None]  # (n, 1)
         w_pass = (l1q[:, 0] - l1q[:, 1])[self.classes][:, None]
         f_hit, f_pass = lq[self.classes, 1][:, None], l1q[self.classes, 1][:, None]
-        n, T = self.hits.shape
-        ratio = torch.empty((n, T), dtype=self.hits.dtype, device=self.hits.device)
-        scale = torch.empty((n,), dtype=self.hits.dtype, device=self.hits.device)
-        for i in range(0, n, hmm._SCALE_BLOCK):
-            j = min(n, i + hmm._SCALE_BLOCK)
-            h, m = self.hits[i:j], self.passes[i:j]
-            part = hmm.scale_log_odds(h * w_hit[i:j] + m * w_pass[i:j], h * f_hit[i:j] + m * f_pass[i:j])
-            ratio[i:j], scale[i:j] = part.ratio, part.log_scale
-        out = hmm.ScaledEmission(ratio, scale)
+        h, m = self.hits, self.passes
+
+        def part(i: int, j: int) -> hmm.ScaledEmission:
+            return hmm.scale_log_odds(h[i:j] * w_hit[i:j] + m[i:j] * w_pass[i:j], h[i:j] * f_hit[i:j] + m[i:j] * f_pass[i:j])
+
+        out = _scaled_by_blocks(h.shape[0], h.shape[1], h, part)
         self._scaled_cache = (self.q.clone(), out)
         return out
 
