@@ -1,7 +1,8 @@
 """Ablation of the pieces that find the objects: each piece on and off, on every world.
 
 Runs ``torchmap.fit.run`` (the default command's pipeline) once per (world, variant) and prints
-recall per true class on the "identifiable" cells (free / occupied / low / high dynamic), the
+precision and recall per class on the "identifiable" cells (free / occupied / low / high
+dynamic), the share of them called dynamic (on the static world: the false alarm rate), the
 identifiable and observed-space accuracy, and the wall time, as a Markdown table (the README's
 ablation table is this script's output). A variant is a list of config overrides on top of
 the default config; ``--variants`` picks some by name, ``--set`` adds overrides to all.
@@ -59,8 +60,12 @@ def run_one(world: Path, overrides: list[str], out: Path, loops: int | None) -> 
     report = run(cfg)
     wall = time.perf_counter() - t0
     ident, obs = report.get("identifiable", {}), report["observed"]
-    row = {"recall": {c: ident.get("recall", {}).get(c) for c in CLASSES}, "identifiable_accuracy": ident.get("accuracy"),
-           "observed_accuracy": obs["accuracy"], "wall_s": wall}
+    row = {"recall": {c: ident.get("recall", {}).get(c) for c in CLASSES},
+           "precision": {c: ident.get("precision", {}).get(c) for c in CLASSES},
+           "f1": {c: ident.get("f1", {}).get(c) for c in CLASSES},
+           "identifiable_accuracy": ident.get("accuracy"), "observed_accuracy": obs["accuracy"],
+           "dynamic_share": ident.get("dynamic_share"), "true_dynamic_share": ident.get("true_dynamic_share"),
+           "wall_s": wall}
     emission = report.get("extra", {}).get("emission") or {}
     if "q_occ" in emission:
         row["q_occ"], row["q_free"] = emission["q_occ"], emission["q_free"]
@@ -72,13 +77,17 @@ def _fmt(v) -> str:
 
 
 def markdown(results: dict) -> str:
-    lines = ["| world | variant | free | occupied | low dyn. | high dyn. | ident. acc. | observed acc. | wall [s] |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    """One row per (world, variant): precision / recall per class on identifiable cells, the share
+    called dynamic, identifiable and observed accuracy, wall time."""
+    head = " | ".join(f"{c} P / R" for c in ("free", "occ.", "low dyn.", "high dyn."))
+    lines = [f"| world | variant | {head} | called dyn. | ident. acc. | observed acc. | wall [s] |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for world, rows in results.items():
         for name, r in rows.items():
-            rec = r["recall"]
-            lines.append(f"| {world} | {name} | " + " | ".join(_fmt(rec[c]) for c in CLASSES)
-                         + f" | {_fmt(r['identifiable_accuracy'])} | {_fmt(r['observed_accuracy'])} | {r['wall_s']:.0f} |")
+            rec, prec = r["recall"], r.get("precision", {})
+            cells = " | ".join(f"{_fmt(prec.get(c))} / {_fmt(rec[c])}" for c in CLASSES)
+            lines.append(f"| {world} | {name} | {cells} | {_fmt(r.get('dynamic_share'))} | "
+                         f"{_fmt(r['identifiable_accuracy'])} | {_fmt(r['observed_accuracy'])} | {r['wall_s']:.0f} |")
     return "\n".join(lines) + "\n"
 
 
@@ -107,10 +116,10 @@ def main(argv: list[str] | None = None) -> int:
         for n in names:
             row = run_one(w, VARIANTS[n][1] + args.extra, Path(args.out) / w.stem / n, args.loops)
             results[w.stem][n] = row
-            rec = row["recall"]
-            print(f"{w.stem:>12s} {n:>16s}: " + " ".join(f"{c[:4]} {_fmt(rec[c])}" for c in CLASSES)
-                  + f" ident {_fmt(row['identifiable_accuracy'])} obs {_fmt(row['observed_accuracy'])}"
-                  f" ({row['wall_s']:.0f} s)", flush=True)
+            rec, prec = row["recall"], row["precision"]
+            print(f"{w.stem:>12s} {n:>16s}: " + " ".join(f"{c[:4]} {_fmt(prec[c])}/{_fmt(rec[c])}" for c in CLASSES)
+                  + f" dyn {_fmt(row['dynamic_share'])} ident {_fmt(row['identifiable_accuracy'])}"
+                  f" obs {_fmt(row['observed_accuracy'])} ({row['wall_s']:.0f} s)", flush=True)
     table = markdown(results)
     print(table)
     if args.md:

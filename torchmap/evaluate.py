@@ -69,6 +69,9 @@ def confusion(pred, truth, mask=None) -> dict:
     Returns:
         dict with the nine Table 3 keys (int), ``cells`` (int), ``accuracy`` (float, None for an
         empty block), ``recall`` {truth class name: float or None when the class is absent},
+        ``precision`` {class name: float or None when no cell was given the class}, ``f1``
+        {class name: harmonic mean of the two, None when either is}, ``dynamic_share`` (share of
+        the block's cells called low or high dynamic) and ``true_dynamic_share`` (share truly so),
         ``matrix`` 4 x 5 nested list [truth 0..3][pred 0..4] of counts, and ``labels``
         {"truth": [...], "pred": [...]} naming the rows and columns.
     Raises:
@@ -87,6 +90,7 @@ def confusion(pred, truth, mask=None) -> dict:
     if t.numel() and (int(t.min()) < 0 or int(t.max()) > HIGH_DYNAMIC):
         raise ValueError("truth must hold labels in 0..3 (free, occupied, low dynamic, high dynamic)")
     p, t = p[m], t[m]
+    cells = int(m.sum())
     # Full matrix by one bincount over (truth, pred) pairs.
     matrix = torch.bincount(t * 5 + p, minlength=20).reshape(4, 5)  # (4 truth, 5 pred)
     out: dict = {}
@@ -94,14 +98,25 @@ def confusion(pred, truth, mask=None) -> dict:
         out[f"T{letter}"] = int(matrix[code, code])
         out[f"F{letter}"] = int(matrix[:, code].sum() - matrix[code, code])
     out["UN"] = int(matrix[:, UNKNOWN].sum())
-    cells = int(m.sum())
     out["cells"] = cells
     correct = out["TF"] + out["TO"] + out["TLD"] + out["THD"]
     out["accuracy"] = correct / cells if cells else None
     row = matrix.sum(dim=1)
+    col = matrix.sum(dim=0)
     out["recall"] = {
         name: (int(matrix[k, k]) / int(row[k]) if int(row[k]) else None) for k, name in enumerate(TRUTH_CLASSES)
     }
+    # Precision: of the cells given a class, the share truly of it (None when no cell got it).
+    out["precision"] = {
+        name: (int(matrix[k, k]) / int(col[k]) if int(col[k]) else None) for k, name in enumerate(TRUTH_CLASSES)
+    }
+    out["f1"] = {}
+    for name in TRUTH_CLASSES:
+        p_, r_ = out["precision"][name], out["recall"][name]
+        out["f1"][name] = None if p_ is None or r_ is None else (0.0 if p_ + r_ == 0 else 2 * p_ * r_ / (p_ + r_))
+    # The share of the block called dynamic (low or high): on a static scene this is the false alarm rate.
+    out["dynamic_share"] = (int(col[LOW_DYNAMIC]) + int(col[HIGH_DYNAMIC])) / cells if cells else None
+    out["true_dynamic_share"] = (int(row[LOW_DYNAMIC]) + int(row[HIGH_DYNAMIC])) / cells if cells else None
     out["matrix"] = matrix.tolist()
     out["labels"] = {"truth": list(TRUTH_CLASSES), "pred": [n.replace(" ", "_") for n in CLASS_NAMES]}
     return out
