@@ -45,6 +45,12 @@ VARIANTS: dict[str, tuple[str, list[str]]] = {
                                                          "align.range_sd=[]", 'pose.pose_points="merwe1"',
                                                          "sensor.use_closing_sample=true", 'pose.mark_model="fixed"']),
     "oracle_poses": ("diagnostic: the simulator's true poses, no alignment", ["pose.oracle_poses=true"]),
+    "forward": ("forward beam model (emission.model=\"forward\")", ['emission.model="forward"']),
+    "counts": ("per-cell hit / pass counts (emission.model=\"learned\")", ['emission.model="learned"']),
+    "table2": ("Table 2 on the point estimates (classify.rule=\"table2\")", ['classify.rule="table2"']),
+    "no_gauge": ("alignment without the mean-correction gauge (align.gauge=\"none\")", ['align.gauge="none"']),
+    "forward_oracle": ("forward model with the simulator's true poses", ['emission.model="forward"',
+                                                                          "pose.oracle_poses=true"]),
 }
 
 CLASSES = ("free", "occupied", "low_dynamic", "high_dynamic")

@@ -33,13 +33,14 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
 from torchmap.grid import Grid
 from torchmap.motion import diff_drive_step, wrap_angle
 
-__all__ = ["LoopTrack", "align_loops"]
+__all__ = ["LoopTrack", "align_loops", "remove_mean_correction"]
 
 
 @dataclass
@@ -270,3 +271,49 @@ def align_loops(
              "mean_shift": float(shift.mean()), "max_shift": float(shift.max()), "iterations": int(opt.state[x]["n_iter"])
              if x in opt.state else 0}
     return out, stats
+
+
+def remove_mean_correction(aligned: list[torch.Tensor], reference: list[torch.Tensor], *,
+                           points: int = 512) -> list[torch.Tensor]:
+    """Hold the loops' average correction at zero along the loop (the alignment's gauge).
+
+    Between its two marks, every loop can move against a map that the other loops made, and
+    all loops together with the map: a common shift of every trajectory at the same place of
+    the track changes no loop's fit to the others, and the rounds let it grow (measured on the
+    paper world: the mean x error of the poses by the first box after the mark was +0.005 cm at
+    the smoother, +0.09 after one round, +0.43 after three). The smoother's poses are unbiased
+    on average over loops (the marks pin them), so the average of the corrections over loops, at
+    each fraction of the loop, is that drift; it is subtracted from every loop. What stays is
+    what the alignment is for: each loop's difference from the others.
+
+    Args:
+        aligned: T (K_t + 1, 3) aligned trajectories (x, y, phi)  # [unit, unit, rad]
+        reference: the T (K_t + 1, 3) trajectories they started from (the smoother's)
+        points: loop fractions at which the mean correction is tabulated
+    Returns:
+        T (K_t + 1, 3) trajectories
+    """
+    if len(aligned) != len(reference):
+        raise ValueError(f"aligned and reference must hold the same loops, got {len(aligned)} and {len(reference)}")
+    if not aligned:
+        return []
+    u = np.linspace(0.0, 1.0, points)
+    corrections, fractions = [], []
+    total = np.zeros((points, 3))
+    for a, r in zip(aligned, reference):
+        if a.shape != r.shape or a.ndim != 2 or a.shape[1] != 3:
+            raise ValueError(f"aligned and reference trajectories must be (K + 1, 3) of one shape, got {tuple(a.shape)}"
+                             f" and {tuple(r.shape)}")
+        c = (a - r).detach().cpu().numpy().astype(np.float64)
+        c[:, 2] = np.remainder(c[:, 2] + np.pi, 2.0 * np.pi) - np.pi
+        f = np.linspace(0.0, 1.0, c.shape[0])
+        corrections.append(c)
+        fractions.append(f)
+        total += np.stack([np.interp(u, f, c[:, d]) for d in range(3)], axis=1)
+    mean = total / len(aligned)  # (points, 3)
+    out = []
+    for a, f in zip(aligned, fractions):
+        m = np.stack([np.interp(f, u, mean[:, d]) for d in range(3)], axis=1)
+        out.append(a - torch.as_tensor(m, dtype=a.dtype, device=a.device))
+    return out
+

@@ -164,6 +164,15 @@ class EmissionConfig:
     prior_occ: tuple[float, float] = (1.0, 1.0)  # Beta (a, b) prior of q_occ; (1, 1) is flat (ours)
     prior_free: tuple[float, float] = (1.0, 1.0)  # Beta (a, b) prior of q_free (ours)
     every: int = 10  # "map" solver: LBFGS iterations between emission updates (ours)
+    # "forward" (ours; torchmap.forward_model): a reading is explained by the cells along its
+    # ray (first stopping cell, range noise, junk readings), coupled to the chains by mean field.
+    forward_sweeps: int = 2  # mean-field sweeps per fit (per alignment round for the robot) (ours)
+    forward_damping: float = 0.5  # weight of a sweep's new messages against the previous ones (ours)
+    forward_window: int = 5  # most cells around a reading whose joint states are enumerated (ours)
+    forward_reach: float = 3.0  # the window holds the cells within this many sigma of the reading (ours)
+    forward_sigma: float = 0.5  # starting range noise sd, learned  # [cells] (ours)
+    forward_eps: float = 0.01  # starting share of junk readings, learned (ours)
+    prior_eps: tuple[float, float] = (1.0, 1.0)  # Beta (a, b) prior of the junk share; (1, 1) is flat (ours)
 
 
 @dataclass
@@ -180,6 +189,10 @@ class AlignConfig:
     # rounds (0.72 -> 0.68 -> 0.67 -> 0.71 cm, without: 0.72 -> 0.64 -> 0.69 -> 0.80) but did not
     # win on recall (occupied +0.02, low dynamic -0.05, high dynamic -0.02).
     anchor_sd: float = 0.0  # [unit] (ours)
+    # After each round, subtract the loops' mean correction along the loop (torchmap.align.
+    # remove_mean_correction): the trajectories and the map can drift together between the marks
+    # (paper world: +0.43 cm by the first box after three rounds without it). "mean" (ours) or "none".
+    gauge: str = "mean"
     max_iter: int = 100  # LBFGS iterations of the alignment per round (ours)
     fit_max_iter: int = 50  # LBFGS iterations of the map fits between rounds (ours; the last fit uses fit.*)
     pose_points: str = "mean"  # beam mixture at the refined poses (ours: "mean"; see pose.pose_points)
@@ -282,6 +295,13 @@ class ClassifyConfig:
     ld_above: float = 0.85  # low dynamic: a11 > this and a22 > this (paper, Table 2)
     unknown_low: float = 0.47  # unknown: both in (unknown_low, unknown_high) (paper, Table 2)
     unknown_high: float = 0.53  # (paper, Table 2)
+    # What the boxes are applied to (torchmap.dynmap.classify_record): "record" (ours) the
+    # posterior of each cell's own record (a wall never seen free is occupied whatever its
+    # a22; a class needs posterior probability >= decide, else unknown), "table2" the point
+    # estimates a11, a22 (the paper).
+    rule: str = "record"
+    static_steps: float = 1.0  # record rule: < this many expected observed steps in a state = never in it (ours)
+    decide: float = 0.5  # record rule: least posterior probability of the class given (ours)
 
 
 @dataclass
@@ -517,9 +537,16 @@ def validate(cfg: Config) -> Config:
     need(e.hit_rule in ("end", "entry"), "sensor.hit_rule", '"end" or "entry"')
     need(not cfg.pose.oracle_poses or cfg.input.source == "sim", "pose.oracle_poses", "false unless input.source is \"sim\"")
     em = cfg.emission
-    need(em.model in ("paper", "learned", "counts_fixed"), "emission.model", '"paper", "learned" or "counts_fixed"')
+    need(em.model in ("paper", "learned", "counts_fixed", "forward"), "emission.model",
+         '"paper", "learned", "counts_fixed" or "forward"')
+    need(em.forward_sweeps >= 1, "emission.forward_sweeps", "an integer >= 1")
+    need(0 < em.forward_damping <= 1, "emission.forward_damping", "a weight in (0, 1]")
+    need(1 <= em.forward_window <= 8, "emission.forward_window", "an integer in 1..8")
+    need(finite(em.forward_reach) and em.forward_reach > 0, "emission.forward_reach", "a positive number of sigma")
+    need(finite(em.forward_sigma) and em.forward_sigma > 0, "emission.forward_sigma", "a positive number of cells")
+    need(0 < em.forward_eps < 1, "emission.forward_eps", "a probability in (0, 1)")
     need(0 < em.init_q_free < em.init_q_occ < 1, "emission.init_q_free", "a probability below emission.init_q_occ (0 < q_free < q_occ < 1)")
-    for name in ("prior_occ", "prior_free"):
+    for name in ("prior_occ", "prior_free", "prior_eps"):
         need(all(v >= 1 and finite(v) for v in getattr(em, name)), f"emission.{name}", "Beta parameters (a, b) >= 1")
     need(em.every >= 1, "emission.every", "an integer >= 1")
     al = cfg.align
@@ -527,6 +554,7 @@ def validate(cfg: Config) -> Config:
     need(0 < al.outlier < 1, "align.outlier", "a number in (0, 1)")
     need(al.anchor_sd >= 0 and finite(al.anchor_sd), "align.anchor_sd", "a length >= 0 (0 = off)")
     need(al.max_iter >= 1, "align.max_iter", "an integer >= 1")
+    need(al.gauge in ("mean", "none"), "align.gauge", '"mean" (hold the loops\' mean correction at 0) or "none"')
     need(al.fit_max_iter >= 1, "align.fit_max_iter", "an integer >= 1")
     need(al.pose_points in ("merwe1", "mean") or (al.pose_points.isdigit() and int(al.pose_points) >= 1),
          "align.pose_points", '"merwe1", "mean" or a positive sample count')
@@ -566,7 +594,10 @@ def validate(cfg: Config) -> Config:
     need(f.paper_fake_n >= 0, "fit.paper_fake_n", "a count >= 0")
     c = cfg.classify
     for name in dataclasses.fields(c):
-        need(0 <= getattr(c, name.name) <= 1, f"classify.{name.name}", "a probability in [0, 1]")
+        if name.name not in ("rule", "static_steps"):
+            need(0 <= getattr(c, name.name) <= 1, f"classify.{name.name}", "a probability in [0, 1]")
+    need(c.rule in ("record", "table2"), "classify.rule", '"record" (ours) or "table2" (the paper)')
+    need(finite(c.static_steps) and c.static_steps >= 0, "classify.static_steps", "a number of steps >= 0")
     need(c.unknown_low < c.unknown_high, "classify.unknown_low", "below classify.unknown_high")
     need(all(t >= 0 for t in cfg.evaluate.table1_targets), "evaluate.table1_targets", "four counts >= 0")
     h = cfg.heldout

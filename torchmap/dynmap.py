@@ -31,6 +31,10 @@ __all__ = [
     "UNKNOWN",
     "CLASS_NAMES",
     "FORMAT_VERSION",
+    "CLASS_RULES",
+    "STATE_COUNT_LAYERS",
+    "box_probabilities",
+    "classify_record",
 ]
 
 # Table 2 label codes.
@@ -41,12 +45,20 @@ CLASS_NAMES = ("free", "occupied", "low dynamic", "high dynamic", "unknown")
 FORMAT_VERSION = 1
 
 
+#: How :meth:`DynamicMap.classify` decides: "record" (ours, the default: from what the data
+#: identify, :func:`classify_record`) or "table2" (the paper: Table 2 on the point estimates).
+CLASS_RULES = ("record", "table2")
+
+_PROBABILITY_FIELDS = ("free_a11_below", "free_a22_above", "occ_a11_above", "occ_a22_below", "ld_above",
+                       "unknown_low", "unknown_high", "decide")
+
+
 @dataclass(frozen=True)
 class ClassThresholds:
-    """Thresholds of the paper's Table 2 (probabilities in (0, 1)).
+    """Thresholds of the paper's Table 2 (probabilities in (0, 1)) and how they are applied.
 
-    Rules, applied in this order to each cell; every inequality is **strict**, so a value lying
-    exactly on a threshold does not satisfy that rule and falls through to the next one:
+    Table 2's rules, applied in this order to each cell; every inequality is **strict**, so a
+    value lying exactly on a threshold does not satisfy that rule and falls through to the next:
 
     1. free:         a11 < free_a11_below     and a22 > free_a22_above
     2. occupied:     a11 > occ_a11_above      and a22 < occ_a22_below
@@ -54,7 +66,12 @@ class ClassThresholds:
     4. unknown:      unknown_low < a11 < unknown_high and unknown_low < a22 < unknown_high
     5. otherwise high dynamic.
 
-    Defaults are the paper's values (0.6, 0.85, 0.85, 0.6, 0.85, 0.47, 0.53).
+    Defaults are the paper's values (0.6, 0.85, 0.85, 0.6, 0.85, 0.47, 0.53). ``rule`` says
+    what the boxes are applied to (see :func:`classify_record`): "record" (default) the
+    posterior of each cell's own record, "table2" the point estimates a11, a22 (the paper).
+    ``static_steps`` and ``decide`` are the record rule's: a cell observed in one state for
+    less than ``static_steps`` expected steps is static in the other, and a class needs a
+    posterior probability of at least ``decide`` (else "unknown").
     """
 
     free_a11_below: float = 0.6
@@ -64,11 +81,19 @@ class ClassThresholds:
     ld_above: float = 0.85
     unknown_low: float = 0.47
     unknown_high: float = 0.53
+    rule: str = "record"
+    static_steps: float = 1.0
+    decide: float = 0.5
 
     def __post_init__(self) -> None:
-        for name, value in asdict(self).items():
-            if not (isinstance(value, (int, float)) and 0.0 <= value <= 1.0):
+        for name in _PROBABILITY_FIELDS:
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and not isinstance(value, bool) and 0.0 <= value <= 1.0):
                 raise ValueError(f"ClassThresholds.{name} must be a probability in [0, 1], got {value!r}")
+        if self.rule not in CLASS_RULES:
+            raise ValueError(f"ClassThresholds.rule must be one of {CLASS_RULES}, got {self.rule!r}")
+        if not (isinstance(self.static_steps, (int, float)) and self.static_steps >= 0 and math.isfinite(self.static_steps)):
+            raise ValueError(f"ClassThresholds.static_steps must be a number of steps >= 0, got {self.static_steps!r}")
         if not self.unknown_low < self.unknown_high:
             raise ValueError(
                 f"ClassThresholds.unknown_low must be < unknown_high, got {self.unknown_low} >= {self.unknown_high}"
@@ -107,6 +132,112 @@ def classify_probabilities(
     return labels
 
 
+#: Layers of :attr:`DynamicMap.state_counts` (expected numbers over the fitted record).
+STATE_COUNT_LAYERS = ("occupied_steps", "free_steps", "n_oo", "n_of", "n_fo", "n_ff", "observed_steps")
+
+
+def _logit_beta_moments(a: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean and variance of logit(x) for x ~ Beta(a, b): digamma(a) - digamma(b), trigamma(a) + trigamma(b)."""
+    return torch.digamma(a) - torch.digamma(b), torch.polygamma(1, a) + torch.polygamma(1, b)
+
+
+def _above(mean: torch.Tensor, var: torch.Tensor, p: float) -> torch.Tensor:
+    """P(x > p) for logit(x) ~ N(mean, var) (var 0: a step)."""
+    t = math.log(p) - math.log1p(-p) if 0.0 < p < 1.0 else (-math.inf if p <= 0 else math.inf)
+    sd = var.clamp_min(0.0).sqrt()
+    z = (mean - t) / sd.clamp_min(1e-300)
+    step = (mean > t).to(mean.dtype)
+    return torch.where(sd > 0, torch.special.ndtr(z), step)
+
+
+def box_probabilities(mean: torch.Tensor, var: torch.Tensor, thresholds: ClassThresholds | None = None) -> torch.Tensor:
+    """Posterior probability of each Table 2 class, from Gaussian beliefs about the two logits.
+
+    The two logits are taken as independent, ``logit a11 ~ N(mean[0], var[0])`` and
+    ``logit a22 ~ N(mean[1], var[1])``; the classes partition the (a11, a22) square in Table 2's
+    order (free, occupied, low dynamic, unknown, the rest high dynamic) for the paper's
+    thresholds, whose boxes do not overlap.
+
+    Args:
+        mean: (2, ...) logit means of a11, a22
+        var: (2, ...) their variances (0 = a point value)
+        thresholds: the boxes; the paper's by default
+    Returns:
+        (5, ...) probabilities of free, occupied, low dynamic, high dynamic, unknown (sum 1)
+    """
+    t = ClassThresholds() if thresholds is None else thresholds
+    up11 = lambda p: _above(mean[0], var[0], p)  # noqa: E731
+    up22 = lambda p: _above(mean[1], var[1], p)  # noqa: E731
+    p_free = (1.0 - up11(t.free_a11_below)) * up22(t.free_a22_above)
+    p_occ = up11(t.occ_a11_above) * (1.0 - up22(t.occ_a22_below))
+    p_ld = up11(t.ld_above) * up22(t.ld_above)
+    p_unk = (up11(t.unknown_low) - up11(t.unknown_high)) * (up22(t.unknown_low) - up22(t.unknown_high))
+    p_hd = (1.0 - p_free - p_occ - p_ld - p_unk).clamp_min(0.0)
+    return torch.stack([p_free, p_occ, p_ld, p_hd, p_unk])
+
+
+def classify_record(state_counts: torch.Tensor, thresholds: ClassThresholds | None = None, *,
+                    predicted: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
+    """Classes the data decide: Table 2 on each cell's own record, "unknown" where undecided.
+
+    Table 2 on point estimates of a11 and a22 classifies from parameters the data may never
+    have seen: a wall is never free, so its a22 is whatever the prior field says (usually its
+    free neighbours' high value), which makes it "low dynamic"; a free cell's a11 likewise.
+    Here, per observed cell, from the fitted chain's smoothed posterior over the record
+    (:attr:`DynamicMap.state_counts`):
+
+    1. a cell observed in the free state for less than ``static_steps`` expected steps of all
+       its observed steps is **occupied** (static; nothing in the data says how long its free
+       spells last, so a22 is not asked); one observed occupied for less than that is **free**;
+    2. otherwise each parameter has the posterior of its own record's transitions,
+       a11 ~ Beta(1 + n_oo, 1 + n_of), a22 ~ Beta(1 + n_ff, 1 + n_fo) (the expected transition
+       counts: the Baum-Welch re-estimate with a flat prior, and its spread), and the class is
+       the Table 2 box of largest posterior probability (:func:`box_probabilities`, the logits'
+       exact Beta moments), or **unknown** when no class reaches ``decide``.
+
+    Cells with no record (never observed, NaN counts) are classified from ``predicted``, the
+    prior field's prediction (mean, variance) of their logits, the same way: far from the data
+    the predictive variance leaves no class likely and they come out unknown.
+
+    Args:
+        state_counts: (7, H, W) expected counts, layers :data:`STATE_COUNT_LAYERS`; NaN where
+            the cell was never observed
+        thresholds: Table 2's boxes and the rule's ``static_steps``, ``decide``
+        predicted: ((2, H, W) logit means, (2, H, W) logit variances) of a11, a22 for the
+            unobserved cells; None: those cells are unknown
+    Returns:
+        (H, W) int64 class codes
+    """
+    t = ClassThresholds() if thresholds is None else thresholds
+    sc = torch.as_tensor(state_counts, dtype=torch.float64)
+    if sc.ndim != 3 or sc.shape[0] != len(STATE_COUNT_LAYERS):
+        raise ValueError(f"state_counts must be ({len(STATE_COUNT_LAYERS)}, H, W), got {tuple(sc.shape)}")
+    occ_steps, free_steps, n_oo, n_of, n_fo, n_ff, _ = sc
+    has = torch.isfinite(sc).all(dim=0)
+    mean = torch.zeros((2, *sc.shape[1:]), dtype=torch.float64)
+    var = torch.full_like(mean, math.inf)
+    one = torch.ones_like(n_oo)
+    m11, v11 = _logit_beta_moments(one + n_oo.nan_to_num(0.0), one + n_of.nan_to_num(0.0))
+    m22, v22 = _logit_beta_moments(one + n_ff.nan_to_num(0.0), one + n_fo.nan_to_num(0.0))
+    mean[0], mean[1], var[0], var[1] = m11, m22, v11, v22
+    if predicted is not None:
+        pm = torch.as_tensor(predicted[0], dtype=torch.float64)
+        pv = torch.as_tensor(predicted[1], dtype=torch.float64).nan_to_num(math.inf)
+        mean = torch.where(has[None], mean, pm)
+        var = torch.where(has[None], var, pv)
+    probs = box_probabilities(mean, torch.where(torch.isinf(var), torch.full_like(var, 1e12), var), t)  # (5, H, W)
+    best_p, best = probs[:UNKNOWN].max(dim=0)  # the "unknown" box never wins a vote
+    labels = torch.where(best_p >= t.decide, best, torch.full_like(best, UNKNOWN))
+    if predicted is None:
+        labels = torch.where(has, labels, torch.full_like(labels, UNKNOWN))
+    # A cell seen in both states for less than static_steps each (a weak glimpse) is left to the vote.
+    occ_seen = occ_steps.nan_to_num(0.0) >= t.static_steps
+    free_seen = free_steps.nan_to_num(0.0) >= t.static_steps
+    labels = torch.where(has & occ_seen & ~free_seen, torch.full_like(labels, OCCUPIED), labels)
+    labels = torch.where(has & free_seen & ~occ_seen, torch.full_like(labels, FREE), labels)
+    return labels
+
+
 def _jsonable(obj):
     """Recursively convert tensors / numpy values to plain Python so json.dumps accepts them."""
     if isinstance(obj, torch.Tensor):
@@ -137,6 +268,11 @@ class DynamicMap:
             observations of the field (Section 4.2), so the GP has no variance there. Unobserved
             cells carry the noise-free GP predictive variance given the observed ones.
         observed: (H, W) bool, cells with at least one loop where L != 0.
+        state_counts: (7, H, W) float64 or None: what the fitted chains' smoothed posterior says
+            of each observed cell's record (layers :data:`STATE_COUNT_LAYERS`: expected
+            observed steps in the occupied and the free state, expected transition counts
+            occ->occ, occ->free, free->occ, free->free over all steps, observed steps); NaN
+            at unobserved cells. The record rule of :meth:`classify` reads it.
         history: JSON-able dict of convergence histories (``ConvergenceMonitor.to_dict()``) and
             solver traces.
         meta: JSON-able dict: solver, kernel ``{"name": "ou", "lengthscale", "variance"}``, prior
@@ -151,6 +287,7 @@ class DynamicMap:
     observed: torch.Tensor
     history: dict = field(default_factory=dict)
     meta: dict = field(default_factory=dict)
+    state_counts: torch.Tensor | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.grid, Grid):
@@ -171,6 +308,12 @@ class DynamicMap:
         self.observed = obs
         if not isinstance(self.history, dict) or not isinstance(self.meta, dict):
             raise ValueError("history and meta must be dicts")
+        if self.state_counts is not None:
+            sc = torch.as_tensor(self.state_counts)
+            if sc.shape != (len(STATE_COUNT_LAYERS), H, W) or not sc.is_floating_point():
+                raise ValueError(f"state_counts must be a float ({len(STATE_COUNT_LAYERS)}, H, W) tensor, got "
+                                 f"{tuple(sc.shape)}")
+            self.state_counts = sc
 
     # --- transition probabilities ----------------------------------------------------
     @property
@@ -231,12 +374,22 @@ class DynamicMap:
         return torch.where(both_absorbing, torch.full_like(log_e, math.inf), torch.exp(log_e))
 
     def classify(self, thresholds: ClassThresholds | None = None) -> torch.Tensor:
-        """Table 2 classes of every cell (see ``ClassThresholds`` for order and strictness).
+        """The class of every cell.
+
+        With ``thresholds.rule == "record"`` (the default) and :attr:`state_counts` known, the
+        classes the data decide (:func:`classify_record`; unobserved cells from the prior
+        field's prediction and its variance); otherwise Table 2 on a11, a22 (see
+        ``ClassThresholds`` for order and strictness).
 
         Returns:
             (H, W) int64: 0 free, 1 occupied, 2 low dynamic, 3 high dynamic, 4 unknown.
         """
-        return classify_probabilities(self.a11, self.a22, thresholds)
+        t = ClassThresholds() if thresholds is None else thresholds
+        if t.rule == "record" and self.state_counts is not None:
+            mean = torch.stack([self.logit_a11, self.logit_a22]).detach().cpu().to(torch.float64)
+            return classify_record(self.state_counts.cpu(), t,
+                                   predicted=(mean, self.logit_variance.detach().cpu().to(torch.float64))).to(self.logit_a11.device)
+        return classify_probabilities(self.a11, self.a22, t)
 
     # --- continuous queries ------------------------------------------------------------
     def query(self, xy: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -292,7 +445,8 @@ class DynamicMap:
         """Write the map to ``path`` as ``.npz`` atomically, without pickle.
 
         The file holds ``format_version``, ``grid`` (JSON), ``logit_a11``, ``logit_a22``, ``rho``
-        (H, W) float64, ``logit_variance`` (2, H, W) float64, ``observed`` (H, W) bool, and
+        (H, W) float64, ``logit_variance`` (2, H, W) float64, ``observed`` (H, W) bool,
+        ``state_counts`` (7, H, W) float64 when known, and
         ``meta`` / ``history`` as JSON strings. It is written to a temporary file in the same
         directory and then ``os.replace``d, so a crash never leaves a half-written map.
 
@@ -313,6 +467,8 @@ class DynamicMap:
             "rho": self.rho.detach().cpu().to(torch.float64).numpy(),
             "logit_variance": self.logit_variance.detach().cpu().to(torch.float64).numpy(),
             "observed": self.observed.detach().cpu().numpy(),
+            **({} if self.state_counts is None else
+               {"state_counts": self.state_counts.detach().cpu().to(torch.float64).numpy()}),
             "meta": np.array(meta_json),
             "history": np.array(history_json),
         }
@@ -344,4 +500,5 @@ class DynamicMap:
                 observed=torch.from_numpy(z["observed"].copy()),
                 history=json.loads(str(z["history"])),
                 meta=json.loads(str(z["meta"])),
+                state_counts=torch.from_numpy(z["state_counts"].copy()) if "state_counts" in z.files else None,
             )

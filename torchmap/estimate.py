@@ -39,8 +39,8 @@ from typing import Callable
 
 import torch
 
-from torchmap import grf
-from torchmap.dynmap import DynamicMap
+from torchmap import grf, hmm
+from torchmap.dynmap import STATE_COUNT_LAYERS, DynamicMap
 from torchmap.emission import EMISSIONS, FixedLogOdds, LearnedHitRate
 from torchmap.evidence import Evidence
 from torchmap.grid import Grid
@@ -353,6 +353,13 @@ def fit_map(
             var[covered_unobs] = math.nan
     rho = torch.full((n_cells,), 0.5, dtype=dtype, device=device)
     rho[obs_cells] = sol.rho_obs.to(dtype)
+    # What the fitted chains say of each observed cell's record: the evidence of the classes
+    # (DynamicMap.classify), computed once here where the emission model is at hand.
+    with torch.no_grad():
+        stats = hmm.record_statistics(emission_model.scaled(), logit[0, obs_cells], logit[1, obs_cells],
+                                      rho[obs_cells], seen.reshape(T, -1)[:, obs_cells].T)
+    state_counts = torch.full((len(STATE_COUNT_LAYERS), n_cells), math.nan, dtype=torch.float64, device=device)
+    state_counts[:, obs_cells] = stats
     t_end = time.perf_counter()
 
     meta = {
@@ -387,4 +394,5 @@ def fit_map(
         observed=observed,
         history=sol.history,
         meta=meta,
+        state_counts=state_counts.reshape(len(STATE_COUNT_LAYERS), H, W),
     )

@@ -38,6 +38,7 @@ __all__ = [
     "log_emission_from_log_odds",
     "log_transition_from_logits",
     "baum_welch_update",
+    "record_statistics",
 ]
 
 
@@ -512,3 +513,38 @@ def baum_welch_update(fb: FBResult) -> tuple[torch.Tensor, torch.Tensor, torch.T
     a22 = torch.where(row[..., 1] > 0, xi[..., 1, 1] / safe[..., 1], torch.full_like(safe[..., 1], 0.5))
     rho1 = fb.gamma[..., 0, 0]
     return a11, a22, rho1
+
+
+def record_statistics(emission: ScaledEmission, logit_a11: torch.Tensor, logit_a22: torch.Tensor,
+                      rho: torch.Tensor, seen: torch.Tensor, *, block: int = _SCALE_BLOCK) -> torch.Tensor:
+    """What each chain's smoothed posterior says of its record (the classes' evidence).
+
+    Args:
+        emission: (n, T) scaled emissions of n cells
+        logit_a11, logit_a22: (n,) transition logits
+        rho: (n,) p(m_0 = occupied)
+        seen: (n, T) bool, the steps in which each cell was observed
+        block: cells per forward-backward call (memory: a few (block, T) tensors)
+    Returns:
+        (7, n) float64: expected observed steps spent occupied and free (sum of gamma over
+        the observed steps), expected transition counts occ->occ, occ->free, free->occ,
+        free->free (xi summed over all T - 1 transitions), and the number of observed steps
+    """
+    n = int(logit_a11.shape[0])
+    out = torch.empty(7, n, dtype=torch.float64, device=logit_a11.device)
+    rho = torch.as_tensor(rho, dtype=logit_a11.dtype).clamp(1e-300, 1.0)
+    log_init = torch.stack([torch.log(rho), torch.log1p(-rho).clamp_min(-1e300)], dim=-1)  # (n, 2)
+    log_a = log_transition_from_logits(logit_a11, logit_a22)  # (n, 2, 2)
+    for i in range(0, n, block):
+        j = min(n, i + block)
+        part = ScaledEmission(emission.ratio[i:j], emission.log_scale[i:j])
+        fb = forward_backward(part, log_a[i:j], log_init[i:j])
+        g = fb.gamma[..., 0].to(torch.float64)  # (b, T) p(occupied)
+        s = seen[i:j].to(torch.float64)
+        out[0, i:j] = (g * s).sum(dim=1)
+        out[1, i:j] = ((1.0 - g) * s).sum(dim=1)
+        xi = fb.xi.to(torch.float64)
+        out[2, i:j], out[3, i:j], out[4, i:j], out[5, i:j] = xi[:, 0, 0], xi[:, 0, 1], xi[:, 1, 0], xi[:, 1, 1]
+        out[6, i:j] = s.sum(dim=1)
+    return out
+

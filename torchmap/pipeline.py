@@ -128,17 +128,23 @@ def _prior_without_variance(cfg: Config, L: torch.Tensor, grid):
     return fftprior.FFTGRFPrior(grid, kernel, 0.0, variance_samples=0)
 
 
-def _emission_kwargs(cfg: Config) -> dict:
-    """fit_map's emission arguments from the [emission] section."""
+def _emission_kwargs(cfg: Config, model: str | None = None) -> dict:
+    """fit_map's emission arguments from the [emission] section (``model`` overrides its model:
+    the forward model's sweeps fit their messages with "paper" and their first beliefs with
+    "learned")."""
     e = cfg.emission
-    if e.model == "paper":
+    model = e.model if model is None else model
+    if model == "forward":
+        raise ConfigError('emission.model: "forward" needs the rays of the readings (torchmap.forward_fit), which '
+                          "this input does not provide")
+    if model == "paper":
         return {"emission": "paper"}
-    return {"emission": e.model, "emission_options": {"init": (e.init_q_occ, e.init_q_free), "prior_occ": e.prior_occ,
-                                                      "prior_free": e.prior_free}}
+    return {"emission": model, "emission_options": {"init": (e.init_q_occ, e.init_q_free), "prior_occ": e.prior_occ,
+                                                    "prior_free": e.prior_free}}
 
 
 def fit_with_checkpoints(ctx: RunContext, evidence, *, prior=None, state_name: str = "fit_state.pt", warm=None,
-                         max_iter: int | None = None, label: str = "fit"):
+                         max_iter: int | None = None, label: str = "fit", emission: str | None = None):
     """``fit_map`` with the config's settings and checkpoints.
 
     Args:
@@ -150,6 +156,7 @@ def fit_with_checkpoints(ctx: RunContext, evidence, *, prior=None, state_name: s
         warm: a DynamicMap to start from (ignored when resuming)
         max_iter: iteration cap; None = the [fit] section's
         label: names the stage on the progress bar ("fit" -> "fit (MAP)")
+        emission: the emission model to fit with; None = ``emission.model``
     Returns:
         (DynamicMap, whether the fit resumed from its checkpoint)
     """
@@ -190,7 +197,8 @@ def fit_with_checkpoints(ctx: RunContext, evidence, *, prior=None, state_name: s
         mean_a22=q.mean_a22, init_a=q.init_a, max_iter=max_iter, tol=tol,
         device=cfg.run.device, dtype=dtype, progress=label if cfg.run.progress else False,
         prior=prior_name(cfg) if prior is None else prior, callback=callback,
-        state=state, options=options, **_emission_kwargs(cfg), warm_start=warm if state is None and resumable else None,
+        state=state, options=options, **_emission_kwargs(cfg, emission),
+        warm_start=warm if state is None and resumable else None,
     )
     return dynmap, state is not None
 
@@ -359,6 +367,15 @@ def run_source(ctx: RunContext, source: SourceRun) -> dict:
     if source.refine is not None:
         refined = source.refine(ctx, source.evidence, fit)
         evidence, dynmap, fit_resumed, refine_stats = refined.evidence, refined.dynmap, refined.resumed, refined.stats
+    elif cfg.emission.model == "forward":
+        from torchmap.forward_fit import ForwardSweeps
+
+        if source.rays is None:
+            raise ConfigError(f'emission.model: "forward" is not available for input.source = "{cfg.input.source}" '
+                              "(it gives no rays); use \"learned\"")
+        sweeps = ForwardSweeps.from_config(cfg.emission, grid)
+        dynmap, evidence, fit_resumed = sweeps(fit, source.evidence, source.rays)
+        refine_stats = []
     else:
         evidence, refine_stats = source.evidence, []
         dynmap, fit_resumed = fit(evidence)

@@ -56,8 +56,9 @@ class AlignRounds:
             Refined(evidence at the last round's poses, the final map, whether the final fit
             resumed, one stats dict per round)
         """
-        from torchmap.align import align_loops
+        from torchmap.align import align_loops, remove_mean_correction
         from torchmap.evidence import Evidence
+        from torchmap.forward_fit import ForwardSweeps
         from torchmap.posterior import step_posteriors
 
         cfg, ckpt, fingerprint, lap = ctx.cfg, ctx.ckpt, ctx.fingerprint, ctx.lap
@@ -67,6 +68,17 @@ class AlignRounds:
         poses = [mapper.poses(loop)[0] for loop in loops]
         stats = []
         dynmap = None
+        # emission.model = "forward": mean-field sweeps over the rays at each round's poses,
+        # their beliefs and parameters carried from round to round.
+        sweeps = ForwardSweeps.from_config(cfg.emission, grid) if cfg.emission.model == "forward" else None
+        rays = mapper.rays(loops) if sweeps is not None else None
+
+        def refit(ev, **kw):
+            """(map, the evidence it was fitted on, resumed)."""
+            if sweeps is None:
+                dm, resumed = fit(ev, **kw)
+                return dm, ev, resumed
+            return sweeps(fit, ev, rays, **kw)
 
         def rebuild(r):
             parts = [mapper.evidence(loop, seed=cfg.run.seed * 100003 + t, poses=p) for t, (loop, p) in enumerate(zip(loops, poses))]
@@ -82,21 +94,24 @@ class AlignRounds:
                     if saved.get("fingerprint") == fingerprint and len(saved["poses"]) == len(loops):
                         poses, stats, first = list(saved["poses"]), list(saved["stats"]), r + 1
                         evidence = rebuild(r)
+                        rays = mapper.rays(loops, poses) if sweeps is not None else None
                         break
         for r, range_sd in enumerate(a.range_sd):
             if r < first:
                 continue
-            dynmap, _ = fit(evidence, state_name=f"fit_state_round{r}.pt", warm=dynmap, max_iter=a.fit_max_iter,
-                            label=f"alignment round {r + 1}/{len(a.range_sd)} fit")
+            dynmap, fitted, _ = refit(evidence, state_name=f"fit_state_round{r}.pt", warm=dynmap,
+                                      max_iter=a.fit_max_iter, label=f"alignment round {r + 1}/{len(a.range_sd)} fit")
             lap(f"fit_round{r}")
-            occupancy = step_posteriors(dynmap, evidence, "leave_one_out")
-            known = evidence.observed.to(torch.float64)
+            occupancy = step_posteriors(dynmap, fitted, "leave_one_out")
+            known = fitted.observed.to(torch.float64)
             tracks = [mapper.track(loop, init) for loop, init in zip(loops, poses)]
             poses, st = align_loops(tracks, occupancy, known, grid, mapper.layout.beam_angles, mapper.layout.mounts,
                                     motion_noise=mapper.kw["motion_noise"], wheel_base=cfg.robot.wheel_base,
                                     mark_offset=mapper.kw["mark_offset"], offset_frame=cfg.pose.offset_frame,
                                     range_sd=range_sd, outlier=a.outlier, max_iter=a.max_iter,
                                     anchor_sd=a.anchor_sd if a.anchor_sd > 0 else None)
+            if a.gauge == "mean":
+                poses = remove_mean_correction(poses, [mapper.poses(loop)[0] for loop in loops])
             if truth_poses is not None:
                 st["position_error_before"] = _pose_error([t.init for t in tracks], loops, truth_poses)
                 st["position_error_after"] = _pose_error(poses, loops, truth_poses)
@@ -106,6 +121,7 @@ class AlignRounds:
             atomic_write_bytes(ckpt / f"align_round{r}.pt", buf.getvalue())
             lap(f"align_round{r}")
             evidence = rebuild(r)
+            rays = mapper.rays(loops, poses) if sweeps is not None else None
             lap(f"evidence_round{r}")
-        dynmap, resumed = fit(evidence, warm=dynmap)
-        return Refined(evidence=evidence, dynmap=dynmap, resumed=resumed, stats=stats)
+        dynmap, fitted, resumed = refit(evidence, warm=dynmap)
+        return Refined(evidence=fitted, dynmap=dynmap, resumed=resumed, stats=stats)

@@ -146,6 +146,8 @@ class SourceRun:
         map_variance: the outputs need the map's predictive variance; False lets an FFT prior
             skip its pathwise variance (lidar-sized maps: several times the fit; the variance
             layer of covered unobserved cells is then NaN)
+        rays: the readings as rays (torchmap.forward_model.Rays) for ``emission.model =
+            "forward"`` when the single fit runs (a refinement builds its own), or None
     """
 
     evidence: Evidence
@@ -159,6 +161,7 @@ class SourceRun:
     paper: bool = False
     heldout: bool = False
     map_variance: bool = True
+    rays: Any = None
 
     @property
     def grid(self) -> Grid:

@@ -179,11 +179,9 @@ class LoopMapper:
                          z_end=obs.z_end, start_cov=obs.start_noise, end_cov=obs.end_noise, ranges=ranges,
                          hit=self.model.readings(ranges).hit, anchor=self.poses(loop)[0])
 
-    def evidence(self, loop, seed: int, poses: torch.Tensor | None = None):
-        """The loop's LoopEvidence (hits, passes, the paper's log-odds) at its smoothed poses,
-        or at ``poses`` (K+1, 3) taken as exact (map-aligned poses, ``align.pose_points``)."""
-        from torchmap.loopgrid import loop_evidence
-
+    def _beam_poses(self, loop, poses: torch.Tensor | None):
+        """(mean (K, 3), cov (K, 3, 3) or None, pose point set, ranges (K, 2)) of the loop's readings:
+        its smoothed poses, or ``poses`` taken as exact, or the truth with ``pose.oracle_poses``."""
         if poses is None:
             mean, cov = self.poses(loop)
             pose_points = self.pose_points
@@ -199,9 +197,35 @@ class LoopMapper:
             # The closing mark sample opens the next loop (and is read in its world): one loop only.
             mean, ranges = mean[:-1], ranges[:-1]
             cov = None if cov is None else cov[:-1]
+        return mean, cov, pose_points, ranges
+
+    def evidence(self, loop, seed: int, poses: torch.Tensor | None = None):
+        """The loop's LoopEvidence (hits, passes, the paper's log-odds) at its smoothed poses,
+        or at ``poses`` (K+1, 3) taken as exact (map-aligned poses, ``align.pose_points``)."""
+        from torchmap.loopgrid import loop_evidence
+
+        mean, cov, pose_points, ranges = self._beam_poses(loop, poses)
         gen = torch.Generator().manual_seed(seed)  # only used by a sampled pose point set
         return loop_evidence(self.grid, mean, cov, ranges, self.layout.beam_angles, self.layout.mounts, self.model,
                              pose_points=pose_points, hit_rule=self.cfg.sensor.hit_rule, generator=gen)
+
+    def rays(self, loops, poses=None):
+        """The forward beam model's rays of every loop (step t = loop t), at the mean poses
+        :meth:`evidence` uses (the smoothed ones, or ``poses[t]`` (K+1, 3) per loop).
+
+        Returns:
+            torchmap.forward_model.Rays
+        """
+        from torchmap.forward_model import loop_rays
+
+        means, ranges, steps = [], [], []
+        for t, loop in enumerate(loops):
+            mean, _, _, rng = self._beam_poses(loop, None if poses is None else poses[t])
+            means.append(mean)
+            ranges.append(rng)
+            steps.append(torch.full((mean.shape[0],), t, dtype=torch.int64))
+        return loop_rays(self.grid, torch.cat(means), torch.cat(ranges), self.layout.beam_angles, self.layout.mounts,
+                         self.model, torch.cat(steps))
 
 
 
@@ -311,4 +335,5 @@ def loops_run(ctx: RunContext, grid, loops, loop_report, *, world=None, truth=No
         # a simulated run; the loop-closure NIS also for a recording (no truth needed).
         diagnostics={"pose_consistency": lambda: mapper.consistency(loops, truth_poses)},
         paper=True,
+        rays=mapper.rays(loops) if cfg.emission.model == "forward" and refine is None else None,
     )
