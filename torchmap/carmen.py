@@ -51,6 +51,15 @@ __all__ = [
     "grid_for_scans",
     "build_window_grids",
     "MALFORMED_KINDS",
+    "AUTO_WINDOWS",
+    "AUTO_MIN_STEPS",
+    "min_steps_for",
+    "auto_window",
+    "auto_scans_per_step",
+    "RANGE_MAX_ATOL",
+    "RANGE_MAX_RTOL",
+    "range_max_tolerance",
+    "detect_range_max",
 ]
 
 #: Kinds of skipped ``FLASER`` lines counted by :func:`read_carmen`.
@@ -376,15 +385,125 @@ def pass_indices(pose: torch.Tensor, *, radius: float = 3.0, min_travel: float =
     return [torch.arange(bounds[k], bounds[k + 1], dtype=torch.int64) for k in range(len(starts))]
 
 
+#: ``input.window = "auto"``: the step lengths tried, longest first [s]. The longest one that gives
+#: enough steps is used; 120 s, the fixed default, is the longest (on the timed Radish logs a
+#: 120 s window holds about 40 scans and the robot covers a few rooms in it).
+AUTO_WINDOWS = (120.0, 90.0, 60.0, 45.0, 30.0, 20.0, 15.0, 10.0, 5.0, 2.0, 1.0)
+
+#: ``input.window = "auto"``: the fewest steps a run should have. A held-out score fits on the
+#: first steps and scores the later ones, and a chain needs several steps to show a change.
+AUTO_MIN_STEPS = 10
+
+
+def min_steps_for(train_fraction: float, floor: int = AUTO_MIN_STEPS) -> int:
+    """The fewest steps T >= ``floor`` whose held-out split has >= 2 training and >= 1 test step.
+
+    The split is the pipeline's: ``n_train = min(T - 1, max(1, int(T * train_fraction)))``
+    training steps, the other T - n_train scored.
+
+    Args:
+        train_fraction: ``heldout.train_fraction``, in (0, 1)
+        floor: the smallest number of steps wanted (:data:`AUTO_MIN_STEPS`)
+    Returns:
+        T (int)
+    Raises:
+        ValueError: ``train_fraction`` outside (0, 1) or ``floor`` < 2.
+    """
+    if not (isinstance(train_fraction, (int, float)) and 0 < train_fraction < 1):
+        raise ValueError(f"train_fraction must be a fraction in the open interval (0, 1), got {train_fraction!r}")
+    if int(floor) != floor or floor < 2:
+        raise ValueError(f"floor must be an integer >= 2, got {floor!r}")
+    T = int(floor)
+    while min(T - 1, max(1, int(T * train_fraction))) < 2:
+        T += 1
+    return T
+
+
+def _nonempty_windows(t: torch.Tensor, window: float) -> int:
+    return int(torch.unique(torch.floor((t - t.min()) / window)).numel())
+
+
+def auto_window(t: torch.Tensor, *, min_steps: int = AUTO_MIN_STEPS,
+                windows: tuple[float, ...] = AUTO_WINDOWS) -> tuple[float | None, dict]:
+    """The step length of ``input.window = "auto"``: the longest of ``windows`` giving >= ``min_steps`` steps.
+
+    Steps are counted as the windows holding at least one scan (an empty window scores
+    nothing). Only windows longer than the stamps' resolution (:func:`timestamp_report`) are
+    tried. When none gives ``min_steps`` steps (a short log), the one giving the most steps is
+    used (the longest of those) and ``info["reached"]`` is False.
+
+    Args:
+        t: (N,) scan times  # [s]
+        min_steps: the fewest steps wanted (:func:`min_steps_for`)
+        windows: the candidate lengths  # [s], each > 0
+    Returns:
+        (window [s] or None when the stamps are unusable or no candidate is longer than their
+        resolution, info): info holds ``min_steps``, ``reached`` (bool), ``span`` [s],
+        ``tried`` ([window, non-empty steps] pairs, longest first), ``reason`` (one sentence)
+    """
+    t = torch.as_tensor(t, dtype=torch.float64).reshape(-1)
+    rep = timestamp_report(t)
+    info = {"min_steps": int(min_steps), "reached": False, "span": rep["span"], "tried": [], "reason": None}
+    if not rep["usable"]:
+        info["reason"] = f"timestamps unusable ({rep['reason']})"
+        return None, info
+    res = rep["resolution"]
+    candidates = sorted((float(w) for w in windows if not (w <= res)), reverse=True)
+    if not candidates:
+        info["reason"] = f"every candidate window is at most the stamps' resolution ({res:.6g} s)"
+        return None, info
+    for w in candidates:
+        n = _nonempty_windows(t, w)
+        info["tried"].append([w, n])
+        if n >= min_steps:
+            info.update(reached=True, reason=(f"the longest of {_seconds(candidates)} s that cuts the "
+                                              f"{rep['span']:.6g} s of scans into at least {min_steps} steps"))
+            return w, info
+    best = max(info["tried"], key=lambda wn: wn[1])  # first maximum: the longest of the best
+    info["reason"] = (f"no window of {_seconds(candidates)} s cuts the {rep['span']:.6g} s of scans into "
+                      f"{min_steps} steps; {best[0]:g} s gives the most ({best[1]})")
+    return best[0], info
+
+
+def _seconds(windows) -> str:
+    return ", ".join(f"{w:g}" for w in windows)
+
+
+def auto_scans_per_step(n_scans: int, *, min_steps: int = AUTO_MIN_STEPS, max_per_step: int = 40) -> tuple[int, dict]:
+    """Scans per step for ``input.window = "auto"`` on a log without usable stamps.
+
+    The largest count <= ``max_per_step`` (``input.scans_per_step``) whose steps
+    (:func:`scan_count_indices`) number at least ``min_steps``; 1 when even that is too few.
+
+    Args:
+        n_scans: number of scans N
+        min_steps: the fewest steps wanted
+        max_per_step: the largest count, >= 1
+    Returns:
+        (scans per step, info): info holds ``min_steps``, ``reached``, ``n_steps``, ``reason``
+    """
+    if int(max_per_step) != max_per_step or max_per_step < 1:
+        raise ValueError(f"max_per_step must be a positive integer, got {max_per_step!r}")
+    for per in range(int(max_per_step), 0, -1):  # at most input.scans_per_step tries, each O(1) steps
+        n = len(scan_count_indices(n_scans, per))
+        if n >= min_steps:
+            return per, {"min_steps": int(min_steps), "reached": True, "n_steps": n,
+                         "reason": f"the largest count <= input.scans_per_step = {max_per_step} that cuts the "
+                                   f"{n_scans} scans into at least {min_steps} steps"}
+    return 1, {"min_steps": int(min_steps), "reached": False, "n_steps": int(n_scans),
+               "reason": f"{n_scans} scans cannot make {min_steps} steps; one scan per step"}
+
+
 def step_indices(
     scans: "LaserScans",
     *,
     step: str = "auto",
-    window: float = 120.0,
+    window: float | str = 120.0,
     keep_empty: bool = True,
     scans_per_step: int = 40,
     pass_radius: float = 3.0,
     pass_min_travel: float = 20.0,
+    min_steps: int = AUTO_MIN_STEPS,
 ) -> tuple[list[torch.Tensor], dict]:
     """Cut a log into the steps of every cell's chain: time windows, scan counts or passes.
 
@@ -396,35 +515,67 @@ def step_indices(
     back to a place only 2-9 times, too few steps for a chain; 40 scans are about 120 s at the
     timed logs' median of 3 s per scan.)
 
+    ``window="auto"`` chooses the step length for at least ``min_steps`` steps: the window by
+    :func:`auto_window` (at most 120 s); and when ``step="auto"`` falls back to scan counts
+    (unusable stamps), the count by :func:`auto_scans_per_step` (at most ``scans_per_step``).
+    An explicit ``step="scans"`` keeps ``scans_per_step`` as given; passes have no length.
+
     Returns:
         (steps, info): info holds ``kind`` (the kind used), ``requested``, ``timestamps`` (the
-        report for ``window``), ``message`` (None or what was decided and why), ``n_steps``,
-        ``description`` (e.g. "window of 120 s")
+        report for the window used), ``message`` (None or what was decided and why), ``n_steps``,
+        ``description`` (e.g. "window of 120 s"), ``window`` (the window used [s], None for
+        other kinds), ``scans_per_step`` (the count used, None for other kinds), ``auto`` (None,
+        or what ``window="auto"`` chose and why: ``choice``, ``reason``, ``reached``,
+        ``min_steps``, ...)
     Raises:
-        ValueError: an unknown ``step``; "time" with unusable timestamps; fewer than 2 steps
-            (with the numbers and what to change).
+        ValueError: an unknown ``step`` or a bad ``window``; "time" with unusable timestamps;
+            fewer than 2 steps (with the numbers and what to change).
     """
     if step not in STEP_KINDS:
         raise ValueError(f"step must be one of {STEP_KINDS}, got {step!r}")
-    rep = timestamp_report(scans.t, window)
-    info = {"requested": step, "timestamps": rep, "message": None}
+    auto = isinstance(window, str)
+    if auto and window != "auto":
+        raise ValueError(f'window must be a positive number of seconds or "auto", got {window!r}')
+    if not auto and not (isinstance(window, (int, float)) and math.isfinite(window) and window > 0):
+        raise ValueError(f'window must be a positive number of seconds or "auto", got {window!r}')
+    name = scans.meta.get("path", "log")
+    auto_info = None
+    if auto:
+        chosen, auto_info = auto_window(scans.t, min_steps=min_steps) if step in ("auto", "time") else (None, None)
+        # Judge the stamps at the chosen window (or, with none, at the longest candidate: its reason is the one to say).
+        rep = timestamp_report(scans.t, chosen if chosen is not None else AUTO_WINDOWS[0])
+        window_s = chosen
+    else:
+        rep = timestamp_report(scans.t, window)
+        window_s = float(window)
+    info = {"requested": step, "timestamps": rep, "message": None, "window": None, "scans_per_step": None,
+            "auto": None}
     kind = step
+    window_text = '"auto" windows' if auto else f"{window:g} s windows"
     if step == "auto":
         kind = "time" if rep["usable"] else "scans"
-        if kind == "scans":
-            info["message"] = (f"{scans.meta.get('path', 'log')}: timestamps unusable ({rep['reason']}); cutting the "
-                               f"log into steps of {scans_per_step} scans instead of {window:g} s windows; "
-                               f"input.step = \"passes\" cuts it where the robot comes back to a place")
     elif step == "time" and not rep["usable"]:
-        raise ValueError(f"{scans.meta.get('path', 'log')}: cannot cut time windows: {rep['reason']}; "
+        raise ValueError(f"{name}: cannot cut time windows: {rep['reason']}; "
                          f"set input.step = \"passes\" (the robot coming back to a place) or \"scans\" "
                          f"(input.scans_per_step scans per step), or \"auto\"")
+    per_step = int(scans_per_step)
     if kind == "time":
-        steps = window_indices(scans.t, window, keep_empty=keep_empty)
-        desc = f"window of {window:g} s"
+        if auto:
+            info["auto"] = {**auto_info, "choice": f"{window_s:g} s"}
+        steps = window_indices(scans.t, window_s, keep_empty=keep_empty)
+        desc = f"window of {window_s:g} s"
+        info["window"] = window_s
     elif kind == "scans":
-        steps = scan_count_indices(scans.n_scans, scans_per_step)
-        desc = f"{scans_per_step} scans"
+        if auto and step == "auto":
+            per_step, scan_info = auto_scans_per_step(scans.n_scans, min_steps=min_steps, max_per_step=scans_per_step)
+            info["auto"] = {**scan_info, "choice": f"{per_step} scans"}
+        if step == "auto":
+            info["message"] = (f"{name}: timestamps unusable ({rep['reason']}); cutting the log into steps of "
+                               f"{per_step} scans instead of {window_text}; input.step = \"passes\" cuts it "
+                               f"where the robot comes back to a place")
+        steps = scan_count_indices(scans.n_scans, per_step)
+        desc = f"{per_step} scans"
+        info["scans_per_step"] = per_step
     else:
         steps = pass_indices(scans.pose, radius=pass_radius, min_travel=pass_min_travel)
         desc = f"pass (revisit within {pass_radius:g} m after {pass_min_travel:g} m)"
@@ -432,9 +583,111 @@ def step_indices(
     if len(steps) < 2:
         hint = {"time": "a shorter input.window", "scans": "a smaller input.scans_per_step",
                 "passes": "a smaller input.pass_min_travel or input.step = \"scans\""}[kind]
-        raise ValueError(f"{scans.meta.get('path', 'log')}: {scans.n_scans} scans make {len(steps)} step(s) "
+        raise ValueError(f"{name}: {scans.n_scans} scans make {len(steps)} step(s) "
                          f"({desc}); an HMM needs at least 2: try {hint}")
     return steps, info
+
+
+#: "At the laser's range_max": a reading within max(RANGE_MAX_ATOL, RANGE_MAX_RTOL * range_max)
+#: below the laser's range_max (or above it) is its no-return value, never a hit. 1 cm is the
+#: printing resolution of CARMEN logs (ROS float32 ranges are far finer); 0.2 % is about twice
+#: the widest spread of a no-return pile-up in the shared Radish logs (edmonton and acapulco
+#: read 51.09-51.16 m for 51.15 m: 0.14 %). A true return that close to range_max cannot be told
+#: from the laser's clamp, and losing it costs one hit at the edge of the laser's reach.
+RANGE_MAX_ATOL = 0.01  # [m]
+RANGE_MAX_RTOL = 0.002
+
+# detect_range_max: a pile-up is one reading value held by at least this share of the finite
+# readings (and this many), with few readings above it, standing this many times above the
+# readings just below it, and read from scans whose poses span at least this distance.
+_PILEUP_MIN_SHARE = 1e-3
+_PILEUP_MIN_COUNT = 20
+_PILEUP_MAX_ABOVE = 0.1  # readings above the pile-up, as a fraction of the pile-up
+_PILEUP_MIN_CONTRAST = 10.0
+_PILEUP_BAND = 0.1  # the readings just below: from (1 - this) * value to the pile-up
+_PILEUP_MIN_SPREAD = 1.0  # [m]
+
+
+def range_max_tolerance(range_max: float) -> float:
+    """How far below a laser's ``range_max`` a reading still counts as "at range_max" [m].
+
+    Args:
+        range_max: the laser's range_max  # [m]
+    Returns:
+        max(:data:`RANGE_MAX_ATOL`, :data:`RANGE_MAX_RTOL` * range_max)  # [m]
+    """
+    return max(RANGE_MAX_ATOL, RANGE_MAX_RTOL * float(range_max))
+
+
+def detect_range_max(ranges: torch.Tensor, pose: torch.Tensor | None = None) -> dict:
+    """The laser's range_max read from the data: the value its no-return readings pile up at.
+
+    A CARMEN log has no range_max field, but a laser reports "no return" as one fixed value
+    (50 m, 51.15 m, 81.91 m, 32.767 m in the shared Radish logs), so its readings pile up at
+    the top of their range. The pile-up value v is the largest reading value held by at least
+    0.1 % of the finite readings (and at least 20). It is accepted as the laser's range_max only
+    if it looks like one: at most 10 % as many readings above v + tol as within tol of v (it is
+    the top of the data); its readings within tol stand at least 10 times above the density of
+    the readings in the 10 % of range just below (a spike, not the mode of a room's walls); and,
+    with poses, the scans holding them span at least 1 m (a wall at a fixed distance from a
+    laser that does not move piles up too). tol = :func:`range_max_tolerance` (v).
+
+    Args:
+        ranges: (N, B) raw readings  # [m]; NaN and inf are left out
+        pose: (N, 3) or (N, 2) laser poses  # [m], or None to skip the motion test
+    Returns:
+        dict: ``detected`` (bool), ``value`` (the pile-up value [m], None if none), ``tolerance``
+        [m], ``count`` (readings within tol of it), ``share`` (of the finite readings), ``above``
+        (readings above value + tol), ``contrast`` (count over the density just below, per
+        2 tol), ``pose_spread`` (diagonal of the bounding box of the scans holding it [m]),
+        ``n_readings`` (finite readings > 0), ``reason`` (one sentence: why it was or was not taken)
+    """
+    z_all = torch.as_tensor(ranges, dtype=torch.float64)
+    finite = torch.isfinite(z_all) & (z_all > 0)
+    z = z_all[finite]
+    n = int(z.numel())
+    out = {"detected": False, "value": None, "tolerance": None, "count": 0, "share": 0.0, "above": 0,
+           "contrast": None, "pose_spread": None, "n_readings": n, "reason": None}
+    need = max(_PILEUP_MIN_COUNT, math.ceil(_PILEUP_MIN_SHARE * n))
+    if n == 0:
+        out["reason"] = "no finite reading"
+        return out
+    values, counts = torch.unique(z, return_counts=True)
+    held = values[counts >= need]
+    if held.numel() == 0:
+        out["reason"] = f"no reading value is held by {need} readings (0.1 % of {n}, at least {_PILEUP_MIN_COUNT})"
+        return out
+    v = float(held.max())
+    tol = range_max_tolerance(v)
+    near = (z >= v - tol) & (z <= v + tol)
+    count = int(near.sum())
+    above = int((z > v + tol).sum())
+    lo = (1.0 - _PILEUP_BAND) * v
+    band = int(((z >= lo) & (z < v - tol)).sum())
+    width = max(v - tol - lo, tol)
+    contrast = count / (band * (2 * tol) / width + 1.0)  # +1: a band with no reading is not an infinite contrast
+    out.update(value=v, tolerance=tol, count=count, share=count / n, above=above, contrast=contrast)
+    if above > _PILEUP_MAX_ABOVE * count:
+        out["reason"] = (f"the largest value held by {need} readings, {v:g} m, has {above} readings above it: "
+                         f"not the top of the data")
+        return out
+    if contrast < _PILEUP_MIN_CONTRAST:
+        out["reason"] = (f"{v:g} m ({count} readings) stands only {contrast:.3g} times above the readings just "
+                         f"below it: a common distance, not a no-return value")
+        return out
+    if pose is not None:
+        rows = torch.nonzero((finite & (z_all >= v - tol) & (z_all <= v + tol)).any(dim=1)).reshape(-1)
+        xy = torch.as_tensor(pose, dtype=torch.float64)[rows, :2]
+        spread = float((xy.max(dim=0).values - xy.min(dim=0).values).norm()) if rows.numel() else 0.0
+        out["pose_spread"] = spread
+        if spread < _PILEUP_MIN_SPREAD:
+            out["reason"] = (f"{v:g} m ({count} readings) is read from poses within {spread:.3g} m of each other: "
+                             f"a surface at a fixed distance cannot be told from a no-return value")
+            return out
+    out["detected"] = True
+    out["reason"] = (f"{count} readings ({100 * count / n:.2f} % of {n}) pile up within {tol:.3g} m of {v:g} m, "
+                     f"{contrast:.3g} times the readings just below it and {above} above it")
+    return out
 
 
 def lidar_beam_model(

@@ -24,6 +24,7 @@ import dataclasses
 import difflib
 import math
 import tomllib
+import types
 import typing
 from dataclasses import dataclass, field
 from importlib import resources
@@ -84,9 +85,16 @@ class InputConfig:
     path: str = ""  # recording or log file for source != "sim", relative to the config file (ours)
     unit: str = "cm"  # length unit of poses, ranges and the grid; cm for the paper's experiment (paper)
     # The keys below apply to the lidar sources, "carmen" and "rosbag" (torchmap.carmen).
-    window: float = 120.0  # length of one time window = one step of every cell's chain  # [s] (ours)
+    # Length of one time window = one step of every cell's chain [s], or "auto": the longest of
+    # 120, 90, 60, ... s giving at least 10 steps and a held-out split (torchmap.carmen.auto_window);
+    # without usable timestamps, "auto" also shortens the scan-count steps (input.step = "auto").
+    window: float | str = 120.0  # (ours)
     keep_empty_windows: bool = True  # an empty window stays a step with no observation (ours; see carmen.window_indices)
     beam_step: int = 1  # use every beam_step-th beam of a scan (ours: all)
+    # The laser's own range_max [m]: readings at it (within carmen.range_max_tolerance) are
+    # no-returns, and no-returns are free only out to it. 0 = from the data: a ROS bag's
+    # LaserScan range_max, a CARMEN log's pile-up of readings at one top value (carmen.detect_range_max).
+    laser_range_max: float = 0.0  # (ours)
     # How a CARMEN log is cut into steps (torchmap.carmen.step_indices): "time" (windows of
     # input.window s), "scans" (input.scans_per_step scans each), "passes" (a new step when the
     # robot comes back within input.pass_radius m of a place of the current step after more
@@ -339,6 +347,8 @@ def _closest(name: str, options: Iterable[str], prefix: str = "") -> str:
 
 
 def _type_name(tp: Any) -> str:
+    if isinstance(tp, types.UnionType):
+        return " or ".join(_type_name(a) for a in typing.get_args(tp))
     if typing.get_origin(tp) is tuple:
         args = typing.get_args(tp)
         if len(args) == 2 and args[1] is Ellipsis:
@@ -354,6 +364,13 @@ def _coerce(key: str, value: Any, tp: Any) -> Any:
         ConfigError: naming ``key`` and the expected type.
     """
     wrong = ConfigError(f"{key} must be {_type_name(tp)}, got {value!r} ({type(value).__name__})")
+    if isinstance(tp, types.UnionType):  # e.g. float | str: the first member that takes the value
+        for member in typing.get_args(tp):
+            try:
+                return _coerce(key, value, member)
+            except ConfigError:
+                pass
+        raise wrong
     if tp is bool:
         if not isinstance(value, bool):
             raise wrong
@@ -485,7 +502,11 @@ def validate(cfg: Config) -> Config:
     need(cfg.input.min_scan_interval >= 0 and finite(cfg.input.min_scan_interval), "input.min_scan_interval",
          "a number of seconds >= 0")
     need(cfg.input.unit in ("cm", "m", "mm"), "input.unit", '"cm", "m" or "mm"')
-    need(cfg.input.window > 0 and finite(cfg.input.window), "input.window", "a positive number of seconds")
+    w = cfg.input.window
+    need(w == "auto" or (not isinstance(w, str) and w > 0 and finite(w)), "input.window",
+         'a positive number of seconds or "auto"')
+    need(cfg.input.laser_range_max >= 0 and finite(cfg.input.laser_range_max), "input.laser_range_max",
+         "a length >= 0 (0 = from the data)")
     need(cfg.input.beam_step >= 1, "input.beam_step", "an integer >= 1")
     need(cfg.input.step in ("auto", "time", "scans", "passes"), "input.step", '"auto", "time", "scans" or "passes"')
     need(cfg.input.scans_per_step >= 1, "input.scans_per_step", "an integer >= 1")

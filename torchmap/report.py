@@ -89,6 +89,16 @@ def _evidence_lines(ev: dict | None) -> list[str]:
     return lines + _table(["class", "state", "pairs", "reads occupied", "reads free", "unseen", "any hit"], rows) + [""]
 
 
+def _lidar_input_lines(block: dict | None) -> list[str]:
+    """The "Lidar input" section from report.json "lidar_input" (torchmap.sources.lidar.input_summary)."""
+    if not block:
+        return []
+    lines = ["## Lidar input", ""]
+    for note in block.get("notes") or []:
+        lines += [note, ""]
+    return lines + _table(["quantity", "value"], block.get("table") or []) + [""]
+
+
 def _classification_lines(report: dict, blocks: list[str]) -> list[str]:
     """Table 3 (each evaluated block beside the paper's row) and the recall per true class."""
     lines = ["## Classification (the paper's Table 3)", ""]
@@ -141,6 +151,7 @@ def render_markdown(report: dict) -> str:
     solver = cfg.get("fit", {}).get("solver", "?")
     lines = [f"# torchmap report: {name}", ""]
     lines += [f"Solver `{solver}`; {report.get('iterations', {}).get('total', '?')} iterations.", ""]
+    lines += _lidar_input_lines(report.get("lidar_input"))
 
     # Tables 3 and the recall need the truth (simulated runs): a recording or a lidar log has
     # none, and its report leaves them out rather than print the paper's row alone.
@@ -242,7 +253,8 @@ def write_report(
         loop_report: the loop splitter's report
         extra: anything else JSON-able worth keeping (e.g. invalid-reading counts)
         entries: further top-level entries, after ``loop_report``: a source's own (its reader's
-            "telemetry_counts" / "carmen_counts", "loop_report") and the held-out scores
+            "telemetry_counts" / "carmen_counts", "loop_report", a lidar source's "lidar_input",
+            rendered as report.md's "Lidar input" section) and the held-out scores
             ("heldout", with ``extra["heldout_protocol"]``: report.md ends with their table)
     Returns:
         (path of report.json, path of report.md)

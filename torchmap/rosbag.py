@@ -32,10 +32,11 @@ corrected, only reported (``meta["max_tilt_deg"]``).
 Readings follow REP 117 and are mapped onto the raw-reading rules of
 :meth:`torchmap.beam.BeamModel.readings`: NaN stays NaN (invalid); a finite reading below the
 message's ``range_min`` becomes NaN (invalid); ``-inf`` ("too close") stays ``-inf`` (invalid,
-counted as negative); ``+inf`` and a finite reading above the message's ``range_max`` become
-``+inf``, a no-return (a free ray of ``sensor.max_range``, no hit). So ``sensor.max_range``
-should not exceed the laser's ``range_max`` (``meta["range_max"]``): a no-return is traced as
-free space out to ``sensor.max_range``.
+counted as negative); ``+inf``, a finite reading above the message's ``range_max`` and one at
+it (within :func:`torchmap.carmen.range_max_tolerance`: many drivers report a no-return as
+``range_max`` itself) become ``+inf``, a no-return (a free ray, no hit). A run whose
+``sensor.max_range`` exceeds the laser's ``range_max`` (``meta["range_max"]``) says so and
+traces no-returns only out to the laser's range_max (torchmap.sources.lidar).
 
 Scan layout: the beam angles are ``angle_min + i * angle_increment``, i = 0..n-1, from the
 messages' float32 fields. One layout per bag keeps the grid builder batched: the scans of the
@@ -59,7 +60,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from torchmap.carmen import LaserScans, timestamp_report
+from torchmap.carmen import RANGE_MAX_ATOL, RANGE_MAX_RTOL, LaserScans, timestamp_report
 
 __all__ = [
     "read_rosbag",
@@ -530,7 +531,8 @@ def read_rosbag(
             messages with a zero or non-finite quaternion or a non-finite position, skipped),
             and reading counts over the kept scans:
             ``readings_nan``, ``readings_pos_inf``, ``readings_neg_inf``,
-            ``readings_below_range_min``, ``readings_above_range_max``
+            ``readings_below_range_min``, ``readings_above_range_max``, ``readings_at_range_max``
+            (finite, at most range_max and within its tolerance: made no-returns)
     Raises:
         ValueError: not a readable bag; the scan topic or pose source missing or of the wrong
             type (the message lists the bag's topics and types); the map frame not in the tf
@@ -625,10 +627,14 @@ def read_rosbag(
     finite = np.isfinite(raw)
     below = finite & (raw < rmin)
     above = finite & (raw > rmax)
+    # A reading at the message's range_max (within carmen.range_max_tolerance of it) is the
+    # laser's no-return value, never a hit.
+    tol = np.maximum(RANGE_MAX_ATOL, RANGE_MAX_RTOL * rmax)
+    at_max = finite & ~above & (raw >= rmax - tol)
     counts.update(readings_nan=int(np.isnan(raw).sum()), readings_pos_inf=int(np.isposinf(raw).sum()),
                   readings_neg_inf=int(np.isneginf(raw).sum()), readings_below_range_min=int(below.sum()),
-                  readings_above_range_max=int(above.sum()))
-    ranges = np.where(below, np.nan, np.where(above, np.inf, raw))
+                  readings_above_range_max=int(above.sum()), readings_at_range_max=int(at_max.sum()))
+    ranges = np.where(below, np.nan, np.where(above | at_max, np.inf, raw))
     pose = planar[idx]
     if flip:
         angles = -angles
