@@ -32,11 +32,12 @@ corrected, only reported (``meta["max_tilt_deg"]``).
 Readings follow REP 117 and are mapped onto the raw-reading rules of
 :meth:`torchmap.beam.BeamModel.readings`: NaN stays NaN (invalid); a finite reading below the
 message's ``range_min`` becomes NaN (invalid); ``-inf`` ("too close") stays ``-inf`` (invalid,
-counted as negative); ``+inf``, a finite reading above the message's ``range_max`` and one at
-it (within :func:`torchmap.carmen.range_max_tolerance`: many drivers report a no-return as
-``range_max`` itself) become ``+inf``, a no-return (a free ray, no hit). A run whose
-``sensor.max_range`` exceeds the laser's ``range_max`` (``meta["range_max"]``) says so and
-traces no-returns only out to the laser's range_max (torchmap.sources.lidar).
+counted as negative); ``+inf`` and a finite reading above the message's ``range_max`` become
+``+inf``, a no-return (a free ray, no hit). A reading at ``range_max`` itself (within
+:func:`torchmap.carmen.range_max_tolerance`; many drivers report a no-return so) is counted
+(``readings_at_range_max``) and kept; a run (torchmap.sources.lidar) makes it a no-return from
+each scan's ``meta["scan_range_max"]``, traces no-returns only out to the laser's range_max,
+and warns when ``sensor.max_range`` exceeds it (``meta["range_max"]``).
 
 Scan layout: the beam angles are ``angle_min + i * angle_increment``, i = 0..n-1, from the
 messages' float32 fields. One layout per bag keeps the grid builder batched: the scans of the
@@ -520,7 +521,8 @@ def read_rosbag(
             ``timestamps`` (:func:`timestamp_report`), ``order`` ("time"), ``ros_version``,
             ``scan_topic``, ``pose_source``, ``map_frame``, ``frame_ids``, ``layouts``
             (list of {n_beams, angle_min, angle_increment, scans}), ``range_min`` /
-            ``range_max`` ([lowest, highest] over the kept scans), ``mirrored``, ``max_tilt_deg``
+            ``range_max`` ([lowest, highest] over the kept scans), ``scan_range_max`` ((N,)
+            float64 tensor, each kept scan's range_max [m]), ``mirrored``, ``max_tilt_deg``
         counts: dict of int: ``scan_messages`` (on the topic), ``scans`` (kept), one entry per
             skipped kind in :data:`SKIP_KINDS` (``bad_layout``: no beams or a non-finite angle
             field; ``other_layout``; ``no_pose``: a stamp outside the tf / pose messages;
@@ -532,7 +534,7 @@ def read_rosbag(
             and reading counts over the kept scans:
             ``readings_nan``, ``readings_pos_inf``, ``readings_neg_inf``,
             ``readings_below_range_min``, ``readings_above_range_max``, ``readings_at_range_max``
-            (finite, at most range_max and within its tolerance: made no-returns)
+            (finite, at most range_max and within its tolerance: kept, see the module doc)
     Raises:
         ValueError: not a readable bag; the scan topic or pose source missing or of the wrong
             type (the message lists the bag's topics and types); the map frame not in the tf
@@ -627,14 +629,14 @@ def read_rosbag(
     finite = np.isfinite(raw)
     below = finite & (raw < rmin)
     above = finite & (raw > rmax)
-    # A reading at the message's range_max (within carmen.range_max_tolerance of it) is the
-    # laser's no-return value, never a hit.
+    # Readings at the message's range_max (within carmen.range_max_tolerance of it) are counted
+    # and kept: torchmap.sources.lidar makes them no-returns with meta["scan_range_max"].
     tol = np.maximum(RANGE_MAX_ATOL, RANGE_MAX_RTOL * rmax)
     at_max = finite & ~above & (raw >= rmax - tol)
     counts.update(readings_nan=int(np.isnan(raw).sum()), readings_pos_inf=int(np.isposinf(raw).sum()),
                   readings_neg_inf=int(np.isneginf(raw).sum()), readings_below_range_min=int(below.sum()),
                   readings_above_range_max=int(above.sum()), readings_at_range_max=int(at_max.sum()))
-    ranges = np.where(below, np.nan, np.where(above | at_max, np.inf, raw))
+    ranges = np.where(below, np.nan, np.where(above, np.inf, raw))
     pose = planar[idx]
     if flip:
         angles = -angles
@@ -654,6 +656,7 @@ def read_rosbag(
               "frame_ids": sorted(set(frames[idx].tolist())), "layouts": layouts,
               "range_min": [float(rmin.min()), float(rmin.max())] if idx.size else None,
               "range_max": [float(rmax.min()), float(rmax.max())] if idx.size else None,
+              "scan_range_max": torch.as_tensor(rmax.reshape(-1), dtype=torch.float64),
               "mirrored": flip, "max_tilt_deg": float(np.degrees(tilt[idx].max())) if idx.size else None},
     )
     return scans, counts

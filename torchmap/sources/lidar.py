@@ -30,12 +30,13 @@ __all__ = ["scans_run", "window_evidence", "laser_range", "apply_laser_range", "
 def laser_range(cfg: Config, scans) -> dict:
     """The laser's own range_max, where it comes from, and the range the run models.
 
-    From ``input.laser_range_max`` when > 0, else a ROS bag's LaserScan ``range_max`` (the
-    smallest over the kept scans, ``scans.meta["range_max"]``), else the readings' pile-up
-    (:func:`torchmap.carmen.detect_range_max`, CARMEN logs). Readings at or beyond
-    ``threshold`` = range_max - :func:`torchmap.carmen.range_max_tolerance` are no-returns. The
-    modelling range is ``sensor.max_range``, cut to ``threshold`` where it reaches beyond: the
-    laser says nothing about space past its range_max, so a no-return is free only up to there.
+    From ``input.laser_range_max`` when > 0, else a ROS bag's LaserScan ``range_max`` (each
+    scan's own, ``scans.meta["scan_range_max"]``; the smallest is reported), else the readings'
+    pile-up (:func:`torchmap.carmen.detect_range_max`, CARMEN logs). Readings at or beyond
+    ``threshold`` = range_max - :func:`torchmap.carmen.range_max_tolerance` are no-returns
+    (:func:`apply_laser_range`). The modelling range is ``sensor.max_range``, cut to
+    ``threshold`` where it reaches beyond: the laser says nothing about space past its
+    range_max, so a no-return is free only up to there.
 
     Args:
         cfg: the run's config (``input.laser_range_max``, ``sensor.max_range``, ``sensor.min_range``)
@@ -43,7 +44,8 @@ def laser_range(cfg: Config, scans) -> dict:
     Returns:
         dict: ``value`` (the laser's range_max [m], None when unknown), ``source``
         ("input.laser_range_max", "LaserScan range_max", "detected", or None), ``tolerance``,
-        ``threshold`` [m] (None when unknown), ``sensor_max_range``, ``modelling_range`` [m],
+        ``threshold`` [m] (None when unknown; the smallest scan's for LaserScan range_max),
+        ``per_scan`` (the thresholds differ per scan: LaserScan range_max), ``sensor_max_range``, ``modelling_range`` [m],
         ``exceeds`` (sensor.max_range > the laser's range_max), ``detection`` (the detector's
         dict, CARMEN logs), ``message`` (the warning, None when it does not exceed)
     Raises:
@@ -65,6 +67,7 @@ def laser_range(cfg: Config, scans) -> dict:
         if detection["detected"]:
             value, source = float(detection["value"]), "detected"
     out = {"value": value, "source": source, "tolerance": None, "threshold": None,
+           "per_scan": source == "LaserScan range_max" and "scan_range_max" in scans.meta,
            "sensor_max_range": float(e.max_range), "modelling_range": float(e.max_range), "exceeds": False,
            "detection": detection, "message": None}
     if value is None:
@@ -97,10 +100,16 @@ def apply_laser_range(scans, info: dict, beam_step: int = 1):
         or beyond the threshold, "hits_removed": those of them below sensor.max_range, which
         the beam model would have taken as hits})
     """
-    threshold = info["threshold"]
-    if threshold is None:
+    from torchmap.carmen import RANGE_MAX_ATOL, RANGE_MAX_RTOL
+
+    if info["threshold"] is None:
         return scans, {"no_return": 0, "hits_removed": 0}
     r = scans.ranges
+    if info["per_scan"]:  # each LaserScan's own range_max
+        rmax = scans.meta["scan_range_max"].reshape(-1, 1)  # (N, 1)
+        threshold = rmax - torch.clamp(RANGE_MAX_RTOL * rmax, min=RANGE_MAX_ATOL)
+    else:
+        threshold = info["threshold"]
     at_max = torch.isfinite(r) & (r >= threshold)  # (N, B)
     used = at_max[:, ::beam_step]
     counts = {"no_return": int(used.sum()),
@@ -270,15 +279,15 @@ def _table(s: dict) -> list[list[str]]:
              ["readings traced (used scans x used beams)", str(rd.get("readings", 0))],
              ["hits", str(rd.get("hits", 0))],
              ["no-returns (at or beyond the modelling range, or +inf)", str(rd.get("no_return", 0))],
-             ["of which at the laser's range_max (range_max rule)", str(rd["at_laser_range_max"])],
-             ["of which would have been hits below sensor.max_range", str(rd["hits_removed"])],
+             ["of which at or beyond the laser's range_max (made no-returns)", str(rd["at_laser_range_max"])],
+             ["of which below sensor.max_range (hits without the range_max rule)", str(rd["hits_removed"])],
              ["invalid: NaN", str(rd.get("nan", 0))], ["invalid: negative or -inf", str(rd.get("negative", 0))],
              ["invalid: below sensor.min_range", str(rd.get("below_min", 0))]]
     labels = {"readings_nan": "bag: NaN readings", "readings_pos_inf": "bag: +inf readings",
               "readings_neg_inf": "bag: -inf readings",
               "readings_below_range_min": "bag: below the LaserScan range_min (made NaN)",
               "readings_above_range_max": "bag: above the LaserScan range_max (made +inf)",
-              "readings_at_range_max": "bag: at the LaserScan range_max (made +inf)"}
+              "readings_at_range_max": "bag: at the LaserScan range_max (within its tolerance)"}
     rows += [[f"{labels.get(k, k)}, every beam", str(v)] for k, v in rd["reader"].items()]
     return rows
 
