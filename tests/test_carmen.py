@@ -392,7 +392,8 @@ def test_fit_cli_on_a_log_without_timestamps_cuts_scan_steps(tmp_path, capsys):
     config = Path(__file__).resolve().parent.parent / "configs" / "carmen.toml"
     out = tmp_path / "run"
     status = main(["--config", str(config), "--out", str(out), "--quiet", "--set", f"input.path={json.dumps(str(log))}",
-                   "--set", "input.scans_per_step=8", "--set", "sensor.max_range=3.0", "--set", "grid.margin=2.5",
+                   "--set", "input.scans_per_step=8", "--set", "input.window=120.0", "--set", "sensor.max_range=3.0",
+                   "--set", "grid.margin=2.5",
                    "--set", "fit.map_max_iter=10", "--set", "run.figures=false"])
     assert status == 0
     assert "timestamps unusable (all 48 timestamps are 0)" in capsys.readouterr().err
@@ -405,3 +406,183 @@ def test_fit_cli_on_a_log_without_timestamps_cuts_scan_steps(tmp_path, capsys):
     err = capsys.readouterr().err
     assert status == 2 and "cannot cut time windows" in err and 'input.step = "passes"' in err
     assert "Traceback" not in err
+
+
+# --------------------------------------------------------------------------------------
+# input.window = "auto"
+# --------------------------------------------------------------------------------------
+def test_min_steps_for_leaves_training_and_test_steps():
+    from torchmap.carmen import min_steps_for
+
+    assert min_steps_for(0.5) == 10
+    for f in (0.05, 0.1, 0.15, 0.2, 0.5, 0.9, 0.95, 0.99):
+        T = min_steps_for(f)
+        n_train = min(T - 1, max(1, int(T * f)))  # the pipeline's split
+        assert T >= 10 and n_train >= 2 and T - n_train >= 1, (f, T)
+        # the fewest: one step less is too few (or below 10)
+        assert T == 10 or min(T - 2, max(1, int((T - 1) * f))) < 2, (f, T)
+    assert min_steps_for(0.1) == 20 and min_steps_for(0.05) == 40
+    with pytest.raises(ValueError, match="train_fraction"):
+        min_steps_for(1.0)
+
+
+def test_auto_window_by_hand():
+    from torchmap.carmen import auto_window
+
+    # One scan every 3 s for 600 s (201 scans): 120 s gives 6 steps, 90 s 7, 60 s 11 >= 10.
+    t = torch.arange(201, dtype=torch.float64) * 3.0
+    w, info = auto_window(t, min_steps=10)
+    assert w == 60.0 and info["reached"] and info["tried"] == [[120.0, 6], [90.0, 7], [60.0, 11]]
+    # 3 minutes at 2 scans/s: 20 s (10 steps: [0, 20), ..., [180, 200) holds the last scan).
+    w, info = auto_window(torch.arange(361, dtype=torch.float64) * 0.5, min_steps=10)
+    assert w == 20.0 and [20.0, 10] in info["tried"]
+    # Empty windows do not count: scans only in the first and the last minute of an hour.
+    gap = torch.cat([torch.arange(0, 60, 1.0), torch.arange(3540, 3600, 1.0)]).to(torch.float64)
+    w, info = auto_window(gap, min_steps=10)
+    assert w == 10.0 and info["tried"][-1] == [10.0, 12]
+    # Too short for 10 steps: the window giving the most (the shortest candidate above the 1 s stamps).
+    w, info = auto_window(torch.arange(6, dtype=torch.float64), min_steps=10)
+    assert w == 2.0 and not info["reached"] and "no window" in info["reason"]
+    w, info = auto_window(torch.zeros(5), min_steps=10)
+    assert w is None and "unusable" in info["reason"]
+
+
+def test_auto_scans_per_step_by_hand():
+    from torchmap.carmen import auto_scans_per_step, scan_count_indices
+
+    # 237 scans (orebro): 40 per step give 6 steps; 24 give 9 full steps + 21 (>= 12, kept) = 10.
+    per, info = auto_scans_per_step(237, min_steps=10, max_per_step=40)
+    assert per == 24 and info["reached"] and len(scan_count_indices(237, 24)) == 10
+    assert len(scan_count_indices(237, 25)) == 9
+    per, info = auto_scans_per_step(406, min_steps=10, max_per_step=40)  # csail: 40 already give 10
+    assert per == 40
+    per, info = auto_scans_per_step(7, min_steps=10, max_per_step=40)
+    assert per == 1 and not info["reached"]
+
+
+def test_step_indices_auto_window_and_explicit_keys(tmp_path):
+    from torchmap.carmen import step_indices
+
+    times = [3.0 * k for k in range(201)]
+    scans, _ = read_carmen(_write_log(tmp_path / "t.log", times, [(0.1 * k, 0.0, 0.0) for k in range(201)]))
+    steps, info = step_indices(scans, step="auto", window="auto")
+    assert info["kind"] == "time" and info["window"] == 60.0 and info["n_steps"] == 11 == len(steps)
+    assert info["auto"]["choice"] == "60 s" and info["description"] == "window of 60 s"
+    steps, info = step_indices(scans, step="time", window=120.0)  # a number of seconds still works
+    assert info["window"] == 120.0 and len(steps) == 6 and info["auto"] is None
+    # An explicit scan count is kept as given; "auto" only sizes the fallback of step = "auto".
+    steps, info = step_indices(scans, step="scans", window="auto", scans_per_step=40)
+    assert info["scans_per_step"] == 40 and len(steps) == 5 and info["auto"] is None
+    zero, _ = read_carmen(_write_log(tmp_path / "z.log", [0.0] * 237, [(0.0, 0.0, 0.0)] * 237))
+    steps, info = step_indices(zero, step="auto", window="auto", scans_per_step=40)
+    assert info["kind"] == "scans" and info["scans_per_step"] == 24 and len(steps) == 10
+    assert '"auto" windows' in info["message"] and info["auto"]["choice"] == "24 scans"
+    for bad in ("automatic", 0.0, -5.0, float("nan")):
+        with pytest.raises(ValueError, match="window"):
+            step_indices(scans, window=bad)
+
+
+# --------------------------------------------------------------------------------------
+# The laser's range_max from a pile-up of readings
+# --------------------------------------------------------------------------------------
+def _room_log(tmp_path, *, no_return_value=8.19, range_max=8.0, seed=0):
+    from torchmap.lidarsim import simulate_lidar, write_carmen_log
+
+    run = simulate_lidar(duration=60.0, scan_rate=2.0, n_beams=91, fov=math.pi, range_max=range_max, seed=seed)
+    return run, write_carmen_log(run, tmp_path / "room.log", no_return_value=no_return_value)
+
+
+def test_pile_up_at_the_maximum_is_detected(tmp_path):
+    from torchmap.carmen import detect_range_max, range_max_tolerance
+
+    run, path = _room_log(tmp_path)
+    scans, _ = read_carmen(path)
+    d = detect_range_max(scans.ranges, scans.pose)
+    n_inf = int(torch.isposinf(torch.as_tensor(run.ranges)).sum())  # the no-returns, printed as 8.19
+    assert d["detected"] and d["value"] == 8.19 and d["tolerance"] == range_max_tolerance(8.19)
+    assert range_max_tolerance(8.19) == pytest.approx(0.01638, rel=1e-12) and range_max_tolerance(2.0) == 0.01
+    # The pile-up holds the no-returns only: readings clipped to the simulated 8.0 m lie 0.19 m
+    # below 8.19, outside the 1.6 cm tolerance.
+    assert d["count"] == n_inf and d["above"] == 0 and d["contrast"] > 10 and d["pose_spread"] > 1.0
+    # Without poses the motion test is skipped, the rest holds.
+    assert detect_range_max(scans.ranges)["detected"]
+
+
+def test_what_is_not_a_pile_up():
+    from torchmap.carmen import detect_range_max
+
+    g = torch.Generator().manual_seed(0)
+    # A corridor: the laser moves along a wall 1.16 m away; the most common values are common
+    # distances, with many longer readings above them.
+    near = (1.16 + 0.01 * torch.randint(-3, 4, (200, 60), generator=g)).to(torch.float64)
+    far = 2.0 + 10.0 * torch.rand(200, 120, generator=g, dtype=torch.float64)
+    d = detect_range_max(torch.cat([near, far], dim=1))
+    assert not d["detected"]
+    # The top of the data, but no spike: readings spread evenly over 4-5 m (every 1 cm value about
+    # 1 % of the readings), as a laser in a round hall of radius 4-5 m would read.
+    even = torch.randint(400, 501, (200, 180), generator=g).to(torch.float64) / 100
+    d = detect_range_max(even, torch.rand(200, 3, generator=g, dtype=torch.float64) * 10)
+    assert not d["detected"] and d["value"] == 5.0 and d["contrast"] < 10 and "common distance" in d["reason"]
+    # Readings printed at 1 cm over a spread of distances, no value repeated 0.1 % of the time.
+    spread = (torch.rand(100, 180, generator=g, dtype=torch.float64) * 30.0 * 100).round() / 100 + 0.5
+    assert not detect_range_max(spread)["detected"]
+    # A laser that does not move in a round room: one distance in every beam, like a no-return, but
+    # read from one pose.
+    ring = torch.full((40, 91), 2.0, dtype=torch.float64)
+    d = detect_range_max(ring, torch.zeros(40, 3, dtype=torch.float64))
+    assert not d["detected"] and "fixed distance" in d["reason"]
+    # The same from a moving laser is taken (nothing in the values tells them apart).
+    moving = torch.stack([torch.arange(40.0), torch.zeros(40), torch.zeros(40)], dim=1).to(torch.float64)
+    assert detect_range_max(ring, moving)["detected"]
+    # Too few readings to say.
+    assert not detect_range_max(torch.full((1, 10), 8.19, dtype=torch.float64))["detected"]
+
+
+def test_fit_on_a_log_whose_maximum_is_below_max_range(tmp_path, capsys):
+    """The CLI on a room log with no-returns at 8.19 m and sensor.max_range = 15 m: the warning,
+    the report lines, and no hit at 8.19 m; with input.laser_range_max above every reading the
+    rule is off and the no-returns come back as hits (what the rule removes)."""
+    import json
+
+    import numpy as np
+
+    from torchmap.fit import main
+
+    run, path = _room_log(tmp_path)
+    config = Path(__file__).resolve().parent.parent / "configs" / "carmen.toml"
+    base = ["--config", str(config), "--quiet", "--set", f"input.path={json.dumps(str(path))}",
+            "--set", "run.figures=false", "--set", "fit.map_max_iter=5", "--set", "heldout.enabled=false",
+            "--set", "grid.margin=9.0", "--set", "grid.resolution=0.5"]
+    assert main(base + ["--out", str(tmp_path / "on")]) == 0
+    err = capsys.readouterr().err
+    assert "warning: sensor.max_range = 15 m exceeds the laser's range_max of 8.19 m (detected" in err
+    report = json.loads((tmp_path / "on" / "report.json").read_text())
+    li = report["lidar_input"]
+    n_inf = int(np.isposinf(run.ranges).sum())
+    assert li["range_max"]["source"] == "detected" and li["range_max"]["exceeds"]
+    assert li["readings"]["at_laser_range_max"] == li["readings"]["hits_removed"] == n_inf
+    assert li["readings"]["hits"] == int(np.isfinite(run.ranges).sum())
+    assert li["range_max"]["modelling_range"] == pytest.approx(8.19 - 0.01638, rel=0, abs=1e-12)
+    md = (tmp_path / "on" / "report.md").read_text()
+    assert "## Lidar input" in md and "**Warning:** sensor.max_range = 15 m exceeds" in md
+    assert "Detected: " in md and "| of which below sensor.max_range (hits without the range_max rule) |" in md
+    assert main(base + ["--out", str(tmp_path / "off"), "--set", "input.laser_range_max=1000.0"]) == 0
+    off = json.loads((tmp_path / "off" / "report.json").read_text())["lidar_input"]
+    assert not off["range_max"]["exceeds"] and off["readings"]["hits"] == li["readings"]["hits"] + n_inf
+
+
+@pytest.mark.skipif(not SHARED.is_dir(), reason="../shared/data/carmen (the eight Radish logs) is not present")
+def test_shared_logs_range_max_and_auto_steps():
+    """Each log's no-return value is found, and "auto" keeps 120 s where a log has 10 steps of it."""
+    from torchmap.carmen import detect_range_max, step_indices
+
+    want = {"aces": (50.0, "window of 120 s"), "fhw": (51.05, "window of 120 s"),
+            "acapulco": (51.15, "window of 120 s"), "edmonton": (51.15, "window of 60 s"),
+            "freiburg-101": (81.91, "window of 90 s"), "csail": (81.91, "40 scans"),
+            "belgioioso": (81.91, "40 scans"), "orebro": (32.767, "24 scans")}
+    for name, (value, desc) in want.items():
+        scans, _ = read_carmen(SHARED / f"{name}-corrected.log.gz")
+        d = detect_range_max(scans.ranges, scans.pose)
+        assert d["detected"] and d["value"] == value, (name, d)
+        steps, info = step_indices(scans, window="auto")
+        assert info["description"] == desc and len(steps) >= 10, (name, info["description"], len(steps))

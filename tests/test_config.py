@@ -100,6 +100,8 @@ def test_typo_in_file_names_the_dotted_key(tmp_path):
         ("grid.shape=[3, 4.5]", "grid.shape"),
         ("pose.mark=3", "pose.mark"),
         ("fit.solver=3", "fit.solver"),
+        ("input.window=true", "input.window"),
+        ("input.window=[1, 2]", "input.window"),
     ],
 )
 def test_wrong_types_rejected(override, key):
@@ -119,11 +121,29 @@ def test_wrong_types_rejected(override, key):
         ("run.loops=1", "run.loops"),
         ("grid.resolution=-1", "grid.resolution"),
         ("input.source=telemetry", "input.path"),
+        ('input.window="automatic"', "input.window"),
+        ("input.window=0", "input.window"),
+        ("input.window=-30.0", "input.window"),
+        ("input.laser_range_max=-1.0", "input.laser_range_max"),
     ],
 )
 def test_bad_values_rejected(override, key):
     with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
         load_config(None, [override])
+
+
+def test_window_is_seconds_or_auto_and_round_trips(tmp_path):
+    cfg = load_config(None, ['input.window="auto"'])
+    assert cfg.input.window == "auto"
+    assert load_config(None, ["input.window=30"]).input.window == 30.0  # an int is seconds, as a float
+    assert load_config(None, ["input.window=auto"]).input.window == "auto"  # a bare word is a string
+    f = tmp_path / "config.toml"
+    f.write_text(config_to_toml(cfg))
+    assert load_config(f).input.window == "auto"
+    with pytest.raises(ConfigError, match=r'input\.window must be a positive number of seconds or "auto"'):
+        load_config(None, ['input.window="120 s"'])
+    with pytest.raises(ConfigError, match=r"input\.window must be float or string, got True"):
+        load_config(None, ["input.window=true"])
 
 
 def test_config_error_is_value_error_and_malformed_override():

@@ -148,7 +148,7 @@ def test_too_few_steps_for_held_out_is_said_not_a_traceback(tmp_path, capsys):
     log = Path(__file__).resolve().parent / "data" / "carmen_small.log"
     out = tmp_path / "two"
     assert main(["--config", CARMEN, "--out", str(out), "--quiet", "--set", f"input.path={json.dumps(str(log))}",
-                 "--set", "run.figures=false"]) == 0
+                 "--set", "run.figures=false", "--set", "input.window=120.0"]) == 0
     assert "held-out scores skipped" in capsys.readouterr().err
     report = json.loads((out / "report.json").read_text())
     assert "heldout" not in report and "held-out scores skipped" in report["extra"]["heldout_skipped"]

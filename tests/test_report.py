@@ -136,6 +136,25 @@ def test_report_without_truth_leaves_out_the_simulated_sections(tmp_path):
         assert present in md, present
 
 
+def test_lidar_input_section(tmp_path):
+    """A lidar source's "lidar_input" entry: kept in report.json, its lines and table in report.md
+    right after the solver line; a run without one has no such section."""
+    block = {"scans": {"read": 12, "used": 9}, "notes": ["**Warning:** sensor.max_range = 15 m exceeds it.",
+                                                       "Steps: 10 x window of 20 s."],
+             "table": [["scans read", "12"], ["scans thinned: input.min_scan_interval", "3"]]}
+    kw = dict(timings={"fit": 1.0}, config_dict=config_to_dict(load_config()), iterations={"total": 3},
+              history={}, evaluation={}, table1=[])
+    json_path, md_path = write_report(tmp_path / "lidar", entries={"lidar_input": block}, **kw)
+    assert json.loads(json_path.read_text())["lidar_input"] == block
+    md = md_path.read_text()
+    section = md[md.index("## Lidar input"):md.index("## Iterations")]
+    assert md.index("Solver `") < md.index("## Lidar input")
+    for line in ("**Warning:** sensor.max_range = 15 m exceeds it.", "Steps: 10 x window of 20 s.",
+                 "| scans read | 12 |", "| scans thinned: input.min_scan_interval | 3 |"):
+        assert line in section, line
+    assert "## Lidar input" not in write_report(tmp_path / "sim", **kw)[1].read_text()
+
+
 @pytest.mark.parametrize("umask", [0o022, 0o002])
 def test_atomic_writes_honour_the_umask(tmp_path, umask):
     """mkstemp makes 0600 files; every atomic writer gives what open() would: 0o666 & ~umask."""

@@ -552,3 +552,112 @@ def test_config_keys_validated(override, key):
     cfg = load_config(ROSBAG_TOML, ['input.path="x.bag"'])
     assert (cfg.input.source, cfg.input.scan_topic, cfg.input.pose_source, cfg.input.map_frame) == \
         ("rosbag", "/scan", "tf", "map")
+
+
+# --------------------------------------------------------------------------------------
+# The laser's range_max, input.window = "auto", the report's lidar input
+# --------------------------------------------------------------------------------------
+WALL_Y = 2.0  # a wall along y = 2 m; the laser drives along y = 0
+
+
+def corridor_bag(tmp_path, *, range_max=4.0, n_beams=37, seconds=60) -> Path:
+    """A laser driving along x (0 to 9 m in ``seconds``) beside a wall at y = 2 m, every
+    no-return reported as the message's range_max (as many drivers do)."""
+    from torchmap.lidarsim import raycast
+
+    m = Msgs("ros1")
+    wall = np.array([[(-20.0, WALL_Y), (30.0, WALL_Y)]])
+    angles = -math.pi / 2 + np.arange(n_beams) * (math.pi / (n_beams - 1))
+    msgs = [("/tf_static", TF, T0, m.tf(m.transform(0, "base_link", "laser", 0.0, 0.0, 0.0)))]
+    for k in range(seconds + 1):
+        ns = T0 + k * S
+        x = 9.0 * k / seconds
+        msgs.append(("/tf", TF, ns, m.tf(m.transform(ns, "map", "base_link", x, 0.0, 0.0))))
+        d = raycast(wall, np.array([[x, 0.0]]), angles[None])[0]
+        r = np.where(d <= range_max, d, range_max)
+        msgs.append(("/scan", SCAN, ns, m.scan(ns, "laser", r, angle_min=float(angles[0]),
+                                                angle_increment=float(angles[1] - angles[0]), range_max=range_max)))
+    return write_bag(tmp_path / "corridor", "ros1", m, msgs)
+
+
+def load_source(tmp_path, bag, *overrides, name="run"):
+    from torchmap.config import load_config
+    from torchmap.pipeline import start_run
+    from torchmap.sources import SOURCES
+
+    cfg = load_config(ROSBAG_TOML, [f"input.path={json.dumps(str(bag))}", f"run.out={json.dumps(str(tmp_path / name))}",
+                                    "run.progress=false", *overrides])
+    return SOURCES["rosbag"].load(start_run(cfg))
+
+
+def test_range_max_below_max_range_warns_and_makes_no_returns(tmp_path, capsys):
+    bag = corridor_bag(tmp_path)
+    run = load_source(tmp_path, bag, "input.window=10.0")  # sensor.max_range = 15 m, the shipped value
+    err = capsys.readouterr().err
+    assert ("warning: sensor.max_range = 15 m exceeds the laser's range_max of 4 m (the LaserScan range_max); "
+            "readings at or beyond 3.99 m") in err
+    ev = run.evidence
+    xy = ev.grid.centers().reshape(ev.grid.H, ev.grid.W, 2)
+    hit_cells = ev.hits.sum(dim=0) > 0
+    passed = ev.passes.sum(dim=0) > 0
+    # Hits only on the wall: its cells, y within a cell of 2 m. The no-returns at 4 m (every beam
+    # at or right of the heading, and the left beams that miss the wall) leave no hit: no phantom arc.
+    assert bool(hit_cells.any()) and bool((xy[..., 1][hit_cells] - WALL_Y).abs().max() < 0.25 + 1e-9)
+    # Passes only within the laser's reach: 3.99 m of the track (x in [0, 9], y = 0), plus half a cell diagonal.
+    x, y = xy[..., 0], xy[..., 1]
+    dist = torch.hypot(torch.clamp(x - 9.0, min=0.0) + torch.clamp(-x, min=0.0), y)
+    assert float(dist[passed].max()) <= 3.99 + 0.25 * math.sqrt(2) / 2 + 1e-9
+    assert float(dist[passed].max()) > 3.5  # and they do reach out there: free space to the right of the track
+    li = run.report["lidar_input"]
+    n_at_max = li["readings"]["reader"]["readings_at_range_max"]
+    assert n_at_max > 0 and li["readings"]["at_laser_range_max"] == li["readings"]["hits_removed"] == n_at_max
+    assert li["range_max"]["value"] == 4.0 and li["range_max"]["modelling_range"] == pytest.approx(3.99, abs=1e-12)
+    assert li["notes"][0].startswith("**Warning:** sensor.max_range = 15 m exceeds")
+    # With the rule off (a range_max above every reading) the no-returns are hits at 4 m: the arc the rule removes.
+    off = load_source(tmp_path, bag, "input.window=10.0", "input.laser_range_max=1000.0", name="off")
+    assert "exceeds" not in capsys.readouterr().err
+    phantom = off.evidence.hits.sum(dim=0) > 0
+    assert bool(phantom[(y < -3.0)].any()) and not bool(hit_cells[(y < -3.0)].any())
+
+
+def test_three_minute_bag_gets_ten_steps_with_auto(tmp_path, capsys):
+    from torchmap.lidarsim import simulate_lidar, write_ros1_bag
+
+    sim = simulate_lidar(duration=180.0, scan_rate=2.0, n_beams=60, seed=4)
+    bag = write_ros1_bag(sim, tmp_path / "room.bag")
+    run = load_source(tmp_path, bag)  # the shipped config: input.window = "auto"
+    assert run.evidence.T >= 10 and run.evidence.meta["step"] == "window of 20 s"
+    steps = run.report["lidar_input"]["steps"]
+    assert steps["window"] == 20.0 and steps["auto"]["reached"] and steps["non_empty"] >= 10
+    T = run.evidence.T
+    n_train = min(T - 1, max(1, int(T * 0.5)))  # the pipeline's split at heldout.train_fraction = 0.5
+    assert n_train >= 2 and T - n_train >= 1
+    assert 'input.window = "auto": steps of 20 s' in capsys.readouterr().err
+    # The former fixed default: two steps, too few for a held-out score.
+    assert load_source(tmp_path, bag, "input.window=120.0", name="fixed").evidence.T == 2
+
+
+def test_cli_report_names_the_scans_and_the_steps(tmp_path):
+    bag = ring_bag(tmp_path)
+    out = tmp_path / "run"
+    args = [sys.executable, "-m", "torchmap.fit", "--config", str(ROSBAG_TOML), "--out", str(out), "--quiet",
+            "--set", f"input.path={json.dumps(str(bag))}", "--set", "run.figures=false", "--set", "run.threads=1",
+            "--set", "input.min_scan_interval=3.0", "--set", "sensor.max_range=3.0", "--set", "grid.margin=2.5",
+            "--set", "fit.map_max_iter=5", "--set", "heldout.enabled=false"]
+    proc = subprocess.run(args, capture_output=True, text=True, timeout=240, cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr
+    li = json.loads((out / "report.json").read_text())["lidar_input"]
+    # 32 scans at 0, 2, 4, 6 s of every 10 s; 3 s apart keeps those at 0 and 4 s. No window makes
+    # 10 steps of 72 s: "auto" takes the one with the most, 10 s (8 steps; 5 s also gives 8) and says so.
+    assert li["scans"] == {"read": 32, "used": 16, "in_steps": 16, "dropped": {},
+                           "thinned": {"input.min_scan_interval": 16}}
+    assert li["steps"]["window"] == 10.0 and li["steps"]["n_steps"] == 8 and not li["steps"]["auto"]["reached"]
+    assert li["beams"] == {"per_scan": 61, "beam_step": 1, "used_per_scan": 61, "thinned": 0}
+    assert li["readings"]["readings"] == 16 * 61 and li["range_max"]["value"] == 5.0 and not li["range_max"]["exceeds"]
+    md = (out / "report.md").read_text()
+    for line in ("## Lidar input", "Laser range_max 5 m (LaserScan range_max)", "Steps: 8 x window of 10 s",
+                 'input.window = "auto": 10 s, no window of', "fewer than wanted", "| scans read | 32 |",
+                 "| scans used | 16 |",
+                 "| scans thinned: input.min_scan_interval | 16 |", "| beams thinned by input.beam_step | 0 |",
+                 "| readings traced (used scans x used beams) | 976 |"):
+        assert line in md, line
