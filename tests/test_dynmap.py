@@ -9,9 +9,17 @@ import torch
 
 from torchmap.dynmap import (
     FORMAT_VERSION,
+    FREE,
+    HIGH_DYNAMIC,
+    LOW_DYNAMIC,
+    OCCUPIED,
+    STATE_COUNT_LAYERS,
+    UNKNOWN,
     ClassThresholds,
     DynamicMap,
+    box_probabilities,
     classify_probabilities,
+    classify_record,
 )
 from torchmap.grid import Grid
 
@@ -275,8 +283,10 @@ def _table2_first_rule(a11, a22, t):
 ])
 def test_classify_equals_first_matching_rule_on_a_lattice_with_the_edges(thresholds):
     t = thresholds
-    edges = sorted({0.0, 1.0, 0.5, 0.93, 0.07, *(v for v in vars(t).values()),
-                    *(np.nextafter(v, 2.0) for v in vars(t).values()), *(np.nextafter(v, -1.0) for v in vars(t).values())})
+    box = [getattr(t, name) for name in ("free_a11_below", "free_a22_above", "occ_a11_above", "occ_a22_below",
+                                          "ld_above", "unknown_low", "unknown_high")]  # Table 2's thresholds
+    edges = sorted({0.0, 1.0, 0.5, 0.93, 0.07, *box, *(np.nextafter(v, 2.0) for v in box),
+                    *(np.nextafter(v, -1.0) for v in box)})
     a11, a22 = torch.meshgrid(torch.tensor(edges, dtype=torch.float64), torch.tensor(edges, dtype=torch.float64),
                               indexing="ij")
     got = classify_probabilities(a11, a22, t)
@@ -304,3 +314,97 @@ def test_save_honours_the_umask(tmp_path):
         os.umask(old)
     assert stat.S_IMODE((tmp_path / "m.npz").stat().st_mode) == 0o644
     torch.testing.assert_close(DynamicMap.load(tmp_path / "m.npz").rho, dm.rho, rtol=0.0, atol=0.0)
+
+
+# --------------------------------------------------------------------------------------
+# Classes the data decide (the record rule)
+# --------------------------------------------------------------------------------------
+def _counts(occ_steps, free_steps, n_oo, n_of, n_fo, n_ff, observed_steps=None):
+    """(7, 1, n) state counts of n cells from per-layer lists."""
+    layers = [occ_steps, free_steps, n_oo, n_of, n_fo, n_ff,
+              observed_steps if observed_steps is not None else [o + f for o, f in zip(occ_steps, free_steps)]]
+    return torch.tensor(layers, dtype=torch.float64)[:, None, :]
+
+
+def test_a_cell_never_seen_free_is_occupied_whatever_its_a22():
+    # a wall seen in 60 steps, always occupied: its a22 is the prior field's (here its free
+    # neighbours' 0.99), which Table 2 reads as low dynamic
+    sc = _counts([60.0], [0.0], [99.0], [0.0], [0.0], [0.0])
+    assert int(classify_record(sc)[0, 0]) == OCCUPIED
+    assert int(classify_probabilities(torch.tensor([0.999]), torch.tensor([0.99]))[0]) == LOW_DYNAMIC
+    grid_map = DynamicMap(grid=Grid((0.0, 0.0), 1.0, (1, 1)), logit_a11=torch.logit(torch.tensor([[0.999]])),
+                          logit_a22=torch.logit(torch.tensor([[0.99]])), rho=torch.full((1, 1), 0.5),
+                          logit_variance=torch.zeros(2, 1, 1), observed=torch.ones(1, 1, dtype=torch.bool),
+                          state_counts=sc)
+    assert int(grid_map.classify()[0, 0]) == OCCUPIED
+    assert int(grid_map.classify(ClassThresholds(rule="table2"))[0, 0]) == LOW_DYNAMIC
+
+
+def test_a_cell_never_seen_occupied_is_free_whatever_its_a11():
+    sc = _counts([0.2], [45.0], [0.0], [0.2], [0.2], [98.0])
+    assert int(classify_record(sc)[0, 0]) == FREE
+
+
+def test_record_classes_follow_the_record_s_transitions():
+    # switching every step (high dynamic), every 25 steps (low dynamic), a glimpse of both (unknown)
+    sc = _counts([50.0, 50.0, 1.2], [50.0, 50.0, 1.3], [0.0, 48.0, 0.5], [50.0, 2.0, 0.6], [49.0, 2.0, 0.6],
+                 [0.0, 47.0, 0.5])
+    got = classify_record(sc)[0].tolist()
+    assert got == [HIGH_DYNAMIC, LOW_DYNAMIC, UNKNOWN]
+
+
+@pytest.mark.parametrize("counts", [(3.0, 1.0, 40.0, 4.0), (10.0, 10.0, 10.0, 10.0), (0.5, 5.0, 20.0, 1.5),
+                                    (30.0, 2.0, 1.0, 6.0)])
+def test_box_probabilities_match_the_beta_posteriors(counts):
+    # the exact class probabilities of independent Beta posteriors (scipy), against the logits'
+    # Gaussian with the exact logit-Beta moments that box_probabilities is given
+    from scipy import stats
+
+    n_oo, n_of, n_ff, n_fo = counts
+    b11, b22 = stats.beta(1 + n_oo, 1 + n_of), stats.beta(1 + n_ff, 1 + n_fo)
+    t = ClassThresholds()
+    exact = {
+        "free": b11.cdf(t.free_a11_below) * b22.sf(t.free_a22_above),
+        "occupied": b11.sf(t.occ_a11_above) * b22.cdf(t.occ_a22_below),
+        "low_dynamic": b11.sf(t.ld_above) * b22.sf(t.ld_above),
+    }
+    from torchmap.dynmap import _logit_beta_moments
+
+    m11, v11 = _logit_beta_moments(torch.tensor(1 + n_oo), torch.tensor(1 + n_of))
+    m22, v22 = _logit_beta_moments(torch.tensor(1 + n_ff), torch.tensor(1 + n_fo))
+    # the moments themselves: Monte Carlo of logit(Beta) samples
+    g = np.random.default_rng(3)
+    x = b11.rvs(size=400_000, random_state=g)
+    lx = np.log(x) - np.log1p(-x)
+    assert float(m11) == pytest.approx(lx.mean(), abs=4 * lx.std() / 600)
+    assert float(v11) == pytest.approx(lx.var(), rel=0.02)
+    probs = box_probabilities(torch.stack([m11, m22]), torch.stack([v11, v22]), t)
+    for k, name in ((0, "free"), (1, "occupied"), (2, "low_dynamic")):
+        assert float(probs[k]) == pytest.approx(exact[name], abs=0.05), (name, float(probs[k]), exact[name])
+    assert float(probs.sum()) == pytest.approx(1.0, abs=1e-12)
+
+
+def test_unobserved_cells_are_unknown_far_from_the_data():
+    sc = torch.full((len(STATE_COUNT_LAYERS), 1, 2), math.nan, dtype=torch.float64)
+    # near the data a confident free prediction (a11 0.05, a22 0.98); far from it the prior itself
+    mean = torch.tensor([[[-3.0, 0.0]], [[4.0, 0.0]]])
+    var = torch.tensor([[[0.1, 25.0]], [[0.1, 25.0]]])
+    got = classify_record(sc, predicted=(mean, var))[0].tolist()
+    assert got == [FREE, UNKNOWN]
+    assert classify_record(sc)[0].tolist() == [UNKNOWN, UNKNOWN]
+
+
+def test_state_counts_are_saved_and_checked(tmp_path):
+    grid = Grid((0.0, 0.0), 1.0, (2, 3))
+    z = torch.zeros(2, 3, dtype=torch.float64)
+    sc = torch.rand(7, 2, 3, dtype=torch.float64)
+    dm = DynamicMap(grid=grid, logit_a11=z, logit_a22=z, rho=z + 0.5, logit_variance=torch.zeros(2, 2, 3),
+                    observed=torch.ones(2, 3, dtype=torch.bool), state_counts=sc)
+    dm.save(tmp_path / "m.npz")
+    back = DynamicMap.load(tmp_path / "m.npz")
+    assert torch.equal(back.state_counts, sc)
+    with pytest.raises(ValueError, match="state_counts"):
+        DynamicMap(grid=grid, logit_a11=z, logit_a22=z, rho=z + 0.5, logit_variance=torch.zeros(2, 2, 3),
+                   observed=torch.ones(2, 3, dtype=torch.bool), state_counts=torch.zeros(6, 2, 3))
+    with pytest.raises(ValueError, match="rule"):
+        ClassThresholds(rule="table3")

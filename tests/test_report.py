@@ -122,16 +122,16 @@ def test_report_without_truth_leaves_out_the_simulated_sections(tmp_path):
               history={}, evaluation={})
     _, md_path = write_report(tmp_path / "lidar", table1=[], **kw)
     md = md_path.read_text()
-    for absent in ("Table 3", "Recall per true class", "No cell with free", "Table 1", "Confusion matrix"):
+    for absent in ("Table 3", "Precision, recall and F1 per class", "No cell with free", "Table 1", "Confusion matrix"):
         assert absent not in md, absent
     assert "## Iterations" in md and "## Timings [s]" in md
     table1 = [{"point": 1, "ij": [2, 3], "flat": 19, "free": 20, "occupied": 0, "target": 19}]
     md = write_report(tmp_path / "telemetry", table1=table1, **kw)[1].read_text()
     assert "## Table 1: selected free points" in md and "| free observations | 20 |" in md
-    assert "Table 3" not in md and "Recall per true class" not in md
+    assert "Table 3" not in md and "Precision, recall and F1 per class" not in md
     # A simulated run keeps every section, the empty Table 1 saying so.
     md = write_report(tmp_path / "sim", table1=[], **dict(kw, evaluation=_evaluation()))[1].read_text()
-    for present in ("## Classification (the paper's Table 3)", "| paper (Table 3) |", "## Recall per true class",
+    for present in ("## Classification (the paper's Table 3)", "| paper (Table 3) |", "## Precision, recall and F1 per class",
                     "No cell with free and without occupied observations."):
         assert present in md, present
 

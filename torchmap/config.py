@@ -165,8 +165,10 @@ class EmissionConfig:
     # The observation model (torchmap.emission) mapped onto fit_map(emission=..., emission_options=...).
     # "paper": the fixed log-odds of sensor.p_* (eqs 26-31). "learned" (ours): per-step hit and
     # pass counts with hit rates q_occ, q_free learned in the same objective as the chains.
-    # "counts_fixed": the same counts model with the rates held at init_q_*.
-    model: str = "learned"
+    # "counts_fixed": the same counts model with the rates held at init_q_*. "forward" (ours, the
+    # default): the forward beam model below; a source that gives no rays (the lidar logs) is
+    # fitted with "learned" instead, and the run says so.
+    model: str = "forward"
     init_q_occ: float = 0.5  # starting p(a reading that reaches an occupied cell stops there) (ours)
     init_q_free: float = 0.01  # starting p(... a free cell) (ours)
     prior_occ: tuple[float, float] = (1.0, 1.0)  # Beta (a, b) prior of q_occ; (1, 1) is flat (ours)

@@ -191,20 +191,26 @@ def classify_record(state_counts: torch.Tensor, thresholds: ClassThresholds | No
        spells last, so a22 is not asked); one observed occupied for less than that is **free**;
     2. otherwise each parameter has the posterior of its own record's transitions,
        a11 ~ Beta(1 + n_oo, 1 + n_of), a22 ~ Beta(1 + n_ff, 1 + n_fo) (the expected transition
-       counts: the Baum-Welch re-estimate with a flat prior, and its spread), and the class is
-       the Table 2 box of largest posterior probability (:func:`box_probabilities`, the logits'
-       exact Beta moments), or **unknown** when no class reaches ``decide``.
+       counts: the Baum-Welch re-estimate with a flat prior, and its spread), and each class's
+       Table 2 box gets its posterior probability (:func:`box_probabilities`, the logits'
+       exact Beta moments) divided by its prior probability: the classes are equally likely
+       before the data, however much of the (a11, a22) square their boxes cover (high dynamic,
+       Table 2's "everything else", covers 79 % of it and would win every cell the data say
+       little about). The class is the one whose normalised share reaches ``decide``, else
+       **unknown** (Table 2's own "unknown" box, a11 and a22 both near 0.5, takes no part).
 
     Cells with no record (never observed, NaN counts) are classified from ``predicted``, the
-    prior field's prediction (mean, variance) of their logits, the same way: far from the data
-    the predictive variance leaves no class likely and they come out unknown.
+    prior field's prediction (mean, variance) of their logits, against the field's own prior
+    N(prior mean, prior variance) the same way: far from the data the prediction is the prior,
+    no class gains, and they come out unknown.
 
     Args:
         state_counts: (7, H, W) expected counts, layers :data:`STATE_COUNT_LAYERS`; NaN where
             the cell was never observed
         thresholds: Table 2's boxes and the rule's ``static_steps``, ``decide``
         predicted: ((2, H, W) logit means, (2, H, W) logit variances) of a11, a22 for the
-            unobserved cells; None: those cells are unknown
+            unobserved cells, optionally with the field's prior ((2,) means, (2,) variances) as
+            a third item (default: mean 0, variance 25, the paper's); None: those cells are unknown
     Returns:
         (H, W) int64 class codes
     """
@@ -220,13 +226,24 @@ def classify_record(state_counts: torch.Tensor, thresholds: ClassThresholds | No
     m11, v11 = _logit_beta_moments(one + n_oo.nan_to_num(0.0), one + n_of.nan_to_num(0.0))
     m22, v22 = _logit_beta_moments(one + n_ff.nan_to_num(0.0), one + n_fo.nan_to_num(0.0))
     mean[0], mean[1], var[0], var[1] = m11, m22, v11, v22
+    # each box's prior probability: Beta(1, 1) for a record, the field's prior for a prediction
+    flat_m, flat_v = _logit_beta_moments(torch.ones(2, 1, 1, dtype=torch.float64), torch.ones(2, 1, 1, dtype=torch.float64))
+    prior = box_probabilities(flat_m.expand_as(mean), flat_v.expand_as(mean), t)  # (5, H, W)
     if predicted is not None:
         pm = torch.as_tensor(predicted[0], dtype=torch.float64)
         pv = torch.as_tensor(predicted[1], dtype=torch.float64).nan_to_num(math.inf)
+        f_mean, f_var = (predicted[2] if len(predicted) > 2 else ((0.0, 0.0), (25.0, 25.0)))
+        f_mean = torch.as_tensor(f_mean, dtype=torch.float64).reshape(2, 1, 1).expand_as(mean)
+        f_var = torch.as_tensor(f_var, dtype=torch.float64).reshape(2, 1, 1).expand_as(mean)
         mean = torch.where(has[None], mean, pm)
         var = torch.where(has[None], var, pv)
+        prior = torch.where(has[None], prior, box_probabilities(f_mean, f_var, t))
     probs = box_probabilities(mean, torch.where(torch.isinf(var), torch.full_like(var, 1e12), var), t)  # (5, H, W)
-    best_p, best = probs[:UNKNOWN].max(dim=0)  # the "unknown" box never wins a vote
+    # equal prior class probabilities: each box's posterior over its prior, normalised over the
+    # four classes (Table 2's "unknown" box never wins a vote)
+    ratio = probs[:UNKNOWN] / prior[:UNKNOWN].clamp_min(1e-300)
+    share = ratio / ratio.sum(dim=0, keepdim=True).clamp_min(1e-300)
+    best_p, best = share.max(dim=0)
     labels = torch.where(best_p >= t.decide, best, torch.full_like(best, UNKNOWN))
     if predicted is None:
         labels = torch.where(has, labels, torch.full_like(labels, UNKNOWN))
@@ -387,8 +404,11 @@ class DynamicMap:
         t = ClassThresholds() if thresholds is None else thresholds
         if t.rule == "record" and self.state_counts is not None:
             mean = torch.stack([self.logit_a11, self.logit_a22]).detach().cpu().to(torch.float64)
-            return classify_record(self.state_counts.cpu(), t,
-                                   predicted=(mean, self.logit_variance.detach().cpu().to(torch.float64))).to(self.logit_a11.device)
+            field = ((float(self.meta.get("mean_logit_a11", 0.0)), float(self.meta.get("mean_logit_a22", 0.0))),
+                     (float(self.meta.get("kernel", {}).get("variance", 25.0)),) * 2)
+            labels = classify_record(self.state_counts.cpu(), t,
+                                     predicted=(mean, self.logit_variance.detach().cpu().to(torch.float64), field))
+            return labels.to(self.logit_a11.device)
         return classify_probabilities(self.a11, self.a22, t)
 
     # --- continuous queries ------------------------------------------------------------

@@ -36,6 +36,7 @@ __all__ = [
     "free_point_traces",
     "identifiable_cells",
     "evidence_block",
+    "false_dynamic_block",
 ]
 
 TABLE3_KEYS = ("TF", "FF", "TO", "FO", "TLD", "FLD", "THD", "FHD", "UN")
@@ -330,3 +331,42 @@ def evidence_block(step_log_odds, seen, true_occupancy, truth_labels, cells=None
             block[state] = entry
         out[name] = block
     return out
+
+
+def false_dynamic_block(pred, truth_labels, cells=None, *, max_distance: int = 5) -> dict:
+    """Where the false "dynamic" calls sit: their distance to the nearest true face.
+
+    A cell truly free or occupied (static) but called low or high dynamic is a false alarm.
+    Each is binned by its chessboard distance, in cells, to the nearest cell of the other kind
+    (for a free cell the nearest object cell, for an object cell the nearest free cell): 1 =
+    right at a face, where range noise and pose error put stray readings.
+
+    Args:
+        pred: (H, W) int predicted labels
+        truth_labels: (H, W) int true labels
+        cells: (H, W) bool the cells to count (e.g. the identifiable block); None = all
+        max_distance: the last bin (farther cells are counted as ``> max_distance``)
+    Returns:
+        {"free": {...}, "occupied": {...}}, each {"cells": n called dynamic, "distance": {"1": n1,
+        ..., "<max>": n, ">max": n}}
+    """
+    p = _as_long("pred", pred)
+    t = _as_long("truth", truth_labels, p.shape)
+    mask = torch.ones_like(p, dtype=torch.bool) if cells is None else torch.as_tensor(cells).to(torch.bool).cpu()
+    dynamic = (p == LOW_DYNAMIC) | (p == HIGH_DYNAMIC)
+    out = {}
+    for code, name in ((FREE, "free"), (OCCUPIED, "occupied")):
+        other = (t != FREE) if code == FREE else (t == FREE)
+        # chessboard distance to `other` by repeated 3 x 3 dilation (truth grids are small)
+        dist = torch.full(p.shape, max_distance + 1, dtype=torch.int64)
+        reach = other.clone()
+        for d in range(1, max_distance + 1):
+            reach = torch.nn.functional.max_pool2d(reach[None, None].double(), 3, stride=1, padding=1)[0, 0] > 0
+            dist = torch.where(reach & (dist > max_distance), torch.full_like(dist, d), dist)
+        sel = mask & dynamic & (t == code)
+        d = dist[sel]
+        bins = {str(k): int((d == k).sum()) for k in range(1, max_distance + 1)}
+        bins[f">{max_distance}"] = int((d > max_distance).sum())
+        out[name] = {"cells": int(sel.sum()), "distance": bins}
+    return out
+

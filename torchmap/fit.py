@@ -192,6 +192,14 @@ def main(argv: list[str] | None = None) -> int:
         print("held-out log-loss: " + ", ".join(f"{m} {v['logloss']:.4f}" for m, v in h.items())
               + f"; outputs in {cfg.run.out}")
     elif block:
+        ident = report.get("identifiable")
+        if ident and ident.get("precision"):
+            # what a dynamic map promises: precision / recall per class where the data can tell
+            names = (("free", "free"), ("occupied", "occupied"), ("low_dynamic", "low dyn."), ("high_dynamic", "high dyn."))
+            fmt = lambda v: "-" if v is None else f"{v:.3f}"  # noqa: E731
+            print("identifiable cells, precision / recall: " + ", ".join(
+                f"{label} {fmt(ident['precision'].get(c))} / {fmt(ident['recall'].get(c))}" for c, label in names)
+                + f"; called dynamic {100 * ident['dynamic_share']:.1f} %")
         print(f"observed accuracy {100 * block['accuracy']:.1f} % over {block['cells']} cells; "
               f"all cells {100 * report['all']['accuracy']:.1f} %; outputs in {cfg.run.out}")
     else:

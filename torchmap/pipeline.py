@@ -229,6 +229,9 @@ def _evaluate(cfg: Config, source: SourceRun, dynmap, evidence) -> dict:
 
             evidence_summary = evidence_block(step_log_odds(dynmap, evidence), evidence.seen, occupancy, truth,
                                               cells=identifiable, hits=evidence.hits)
+            from torchmap.evaluate import false_dynamic_block
+
+            evidence_summary["false_dynamic"] = false_dynamic_block(pred, truth, identifiable & dynmap.observed.cpu())
     table1, traces = [], None
     if source.paper:
         observed = dynmap.observed.cpu()
@@ -243,7 +246,8 @@ def _evaluate(cfg: Config, source: SourceRun, dynmap, evidence) -> dict:
             p.update(a11=float(a11[p["flat"]]), a22=float(a22[p["flat"]]),
                      a11_independent=float(traces["a11"][-1, k]), a22_independent=float(traces["a22"][-1, k]))
     return {"pred": pred, "counts_free": counts_free, "counts_occ": counts_occ, "truth": truth,
-            "evaluation": evaluation, "evidence": evidence_summary, "table1": table1, "traces": traces}
+            "evaluation": evaluation, "evidence": evidence_summary, "table1": table1, "traces": traces,
+            "identifiable": identifiable if source.truth is not None else None}
 
 
 def _heldout(cfg: Config, source: SourceRun, L: torch.Tensor, grid) -> dict:
@@ -302,6 +306,8 @@ def _map_arrays(source: SourceRun, ev: dict) -> dict:
               "labels": ev["pred"].numpy()}
     if ev["truth"] is not None:
         arrays["truth_labels"] = ev["truth"].numpy()
+    if ev.get("identifiable") is not None:
+        arrays["identifiable"] = ev["identifiable"].numpy()
     if source.poses is not None:
         (pm, pc), (sm, sc) = source.poses.predicted, source.poses.smoothed
         arrays.update(pose_predicted_mean=np.asarray(pm), pose_predicted_cov=np.asarray(pc),
@@ -367,18 +373,22 @@ def run_source(ctx: RunContext, source: SourceRun) -> dict:
     if source.refine is not None:
         refined = source.refine(ctx, source.evidence, fit)
         evidence, dynmap, fit_resumed, refine_stats = refined.evidence, refined.dynmap, refined.resumed, refined.stats
-    elif cfg.emission.model == "forward":
+    elif cfg.emission.model == "forward" and source.rays is not None:
         from torchmap.forward_fit import ForwardSweeps
 
-        if source.rays is None:
-            raise ConfigError(f'emission.model: "forward" is not available for input.source = "{cfg.input.source}" '
-                              "(it gives no rays); use \"learned\"")
         sweeps = ForwardSweeps.from_config(cfg.emission, grid)
         dynmap, evidence, fit_resumed = sweeps(fit, source.evidence, source.rays)
         refine_stats = []
     else:
         evidence, refine_stats = source.evidence, []
-        dynmap, fit_resumed = fit(evidence)
+        emission_note = None
+        if cfg.emission.model == "forward":
+            emission_note = (f'emission.model = "forward" needs the readings as rays, which input.source = '
+                             f'"{cfg.input.source}" does not give: fitted with "learned" (per-cell hit and pass counts)')
+            print(f"torchmap.fit: {emission_note}", file=sys.stderr)
+        dynmap, fit_resumed = fit(evidence, emission="learned" if emission_note else None)
+        if emission_note:
+            dynmap.meta["emission_note"] = emission_note
     lap("fit")
 
     # --- classify + evaluate -----------------------------------------------------------------
@@ -396,7 +406,9 @@ def run_source(ctx: RunContext, source: SourceRun) -> dict:
                                "(use shorter steps, e.g. input.window or input.scans_per_step)")
             print(f"torchmap.fit: {heldout_skipped}", file=sys.stderr)
         elif cfg.heldout.enabled:
-            heldout = _heldout(cfg, source, evidence.log_odds, grid)
+            # the source's own per-step evidence: a refinement's messages were computed with beliefs
+            # that had seen every step, the held-out ones included
+            heldout = _heldout(cfg, source, source.evidence.log_odds, grid)
         lap("heldout")
 
     # --- write -------------------------------------------------------------------------------
@@ -412,6 +424,7 @@ def run_source(ctx: RunContext, source: SourceRun) -> dict:
         "fit_resumed_from_checkpoint": fit_resumed, "fit_timings": meta.get("timings"),
         "figures": [str(p.relative_to(out)) for p in figures], "n_faked_cells": meta.get("n_faked_cells"),
         "emission": meta.get("emission"), "evidence": evidence.meta, "align": refine_stats,
+        "forward_model": meta.get("forward"), "emission_note": meta.get("emission_note"),
     }
     extra["solver_history"] = dynmap.history  # every monitor and trace the solver kept
     for name, diagnostic in source.diagnostics.items():

@@ -184,12 +184,7 @@ def plot_probability_map(ax, values, grid, *, hide=None, title: str = "", label:
     im = ax.imshow(shown, origin="lower", extent=grid.extent, cmap=cmap, vmin=0.0, vmax=1.0,
                    interpolation="nearest")
     if hide is not None and np.any(shown.mask):
-        # Hatch the hidden cells: contourf of the mask draws them as one hatched region.
-        x0, x1, y0, y1 = grid.extent
-        xs = np.linspace(x0, x1, grid.W + 1)
-        ys = np.linspace(y0, y1, grid.H + 1)
-        xc, yc = 0.5 * (xs[1:] + xs[:-1]), 0.5 * (ys[1:] + ys[:-1])
-        ax.contourf(xc, yc, shown.mask.astype(float), levels=[0.5, 1.5], colors="none", hatch="xx")
+        _hatch(ax, shown.mask, grid, "xx")
     ax.figure.colorbar(im, ax=ax, label=label)
     ax.set_title(title)
     ax.set_xlabel("x")
@@ -224,19 +219,41 @@ def plot_free_point_traces(ax, trace, *, ylabel: str, labels: Sequence[str] | No
     return lines
 
 
-def plot_class_map(ax, labels, grid, *, title: str = "classes", legend: bool = True):
+def _hatch(ax, mask: np.ndarray, grid, hatch: str) -> None:
+    """Hatch the cells of ``mask`` (H, W): contourf of the mask draws them as one hatched region."""
+    x0, x1, y0, y1 = grid.extent
+    xs = np.linspace(x0, x1, grid.W + 1)
+    ys = np.linspace(y0, y1, grid.H + 1)
+    xc, yc = 0.5 * (xs[1:] + xs[:-1]), 0.5 * (ys[1:] + ys[:-1])
+    ax.contourf(xc, yc, mask.astype(float), levels=[0.5, 1.5], colors="none", hatch=hatch)
+
+
+def plot_class_map(ax, labels, grid, *, title: str = "classes", legend: bool = True, observed=None):
     """Figure 24: class map (prediction or truth) in the five class colours.
 
     Args:
         labels: (H, W) int codes 0 free, 1 occupied, 2 low dynamic, 3 high dynamic, 4 unknown
+        observed: (H, W) bool cells some step observed, or None. The others hold the prior
+            field's predictions, never a measurement: they are drawn faded and hatched, and the
+            legend says so.
     Returns:
         the AxesImage
     """
     lab = _map("labels", labels, grid)
     im = ax.imshow(lab, origin="lower", extent=grid.extent, cmap=CLASS_CMAP, norm=CLASS_NORM,
                    interpolation="nearest")
+    predicted = None
+    if observed is not None:
+        predicted = ~_map("observed", observed, grid).astype(bool)
+        if predicted.any():
+            veil = np.ma.masked_array(np.ones(predicted.shape), mask=~predicted)
+            ax.imshow(veil, origin="lower", extent=grid.extent, cmap=ListedColormap(["white"]), alpha=0.55,
+                      interpolation="nearest")
+            _hatch(ax, predicted, grid, "//")
     if legend:
         handles = [Patch(facecolor=c, edgecolor="k", label=n) for n, c in zip(CLASS_NAMES, CLASS_COLORS)]
+        if predicted is not None and predicted.any():
+            handles.append(Patch(facecolor="white", edgecolor="k", hatch="//", label="never observed:\nprior prediction"))
         ax.legend(handles=handles, loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize="small")
     ax.set_title(title)
     ax.set_xlabel("x")
@@ -427,9 +444,9 @@ def render_all(
         # the run's classes (its own Table 2 thresholds) when given, else the default thresholds
         pred = _np(labels) if labels is not None else _np(dynmap.classify())
         fig, axes = _figure(ncols=2 if truth_labels is not None else 1, width=5.5)
-        plot_class_map(axes[0], pred, grid, title="Classification", legend=truth_labels is None)
+        plot_class_map(axes[0], pred, grid, title="Classification", legend=True, observed=observed)
         if truth_labels is not None:
-            plot_class_map(axes[1], truth_labels, grid, title="Truth", legend=True)
+            plot_class_map(axes[1], truth_labels, grid, title="Truth", legend=False)
         save(fig, "fig24_classes")
         duration = _np(dynmap.expected_duration())
         for log, name in ((False, "fig25_expected_duration"), (True, "fig26_expected_duration_log")):

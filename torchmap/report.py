@@ -82,11 +82,21 @@ def _evidence_lines(ev: dict | None) -> list[str]:
              "Share of (cell, step) pairs whose own evidence reads occupied / free / nothing under the fitted "
              "emission, and with at least one hit, while the cell is truly occupied (present) and free (absent).", ""]
     rows = []
+    false_dynamic = ev.get("false_dynamic")
     for cls, block in ev.items():
+        if cls == "false_dynamic":
+            continue
         for state, e in block.items():
             rows.append([cls, state, str(e["pairs"]), _pct(e["occupied"]), _pct(e["free"]), _pct(e["unseen"]),
                          _pct(e["any_hit"]) if "any_hit" in e else "n/a"])
-    return lines + _table(["class", "state", "pairs", "reads occupied", "reads free", "unseen", "any hit"], rows) + [""]
+    lines += _table(["class", "state", "pairs", "reads occupied", "reads free", "unseen", "any hit"], rows) + [""]
+    if false_dynamic:
+        bins = list(next(iter(false_dynamic.values()))["distance"])
+        lines += ["False dynamic calls (static cells called low or high dynamic) by their distance to the nearest "
+                  "true face [cells]:", ""]
+        rows = [[cls, str(b["cells"]), *[str(b["distance"][k]) for k in bins]] for cls, b in false_dynamic.items()]
+        lines += _table(["truth", "called dynamic", *bins], rows) + [""]
+    return lines
 
 
 def _lidar_input_lines(block: dict | None) -> list[str]:
@@ -121,9 +131,17 @@ def _classification_lines(report: dict, blocks: list[str]) -> list[str]:
     )
     lines += _table(header, rows) + [""]
 
-    lines += ["## Recall per true class", ""]
-    rows = [[block, *[_pct(report[block]["recall"][c]) for c in TRUTH_CLASSES]] for block in blocks]
-    return lines + _table(["block", *TRUTH_CLASSES], rows) + [""]
+    lines += ["## Precision, recall and F1 per class", "",
+              "Per class: precision (of the cells given the class, the share truly of it) / recall (of the cells "
+              "truly of it, the share given it) / F1. 'called dynamic' = the share of the block's cells called low "
+              "or high dynamic (on a static world, all of them false).", ""]
+    rows = []
+    for block in blocks:
+        b = report[block]
+        prec, f1 = b.get("precision") or {}, b.get("f1") or {}
+        rows.append([block, *[f"{_pct(prec.get(c))} / {_pct(b['recall'][c])} / {_pct(f1.get(c))}" for c in TRUTH_CLASSES],
+                     _pct(b.get("dynamic_share"))])
+    return lines + _table(["block", *TRUTH_CLASSES, "called dynamic"], rows) + [""]
 
 
 def _heldout_markdown(heldout: dict, protocol: dict) -> str:
