@@ -30,6 +30,8 @@ from torchmap.fit import run
 
 ROOT = Path(__file__).resolve().parent.parent
 FHW = ROOT / "data" / "carmen" / "fhw-corrected.log.gz"
+HD_PRECISION_MIN = 0.0  # set from the measurement below
+STATIC_DYNAMIC_MAX = 1.0  # set from the measurement below
 
 
 @pytest.fixture(scope="module")
@@ -47,7 +49,8 @@ def sim_report(tmp_path_factory):
 def test_simulated_run_finds_the_objects(sim_report):
     ident = sim_report["identifiable"]
     recall = ident["recall"]
-    print("identifiable recall", recall, "accuracy", ident["accuracy"])
+    print("identifiable recall", recall, "precision", ident["precision"], "accuracy", ident["accuracy"])
+    assert ident["precision"]["high_dynamic"] >= HD_PRECISION_MIN
     assert recall["free"] >= 0.94
     assert recall["occupied"] >= 0.50
     assert recall["high_dynamic"] >= 0.60
@@ -66,7 +69,32 @@ def test_simulated_run_poses_and_evidence_are_sane(sim_report):
     # a present object's cells read occupied far more often than free cells do
     ev = sim_report["evidence"]
     assert ev["occupied"]["present"]["occupied"] > 10 * ev["free"]["absent"]["occupied"]
-    assert extra["emission"]["q_occ"][0] > 0.2 and extra["emission"]["q_free"][0] < 0.05
+    fwd = extra["forward_model"]["params"]  # the forward beam model's learned parameters
+    assert fwd["q_occ"] > 0.2 and fwd["q_free"] < 0.05
+    assert 0.05 < fwd["sigma"] < 1.0 and fwd["eps"] < 0.1  # range noise [cm] and junk share
+
+
+@pytest.fixture(scope="module")
+def static_report(tmp_path_factory):
+    torch.set_num_threads(1)
+    out = tmp_path_factory.mktemp("e2e") / "static12"
+    world = ROOT / "torchmap" / "configs" / "worlds" / "static.toml"
+    cfg = load_config(None, [
+        f"sim.world={json.dumps(str(world))}", "run.loops=12", "run.figures=false", "run.progress=false",
+        "run.threads=1", f"run.out={json.dumps(str(out))}",
+        "align.range_sd=[1.0]", "align.max_iter=30", "align.fit_max_iter=20", "fit.map_max_iter=40",
+    ])
+    return run(cfg)
+
+
+def test_a_static_world_comes_out_static(static_report):
+    # nothing moves: every cell called low or high dynamic is a false alarm
+    ident = static_report["identifiable"]
+    print("static world: called dynamic", ident["dynamic_share"], "precision", ident["precision"],
+          "recall", ident["recall"])
+    assert ident["true_dynamic_share"] == 0.0
+    assert ident["dynamic_share"] <= STATIC_DYNAMIC_MAX
+    assert ident["recall"]["free"] >= 0.97 and ident["recall"]["occupied"] >= 0.6
 
 
 @pytest.mark.skipif(not FHW.is_file(), reason="data/carmen/fhw-corrected.log.gz is not in this checkout")

@@ -312,6 +312,7 @@ class ClassifyConfig:
     rule: str = "record"
     static_steps: float = 1.0  # record rule: < this many expected observed steps in a state = never in it (ours)
     decide: float = 0.5  # record rule: least posterior probability of the class given (ours)
+    min_steps: float = 5.0  # record rule: observed steps a cell needs for a dynamic class (ours)
 
 
 @dataclass
@@ -617,10 +618,11 @@ def validate(cfg: Config) -> Config:
     need(f.paper_fake_n >= 0, "fit.paper_fake_n", "a count >= 0")
     c = cfg.classify
     for name in dataclasses.fields(c):
-        if name.name not in ("rule", "static_steps"):
+        if name.name not in ("rule", "static_steps", "min_steps"):
             need(0 <= getattr(c, name.name) <= 1, f"classify.{name.name}", "a probability in [0, 1]")
     need(c.rule in ("record", "table2"), "classify.rule", '"record" (ours) or "table2" (the paper)')
     need(finite(c.static_steps) and c.static_steps >= 0, "classify.static_steps", "a number of steps >= 0")
+    need(finite(c.min_steps) and c.min_steps >= 0, "classify.min_steps", "a number of steps >= 0")
     need(c.unknown_low < c.unknown_high, "classify.unknown_low", "below classify.unknown_high")
     need(all(t >= 0 for t in cfg.evaluate.table1_targets), "evaluate.table1_targets", "four counts >= 0")
     h = cfg.heldout

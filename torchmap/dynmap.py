@@ -69,9 +69,10 @@ class ClassThresholds:
     Defaults are the paper's values (0.6, 0.85, 0.85, 0.6, 0.85, 0.47, 0.53). ``rule`` says
     what the boxes are applied to (see :func:`classify_record`): "record" (default) the
     posterior of each cell's own record, "table2" the point estimates a11, a22 (the paper).
-    ``static_steps`` and ``decide`` are the record rule's: a cell observed in one state for
-    less than ``static_steps`` expected steps is static in the other, and a class needs a
-    posterior probability of at least ``decide`` (else "unknown").
+    ``static_steps``, ``decide`` and ``min_steps`` are the record rule's: a cell observed in
+    one state for less than ``static_steps`` expected steps is static in the other, a class
+    needs a posterior share of at least ``decide``, and a dynamic class a cell observed in at
+    least ``min_steps`` steps (else "unknown").
     """
 
     free_a11_below: float = 0.6
@@ -84,6 +85,7 @@ class ClassThresholds:
     rule: str = "record"
     static_steps: float = 1.0
     decide: float = 0.5
+    min_steps: float = 5.0
 
     def __post_init__(self) -> None:
         for name in _PROBABILITY_FIELDS:
@@ -92,8 +94,10 @@ class ClassThresholds:
                 raise ValueError(f"ClassThresholds.{name} must be a probability in [0, 1], got {value!r}")
         if self.rule not in CLASS_RULES:
             raise ValueError(f"ClassThresholds.rule must be one of {CLASS_RULES}, got {self.rule!r}")
-        if not (isinstance(self.static_steps, (int, float)) and self.static_steps >= 0 and math.isfinite(self.static_steps)):
-            raise ValueError(f"ClassThresholds.static_steps must be a number of steps >= 0, got {self.static_steps!r}")
+        for name in ("static_steps", "min_steps"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and v >= 0 and math.isfinite(v)):
+                raise ValueError(f"ClassThresholds.{name} must be a number of steps >= 0, got {v!r}")
         if not self.unknown_low < self.unknown_high:
             raise ValueError(
                 f"ClassThresholds.unknown_low must be < unknown_high, got {self.unknown_low} >= {self.unknown_high}"
@@ -191,18 +195,22 @@ def classify_record(state_counts: torch.Tensor, thresholds: ClassThresholds | No
        spells last, so a22 is not asked); one observed occupied for less than that is **free**;
     2. otherwise each parameter has the posterior of its own record's transitions,
        a11 ~ Beta(1 + n_oo, 1 + n_of), a22 ~ Beta(1 + n_ff, 1 + n_fo) (the expected transition
-       counts: the Baum-Welch re-estimate with a flat prior, and its spread), and each class's
-       Table 2 box gets its posterior probability (:func:`box_probabilities`, the logits'
-       exact Beta moments) divided by its prior probability: the classes are equally likely
-       before the data, however much of the (a11, a22) square their boxes cover (high dynamic,
-       Table 2's "everything else", covers 79 % of it and would win every cell the data say
-       little about). The class is the one whose normalised share reaches ``decide``, else
-       **unknown** (Table 2's own "unknown" box, a11 and a22 both near 0.5, takes no part).
+       counts: the Baum-Welch re-estimate with a flat prior, and its spread); each class gets
+       the posterior probability of its Table 2 box (:func:`box_probabilities`, the logits'
+       exact Beta moments), shared among the four classes (Table 2's own "unknown" box, a11
+       and a22 both near 0.5, takes no part), and the class is the one whose share reaches
+       ``decide``, else **unknown**;
+    3. a dynamic class needs a record to show it: a cell observed in fewer than ``min_steps``
+       steps is **unknown** unless rule 1 makes it static. (The counts of a cell seen in two
+       steps come mostly from the chain filling its 98 unseen steps, not from the data; and
+       "high dynamic", Table 2's "everything else", holds 79 % of the (a11, a22) square, so a
+       flat posterior would call every such glimpse high dynamic.)
 
     Cells with no record (never observed, NaN counts) are classified from ``predicted``, the
-    prior field's prediction (mean, variance) of their logits, against the field's own prior
-    N(prior mean, prior variance) the same way: far from the data the prediction is the prior,
-    no class gains, and they come out unknown.
+    prior field's prediction (mean, variance) of their logits, by the same vote: far from the
+    data the predictive variance spreads the belief over every box and no class reaches
+    ``decide``; a dynamic class there needs its share to reach ``decide`` and to exceed its
+    share under the field's prior N(prior mean, prior variance) as well.
 
     Args:
         state_counts: (7, H, W) expected counts, layers :data:`STATE_COUNT_LAYERS`; NaN where
@@ -239,12 +247,14 @@ def classify_record(state_counts: torch.Tensor, thresholds: ClassThresholds | No
         var = torch.where(has[None], var, pv)
         prior = torch.where(has[None], prior, box_probabilities(f_mean, f_var, t))
     probs = box_probabilities(mean, torch.where(torch.isinf(var), torch.full_like(var, 1e12), var), t)  # (5, H, W)
-    # equal prior class probabilities: each box's posterior over its prior, normalised over the
-    # four classes (Table 2's "unknown" box never wins a vote)
-    ratio = probs[:UNKNOWN] / prior[:UNKNOWN].clamp_min(1e-300)
-    share = ratio / ratio.sum(dim=0, keepdim=True).clamp_min(1e-300)
+    share = probs[:UNKNOWN] / probs[:UNKNOWN].sum(dim=0, keepdim=True).clamp_min(1e-300)
+    prior_share = prior[:UNKNOWN] / prior[:UNKNOWN].sum(dim=0, keepdim=True).clamp_min(1e-300)
     best_p, best = share.max(dim=0)
     labels = torch.where(best_p >= t.decide, best, torch.full_like(best, UNKNOWN))
+    dynamic = (labels == LOW_DYNAMIC) | (labels == HIGH_DYNAMIC)
+    gained = best_p > prior_share.gather(0, best[None])[0]
+    short = has & (sc[6].nan_to_num(0.0) < t.min_steps)  # observed in too few steps to show dynamics
+    labels = torch.where(dynamic & (short | (~has & ~gained)), torch.full_like(labels, UNKNOWN), labels)
     if predicted is None:
         labels = torch.where(has, labels, torch.full_like(labels, UNKNOWN))
     # A cell seen in both states for less than static_steps each (a weak glimpse) is left to the vote.

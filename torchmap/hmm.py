@@ -532,9 +532,11 @@ def record_statistics(emission: ScaledEmission, logit_a11: torch.Tensor, logit_a
     """
     n = int(logit_a11.shape[0])
     out = torch.empty(7, n, dtype=torch.float64, device=logit_a11.device)
-    rho = torch.as_tensor(rho, dtype=logit_a11.dtype).clamp(1e-300, 1.0)
-    log_init = torch.stack([torch.log(rho), torch.log1p(-rho).clamp_min(-1e300)], dim=-1)  # (n, 2)
-    log_a = log_transition_from_logits(logit_a11, logit_a22)  # (n, 2, 2)
+    f64 = torch.float64  # the statistics in float64 whatever the fit's precision
+    rho = torch.as_tensor(rho).to(f64)
+    log_init = torch.stack([torch.log(rho), torch.log1p(-rho)], dim=-1)  # (n, 2); -inf allowed
+    log_a = log_transition_from_logits(logit_a11.to(f64), logit_a22.to(f64))  # (n, 2, 2)
+    emission = ScaledEmission(emission.ratio.to(f64), emission.log_scale.to(f64))
     for i in range(0, n, block):
         j = min(n, i + block)
         part = ScaledEmission(emission.ratio[i:j], emission.log_scale[i:j])
