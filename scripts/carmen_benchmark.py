@@ -1,4 +1,4 @@
-"""Held-out benchmark over the CARMEN logs: the GRF-HMM against the maps users already run (issue 12).
+"""Held-out benchmark over the CARMEN logs: the GRF-HMM against the maps users already run.
 
 One command, one Markdown table over every log: AUC, log-loss and Brier score with paired
 spatial-block bootstrap intervals per model, the fit time, the k-step forecast decay, and one

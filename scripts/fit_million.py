@@ -1,6 +1,6 @@
 """Fit a large synthetic problem (10^6 cells x 100 loops by default) and print time and peak memory.
 
-Issue 13's target: ``fit_map`` with its defaults (solver "map", its default iteration cap and
+The target: ``fit_map`` with its defaults (solver "map", its default iteration cap and
 stopping rule) on 10^6 cells x 100 loops in under 5 minutes and 4 GiB. The prior is the
 matrix-free FFT prior ("fft"); its predictive variance is left out here (``variance_samples=0``)
 and measured by ``python -m torchmap.bench --sections dense_vs_fft``. Peak memory is this

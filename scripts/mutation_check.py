@@ -1,4 +1,4 @@
-"""Mutation check: does the test suite catch plausible one-line bugs? (issue 15, item 3)
+"""Mutation check: does the test suite catch plausible one-line bugs?
 
 Each mutation in ``MUTATIONS`` names a file, an exact piece of its text (which must occur
 exactly once), the text to put in its place, and the test files that should fail ("kill" it).
@@ -26,7 +26,7 @@ Usage::
 Exit status: 1 if any mutation survived, 2 if none survived but some are invalid, errored or
 have a failing baseline, 0 when every selected mutation was killed.
 
-Last full run (73 mutations, 2-core development machine, issue 13's session): "73 killed, 0
+Last full run (73 mutations, 2-core development machine): "73 killed, 0
 survived, 0 invalid, 0 error, 0 baseline-fails of 73 in 732 s". Too long for every CI run at
 present; run it by hand after changing a listed module or its tests.
 """
@@ -79,7 +79,7 @@ def M(name, file, original, mutated, tests, kind, note=""):  # noqa: N802 - a co
 # The curated list
 # --------------------------------------------------------------------------------------
 MUTATIONS: list[Mutation] = [
-    # --- the ones issue 15 names --------------------------------------------------------
+    # --- estimators and recorder: states, frames, precision, durability -------------------
     M("hmm-a22-swap", "torchmap/hmm.py",
       "xi[..., 1, 1] / safe[..., 1]", "xi[..., 1, 0] / safe[..., 1]",
       "tests/test_hmm.py", "states", "a22 from the free->occupied count: gives 1 - a22"),
@@ -106,7 +106,7 @@ MUTATIONS: list[Mutation] = [
     M("record-drops-short-write-tail", "torchmap/record.py",
       "        view = view[n:]", "        view = view[len(view):]",
       "tests/test_record.py", "off-by-one", "a short write's remainder dropped"),
-    # --- native.py: the compiled E-step on scaled emissions (issue 13) ---------------------
+    # --- native.py: the compiled E-step on scaled emissions -------------------------------
     M("native-q-states-swapped", "torchmap/native.py",
       "Q0 = TM_SEL(m_, a_, one_); Q1 = TM_SEL(m_, one_, a_);", "Q0 = TM_SEL(m_, one_, a_); Q1 = TM_SEL(m_, a_, one_);",
       "tests/test_native.py", "states", "the ratio's sign read the wrong way round"),
@@ -311,8 +311,8 @@ MUTATIONS: list[Mutation] = [
 # --------------------------------------------------------------------------------------
 # Pipeline-level mutations (the robot sources' wiring in torchmap/sources/robot.py: sensor
 # sides, forward-predicted instead of smoothed poses; the sign of an angle, a unit), killed by
-# the end-to-end accuracy tests of issue 15 item 1 (tests/test_e2e.py). The "fit-" names date
-# from when this wiring lived in torchmap/fit.py.
+# the end-to-end accuracy tests (tests/test_e2e.py). The "fit-" names are the fit pipeline's
+# wiring.
 # --------------------------------------------------------------------------------------
 PIPELINE_MUTATIONS: list[Mutation] = [
     M("fit-sensor-sides", "torchmap/sources/robot.py",

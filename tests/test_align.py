@@ -101,8 +101,8 @@ def test_bad_input_is_refused():
 @pytest.mark.xfail(strict=False, reason=(
     "align.anchor_sd (off by default) makes the alignment ill-conditioned: at anchor_sd = 0.01 "
     "LBFGS is far from converged at 100 iterations (objective 1886.6, still 61.9 at 1000), so "
-    "the drift left depends on the optimiser's path and the CPU's round-off: 0.140 cm here "
-    "against the 0.12 bound (it passed on the machine of stop 16). Known defect, issue 13 note."))
+    "the drift left depends on the optimiser's path and the CPU's round-off: 0.140 cm on some "
+    "CPUs against the 0.12 bound, within it on others. Known numerical sensitivity."))
 def test_the_anchor_keeps_the_mean_over_loops_and_fixes_each_loops_deviation():
     # Two loops drifted by +-0.6 cm about the truth: their mean is already right, so with the
     # anchor both are pulled onto the wall readings; a map biased by 0.4 cm (the wall drawn

@@ -257,7 +257,7 @@ def test_build_window_grids_chunking_and_beam_step_agree(seed):
 
 
 # --------------------------------------------------------------------------------------
-# Steps without usable timestamps (issue 12)
+# Steps without usable timestamps
 # --------------------------------------------------------------------------------------
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data" / "carmen"
 

@@ -167,7 +167,7 @@ def test_resolved_config_round_trips(tmp_path):
 
 
 def test_library_and_cli_share_their_defaults():
-    # One set of defaults (issue 13): what python -m torchmap.fit runs is what fit_map does
+    # One set of defaults: what python -m torchmap.fit runs is what fit_map does
     # when called without arguments.
     import inspect
 

@@ -5,7 +5,7 @@ pipeline (simulator -> telemetry samples -> loops -> smoother -> evidence -> ali
 learned emission + GRF fit -> Table 2) and the lidar path (CARMEN log -> windows -> fit ->
 held-out scores) and hold the results to floors.
 
-Floors (issue 15): measured on this configuration (seed 0) and set below the measurement by
+Floors: measured on this configuration (seed 0) and set below the measurement by
 about twice the spread we saw across the changes of this project's history that were *not*
 wiring errors (0.01-0.03 on free recall and accuracy; 0.1-0.15 on the object classes, whose
 cells are few: 35 occupied and 41 high-dynamic identifiable cells here). Measured when the

@@ -318,7 +318,7 @@ def test_float32_prior_matches_float64():
 
 
 # --------------------------------------------------------------------------------------
-# fit_map with the FFT prior against the dense prior's map, float32 against float64 (issue 15)
+# fit_map with the FFT prior against the dense prior's map, float32 against float64
 # --------------------------------------------------------------------------------------
 # Measured on this problem (6 x 8 cells, 27 observed, 25 loops, solver "map", tol 1e-14): the
 # converged FFT and dense maps differ by at most 5.7e-7 in a logit (observed and predicted cells)
@@ -362,8 +362,7 @@ def test_fit_map_fft_prior_equals_the_dense_map_at_convergence(converged_pair):
     torch.testing.assert_close(fft.classify(), dense.classify(), rtol=0, atol=0)
     # variance: 0 where estimated; elsewhere the prior's own local-kriging estimate. Its 27
     # observed cells all lie in every conditioning set (64 nearest), so here it is the dense
-    # eq 67 itself, to round-off. (Before issue 13 the default was a pathwise Monte Carlo
-    # estimate and this test compared it with eq 67 within 5 standard errors.)
+    # eq 67 itself, to round-off (no Monte Carlo error to allow for).
     assert float(fft.logit_variance[:, obs].abs().max()) == 0.0
     prior = FFTGRFPrior(pr.grid, OUKernel(pr.lengthscale, pr.variance), 0.0)  # what prior="fft" builds
     v = prior.predictive_variance(obs.reshape(-1)).reshape(pr.grid.shape)
@@ -407,7 +406,7 @@ def test_float32_spectrum_is_float64_to_float32_round_off():
 
     Measured: 1.7e-6 absolute in to_logit (1.9e-7 of the largest |field|), 1.9e-7 relative in
     cov_matvec, for l = 30 and l = 3 cells. Tolerance 2e-6 relative (10x): an error of 2e-4 in the
-    spectrum (issue 15) fails it by a factor 100.
+    spectrum fails it by a factor 100.
     """
     rtol = 2e-6
     gen = torch.Generator().manual_seed(33)
@@ -431,7 +430,7 @@ def test_float32_spectrum_is_float64_to_float32_round_off():
 
 
 # --------------------------------------------------------------------------------------
-# Local-kriging predictive variance (issue 13, item 3) against the exact eq 67
+# Local-kriging predictive variance against the exact eq 67
 # --------------------------------------------------------------------------------------
 def _exact_eq67(mask: torch.Tensor, kernel: OUKernel, resolution: float = 1.0) -> torch.Tensor:
     """diag(K - K_:I (K_II + 1e-10 sigma_f^2 I)^-1 K_I:) by a direct solve (the oracle), (H*W,)."""

@@ -233,7 +233,7 @@ def test_heldout_bad_arguments():
 
 
 # --------------------------------------------------------------------------------------
-# Issue 12: bootstrap intervals, win marks, k-step HMM predictions
+# Benchmark: bootstrap intervals, win marks, k-step HMM predictions
 # --------------------------------------------------------------------------------------
 def test_bootstrap_matches_the_known_sampling_distribution(seed):
     """Constant predictions q: Brier and log-loss are linear in the label mean, whose

@@ -174,7 +174,7 @@ def test_log_likelihood_analytic_gradient_for_every_input_including_broadcast():
 
 
 # --------------------------------------------------------------------------------------
-# baum_welch_update: every output against brute-force enumeration (issue 15)
+# baum_welch_update: every output against brute-force enumeration
 # --------------------------------------------------------------------------------------
 def _bw_from_brute_force(log_e, log_A, log_init):
     """(a11, a22, rho1) of eqs 18-19/62 from the enumerated posterior, with the 0.5 fallback

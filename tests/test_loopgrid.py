@@ -313,7 +313,7 @@ def test_stack_loops():
 
 def test_sampled_points_spread_as_their_covariance():
     """n Gaussian pose samples: their mean and spread about the pose mean are the pose's own,
-    entry by entry within 5 Monte Carlo standard errors (issue 15: a wrong square root of the
+    entry by entry within 5 Monte Carlo standard errors (a wrong square root of the
     covariance, e.g. ``z @ root`` for ``z @ root^T``, gives diag(eigenvalues) instead)."""
     g = torch.Generator().manual_seed(15)
     P, n = 3, 20000

@@ -199,7 +199,7 @@ def test_reconnects_when_the_socket_server_comes_back(tmp_path):
 
 
 # --------------------------------------------------------------------------------------
-# Durability: os.fsync per flushed interval, on a fake clock (issue 15)
+# Durability: os.fsync per flushed interval, on a fake clock
 # --------------------------------------------------------------------------------------
 class ScriptedPort:
     """A port whose every read advances a fake clock by ``step`` seconds and returns the next

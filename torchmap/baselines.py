@@ -1,4 +1,4 @@
-"""Baseline maps for the held-out test on real lidar logs (issue 12): what users already run.
+"""Baseline maps for the held-out test on real lidar logs: what users already run.
 
 Every baseline here produces, for a log cut into T steps (time windows, scan counts or passes,
 see :mod:`torchmap.carmen`), the one-step-ahead predictions ``p[t] = P(occupied in step t |

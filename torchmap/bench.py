@@ -2,7 +2,7 @@
 
     python -m torchmap.bench [--quick] [--json FILE]
 
-Sections (issue 6, item 4):
+Sections:
 
 1. ``estep``: E-step throughput (cell-loops per second) of the batched ``hmm.forward_backward``
    against a per-cell Python loop over hmmlearn's compiled lattice code

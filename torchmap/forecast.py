@@ -1,4 +1,4 @@
-"""Forecasts: a cell's occupancy probability k steps ahead from its filtered state (issue 12).
+"""Forecasts: a cell's occupancy probability k steps ahead from its filtered state.
 
 A two-state chain (state 0 = occupied) with ``a11 = P(occ -> occ)``, ``a22 = P(free -> free)``
 moves an occupancy probability p one step as ``p' = p a11 + (1 - p)(1 - a22)``, an affine map

@@ -39,7 +39,7 @@ predictions.
 
 The forward filter is :func:`torchmap.hmm.forward_filter` (normalised log-space forward messages).
 
-The benchmark over the CARMEN logs (``scripts/carmen_benchmark.py``, issue 12) adds, from this
+The benchmark over the CARMEN logs (``scripts/carmen_benchmark.py``) adds, from this
 module: :data:`ALL_MODELS` (the baselines of :mod:`torchmap.baselines` beside these three),
 :func:`emission_log_odds` (the filter's log-odds under a learned hit-rate emission),
 :func:`hmm_horizon_predictions` (k-step predictions, k = 1..K, of a fitted map, plain or
@@ -445,7 +445,7 @@ def plot_heldout_logloss(ax, per_window: dict, *, title: str | None = None):
 
 
 # --------------------------------------------------------------------------------------
-# Issue 12: baselines, k-step forecasts, bootstrap intervals, choices on a validation split
+# Benchmark: baselines, k-step forecasts, bootstrap intervals, choices on a validation split
 # --------------------------------------------------------------------------------------
 #: Every model of the benchmark (scripts/carmen_benchmark.py), in report order.
 ALL_MODELS = ("static", "octomap", "forgetting", "imac", "fremen", "independent", "grf")

@@ -1,4 +1,4 @@
-"""A compiled two-state forward-backward pass: four cells per vector (issue 13, E-step speed).
+"""A compiled two-state forward-backward pass: four cells per vector (for E-step speed).
 
 The torch recursions in :mod:`torchmap.hmm` make about twenty passes over (N,)-sized tensors
 per time step (each ``logaddexp`` is several kernels), so at 10^5-10^6 cells the E-step runs

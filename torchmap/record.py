@@ -43,7 +43,7 @@ class RecorderError(Exception):
 
 @dataclass
 class RecordSummary:
-    """What a recording session got.
+    """What a recording got.
 
     Attributes:
         bytes: bytes written to the file
@@ -98,7 +98,7 @@ def record(port_url: str, out_path, *, baudrate: int = 9600, overwrite: bool = F
         status_interval: status period  # [s]; default 0.5 on a terminal, 10 otherwise
 
     Returns:
-        the session summary
+        the recording's summary
 
     Raises:
         RecorderError: the file exists without ``overwrite``, or the port cannot be opened

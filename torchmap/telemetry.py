@@ -79,7 +79,7 @@ COUNT_KEYS = (
     "duplicate",      # samples whose sequence number was already seen (dropped)
     "late",           # samples arriving after the reorder window closed (dropped)
     "reordered",      # samples that arrived out of order but were put back in place
-    "resync",         # sequence/time discontinuities treated as a new session (see feed)
+    "resync",         # sequence/time discontinuities treated as a new recording (see feed)
     "gaps",           # runs of missing sequence numbers between released samples
     "lost",           # samples missing between released samples (sum over the gaps)
 )

@@ -15,7 +15,7 @@ border, which is at least the overlap: the default overlap is ``ceil(OVERLAP_LEN
 resolution)`` cells with ``OVERLAP_LENGTHSCALES = 5``, so that exp(-5) = 0.7 % of a unit of
 logit is the scale of the largest effect. In practice it is smaller still, because the observed
 cells between a core cell and the border screen it (the measured differences are in
-``tests/test_tiles.py`` and the report of issue 13, item 4).
+``tests/test_tiles.py``).
 
 Blending (``blend=``):
 

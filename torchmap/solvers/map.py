@@ -40,7 +40,7 @@ DEFAULT_GTOL = 1e-3
 #: (2 n_points + n_observed) numbers: at 10^6 cells 30 pairs hold 1.3 GB.
 DEFAULT_HISTORY = 30
 #: Memory for the LBFGS pairs when ``history_size`` is None: 30 pairs up to about 4 x 10^5
-#: cells (2.7 parameters per cell), 12 at 10^6 (issue 13's target there: 4 GiB in all).
+#: cells (2.7 parameters per cell), 12 at 10^6 (to fit in 4 GiB in all there).
 #: With a learned emission and the default restarts, LBFGS never holds more than
 #: ``emission_every`` (10) pairs anyway.
 HISTORY_BUDGET_BYTES = 512 * 2**20
@@ -91,7 +91,7 @@ def solve_map(p: Problem) -> Solution:
     Options:
         emission_every (int, 10): LBFGS iterations between emission updates.
         gtol (float or None, ``DEFAULT_GTOL``): RMS gradient bound of convergence; None = the
-            relative change alone (the rule before issue 13).
+            relative change alone.
         history_size (int or None): LBFGS curvature pairs kept (memory: two parameter-sized
             vectors each); None = :func:`auto_history` (``DEFAULT_HISTORY`` within
             ``HISTORY_BUDGET_BYTES``).
