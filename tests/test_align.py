@@ -129,3 +129,32 @@ def test_the_anchor_keeps_the_mean_over_loops_and_fixes_each_loops_deviation():
     drift_free = float((free_poses[0][mid, 1] + free_poses[1][mid, 1]) / 2 - truth[mid, 1])
     drift_kept = float((kept[0][mid, 1] + kept[1][mid, 1]) / 2 - truth[mid, 1])
     assert drift_free < -0.5 and abs(drift_kept) < 0.05, (drift_free, drift_kept)
+
+
+def test_remove_mean_correction_takes_out_the_common_shift_and_keeps_each_loop_s_own(seed):
+    from torchmap.align import remove_mean_correction
+
+    g = torch.Generator().manual_seed(seed)
+    T = 40
+    reference, aligned, own = [], [], []
+    for t in range(T):
+        K = 50 + int(torch.randint(0, 6, (1,), generator=g))  # loops of slightly different lengths
+        u = torch.linspace(0.0, 1.0, K + 1, dtype=torch.float64)
+        ref = torch.stack([10 * torch.cos(6.28 * u), 5 * torch.sin(6.28 * u), 6.28 * u], dim=1)
+        common = torch.stack([0.4 * torch.sin(3.14 * u), -0.3 * u * (1 - u), 0.02 * torch.sin(6.28 * u)], dim=1)
+        mine = 0.05 * torch.randn(K + 1, 3, generator=g, dtype=torch.float64)
+        reference.append(ref)
+        own.append(mine)
+        aligned.append(ref + common + mine)
+    out = remove_mean_correction(aligned, reference)
+    # what stays of each loop's correction is its own part, less the loops' average of those
+    mean_own = torch.stack([o[:51] for o in own]).mean(0)  # (the loops' own parts average about 0)
+    for o, a, r in zip(own, out, reference):
+        torch.testing.assert_close(a - r, o, atol=0.05 / math.sqrt(T) * 5 + 2e-3, rtol=0.0)
+    # the common drift is gone: the corrections average 0 at every fraction of the loop
+    at_half = torch.stack([(a - r)[(a.shape[0] - 1) // 2] for a, r in zip(out, reference)]).mean(0)
+    assert float(at_half.abs().max()) < 0.03, at_half
+    assert float(mean_own.abs().max()) < 0.1
+    with pytest.raises(ValueError, match="same loops"):
+        remove_mean_correction(aligned[:2], reference[:1])
+

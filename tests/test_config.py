@@ -183,5 +183,7 @@ def test_library_and_cli_share_their_defaults():
     assert sig["init_a"].default == cfg.prior.init_a
     assert map_solver.DEFAULT_MAX_ITER == cfg.fit.map_max_iter and map_solver.DEFAULT_TOL == cfg.fit.map_tol
     assert cfg.fit.map_history_size == 0 and map_solver.auto_history(10**4) == map_solver.DEFAULT_HISTORY and map_solver.DEFAULT_KEEP_CURVATURE == cfg.fit.map_keep_curvature is False
-    # "auto" is "learned" for evidence with counts, which every source of the CLI produces
-    assert sig["emission"].default == "auto" and cfg.emission.model == "learned"
+    # The CLI's "forward" is the forward beam model's sweeps (torchmap.forward_fit) over fit_map:
+    # its first beliefs are fit_map's "learned", the per-cell counts, which is what fit_map's
+    # "auto" gives evidence with counts (and what a source without rays is fitted with)
+    assert sig["emission"].default == "auto" and cfg.emission.model == "forward"

@@ -40,6 +40,39 @@ def test_hand_made_3x3_all_cells():
     assert c["matrix"] == [[1, 0, 1, 1, 0], [1, 1, 0, 0, 0], [0, 0, 1, 0, 0], [1, 0, 0, 1, 1]]
 
 
+def test_hand_made_3x3_precision_f1_and_dynamic_share():
+    c = confusion(PRED, TRUTH)
+    # predicted free (0,0), (0,1), (2,0): one truly free -> 1/3; occupied (0,2): 1/1; low
+    # dynamic (1,0) LD, (2,1) F -> 1/2; high dynamic (1,1) F, (2,2) HD -> 1/2.
+    assert c["precision"] == pytest.approx(
+        {"free": 1 / 3, "occupied": 1.0, "low_dynamic": 1 / 2, "high_dynamic": 1 / 2}, abs=1e-15)
+    f1 = lambda p, r: 2 * p * r / (p + r)  # noqa: E731
+    assert c["f1"] == pytest.approx({"free": f1(1 / 3, 1 / 3), "occupied": f1(1.0, 0.5), "low_dynamic": f1(0.5, 1.0),
+                                     "high_dynamic": f1(0.5, 1 / 3)}, abs=1e-15)
+    assert c["dynamic_share"] == pytest.approx(4 / 9, abs=1e-15)  # (1,0), (1,1), (2,1), (2,2)
+    assert c["true_dynamic_share"] == pytest.approx(4 / 9, abs=1e-15)  # (1,0), (1,2), (2,0), (2,2)
+    none = confusion(torch.zeros(3, 3, dtype=torch.int64), TRUTH)
+    assert none["precision"]["occupied"] is None and none["f1"]["occupied"] is None
+
+
+def test_false_dynamic_calls_by_distance_to_the_nearest_face():
+    from torchmap.evaluate import false_dynamic_block
+
+    truth = torch.zeros(9, 9, dtype=torch.int64)
+    truth[4, 4] = 1  # one static object cell
+    pred = torch.zeros(9, 9, dtype=torch.int64)
+    pred[4, 5] = 3  # next to it (distance 1)
+    pred[2, 2] = 2  # two cells away diagonally (chessboard distance 2)
+    pred[0, 8] = 3  # four cells away
+    pred[4, 4] = 3  # the object cell itself, called dynamic
+    out = false_dynamic_block(pred, truth, max_distance=3)
+    assert out["free"] == {"cells": 3, "distance": {"1": 1, "2": 1, "3": 0, ">3": 1}}
+    assert out["occupied"] == {"cells": 1, "distance": {"1": 1, "2": 0, "3": 0, ">3": 0}}
+    masked = false_dynamic_block(pred, truth, torch.ones(9, 9, dtype=torch.bool).index_put_((torch.tensor([0]),
+                                 torch.tensor([8])), torch.tensor(False)), max_distance=3)
+    assert masked["free"]["cells"] == 2
+
+
 def test_hand_made_3x3_masked_blocks_add_up():
     mask = torch.tensor([[True, True, False], [False, True, True], [False, False, False]])
     inside, outside = confusion(PRED, TRUTH, mask), confusion(PRED, TRUTH, ~mask)
