@@ -72,6 +72,8 @@ def run_one(world: Path, overrides: list[str], out: Path, loops: int | None) -> 
            "identifiable_accuracy": ident.get("accuracy"), "observed_accuracy": obs["accuracy"],
            "dynamic_share": ident.get("dynamic_share"), "true_dynamic_share": ident.get("true_dynamic_share"),
            "wall_s": wall}
+    unmixed = report.get("identifiable_unmixed") or {}
+    row["unmixed"] = {"precision": unmixed.get("precision"), "recall": unmixed.get("recall")}
     emission = report.get("extra", {}).get("emission") or {}
     if "q_occ" in emission:
         row["q_occ"], row["q_free"] = emission["q_occ"], emission["q_free"]
@@ -94,6 +96,13 @@ def markdown(results: dict) -> str:
             cells = " | ".join(f"{_fmt(prec.get(c))} / {_fmt(rec[c])}" for c in CLASSES)
             lines.append(f"| {world} | {name} | {cells} | {_fmt(r.get('dynamic_share'))} | "
                          f"{_fmt(r['identifiable_accuracy'])} | {_fmt(r['observed_accuracy'])} | {r['wall_s']:.0f} |")
+    lines += ["", "The same on the identifiable cells that no object face crosses ('identifiable_unmixed'):", "",
+              f"| world | variant | {head} |", "| --- | --- | --- | --- | --- | --- |"]
+    for world, rows in results.items():
+        for name, r in rows.items():
+            u = r.get("unmixed") or {}
+            prec, rec = u.get("precision") or {}, u.get("recall") or {}
+            lines.append(f"| {world} | {name} | " + " | ".join(f"{_fmt(prec.get(c))} / {_fmt(rec.get(c))}" for c in CLASSES) + " |")
     return "\n".join(lines) + "\n"
 
 

@@ -15,6 +15,9 @@ swapped -> occupied 0.00, high dynamic 0.07, accuracy 0.80; forward-predicted po
 the loop-closed ones -> occupied 0.34, accuracy 0.90. With 12 loops the objects switching every
 20 and 50 loops do not switch, so low-dynamic recall is not floored here (the full runs in the
 README's ablation table cover it).
+With the forward beam model and the record classes (the defaults): recall free 0.979,
+occupied 0.844, high dynamic 0.727, precision high dynamic 0.397, identifiable accuracy 0.961;
+the static world (every object static, 12 loops) calls 1.8 % of its identifiable cells dynamic.
 Lidar: the shipped FHW log on 0.5 m cells; measured GRF-HMM AUC 0.987, log-loss 0.092 against
 the static grid's 0.176.
 """
@@ -30,8 +33,8 @@ from torchmap.fit import run
 
 ROOT = Path(__file__).resolve().parent.parent
 FHW = ROOT / "data" / "carmen" / "fhw-corrected.log.gz"
-HD_PRECISION_MIN = 0.0  # set from the measurement below
-STATIC_DYNAMIC_MAX = 1.0  # set from the measurement below
+HD_PRECISION_MIN = 0.25  # measured 0.397 (high-dynamic precision, identifiable cells)
+STATIC_DYNAMIC_MAX = 0.05  # measured 0.018 (share of the static world's identifiable cells called dynamic)
 
 
 @pytest.fixture(scope="module")

@@ -223,6 +223,13 @@ def _evaluate(cfg: Config, source: SourceRun, dynmap, evidence) -> dict:
         # the "identifiable" block needs the truth of exactly the loops that were fitted
         identifiable = identifiable_cells(evidence.seen, occupancy, truth) if occupancy.shape == L.shape else None
         evaluation = evaluate_map(dynmap, truth, thresholds, identifiable=identifiable)
+        world = source.truth.world
+        if identifiable is not None and world is not None and hasattr(world, "mixed_cells"):
+            from torchmap.evaluate import confusion
+
+            # the identifiable cells no object face crosses: their centre's label is the whole cell's
+            mixed = world.mixed_cells(source.grid)
+            evaluation["identifiable_unmixed"] = confusion(pred, truth, identifiable & dynmap.observed.cpu() & ~mixed)
         if identifiable is not None:
             from torchmap.evaluate import evidence_block
             from torchmap.posterior import step_log_odds

@@ -20,7 +20,7 @@ from torchmap.io import atomic_write_json, atomic_write_text
 
 __all__ = ["write_report", "render_markdown"]
 
-_BLOCKS = ("observed", "unobserved", "all", "identifiable")  # the last one is optional
+_BLOCKS = ("observed", "unobserved", "all", "identifiable", "identifiable_unmixed")  # the last two are optional
 
 
 def _fmt(x: Any, digits: int = 3) -> str:
@@ -116,7 +116,9 @@ def _classification_lines(report: dict, blocks: list[str]) -> list[str]:
         "Letter pair = predicted class; T when the truth is the same class, F when not; UN = predicted unknown. "
         "Accuracy = (TF + TO + TLD + THD) / cells. The paper's row is its whole experiment grid. "
         "'identifiable' (simulated runs) = the observed cells whose class the data can reveal at all: "
-        "free cells, and object cells observed at least once while their object was there.",
+        "free cells, and object cells observed at least once while their object was there; "
+        "'identifiable_unmixed' = those no object face crosses (a cell a face crosses is labelled by its "
+        "centre, but reflects beams whichever side of the face the centre lies).",
         "",
     ]
     header = ["block", *TABLE3_KEYS, "cells", "accuracy"]

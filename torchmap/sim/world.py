@@ -361,6 +361,30 @@ class World:
         lab = codes.max(axis=1) if self.n_objects else np.zeros(grid.n_cells, dtype=np.int64)
         return torch.from_numpy(lab.astype(np.int64).reshape(grid.shape))
 
+    def mixed_cells(self, grid: Grid, samples: int = 6) -> torch.Tensor:
+        """Cells an object's face crosses: part of the cell inside an object, part outside.
+
+        Their truth label (by the centre) is a convention: a face lying in the cell reflects the
+        beams whichever side of it the centre is, so no grid estimator can tell them right from
+        the data; the evaluation reports them apart. Measured on a ``samples`` x ``samples``
+        lattice of points per cell.
+
+        Returns:
+            (H, W) bool
+        """
+        H, W = grid.shape
+        r = grid.resolution
+        offs = (np.arange(samples) + 0.5) / samples * r  # sub-cell offsets
+        x0, y0 = grid.origin
+        xs = x0 + np.arange(W)[:, None] * r + offs[None, :]  # (W, s)
+        ys = y0 + np.arange(H)[:, None] * r + offs[None, :]  # (H, s)
+        px = np.broadcast_to(xs[None, :, None, :], (H, W, samples, samples))
+        py = np.broadcast_to(ys[:, None, :, None], (H, W, samples, samples))
+        pts = np.stack([px, py], axis=-1).reshape(-1, 2)
+        inside = self.inside(pts).any(axis=1) if self.n_objects else np.zeros(len(pts), dtype=bool)
+        frac = inside.reshape(H, W, samples * samples).mean(axis=2)
+        return torch.from_numpy((frac > 0) & (frac < 1))
+
     def occupancy(self, grid: Grid, n_loops: int) -> torch.Tensor:
         """True occupancy of every cell in every loop.
 
