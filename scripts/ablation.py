@@ -47,6 +47,8 @@ VARIANTS: dict[str, tuple[str, list[str]]] = {
     "oracle_poses": ("diagnostic: the simulator's true poses, no alignment", ["pose.oracle_poses=true"]),
     "forward": ("forward beam model (emission.model=\"forward\")", ['emission.model="forward"']),
     "counts": ("per-cell hit / pass counts (emission.model=\"learned\")", ['emission.model="learned"']),
+    "margin": ("counts with DUFOMap's margin rule: no pass within 1 cm before a reading", [
+        'emission.model="learned"', "sensor.pass_margin=1.0"]),
     "table2": ("Table 2 on the point estimates (classify.rule=\"table2\")", ['classify.rule="table2"']),
     "no_gauge": ("alignment without the mean-correction gauge (align.gauge=\"none\")", ['align.gauge="none"']),
     "forward_oracle": ("forward model with the simulator's true poses", ['emission.model="forward"',

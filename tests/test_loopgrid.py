@@ -664,3 +664,26 @@ def test_loop_evidence_sensors_far_outside_the_grid_equal_reference(hit_rule):
         h1, m1, _, _, _ = _reference_evidence(grid, pose[p : p + 1, None, :], torch.ones(1, 1), ranges[p : p + 1],
                                               torch.zeros(1), torch.zeros(1, 3), model, hit_rule)
         assert torch.equal(one.hits, h1) and torch.equal(one.passes, m1), f"{msg}, reading {p}: pose {pose[p].tolist()}, z {float(ranges[p])}"
+
+
+@pytest.mark.parametrize("hit_rule", ["entry", "end"])
+def test_pass_margin_keeps_the_last_stretch_before_a_reading_from_testifying(hit_rule):
+    # one beam along +x from x = 0.5 in a 1 x 12 row of unit cells, reading 6.9: its end x = 7.4
+    # lies in cell 7, whose entry (6.5 along the beam) is also the nearest to the reading
+    grid = Grid(origin=(0.0, 0.0), resolution=1.0, shape=(1, 12))
+    model = BeamModel(min_range=0.1, max_range=11.0)
+    pose = torch.tensor([[0.5, 0.5, 0.0]])
+    z = torch.tensor([[6.9]])
+    base = loop_evidence(grid, pose, None, z, torch.tensor([0.0]), torch.zeros(3), model, pose_points="mean",
+                         hit_rule=hit_rule)
+    margin = loop_evidence(grid, pose, None, z, torch.tensor([0.0]), torch.zeros(3), model, pose_points="mean",
+                           hit_rule=hit_rule, pass_margin=1.5)
+    # cells 0..6 passed without the margin; with it only those the beam leaves at least 1.5
+    # before 6.9: cell k is left at k + 0.5, so cells 0..4
+    assert base.passes[0].tolist()[:8] == [1.0] * 7 + [0.0]
+    assert margin.passes[0].tolist()[:8] == [1.0] * 5 + [0.0] * 3
+    assert torch.equal(margin.hits, base.hits) and float(base.hits[0, 7]) == 1.0
+    # a no-return beam (traced to 11.0 from x = 0.5: all 12 cells) is not shortened
+    far = loop_evidence(grid, pose, None, torch.tensor([[20.0]]), torch.tensor([0.0]), torch.zeros(3), model,
+                        pose_points="mean", hit_rule=hit_rule, pass_margin=1.5)
+    assert float(far.passes[0].sum()) == 12.0

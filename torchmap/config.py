@@ -158,6 +158,10 @@ class SensorConfig:
     # next loop's world (sim/run.py): false (ours) uses it in the next loop only; true counts it
     # in both (the project's behaviour before, which lets a loop see the next loop's objects).
     use_closing_sample: bool = False
+    # The conservative rule of dynamic-point removal (DUFOMap): a cell the ray leaves less than
+    # this far before its reading is not counted as passed (space seen empty only with a margin
+    # for pose and range error testifies to change); 0 = off, the default  # [unit] (ours)
+    pass_margin: float = 0.0
 
 
 @dataclass
@@ -559,6 +563,7 @@ def validate(cfg: Config) -> Config:
     need(e.adc_vref > 0, "sensor.adc_vref", "a positive voltage")
     need(1 <= e.adc_bits <= 16, "sensor.adc_bits", "an integer in [1, 16]")
     need(e.hit_rule in ("end", "entry"), "sensor.hit_rule", '"end" or "entry"')
+    need(finite(e.pass_margin) and e.pass_margin >= 0, "sensor.pass_margin", "a length >= 0 (0 = off)")
     need(not cfg.pose.oracle_poses or cfg.input.source == "sim", "pose.oracle_poses", "false unless input.source is \"sim\"")
     em = cfg.emission
     need(em.model in ("paper", "learned", "counts_fixed", "forward"), "emission.model",

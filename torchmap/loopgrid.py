@@ -149,6 +149,7 @@ def loop_evidence(
     hit_rule: str = "end",
     generator: torch.Generator | None = None,
     max_chunk_entries: int = 1_000_000,
+    pass_margin: float = 0.0,
 ) -> LoopEvidence:
     """One step's evidence grids with pose uncertainty mixed in (eqs 1, 74/75/97).
 
@@ -175,6 +176,10 @@ def loop_evidence(
         max_chunk_entries: bound on (rays x cells per ray) handled at once; sets the memory
             (measured: about 250 bytes per entry at the peak with pose points, so the
             default adds about 0.3 GB)
+        pass_margin: the conservative rule of dynamic-point removal (DUFOMap, Duberg et al.,
+            RA-L 2024): only space seen empty with a margin for pose and range error testifies;
+            a cell the ray leaves less than this far before its reading is not counted as
+            passed (nor hit, unless it is the hit cell)  # [unit]; 0 = off
     Returns:
         LoopEvidence; ``stats`` holds the reading counts of :meth:`BeamModel.readings`
         (``readings``, ``valid``, ``hits``, ``no_return``, ``nan``, ``negative``,
@@ -294,6 +299,12 @@ def loop_evidence(
             hit_slot = torch.where(ray_hit[a:b], n_events, n_events + 1)
         slot = torch.arange(flat.shape[1])
         seen = (slot[None, :] <= hit_slot[:, None]) & (flat >= 0)  # (r, E+1) cells this ray observed
+        if pass_margin > 0:
+            # a cell the ray leaves within pass_margin of the reading testifies to nothing
+            _, _, entry_m = traverse_entries(grid, start[a:b], end[a:b]) if hit_rule != "entry" else (None, None, entry)
+            leave = torch.cat([entry_m[:, 1:], torch.full_like(entry_m[:, :1], math.inf)], dim=1) * reach[a:b, None]
+            near = ray_hit[a:b, None] & (leave > ray_z[a:b, None] - pass_margin) & (slot[None, :] != hit_slot[:, None])
+            seen = seen & ~near
         cell = flat[seen]  # (n,) entries in row-major order
         if cell.numel() == 0:
             continue

@@ -207,7 +207,8 @@ class LoopMapper:
         mean, cov, pose_points, ranges = self._beam_poses(loop, poses)
         gen = torch.Generator().manual_seed(seed)  # only used by a sampled pose point set
         return loop_evidence(self.grid, mean, cov, ranges, self.layout.beam_angles, self.layout.mounts, self.model,
-                             pose_points=pose_points, hit_rule=self.cfg.sensor.hit_rule, generator=gen)
+                             pose_points=pose_points, hit_rule=self.cfg.sensor.hit_rule, generator=gen,
+                             pass_margin=self.cfg.sensor.pass_margin)
 
     def rays(self, loops, poses=None):
         """The forward beam model's rays of every loop (step t = loop t), at the mean poses
