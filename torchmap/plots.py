@@ -228,7 +228,8 @@ def _hatch(ax, mask: np.ndarray, grid, hatch: str) -> None:
     ax.contourf(xc, yc, mask.astype(float), levels=[0.5, 1.5], colors="none", hatch=hatch)
 
 
-def plot_class_map(ax, labels, grid, *, title: str = "classes", legend: bool = True, observed=None):
+def plot_class_map(ax, labels, grid, *, title: str = "classes", legend: bool = True, observed=None,
+                   legend_predicted: bool = False):
     """Figure 24: class map (prediction or truth) in the five class colours.
 
     Args:
@@ -236,6 +237,8 @@ def plot_class_map(ax, labels, grid, *, title: str = "classes", legend: bool = T
         observed: (H, W) bool cells some step observed, or None. The others hold the prior
             field's predictions, never a measurement: they are drawn faded and hatched, and the
             legend says so.
+        legend_predicted: add the "never observed" entry to the legend even when this axes
+            has none (a truth panel whose legend serves the classification beside it)
     Returns:
         the AxesImage
     """
@@ -252,7 +255,7 @@ def plot_class_map(ax, labels, grid, *, title: str = "classes", legend: bool = T
             _hatch(ax, predicted, grid, "//")
     if legend:
         handles = [Patch(facecolor=c, edgecolor="k", label=n) for n, c in zip(CLASS_NAMES, CLASS_COLORS)]
-        if predicted is not None and predicted.any():
+        if legend_predicted or (predicted is not None and predicted.any()):
             handles.append(Patch(facecolor="white", edgecolor="k", hatch="//", label="never observed:\nprior prediction"))
         ax.legend(handles=handles, loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize="small")
     ax.set_title(title)
@@ -444,9 +447,10 @@ def render_all(
         # the run's classes (its own Table 2 thresholds) when given, else the default thresholds
         pred = _np(labels) if labels is not None else _np(dynmap.classify())
         fig, axes = _figure(ncols=2 if truth_labels is not None else 1, width=5.5)
-        plot_class_map(axes[0], pred, grid, title="Classification", legend=True, observed=observed)
+        plot_class_map(axes[0], pred, grid, title="Classification", legend=truth_labels is None, observed=observed)
         if truth_labels is not None:
-            plot_class_map(axes[1], truth_labels, grid, title="Truth", legend=False)
+            plot_class_map(axes[1], truth_labels, grid, title="Truth", legend=True,
+                           legend_predicted=bool((~observed).any()))
         save(fig, "fig24_classes")
         duration = _np(dynmap.expected_duration())
         for log, name in ((False, "fig25_expected_duration"), (True, "fig26_expected_duration_log")):
