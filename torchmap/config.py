@@ -186,6 +186,7 @@ class EmissionConfig:
     forward_reach: float = 3.0  # the window holds the cells within this many sigma of the reading (ours)
     forward_sigma: float = 0.5  # starting range noise sd, learned  # [cells] (ours)
     forward_eps: float = 0.01  # starting share of junk readings, learned (ours)
+    forward_pose_scale: float = 1.0  # starting share of the pose covariance's spread a reading carries, learned (ours)
     prior_eps: tuple[float, float] = (1.0, 1.0)  # Beta (a, b) prior of the junk share; (1, 1) is flat (ours)
 
 
@@ -574,6 +575,7 @@ def validate(cfg: Config) -> Config:
     need(finite(em.forward_reach) and em.forward_reach > 0, "emission.forward_reach", "a positive number of sigma")
     need(finite(em.forward_sigma) and em.forward_sigma > 0, "emission.forward_sigma", "a positive number of cells")
     need(0 < em.forward_eps < 1, "emission.forward_eps", "a probability in (0, 1)")
+    need(finite(em.forward_pose_scale) and em.forward_pose_scale >= 0, "emission.forward_pose_scale", "a number >= 0")
     need(0 < em.init_q_free < em.init_q_occ < 1, "emission.init_q_free", "a probability below emission.init_q_occ (0 < q_free < q_occ < 1)")
     for name in ("prior_occ", "prior_free", "prior_eps"):
         need(all(v >= 1 and finite(v) for v in getattr(em, name)), f"emission.{name}", "Beta parameters (a, b) >= 1")

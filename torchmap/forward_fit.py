@@ -64,7 +64,7 @@ class ForwardSweeps:
         """The sweeps of a run's ``[emission]`` section (torchmap.config.EmissionConfig)."""
         e = emission
         params = ForwardParams(q_occ=e.init_q_occ, q_free=e.init_q_free, sigma=e.forward_sigma * grid.resolution,
-                               eps=e.forward_eps)
+                               pose_scale=e.forward_pose_scale, eps=e.forward_eps)
         return cls(grid, params, sweeps=e.forward_sweeps, damping=e.forward_damping, window=e.forward_window,
                    reach=e.forward_reach, prior_occ=e.prior_occ, prior_free=e.prior_free, prior_eps=e.prior_eps)
 

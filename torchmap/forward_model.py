@@ -91,6 +91,8 @@ class Rays:
         d0: (E,) float64 distance from the sensor at which the ray enters the cell  # [unit]
         d1: (E,) float64 distance at which it leaves it (the traced end for the last cell)
         max_range: the sensor's maximum range (the junk readings' support)  # [unit]
+        pose_var: (R,) float64 variance of the sensor's position along the ray (the pose
+            covariance projected on the beam direction)  # [unit^2]; None = known poses
     """
 
     step: torch.Tensor
@@ -101,10 +103,13 @@ class Rays:
     d0: torch.Tensor
     d1: torch.Tensor
     max_range: float
+    pose_var: torch.Tensor | None = None
 
     def __post_init__(self) -> None:
         R = self.step.shape[0]
-        for name in ("reading", "no_return"):
+        if self.pose_var is None:
+            self.pose_var = torch.zeros(R, dtype=torch.float64)
+        for name in ("reading", "no_return", "pose_var"):
             if getattr(self, name).shape != (R,):
                 raise ValueError(f"Rays.{name} must be ({R},), got {tuple(getattr(self, name).shape)}")
         if self.offsets.shape != (R + 1,):
@@ -142,7 +147,8 @@ class Rays:
         offsets = torch.cat([parts[0].offsets[:1]] + [p.offsets[1:] + sizes[k] for k, p in enumerate(parts)])
         cat = lambda name: torch.cat([getattr(p, name) for p in parts])  # noqa: E731
         return cls(step=cat("step"), reading=cat("reading"), no_return=cat("no_return"), offsets=offsets,
-                   cell=cat("cell"), d0=cat("d0"), d1=cat("d1"), max_range=parts[0].max_range)
+                   cell=cat("cell"), d0=cat("d0"), d1=cat("d1"), max_range=parts[0].max_range,
+                   pose_var=cat("pose_var"))
 
 
 def trace_rays(
@@ -156,6 +162,7 @@ def trace_rays(
     *,
     lookahead: float | None = None,
     max_chunk_entries: int = 2_000_000,
+    pose_var: torch.Tensor | None = None,
 ) -> Rays:
     """Trace rays through the grid with the entry and exit distance of every cell.
 
@@ -174,6 +181,7 @@ def trace_rays(
         lookahead: how far past a finite reading to trace  # [unit]; default
             ``LOOKAHEAD_CELLS`` resolutions
         max_chunk_entries: bound on (rays x cells per ray) traced at once (memory)
+        pose_var: (R,) variance of the sensor position along each ray  # [unit^2]; None = 0
     Returns:
         Rays (their order: sorted by traced length, so that chunks pad little)
     """
@@ -193,7 +201,9 @@ def trace_rays(
     i1, j1 = grid.ij_of(end)
     width = ((i1 - i0).abs() + (j1 - j0).abs() + 1).clamp_max(grid.H + grid.W + 3)
     order = torch.argsort(width, stable=True)
+    pv = torch.zeros(R, dtype=torch.float64) if pose_var is None else torch.as_tensor(pose_var, dtype=torch.float64)
     sensor, angle, reading, no_return, step = sensor[order], angle[order], reading[order], no_return[order], step[order]
+    pv = pv[order]
     reach, start, end, width = reach[order], start[order], end[order], width[order]
 
     cells, d0s, d1s, counts = [], [], [], []
@@ -219,7 +229,7 @@ def trace_rays(
     offsets[1:] = count.cumsum(0)
     cat = lambda xs, dt: torch.cat(xs) if xs else torch.zeros(0, dtype=dt)  # noqa: E731
     return Rays(step=step, reading=reading, no_return=no_return, offsets=offsets, cell=cat(cells, torch.int64),
-                d0=cat(d0s, torch.float64), d1=cat(d1s, torch.float64), max_range=float(max_range))
+                d0=cat(d0s, torch.float64), d1=cat(d1s, torch.float64), max_range=float(max_range), pose_var=pv)
 
 
 def loop_rays(
@@ -232,8 +242,9 @@ def loop_rays(
     step: int | torch.Tensor,
     *,
     lookahead: float | None = None,
+    pose_cov: torch.Tensor | None = None,
 ) -> Rays:
-    """The rays of readings at known poses (one step's, or several steps' at once).
+    """The rays of readings at their mean poses (one step's, or several steps' at once).
 
     Args:
         grid: the grid
@@ -245,6 +256,8 @@ def loop_rays(
         model: the range rules (min_range, max_range)
         step: the step index of these readings, or (P,) int64 the step of each pose
         lookahead: see :func:`trace_rays`
+        pose_cov: (P, 3, 3) pose covariances, or None (known poses): each ray carries the
+            variance of its sensor's position along its direction, u^T Sigma_xy u
     Returns:
         Rays of the valid readings
     """
@@ -260,8 +273,14 @@ def loop_rays(
     p, b = readings.valid.nonzero(as_tuple=True)
     sensor = compose_poses(pose[p], m[b])
     steps = torch.as_tensor(step, dtype=torch.int64).expand(pose.shape[0])
+    pose_var = None
+    if pose_cov is not None:
+        cov = torch.as_tensor(pose_cov, dtype=torch.float64)[p, :2, :2]  # (R, 2, 2)
+        direction = sensor[:, 2] + angles[b]
+        u = torch.stack([torch.cos(direction), torch.sin(direction)], dim=-1)  # (R, 2)
+        pose_var = torch.einsum("ri,rij,rj->r", u, cov, u).clamp_min(0.0)
     return trace_rays(grid, sensor, angles[b], readings.length[p, b], ~readings.hit[p, b], steps[p], model.max_range,
-                      lookahead=lookahead)
+                      lookahead=lookahead, pose_var=pose_var)
 
 
 @dataclass(frozen=True)
@@ -274,6 +293,10 @@ class ForwardParams:
         sigma: range noise standard deviation at range 0  # [unit]
         sigma_rel: its growth with the range: sd(r) = sqrt(sigma^2 + (sigma_rel r)^2) (a
             triangulating IR sensor's noise grows with the distance; a lidar's barely)
+        pose_scale: the share of the pose covariance's spread along the ray that the reading
+            still carries (the eq 74/97 pose uncertainty, as a range spread; below 1 when the
+            poses used are better than the covariance says, e.g. after alignment):
+            sd^2 = sigma^2 + (sigma_rel r)^2 + pose_scale^2 u^T Sigma u
         eps: probability that a finite reading is junk (uniform over [0, max_range])
     """
 
@@ -281,19 +304,23 @@ class ForwardParams:
     q_free: float = 0.01
     sigma: float = 0.5
     sigma_rel: float = 0.0
+    pose_scale: float = 0.0
     eps: float = 0.01
 
-    def noise_sd(self, r: torch.Tensor) -> torch.Tensor:
-        """(...) range noise sd at readings r  # [unit]"""
-        return torch.sqrt(self.sigma**2 + (self.sigma_rel * r) ** 2)
+    def noise_sd(self, r: torch.Tensor, pose_var: torch.Tensor | float = 0.0) -> torch.Tensor:
+        """(...) sd of a reading at range r from a sensor whose position along the ray has
+        variance pose_var  # [unit]"""
+        return torch.sqrt(self.sigma**2 + (self.sigma_rel * r) ** 2 + self.pose_scale**2 * pose_var)
 
     def __post_init__(self) -> None:
         if not (0.0 < self.q_free < self.q_occ < 1.0):
             raise ValueError(f"ForwardParams needs 0 < q_free < q_occ < 1, got {self.q_occ!r}, {self.q_free!r}")
         if not (self.sigma > 0 and math.isfinite(self.sigma)):
             raise ValueError(f"ForwardParams.sigma must be > 0, got {self.sigma!r}")
-        if not (self.sigma_rel >= 0 and math.isfinite(self.sigma_rel)):
-            raise ValueError(f"ForwardParams.sigma_rel must be >= 0, got {self.sigma_rel!r}")
+        for name in ("sigma_rel", "pose_scale"):
+            v = getattr(self, name)
+            if not (v >= 0 and math.isfinite(v)):
+                raise ValueError(f"ForwardParams.{name} must be >= 0, got {v!r}")
         if not (0.0 < self.eps < 1.0):
             raise ValueError(f"ForwardParams.eps must be in (0, 1), got {self.eps!r}")
 
@@ -434,7 +461,7 @@ def ray_messages(
     k_star = torch.full((R,), -1, dtype=torch.int64).scatter_reduce_(
         0, ray_e, torch.where(before, pos, torch.full_like(pos, -1)), "amax")
     k_star = torch.where(k_star < 0, first, k_star)  # reading before the grid: the first cell
-    sd_ray = params.noise_sd(rays.reading)  # (R,)
+    sd_ray = params.noise_sd(rays.reading, rays.pose_var)  # (R,)
     band = reach * sd_ray[ray_e]
     near = rays.d1 > r_e - band  # cells not wholly before the reading's band
     w0 = torch.full((R,), E, dtype=torch.int64).scatter_reduce_(
@@ -553,7 +580,7 @@ def ray_messages(
         "finite": int(Rf), "no_return": int(rays.no_return.sum()),
         # the sigma M-step: every window slot's reading, chord and posterior stopping weight
         "sigma_data": (r_f[:, None].expand_as(logf)[wvalid], rays.d0[wpos_safe][wvalid],
-                       rays.d1[wpos_safe][wvalid], omega[wvalid]),
+                       rays.d1[wpos_safe][wvalid], omega[wvalid], rays.pose_var[fr, None].expand_as(logf)[wvalid]),
         "surface": surface,
         "mean_junk": float(junk.mean()) if Rf else 0.0,
     }
@@ -578,29 +605,36 @@ def _golden_max(obj, lo: float, hi: float, iters: int = 30) -> float:
     return math.exp((a + b) / 2.0)
 
 
-def _best_noise(r, d0, d1, w, lo: float, hi: float, current: tuple[float, float], learn_rel: bool,
-                surface: str = "chord", rounds: int = 3) -> tuple[float, float]:
-    """argmax over (sigma, sigma_rel) of sum w log f(r; d0, d1, sqrt(sigma^2 + (sigma_rel r)^2)),
-    by alternating golden-section searches (sigma in [lo, hi], sigma_rel in [1e-5, 0.2])."""
+def _best_noise(r, d0, d1, w, pv, lo: float, hi: float, current: tuple[float, float, float],
+                learn: Sequence[str], surface: str = "chord", rounds: int = 3) -> tuple[float, float, float]:
+    """argmax over (sigma, sigma_rel, pose_scale) of sum w log f(r; d0, d1, sd) with
+    sd^2 = sigma^2 + (sigma_rel r)^2 + pose_scale^2 pv, by alternating golden-section searches
+    (sigma in [lo, hi], sigma_rel in [1e-5, 0.2], pose_scale in [1e-3, 3])."""
     if w.numel() == 0 or float(w.sum()) <= 0:
         return current
     keep = w > 1e-6
-    r, d0, d1, w = r[keep], d0[keep], d1[keep], w[keep]
+    r, d0, d1, w, pv = r[keep], d0[keep], d1[keep], w[keep], pv[keep]
 
-    def obj(sigma: float, rel: float) -> float:
-        return float((w * log_reading_density(r, d0, d1, torch.sqrt(sigma**2 + (rel * r) ** 2), surface)).sum())
+    def obj(x: tuple[float, float, float]) -> float:
+        sigma, rel, scale = x
+        sd = torch.sqrt(sigma**2 + (rel * r) ** 2 + scale**2 * pv)
+        return float((w * log_reading_density(r, d0, d1, sd, surface)).sum())
 
-    sigma, rel = current
-    best = obj(sigma, rel)
-    for _ in range(rounds if learn_rel else 1):
-        s_new = _golden_max(lambda x: obj(x, rel), lo, hi)
-        if obj(s_new, rel) >= best:
-            sigma, best = s_new, obj(s_new, rel)
-        if learn_rel:
-            r_new = _golden_max(lambda x: obj(sigma, x), 1e-5, 0.2)
-            if obj(sigma, r_new) >= best:
-                rel, best = r_new, obj(sigma, r_new)
-    return sigma, rel
+    x = list(current)
+    best = obj(tuple(x))
+    searches = [(0, lo, hi, "sigma"), (1, 1e-5, 0.2, "sigma_rel"), (2, 1e-3, 3.0, "pose_scale")]
+    searches = [sr for sr in searches if sr[3] in learn and (sr[3] != "pose_scale" or float(pv.max()) > 0)]
+    for _ in range(rounds if len(searches) > 1 else 1):
+        for k, a, b, _name in searches:
+            def along(v: float, k: int = k) -> float:
+                y = list(x)
+                y[k] = v
+                return obj(tuple(y))
+
+            v = _golden_max(along, a, b)
+            if along(v) >= best:
+                x[k], best = v, along(v)
+    return tuple(x)
 
 
 def update_parameters(
@@ -611,15 +645,15 @@ def update_parameters(
     prior_occ: tuple[float, float] = (1.0, 1.0),
     prior_free: tuple[float, float] = (1.0, 1.0),
     prior_eps: tuple[float, float] = (1.0, 1.0),
-    learn: Sequence[str] = ("q_occ", "q_free", "sigma", "sigma_rel", "eps"),
+    learn: Sequence[str] = ("q_occ", "q_free", "sigma", "sigma_rel", "pose_scale", "eps"),
     sigma_bounds: tuple[float, float] = (0.02, 3.0),
 ) -> ForwardParams:
     """M-step of the shared parameters from one sweep's responsibilities.
 
     q_s = (stops_s + a_s - 1) / (stops_s + passes_s + a_s + b_s - 2) (Beta(a_s, b_s) priors),
-    eps likewise from the readings' junk posteriors, (sigma, sigma_rel) maximising the expected
-    log density of the readings given the cell that stopped them (sigma within ``sigma_bounds``
-    resolutions).
+    eps likewise from the readings' junk posteriors, (sigma, sigma_rel, pose_scale) maximising
+    the expected log density of the readings given the cell that stopped them (sigma within
+    ``sigma_bounds`` resolutions; pose_scale only for rays with a pose variance).
 
     Args:
         messages: the sweep's :class:`RayMessages`
@@ -644,11 +678,11 @@ def update_parameters(
         den = st["readings"] + a + b - 2.0
         if den > 0:
             new["eps"] = min(max((st["junk"] + a - 1.0) / den, 1e-9), 0.5)
-    if "sigma" in learn:
-        r, d0, d1, w = st["sigma_data"]
-        new["sigma"], new["sigma_rel"] = _best_noise(r, d0, d1, w, sigma_bounds[0] * resolution,
-                                                     sigma_bounds[1] * resolution, (params.sigma, params.sigma_rel),
-                                                     "sigma_rel" in learn, st.get("surface", "chord"))
+    if {"sigma", "sigma_rel", "pose_scale"} & set(learn):
+        r, d0, d1, w, pv = st["sigma_data"]
+        new["sigma"], new["sigma_rel"], new["pose_scale"] = _best_noise(
+            r, d0, d1, w, pv, sigma_bounds[0] * resolution, sigma_bounds[1] * resolution,
+            (params.sigma, params.sigma_rel, params.pose_scale), learn, st.get("surface", "chord"))
     out = replace(params, **new)
     if not out.q_free < out.q_occ:  # keep the states' meaning (an occupied cell stops more beams)
         out = replace(out, q_free=min(out.q_free, 0.5 * out.q_occ))

@@ -212,21 +212,27 @@ class LoopMapper:
 
     def rays(self, loops, poses=None):
         """The forward beam model's rays of every loop (step t = loop t), at the mean poses
-        :meth:`evidence` uses (the smoothed ones, or ``poses[t]`` (K+1, 3) per loop).
+        :meth:`evidence` uses (the smoothed ones, or ``poses[t]`` (K+1, 3) per loop), each with
+        the smoother's pose covariance projected on its direction (the model learns how much
+        of it is left after an alignment; none with the simulator's true poses).
 
         Returns:
             torchmap.forward_model.Rays
         """
         from torchmap.forward_model import loop_rays
 
-        means, ranges, steps = [], [], []
+        means, covs, ranges, steps = [], [], [], []
         for t, loop in enumerate(loops):
             mean, _, _, rng = self._beam_poses(loop, None if poses is None else poses[t])
+            cov = self.poses(loop)[1][: mean.shape[0]]
+            if self.truth_poses is not None:
+                cov = torch.zeros_like(cov)
             means.append(mean)
+            covs.append(cov)
             ranges.append(rng)
             steps.append(torch.full((mean.shape[0],), t, dtype=torch.int64))
         return loop_rays(self.grid, torch.cat(means), torch.cat(ranges), self.layout.beam_angles, self.layout.mounts,
-                         self.model, torch.cat(steps))
+                         self.model, torch.cat(steps), pose_cov=torch.cat(covs))
 
 
 
