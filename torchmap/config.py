@@ -184,6 +184,9 @@ class EmissionConfig:
     forward_damping: float = 0.5  # weight of a sweep's new messages against the previous ones (ours)
     forward_window: int = 5  # most cells around a reading whose joint states are enumerated (ours)
     forward_reach: float = 3.0  # the window holds the cells within this many sigma of the reading (ours)
+    # Where a stopping cell's surface lies (torchmap.forward_model.SURFACES): "entry" (ours) where
+    # the ray enters it, the entry hit rule's model; "chord" anywhere along the ray's chord.
+    forward_surface: str = "entry"
     forward_sigma: float = 0.5  # starting range noise sd, learned  # [cells] (ours)
     forward_eps: float = 0.01  # starting share of junk readings, learned (ours)
     forward_pose_scale: float = 1.0  # starting share of the pose covariance's spread a reading carries, learned (ours)
@@ -573,6 +576,7 @@ def validate(cfg: Config) -> Config:
     need(0 < em.forward_damping <= 1, "emission.forward_damping", "a weight in (0, 1]")
     need(1 <= em.forward_window <= 8, "emission.forward_window", "an integer in 1..8")
     need(finite(em.forward_reach) and em.forward_reach > 0, "emission.forward_reach", "a positive number of sigma")
+    need(em.forward_surface in ("entry", "chord"), "emission.forward_surface", '"entry" or "chord"')
     need(finite(em.forward_sigma) and em.forward_sigma > 0, "emission.forward_sigma", "a positive number of cells")
     need(0 < em.forward_eps < 1, "emission.forward_eps", "a probability in (0, 1)")
     need(finite(em.forward_pose_scale) and em.forward_pose_scale >= 0, "emission.forward_pose_scale", "a number >= 0")

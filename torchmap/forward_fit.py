@@ -38,21 +38,22 @@ class ForwardSweeps:
             counts fit's learned rates (a free rate floored at ``q_free_floor``)
         sweeps: sweeps per call, >= 1
         damping: weight of the new messages, in (0, 1]; 1 = undamped
-        window, reach: :func:`torchmap.forward_model.ray_messages`'s
+        window, reach, surface: :func:`torchmap.forward_model.ray_messages`'s
         prior_occ, prior_free, prior_eps: Beta priors of the parameters' M-step
         q_free_floor: the least starting q_free (a counts fit drives it to ~0, which would make
             the first sweep treat every reading in free space as junk)
     """
 
     def __init__(self, grid, params: ForwardParams, *, sweeps: int = 2, damping: float = 0.5, window: int = 5,
-                 reach: float = 3.0, prior_occ=(1.0, 1.0), prior_free=(1.0, 1.0), prior_eps=(1.0, 1.0),
-                 q_free_floor: float = 1e-4) -> None:
+                 reach: float = 3.0, surface: str = "entry", prior_occ=(1.0, 1.0), prior_free=(1.0, 1.0),
+                 prior_eps=(1.0, 1.0), q_free_floor: float = 1e-4) -> None:
         if int(sweeps) != sweeps or sweeps < 1:
             raise ValueError(f"sweeps must be an integer >= 1, got {sweeps!r}")
         if not (0.0 < damping <= 1.0):
             raise ValueError(f"damping must be in (0, 1], got {damping!r}")
         self.grid, self.params = grid, params
         self.sweeps, self.damping, self.window, self.reach = int(sweeps), float(damping), int(window), float(reach)
+        self.surface = surface
         self.priors = {"prior_occ": tuple(prior_occ), "prior_free": tuple(prior_free), "prior_eps": tuple(prior_eps)}
         self.q_free_floor = float(q_free_floor)
         self.occupancy: torch.Tensor | None = None  # (T, N) the last beliefs
@@ -66,12 +67,13 @@ class ForwardSweeps:
         params = ForwardParams(q_occ=e.init_q_occ, q_free=e.init_q_free, sigma=e.forward_sigma * grid.resolution,
                                pose_scale=e.forward_pose_scale, eps=e.forward_eps)
         return cls(grid, params, sweeps=e.forward_sweeps, damping=e.forward_damping, window=e.forward_window,
-                   reach=e.forward_reach, prior_occ=e.prior_occ, prior_free=e.prior_free, prior_eps=e.prior_eps)
+                   reach=e.forward_reach, surface=e.forward_surface, prior_occ=e.prior_occ, prior_free=e.prior_free,
+                   prior_eps=e.prior_eps)
 
     def state(self) -> dict:
         """JSON-able summary for the report: the parameters and every sweep's numbers."""
         return {"params": self.params.to_dict(), "sweeps": self.sweeps, "damping": self.damping,
-                "window": self.window, "reach": self.reach, "history": list(self.history)}
+                "window": self.window, "reach": self.reach, "surface": self.surface, "history": list(self.history)}
 
     def __call__(self, fit: Callable[..., tuple], evidence: Evidence, rays: Rays, *, warm=None,
                  state_name: str = "fit_state.pt", max_iter: int | None = None, label: str = "fit"):
@@ -105,7 +107,8 @@ class ForwardSweeps:
             from torchmap.posterior import step_posteriors
 
             t0 = time.perf_counter()
-            msg = ray_messages(rays, self.occupancy, self.params, window=self.window, reach=self.reach)
+            msg = ray_messages(rays, self.occupancy, self.params, window=self.window, reach=self.reach,
+                               surface=self.surface)
             used = self.params
             self.params = update_parameters(msg, self.params, resolution=grid.resolution, **self.priors)
             L = msg.log_odds(T, (H, W))
