@@ -119,6 +119,8 @@ def test_wrong_types_rejected(override, key):
         ("run.loops=1", "run.loops"),
         ("grid.resolution=-1", "grid.resolution"),
         ("input.source=telemetry", "input.path"),
+        ('pose.mark_spread="measured"', "pose.mark_spread"),
+        ("pose.follower_window=0", "pose.follower_window"),
     ],
 )
 def test_bad_values_rejected(override, key):

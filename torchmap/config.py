@@ -220,6 +220,15 @@ class PoseConfig:
     # 0.0112 +- 0.0003). With offset_frame = "body" give the sensors' spread instead (~0.066 cm).
     mark_cross_sd: float = 0.034  # cross-track sd at the mark  # [cm] (ours, measured in the simulator)
     mark_heading_sd: float = 0.0113  # heading sd at the mark  # [rad] (ours, measured in the simulator)
+    # Where the follower's state at the mark comes from (detection model; torchmap.follower).
+    # "estimate" (ours): fitted to the commands of the last pose.follower_window before every
+    # detection, a linear feedback of the cross-track and heading errors; the mark model then
+    # takes the detections' mean offset and covariance (a follower that has not settled after
+    # a corner arrives off the line by the same amount loop after loop). A component the
+    # commands do not determine falls back to the value above. "fixed": pose.mark_cross_sd and
+    # pose.mark_heading_sd as measured by the user, no offset.
+    mark_spread: str = "estimate"  # "estimate" or "fixed" (ours)
+    follower_window: float = 8.0  # track before the mark the follower is fitted on; must be straight  # [cm] (ours)
     # A loop starting at sequence number 0 (the recording's first sample: the robot was put
     # down on the mark, as the simulator does) has no detection lag at its start: z = pose.mark,
     # Q = diag(cross_sd^2, cross_sd^2, heading_sd^2). Detection model only.
@@ -542,6 +551,8 @@ def validate(cfg: Config) -> Config:
     need(p.mark_model in ("detection", "fixed"), "pose.mark_model", '"detection" or "fixed" (the paper)')
     need(p.mark_cross_sd >= 0 and finite(p.mark_cross_sd), "pose.mark_cross_sd", "a finite length >= 0")
     need(p.mark_heading_sd >= 0 and finite(p.mark_heading_sd), "pose.mark_heading_sd", "a finite angle >= 0 [rad]")
+    need(p.mark_spread in ("estimate", "fixed"), "pose.mark_spread", '"estimate" or "fixed"')
+    need(p.follower_window > 0 and finite(p.follower_window), "pose.follower_window", "a positive length")
     g = cfg.grid
     need(finite(g.origin), "grid.origin", "two finite numbers")
     need(g.resolution > 0 and finite(g.resolution), "grid.resolution", "a positive length")

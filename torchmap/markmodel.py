@@ -27,6 +27,11 @@ the observation of a detection is
     Q = Rot(phi) diag(Var[s], cross_sd^2, heading_sd^2) Rot(phi)^T    (xy block rotated),
 
 ``mark`` being the nominal mark observation ``(x, y, phi)`` (the paper's (45, 25, -pi)).
+Where the follower's state at the detection is known better than by two spreads (an offset
+it repeats at every detection, a correlation of its cross-track and heading errors, both
+estimated from its commands by :mod:`torchmap.follower`), :func:`mark_observation` takes it
+as ``state_mean = (e, psi)`` and ``state_cov`` (2, 2) instead: ``z`` moves by ``e`` across the
+track and ``psi`` in heading, and the (cross, heading) block of ``Q`` is ``state_cov``.
 ``z`` is the expected observation: the smoother's ``P = z - mark_offset - V`` then has the
 mean and covariance of the true pose at detection. (With ``offset_frame = "body"`` the
 observation is the sensors' point, not the wheel axis: give the cross-track spread of that
@@ -94,14 +99,6 @@ def _sd(value, name: str) -> float:
     return v
 
 
-def _track_frame_cov(phi: float, var_along: float, var_cross: float, var_heading: float) -> torch.Tensor:
-    """(3, 3) covariance given along/across the heading phi and in heading, in the world frame."""
-    c, s = math.cos(phi), math.sin(phi)
-    rot = torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
-    q = rot @ torch.diag(torch.tensor([var_along, var_cross, var_heading], dtype=torch.float64)) @ rot.T
-    return 0.5 * (q + q.T)
-
-
 def detection_lag_moments(speed: float, dt: float) -> tuple[float, float]:
     """Mean and variance of the detection lag ``s ~ U[0, v dt]`` along the heading.
 
@@ -125,8 +122,42 @@ def detection_lag_moments(speed: float, dt: float) -> tuple[float, float]:
     return 0.5 * step, step * step / 12.0
 
 
+def _state(cross_sd, heading_sd, state_mean, state_cov) -> tuple[torch.Tensor, torch.Tensor]:
+    """(2,) mean and (2, 2) covariance of (cross-track, heading) at a detection."""
+    if state_cov is None:
+        if cross_sd is None or heading_sd is None:
+            raise ValueError("give cross_sd and heading_sd, or state_cov")
+        cs, hs = _sd(cross_sd, "cross_sd"), _sd(heading_sd, "heading_sd")
+        cov = torch.diag(torch.tensor([cs * cs, hs * hs], dtype=torch.float64))
+    else:
+        cov = torch.as_tensor(state_cov, dtype=torch.float64)
+        if cov.shape != (2, 2) or not bool(torch.all(torch.isfinite(cov))):
+            raise ValueError(f"state_cov must be a finite (2, 2) covariance, got shape {tuple(cov.shape)}")
+        cov = 0.5 * (cov + cov.T)
+        if bool(torch.linalg.eigvalsh(cov)[0] < -1e-12 * max(1.0, float(cov.abs().max()))):
+            raise ValueError("state_cov must be positive semi-definite")
+    mean = torch.zeros(2, dtype=torch.float64) if state_mean is None else torch.as_tensor(state_mean, dtype=torch.float64)
+    if mean.shape != (2,) or not bool(torch.all(torch.isfinite(mean))):
+        raise ValueError(f"state_mean must be two finite numbers (cross-track, heading), got {state_mean!r}")
+    return mean, cov
+
+
+def _track_frame_obs(m: torch.Tensor, along: float, var_along: float, mean: torch.Tensor, cov: torch.Tensor):
+    """z and Q from the along-track lag and the (cross, heading) state, rotated to the world frame."""
+    phi = float(m[2])
+    c, s = math.cos(phi), math.sin(phi)
+    rot = torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
+    local = torch.zeros(3, 3, dtype=torch.float64)
+    local[0, 0] = var_along
+    local[1:, 1:] = cov
+    q = rot @ local @ rot.T
+    z = m + rot @ torch.stack([torch.tensor(along, dtype=torch.float64), mean[0], mean[1]])
+    return z, 0.5 * (q + q.T)
+
+
 def mark_observation(
-    mark, speed: float, dt: float, *, cross_sd: float, heading_sd: float
+    mark, speed: float, dt: float, *, cross_sd: float | None = None, heading_sd: float | None = None, state_mean=None,
+    state_cov=None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The expected observation of a mark detection and its covariance (module docstring).
 
@@ -135,23 +166,26 @@ def mark_observation(
             there (paper: (45, 25, -pi))  # [unit, unit, rad]
         speed: forward speed ``(v_left + v_right) / 2`` at the detection step  # [unit/s]
         dt: sample period of the mark sensor  # [s]
-        cross_sd: standard deviation across the track at the mark  # [unit]
-        heading_sd: standard deviation of the heading at the mark  # [rad]
+        cross_sd: standard deviation across the track at the mark (needed unless
+            ``state_cov`` is given)  # [unit]
+        heading_sd: standard deviation of the heading at the mark (likewise)  # [rad]
+        state_mean: optional (2,) mean (cross-track, heading) error at the detection, left of
+            the driving direction positive  # [unit, rad]; None = (0, 0)
+        state_cov: optional (2, 2) covariance of that error, in place of
+            ``diag(cross_sd^2, heading_sd^2)``
 
     Returns:
-        ``(z (3,), Q (3, 3))`` float64: ``z = mark + E[s] (cos phi, sin phi, 0)``, ``Q`` the
-        lag variance along the heading, ``cross_sd^2`` across it and ``heading_sd^2``, in
-        the world frame.
+        ``(z (3,), Q (3, 3))`` float64: ``z = mark + E[s] (cos phi, sin phi, 0)`` (+ the state
+        mean across the track and in heading), ``Q`` the lag variance along the heading and
+        the state covariance across it and in heading, in the world frame.
 
     Raises:
-        ValueError: bad mark, speed, dt or standard deviations.
+        ValueError: bad mark, speed, dt, standard deviations or state.
     """
     m = _mark3(mark)
     mean, var = detection_lag_moments(speed, dt)
-    cs, hs = _sd(cross_sd, "cross_sd"), _sd(heading_sd, "heading_sd")
-    phi = float(m[2])
-    z = m + torch.tensor([mean * math.cos(phi), mean * math.sin(phi), 0.0], dtype=torch.float64)
-    return z, _track_frame_cov(phi, var, cs * cs, hs * hs)
+    smean, scov = _state(cross_sd, heading_sd, state_mean, state_cov)
+    return _track_frame_obs(m, mean, var, smean, scov)
 
 
 def placed_observation(mark, *, cross_sd: float, heading_sd: float) -> tuple[torch.Tensor, torch.Tensor]:
@@ -210,6 +244,8 @@ def loop_mark_observations(
     cross_sd: float,
     heading_sd: float,
     placed_start: bool = False,
+    start_state=None,
+    end_state=None,
 ) -> MarkObservations:
     """The start and end observations of one loop under a mark model.
 
@@ -224,6 +260,9 @@ def loop_mark_observations(
         heading_sd: its heading standard deviation at the mark  # [rad]
         placed_start: the loop starts with the robot put down on the mark (detection model
             only: :func:`placed_observation` at the start)
+        start_state, end_state: optional ``(state_mean (2,), state_cov (2, 2))`` of the
+            (cross-track, heading) error at that detection (:func:`mark_observation`), in
+            place of ``cross_sd`` and ``heading_sd``; a placed start ignores ``start_state``
 
     Returns:
         :class:`MarkObservations`.
@@ -239,11 +278,17 @@ def loop_mark_observations(
         if q.shape != (3, 3):
             raise ValueError(f"mark_noise must have shape (3, 3), got {tuple(q.shape)}")
         return MarkObservations(z_start=m.clone(), start_noise=q, z_end=m.clone(), end_noise=q)
+
+    def state_kw(state):
+        if state is None:
+            return {"cross_sd": cross_sd, "heading_sd": heading_sd}
+        return {"state_mean": state[0], "state_cov": state[1]}
+
     v1, p1 = detection_speed(controls, dt, end=True)
-    z1, q1 = mark_observation(m, v1, p1, cross_sd=cross_sd, heading_sd=heading_sd)
+    z1, q1 = mark_observation(m, v1, p1, **state_kw(end_state))
     if placed_start:
         z0, q0 = placed_observation(m, cross_sd=cross_sd, heading_sd=heading_sd)
     else:
         v0, p0 = detection_speed(controls, dt, end=False)
-        z0, q0 = mark_observation(m, v0, p0, cross_sd=cross_sd, heading_sd=heading_sd)
+        z0, q0 = mark_observation(m, v0, p0, **state_kw(start_state))
     return MarkObservations(z_start=z0, start_noise=q0, z_end=z1, end_noise=q1)

@@ -108,6 +108,7 @@ def _recompute_poses(run_dir: Path) -> tuple[dict, str | None]:
     if not loops:
         return {}, "the re-simulated run has no loop"
     mapper = LoopMapper(cfg, grid_for(cfg, world), world)
+    mapper.prepare(loops)
     seq = loops[0].samples.seq.astype(np.int64)  # sample indices of loop 0 (from 0 in the simulator)
     return {
         "predicted_poses": mapper.poses(loops[0], smooth=False),

@@ -103,6 +103,77 @@ class LoopMapper:
         with np.errstate(divide="ignore"):
             return torch.as_tensor(self.sharp.distance(volts), dtype=torch.float64)
 
+    def prepare(self, loops) -> None:
+        """Fit the line follower to the commands before every detection (torchmap.follower).
+
+        Call once with all loops before any pose is computed. With ``pose.mark_spread =
+        "estimate"`` (detection model) the mark observations then take the detections' mean
+        (cross-track, heading) offset and covariance from the fit; a component the commands
+        do not determine keeps ``pose.mark_cross_sd`` / ``pose.mark_heading_sd`` and no
+        offset. With ``"fixed"`` the fit is made only for the report's mark check. A fit that
+        cannot be made (fewer than two loops, loops shorter than three steps) leaves the
+        fixed values, and says why in :attr:`follower_report`.
+        """
+        from torchmap.follower import (fit_follower, follower_windows, mark_population, quantisation_variance,
+                                       track_step_noise, window_steps)
+
+        p = self.cfg.pose
+        self.mark_states = {}  # detection seq -> (mean (2,), cov (2, 2)) of (cross-track, heading)
+        self.follower = None
+        self.follower_report = {"mark_spread": p.mark_spread}
+        self.__dict__.pop("_smoothed", None)
+        if p.mark_model != "detection":
+            self.follower_report["note"] = "pose.mark_model is not \"detection\": no follower fit"
+            return
+        try:
+            controls, dts = [lp.controls for lp in loops], [lp.dt for lp in loops]
+            n = window_steps(controls, dts, p.follower_window)
+            u, d = follower_windows(controls, dts, n)
+            meta = loops[0].samples.meta or {}
+            fit = fit_follower(u, d, wheel_base=self.cfg.robot.wheel_base,
+                               step_noise=track_step_noise(self.kw["motion_noise"], float(self.mark[2])),
+                               command_var_floor=quantisation_variance(meta.get("vscale"), self.cfg.robot.wheel_base))
+        except (ValueError, IndexError) as err:
+            self.follower_report["error"] = f"no follower fit: {err}"
+            return
+        # The observed point's cross-track error: the wheel axis's (world-frame offset), or the
+        # sensors' point ahead of it by the body-frame offset (e + o_x psi).
+        lift = torch.eye(2, dtype=torch.float64)
+        if p.offset_frame == "body":
+            lift[0, 1] = float(self.kw["mark_offset"][0])
+        means = fit.state_mean @ lift.T
+        covs = lift @ fit.state_cov @ lift.T
+        pop = mark_population(means, covs, lift @ fit.offset_cov @ lift.T)
+        mean = torch.tensor(pop["mean"], dtype=torch.float64)
+        cov = torch.tensor(pop["cov"], dtype=torch.float64)
+        fixed = torch.tensor([p.mark_cross_sd, p.mark_heading_sd], dtype=torch.float64) ** 2
+        for i, ok in enumerate(pop["identified"]):
+            if not ok:
+                mean[i] = 0.0
+                cov[i, :] = 0.0
+                cov[:, i] = 0.0
+                cov[i, i] = fixed[i]
+        self.follower = fit
+        self.follower_states = {int(lp.end_seq): (means[t], covs[t]) for t, lp in enumerate(loops)}
+        self.follower_report.update(fit=fit.to_dict(), window=p.follower_window, population=pop,
+                                    estimate={"offset": mean.tolist(), "cov": cov.tolist(),
+                                              "cross_sd": float(cov[0, 0].sqrt()), "heading_sd": float(cov[1, 1].sqrt()),
+                                              "correlation": float(cov[0, 1] / (cov[0, 0] * cov[1, 1]).sqrt())
+                                              if float(cov[0, 0] * cov[1, 1]) > 0 else 0.0})
+        if p.mark_spread == "estimate":
+            self.mark_states = {seq: (mean, cov) for seq in self.follower_states}
+            self.mark_states[None] = (mean, cov)  # detections without a window of their own
+
+    def mark_state(self, seq: int):
+        """(mean (2,), cov (2, 2)) of (cross-track, heading) at the detection ``seq`` the mark
+        model uses, or None for ``pose.mark_cross_sd`` / ``pose.mark_heading_sd``."""
+        states = self.__dict__.get("mark_states")
+        if states is None:
+            if self.cfg.pose.mark_spread == "estimate" and self.cfg.pose.mark_model == "detection":
+                raise RuntimeError("LoopMapper.prepare(loops) must run before poses with pose.mark_spread = \"estimate\"")
+            return None
+        return states.get(int(seq), states.get(None))
+
     def observations(self, loop):
         """The loop's two mark observations under ``pose.mark_model`` (torchmap.markmodel)."""
         from torchmap.markmodel import loop_mark_observations
@@ -111,7 +182,8 @@ class LoopMapper:
         return loop_mark_observations(self.mark, loop.controls, loop.dt, model=p.mark_model,
                                       mark_noise=self.kw["mark_noise"], cross_sd=p.mark_cross_sd,
                                       heading_sd=p.mark_heading_sd,
-                                      placed_start=p.mark_start_placed and loop.start_seq == 0)
+                                      placed_start=p.mark_start_placed and loop.start_seq == 0,
+                                      start_state=self.mark_state(loop.start_seq), end_state=self.mark_state(loop.end_seq))
 
     def poses(self, loop, smooth: bool = True, full: bool = False):
         """(mean (K+1, 3), cov (K+1, 3, 3)) of the loop; ``full``: the SmoothedLoop and the end observation."""
@@ -141,13 +213,16 @@ class LoopMapper:
                 indexed by ``seq``), or None for a real robot
 
         Returns:
-            ``{"mark_model", "closure": loop-closure NIS and innovations}`` plus, with the
-            truth, ``"pooled"`` (NEES, ellipse coverage, median position error over every
-            step) and ``"per_loop"`` lists.
+            ``{"mark_model", "closure": loop-closure NIS and innovations, "follower",
+            "mark_check"}`` (:meth:`mark_report`; :meth:`prepare` is run on ``loops`` if it
+            was not) plus, with the truth, ``"pooled"`` (NEES, ellipse coverage, median
+            position error over every step) and ``"per_loop"`` lists.
         """
         from torchmap.consistency import closure_nis, closure_summary, loop_consistency, pooled_consistency
         from torchmap.motion import wrap_angle
 
+        if "mark_states" not in self.__dict__:
+            self.prepare(loops)
         per_loop, nis, innovations, covs = [], [], [], []
         for loop in loops:
             res, z_end = self.poses(loop, full=True)
@@ -161,9 +236,42 @@ class LoopMapper:
                 per_loop.append(loop_consistency(res.mean, res.cov, truth))
         out = {"mark_model": self.cfg.pose.mark_model,
                "closure": closure_summary(nis, torch.stack(innovations), torch.stack(covs))}
+        out.update(self.mark_report(loops))
         if per_loop:
             out.update(pooled_consistency(per_loop))
         return out
+
+    def mark_report(self, loops) -> dict:
+        """The follower fit and the mark check (torchmap.follower.mark_check; no truth needed).
+
+        Returns:
+            ``{"follower": fit, population and the estimate, "mark_check": the mark model's
+            NEES at the end detections with the truth replaced by the commands' posterior}``;
+            without a fit only ``"follower"`` with the reason.
+        """
+        from torchmap.follower import mark_check
+
+        report = dict(self.__dict__.get("follower_report") or {"note": "LoopMapper.prepare was not run"})
+        states = self.__dict__.get("follower_states")
+        if self.__dict__.get("follower") is None or not states:
+            return {"follower": report}
+        p = self.cfg.pose
+        used_mean, used_cov = [], []
+        for lp in loops:
+            state = self.mark_state(lp.end_seq)
+            if state is None:
+                state = (torch.zeros(2, dtype=torch.float64),
+                         torch.diag(torch.tensor([p.mark_cross_sd, p.mark_heading_sd], dtype=torch.float64) ** 2))
+            used_mean.append(state[0])
+            used_cov.append(state[1])
+        post_mean = torch.stack([states[int(lp.end_seq)][0] for lp in loops])
+        post_cov = torch.stack([states[int(lp.end_seq)][1] for lp in loops])
+        try:
+            check = mark_check(post_mean, post_cov, torch.stack(used_mean), torch.stack(used_cov))
+        except ValueError as err:  # a zero spread in the mark model: nothing to normalise by
+            check = {"error": str(err)}
+        check["mark_spread"] = p.mark_spread
+        return {"follower": report, "mark_check": check}
 
     def track(self, loop, init: torch.Tensor):
         """The loop as torchmap.align needs it, starting from the trajectory ``init`` (K+1, 3),
@@ -282,6 +390,7 @@ def loops_run(ctx: RunContext, grid, loops, loop_report, *, world=None, truth=No
     cfg = ctx.cfg
     truth_poses = None if truth is None else truth.poses
     mapper = LoopMapper(cfg, grid, world)  # one mapper: every stage reads its smoothed loops
+    mapper.prepare(loops)  # the follower's state at the mark, from the commands before it
     evidence, reading_counts, loops_resumed = per_loop_grids(ctx, grid, loops, mapper, truth_poses)
     ctx.lap("poses_and_grids")
 
