@@ -151,3 +151,64 @@ def test_smoother_is_honest_on_simulated_loops_with_the_detection_model():
     # The loop-closure NIS (no truth needed) agrees: both models see the same innovation,
     # so it cannot tell them apart at this dead-reckoning spread (see the README paragraph).
     assert 1.0 < det["closure"]["mean_nis"] < 6.0
+
+
+def _detection_states(world, run, loops):
+    """(L, 2) true (cross-track, heading) errors of the wheel axis at each loop's end detection."""
+    phi = float(world.track.mark_heading)
+    t = np.array([math.cos(phi), math.sin(phi)])
+    nrm = np.array([-math.sin(phi), math.cos(phi)])
+    pose = run.truth.poses[np.array([lp.end_seq for lp in loops])]
+    d = pose[:, :2] + 4.75 * t - np.asarray(world.track.mark)  # the mark observation's point, P + offset
+    return torch.tensor(np.column_stack([d @ nrm, np.remainder(pose[:, 2] - phi + math.pi, 2 * math.pi) - math.pi]))
+
+
+@pytest.mark.parametrize("name, overconfident", [("corner", True), ("paper", False)])
+def test_mark_check_sees_an_unsettled_follower_that_the_closure_misses(name, overconfident):
+    """The truth-free mark check on the simulator (30 loops, seed 3). On the corner world (the
+    mark 11.7 cm after a 100 degree corner) the follower arrives about 0.2 cm off the line and
+    0.046 rad off its direction, loop after loop: the settled follower's fixed spreads
+    (0.034 cm, 0.0113 rad) are overconfident there and the check says so, while the
+    loop-closure NIS reads about 3 on both worlds (README). On the paper world the same values
+    pass. The estimate passes on both; where the commands identify a component, its offset
+    agrees with the truth's (within 4 standard errors, or half the spread the mark model
+    uses) and that spread covers the truth's."""
+    import torchmap.sim as sim
+    from torchmap.config import load_config
+    from torchmap.follower import mark_check
+    from torchmap.loops import split_loops
+    from torchmap.sources.robot import LoopMapper
+
+    world = sim.World.from_toml(sim.PAPER_WORLD.parent / f"{name}.toml")
+    run = sim.simulate(world, loops=30, seed=3)
+    loops, _ = split_loops(run.samples)
+    cfg = load_config(None, [])
+    mapper = LoopMapper(cfg, None, world)
+    mapper.prepare(loops)
+    rep = mapper.mark_report()
+    pop = rep["follower"]["population"]
+    post = mapper.follower.state_mean, mapper.follower.state_cov
+    p = cfg.pose
+    fixed = mark_check(*post, torch.zeros(2), torch.diag(torch.tensor([p.mark_cross_sd, p.mark_heading_sd]) ** 2),
+                       components=pop["identified"], fit=mapper.follower)
+    print(name, "fixed", fixed, "\nestimate", rep["mark_check"])
+    assert any(pop["identified"])
+    assert fixed["healthy"] is not overconfident
+    if overconfident:
+        assert fixed["mean_nees_low"] > 5 * fixed["expected_mean_nees"]
+    assert rep["mark_check"]["healthy"] is True
+    truth = _detection_states(world, run, loops)
+    se = (mapper.follower.offset_cov.diagonal() + post[1].diagonal(dim1=-2, dim2=-1).mean(0) / len(loops)).sqrt()
+    err = torch.tensor(pop["mean"]) - truth.mean(0)
+    est = rep["follower"]["estimate"]
+    used_sd = torch.tensor([est["cross_sd"], est["heading_sd"]])
+    print("offset", pop["mean"], "truth", truth.mean(0).tolist(), "se", se.tolist(), "sd used", used_sd.tolist())
+    for i, ok in enumerate(pop["identified"]):
+        if ok:
+            # On a settled follower the cross-track offset's standard error is optimistic
+            # (8 runs of 30 loops of the paper world: errors of RMS 1.6 standard errors), but
+            # the offset is then far inside the spread the mark model gives it.
+            assert abs(float(err[i])) < max(4 * float(se[i]), 0.5 * float(used_sd[i])), (i, err, se, used_sd)
+            # the truth's spread about the estimated offset is covered (within 2 x either way)
+            rms_about = float((truth[:, i] - pop["mean"][i]).pow(2).mean().sqrt())
+            assert 0.5 < float(used_sd[i]) / rms_about < 2.0, (i, used_sd, rms_about)

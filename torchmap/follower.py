@@ -40,7 +40,8 @@ Units: the run's length unit (cm for the paper), seconds, radians; turn rates in
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
 import torch
@@ -79,6 +80,9 @@ class FollowerFit:
         loglik: log marginal likelihood of all commands at the optimum
         steps: ``n``, steps per window
         iterations: LBFGS iterations
+        theta: (8,) the fitted parameters (gains, log excess command variance, mu_0, the
+            Cholesky factor of S_0 with log diagonal)
+        theta_cov: (8, 8) their Laplace covariance
     """
 
     gains: torch.Tensor
@@ -91,6 +95,22 @@ class FollowerFit:
     loglik: float
     steps: int
     iterations: int
+    theta: torch.Tensor
+    theta_cov: torch.Tensor
+    posterior_at: Callable = field(repr=False, compare=False, default=None)  # theta -> (state_mean, state_cov)
+
+    def laplace_sd(self, statistic: Callable) -> float:
+        """Standard deviation of a statistic of the detections' posteriors from the fit's uncertainty.
+
+        Args:
+            statistic: ``(state_mean (L, 2), state_cov (L, 2, 2)) -> ()`` tensor, differentiable
+
+        Returns:
+            ``sqrt(grad^T theta_cov grad)``, the gradient taken at the fitted parameters.
+        """
+        th = self.theta.clone().requires_grad_(True)
+        (grad,) = torch.autograd.grad(statistic(*self.posterior_at(th)), th)
+        return math.sqrt(max(float(grad @ self.theta_cov @ grad), 0.0))
 
     def to_dict(self) -> dict:
         """JSON-ready summary (no per-detection arrays)."""
@@ -279,7 +299,8 @@ def fit_follower(
 
     Raises:
         ValueError: shapes, fewer than 2 detections or 3 steps, a step noise that is not
-            positive definite.
+            positive definite, a fit that does not reach finite values.
+        torch.linalg.LinAlgError: a likelihood that cannot be evaluated (degenerate commands).
     """
     f64 = torch.float64
     u = torch.as_tensor(controls, dtype=f64)
@@ -334,43 +355,62 @@ def fit_follower(
         return _posterior(g, s2, mu0, torch.linalg.inv(s_0), noise_prec, omega, T, c)[1].mean(0)
 
     # Laplace: the parameters' covariance is the inverse Hessian of -loglik; directions the
-    # commands do not determine (an eigenvalue at or below 1e-9 of the largest) get a variance
-    # of 1e9 / largest, so that whatever depends on them reads as undetermined.
+    # commands do not determine (an eigenvalue at or below 1e-9 of the largest) are inverted at
+    # that floor, so that whatever depends on them reads as undetermined. (The sandwich
+    # H^-1 B H^-1 with the loops' own scores was no better calibrated: on 8 runs of 30 loops of
+    # the paper world the offset's errors in its standard errors had RMS 2.1 / 1.8 against
+    # 1.6 / 1.0 with H^-1.)
     hess = torch.autograd.functional.hessian(nll, th)
     evals, evecs = torch.linalg.eigh(0.5 * (hess + hess.T))
     lam = evals.clamp_min(1e-9 * float(evals.abs().max()))
+    theta_cov = evecs @ torch.diag(1.0 / lam) @ evecs.T
     jac = torch.autograd.functional.jacobian(mean_state, th)  # (2, 8)
-    offset_cov = (jac @ evecs) @ torch.diag(1.0 / lam) @ (jac @ evecs).T
+    offset_cov = jac @ theta_cov @ jac.T
+
+    def posterior_at(t):
+        g, s2, mu0, s_0 = unpack(t)
+        return _posterior(g, s2, mu0, torch.linalg.inv(s_0), noise_prec, omega, T, c)[1:]
     with torch.no_grad():
         g, s2, mu0, s_0 = unpack(th)
         ll, mean, cov = _posterior(g, s2, mu0, torch.linalg.inv(s_0), noise_prec, omega, T, c)
+    if not all(bool(torch.all(torch.isfinite(t))) for t in (th, ll, mean, cov, offset_cov)):
+        raise ValueError("the follower fit did not reach finite values (too few or too similar detections)")
     return FollowerFit(gains=g.clone(), command_sd=math.sqrt(float(s2)), start_mean=mu0.clone(), start_cov=s_0.clone(),
                        state_mean=mean, state_cov=cov, offset_cov=0.5 * (offset_cov + offset_cov.T),
                        loglik=float(ll.sum()), steps=int(u.shape[1]),
-                       iterations=int(opt.state[theta]["n_iter"]) if theta in opt.state else 0)
+                       iterations=int(opt.state[theta]["n_iter"]) if theta in opt.state else 0,
+                       theta=th, theta_cov=0.5 * (theta_cov + theta_cov.T), posterior_at=posterior_at)
 
 
-def mark_population(state_mean, state_cov, offset_cov=None, *, identified_share: float = 0.5) -> dict:
+def mark_population(state_mean, state_cov, offset_cov=None, *, max_offset_ratio: float = 2.0,
+                    significance: float = 3.0) -> dict:
     """The states at the detections over loops: their mean offset and spread (JSON-ready).
 
-    By the law of total variance the spread of the true states is
-    ``cov(state_mean) + mean(state_cov)``; the mean's own uncertainty ``offset_cov`` (the
-    fit's, common to every detection) is added to it, so that ``N(mean, cov)`` covers the
-    state at a detection with the fitted offset's error included.
+    By the law of total variance the spread of the true states about their mean is
+    ``cov(state_mean) + mean(state_cov)`` (the scatter); the mean's own uncertainty
+    ``offset_cov`` (the fit's, common to every detection) is added to it, so that
+    ``N(mean, cov)`` covers the state at a detection with the fitted offset's error included.
+
+    A component is identified by the commands when its offset is known to within
+    ``max_offset_ratio`` times the scatter (then the spread the mark model uses is at most
+    ``sqrt(1 + max_offset_ratio^2)`` times the scatter), or when the offset is significant
+    (at least ``significance`` of its standard deviations from 0: the follower arrives off
+    the line by a repeated amount, however well known). Otherwise the fit has not determined
+    it (a settled follower whose cross-track error hardly moves its commands leaves the
+    cross-track gain, and with it the offset, open: measured on 30-loop runs of the paper
+    world, offsets of 1.5 +- 1.4 cm), and the estimate would take the mark's anchoring away.
 
     Args:
         state_mean: (L, 2) posterior means of ``(e, psi)`` at the detections  # [unit, rad]
         state_cov: (L, 2, 2) their covariances
         offset_cov: optional (2, 2) covariance of the mean (:attr:`FollowerFit.offset_cov`)
-        identified_share: a component counts as identified when what the commands leave
-            open about it (mean posterior variance + the offset's variance) is at most this
-            share of its second moment about the nominal (0, 0)
+        max_offset_ratio, significance: see above
 
     Returns:
-        dict of floats and lists: ``mean`` (2,), ``cov`` (2, 2) (spread + offset variance),
+        dict of floats and lists: ``mean`` (2,), ``cov`` (2, 2) (scatter + offset variance),
         ``rms`` (2,) about the nominal, ``correlation`` of e and psi in ``cov``,
-        ``posterior_sd`` (2,) (root mean posterior variance), ``offset_sd`` (2,) and
-        ``identified`` (2,) bool.
+        ``scatter_sd`` (2,), ``posterior_sd`` (2,) (root mean posterior variance),
+        ``offset_sd`` (2,) and ``identified`` (2,) bool.
     """
     m = torch.as_tensor(state_mean, dtype=torch.float64)
     p = torch.as_tensor(state_cov, dtype=torch.float64)
@@ -381,36 +421,40 @@ def mark_population(state_mean, state_cov, offset_cov=None, *, identified_share:
         raise ValueError(f"offset_cov must be (2, 2), got {tuple(oc.shape)}")
     mean = m.mean(0)
     dev = m - mean
-    cov = dev.T @ dev / m.shape[0] + p.mean(0) + oc
+    scatter = dev.T @ dev / m.shape[0] + p.mean(0)
+    cov = scatter + oc
     second = cov + torch.outer(mean, mean)
     post = p.diagonal(dim1=-2, dim2=-1).mean(0)
-    open_var = post + oc.diagonal()
+    off_var = oc.diagonal().clamp_min(0)
+    sc = scatter.diagonal()
+    known = off_var <= max_offset_ratio**2 * sc
+    significant = mean.abs() >= significance * off_var.sqrt()
     var = cov.diagonal()
     corr = float(cov[0, 1] / torch.sqrt(var[0] * var[1])) if bool(torch.all(var > 0)) else 0.0
     return {"mean": mean.tolist(), "cov": cov.tolist(), "rms": second.diagonal().sqrt().tolist(), "correlation": corr,
-            "posterior_sd": post.sqrt().tolist(), "offset_sd": oc.diagonal().clamp_min(0).sqrt().tolist(),
-            "identified": [bool(open_var[i] <= identified_share * second[i, i]) for i in range(2)]}
+            "scatter_sd": sc.sqrt().tolist(), "posterior_sd": post.sqrt().tolist(), "offset_sd": off_var.sqrt().tolist(),
+            "identified": [bool(known[i] or significant[i]) for i in range(2)]}
 
 
 def mark_nees(state_mean, state_cov, mark_mean, mark_cov) -> torch.Tensor:
     """The mark model's NEES at each detection with the truth replaced by the commands' posterior.
 
-    For a mark model ``x ~ N(o, Q)`` of the state ``x = (e, psi)`` at a detection, the NEES
-    ``(x - o)^T Q^-1 (x - o)`` has mean 2 when the model is right. ``x`` is not known, but its
-    posterior ``N(xhat, P)`` given the commands (:func:`fit_follower`) is, and the posterior
-    expectation of the NEES is
+    For a mark model ``x ~ N(o, Q)`` of the k-vector ``x`` (``(e, psi)``, or one of them) at
+    a detection, the NEES ``(x - o)^T Q^-1 (x - o)`` has mean k when the model is right. ``x``
+    is not known, but its posterior ``N(xhat, P)`` given the commands (:func:`fit_follower`)
+    is, and the posterior expectation of the NEES is
 
         d = (xhat - o)^T Q^-1 (xhat - o) + trace(Q^-1 P),
 
-    whose mean over detections estimates the NEES's mean (law of total expectation): about 2
+    whose mean over detections estimates the NEES's mean (law of total expectation): about k
     for an honest mark model, larger for an overconfident one (spreads too small, an offset
     the model does not know), smaller for a cautious one. Needs no truth.
 
     Args:
-        state_mean: (L, 2) posterior means ``xhat``  # [unit, rad]
-        state_cov: (L, 2, 2) posterior covariances ``P``
-        mark_mean: (2,) or (L, 2) the model's mean ``o`` of ``(e, psi)`` (0 for the nominal mark)
-        mark_cov: (2, 2) or (L, 2, 2) the model's covariance ``Q`` (e.g. ``diag(cross_sd^2, heading_sd^2)``)
+        state_mean: (L, k) posterior means ``xhat``  # [unit, rad]
+        state_cov: (L, k, k) posterior covariances ``P``
+        mark_mean: (k,) or (L, k) the model's mean ``o`` (0 for the nominal mark)
+        mark_cov: (k, k) or (L, k, k) the model's covariance ``Q`` (e.g. ``diag(cross_sd^2, heading_sd^2)``)
 
     Returns:
         (L,) float64 values ``d``.
@@ -420,11 +464,14 @@ def mark_nees(state_mean, state_cov, mark_mean, mark_cov) -> torch.Tensor:
     """
     m = torch.as_tensor(state_mean, dtype=torch.float64)
     p = torch.as_tensor(state_cov, dtype=torch.float64)
-    if m.ndim != 2 or m.shape[1] != 2 or p.shape != (m.shape[0], 2, 2):
-        raise ValueError(f"state_mean (L, 2) and state_cov (L, 2, 2) expected, got {tuple(m.shape)}, {tuple(p.shape)}")
-    n = m.shape[0]
-    mu = torch.as_tensor(mark_mean, dtype=torch.float64).expand(n, 2)
-    q = torch.as_tensor(mark_cov, dtype=torch.float64).expand(n, 2, 2)
+    if m.ndim != 2 or p.shape != (m.shape[0], m.shape[1], m.shape[1]):
+        raise ValueError(f"state_mean (L, k) and state_cov (L, k, k) expected, got {tuple(m.shape)}, {tuple(p.shape)}")
+    n, k = m.shape
+    try:
+        mu = torch.as_tensor(mark_mean, dtype=torch.float64).expand(n, k)
+        q = torch.as_tensor(mark_cov, dtype=torch.float64).expand(n, k, k)
+    except RuntimeError:
+        raise ValueError(f"mark_mean ({k},) or (L, {k}) and mark_cov ({k}, {k}) or (L, {k}, {k}) expected") from None
     q = 0.5 * (q + q.transpose(1, 2))
     chol, info = torch.linalg.cholesky_ex(q)
     if bool(torch.any(info != 0)):
@@ -434,28 +481,66 @@ def mark_nees(state_mean, state_cov, mark_mean, mark_cov) -> torch.Tensor:
     return quad + torch.cholesky_solve(p, chol).diagonal(dim1=-2, dim2=-1).sum(-1)
 
 
-def mark_check(state_mean, state_cov, mark_mean, mark_cov) -> dict:
+def mark_check(state_mean, state_cov, mark_mean, mark_cov, *, components=None, fit: FollowerFit | None = None,
+               transform=None) -> dict:
     """:func:`mark_nees` over the detections, with what healthy looks like (JSON-ready).
 
     Args:
-        as :func:`mark_nees`
+        state_mean: (L, 2) posterior means of ``(e, psi)`` at the detections  # [unit, rad]
+        state_cov: (L, 2, 2) their covariances
+        mark_mean: (2,) or (L, 2) the mark model's mean of ``(e, psi)``
+        mark_cov: (2, 2) or (L, 2, 2) its covariance
+        components: (2,) bool, the components to check (those the commands identify,
+            :func:`mark_population`); None = both. A component the commands do not
+            determine cannot be checked by them.
+        fit: the :class:`FollowerFit` the posteriors came from; its parameters' uncertainty
+            (:meth:`FollowerFit.laplace_sd`) is then part of the standard error, so that a
+            fit from few loops does not call an honest mark model overconfident
+        transform: optional (2, 2) linear map applied to the fit's states to give
+            ``state_mean`` / ``state_cov`` (the observed point's cross-track error in the body
+            frame); None = identity
 
     Returns:
-        dict: ``detections``, ``mean_nees`` (2 when the mark model is honest),
-        ``expected_mean_nees`` (2), ``mean_nees_se`` (standard error of the mean over
-        detections), ``ratio`` (2,) ``sqrt(mean((xhat_i - o_i)^2 + P_ii) / Q_ii)``, the
-        commands' spread over the model's per component (1 when honest), and ``healthy``:
-        ``mean_nees <= 2 + 3 se`` (more than that: the model is overconfident).
+        dict: ``components`` checked, ``detections``, ``mean_nees`` (k, the number of
+        components, when the mark model is honest), ``expected_mean_nees`` (k),
+        ``mean_nees_se`` (standard error of the mean: over the detections and, with ``fit``,
+        from the fit, ``mean_nees_se_fit``), ``mean_nees_low`` (``mean_nees exp(-3 se /
+        mean_nees)``: the NEES is a ratio of spreads, and the fit's error scales it, so the
+        bound is taken on the log scale), ``ratio`` (2,) ``sqrt(mean((xhat_i - o_i)^2 +
+        P_ii) / Q_ii)``, the commands' spread over the model's per component (1 when
+        honest), and ``healthy``: ``mean_nees_low <= k`` (otherwise the mark model is
+        overconfident); with no component to check only ``components``, ``ratio`` and
+        ``healthy = None``.
     """
-    d = mark_nees(state_mean, state_cov, mark_mean, mark_cov)
-    n = d.numel()
     m = torch.as_tensor(state_mean, dtype=torch.float64)
     p = torch.as_tensor(state_cov, dtype=torch.float64)
+    if m.ndim != 2 or m.shape[1] != 2 or p.shape != (m.shape[0], 2, 2):
+        raise ValueError(f"state_mean (L, 2) and state_cov (L, 2, 2) expected, got {tuple(m.shape)}, {tuple(p.shape)}")
+    n = m.shape[0]
     mu = torch.as_tensor(mark_mean, dtype=torch.float64).expand(n, 2)
     q = torch.as_tensor(mark_cov, dtype=torch.float64).expand(n, 2, 2)
+    sel = torch.ones(2, dtype=torch.bool) if components is None else torch.as_tensor(components, dtype=torch.bool)
+    idx = torch.nonzero(sel).reshape(-1)
     second = ((m - mu) ** 2 + p.diagonal(dim1=-2, dim2=-1)).mean(0)
     ratio = (second / q.diagonal(dim1=-2, dim2=-1).mean(0)).sqrt()
+    out = {"components": sel.tolist(), "ratio": ratio.tolist()}
+    k = int(idx.numel())
+    if k == 0:
+        return dict(out, healthy=None)
+
+    def pick(sm, sc):
+        return sm[:, idx], sc[:, idx][:, :, idx]
+
+    qk, muk = q[:, idx][:, :, idx], mu[:, idx]
+    d = mark_nees(*pick(m, p), muk, qk)
     se = float(d.std() / math.sqrt(n)) if n > 1 else float("inf")
     mean = float(d.mean())
-    return {"detections": int(n), "mean_nees": mean, "expected_mean_nees": 2.0, "mean_nees_se": se,
-            "ratio": ratio.tolist(), "healthy": bool(mean <= 2.0 + 3.0 * se)}
+    out.update(detections=int(n), mean_nees=mean, expected_mean_nees=float(k))
+    if fit is not None:
+        a = torch.eye(2, dtype=torch.float64) if transform is None else torch.as_tensor(transform, dtype=torch.float64)
+        se_fit = fit.laplace_sd(lambda sm, sc: mark_nees(*pick(sm @ a.T, a @ sc @ a.T), muk, qk).mean())
+        out["mean_nees_se_fit"] = se_fit
+        se = math.sqrt(se * se + se_fit * se_fit)
+    low = mean * math.exp(-3.0 * se / mean) if mean > 0 else 0.0
+    out.update(mean_nees_se=se, mean_nees_low=low, healthy=bool(low <= k))
+    return out

@@ -71,7 +71,37 @@ def _pose_consistency_lines(pc: dict | None) -> list[str]:
             if key in closure:
                 rows.append([label, ", ".join(f"{v:.4g}" for v in closure[key])])
         lines += ["Loop closure (no truth needed):", ""] + _table(["quantity", "value"], rows) + [""]
+    lines += _mark_lines(pc.get("follower"), pc.get("mark_check"))
     return lines
+
+
+def _mark_lines(follower: dict | None, check: dict | None) -> list[str]:
+    """The follower's state at the mark (torchmap.follower) and the mark check beside the NIS."""
+    if not follower:
+        return []
+    rows = [["pose.mark_spread", str(follower.get("mark_spread", "?"))]]
+    if "error" in follower or "note" in follower:
+        rows.append(["follower fit", follower.get("error") or follower.get("note")])
+    est, pop = follower.get("estimate"), follower.get("population")
+    if est and pop:
+        fit = follower.get("fit", {})
+        rows += [["follower gains (cross-track, heading) [rad/s per unit, 1/s]", ", ".join(f"{v:.4g}" for v in fit.get("gains", []))],
+                 ["window before the mark [unit] / steps", f"{_fmt(follower.get('window'))} / {fit.get('steps', '-')}"],
+                 ["offset at the mark (cross-track [unit], heading [rad]) +- sd",
+                  ", ".join(f"{m:.4g} +- {s:.2g}" for m, s in zip(pop["mean"], pop["offset_sd"]))],
+                 ["spread used (cross_sd [unit], heading_sd [rad], correlation)",
+                  f"{est['cross_sd']:.4g}, {est['heading_sd']:.4g}, {est['correlation']:.2f}"],
+                 ["identified by the commands (cross-track, heading)", ", ".join(str(v) for v in pop["identified"])]]
+    if check and "mean_nees" in check:
+        rows += [["mark check: mean NEES at the mark, commands for truth (2 when honest)",
+                  f"{_fmt(check['mean_nees'])} +- {_fmt(check['mean_nees_se'])}"],
+                 ["mark check: spread seen / spread modelled (cross-track, heading; 1 when honest)",
+                  ", ".join(f"{v:.3g}" for v in check["ratio"])],
+                 ["mark check: healthy (mean NEES <= 2 + 3 se)", str(check["healthy"])]]
+    elif check and "error" in check:
+        rows.append(["mark check", check["error"]])
+    return ["Mark model, from the follower's commands before each detection (no truth needed; a loop's "
+            "dead reckoning hides the mark from the NIS above):", ""] + _table(["quantity", "value"], rows) + [""]
 
 
 def _evidence_lines(ev: dict | None) -> list[str]:

@@ -24,6 +24,10 @@ from torchmap.sources.base import LoopPoses, RunContext, SourceRun, Truth, progr
 __all__ = ["LoopMapper", "mark_geometry", "grid_for", "split_loops", "per_loop_grids", "loops_run"]
 
 _CHECKPOINT_LOOPS_EVERY = 10  # per-loop grids checkpointed every this many loops
+# Fewer detections leave the follower's gains, and with them the offset at the mark, to a
+# handful of commands: with 2-3 loops on the paper world the fit's heading offset reads
+# 0.02-0.16 rad with standard errors as large. The fixed spreads are used instead.
+_MIN_FOLLOWER_LOOPS = 10
 
 
 def mark_geometry(cfg: Config, world=None) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
@@ -111,8 +115,8 @@ class LoopMapper:
         (cross-track, heading) offset and covariance from the fit; a component the commands
         do not determine keeps ``pose.mark_cross_sd`` / ``pose.mark_heading_sd`` and no
         offset. With ``"fixed"`` the fit is made only for the report's mark check. A fit that
-        cannot be made (fewer than two loops, loops shorter than three steps) leaves the
-        fixed values, and says why in :attr:`follower_report`.
+        cannot be made (fewer than 10 loops, loops shorter than three steps, degenerate
+        commands) leaves the fixed values, and says why in :attr:`follower_report`.
         """
         from torchmap.follower import (fit_follower, follower_windows, mark_population, quantisation_variance,
                                        track_step_noise, window_steps)
@@ -125,6 +129,10 @@ class LoopMapper:
         if p.mark_model != "detection":
             self.follower_report["note"] = "pose.mark_model is not \"detection\": no follower fit"
             return
+        if len(loops) < _MIN_FOLLOWER_LOOPS:
+            self.follower_report["error"] = (f"no follower fit: {len(loops)} loops, at least {_MIN_FOLLOWER_LOOPS} needed "
+                                             "to fit the follower's gains")
+            return
         try:
             controls, dts = [lp.controls for lp in loops], [lp.dt for lp in loops]
             n = window_steps(controls, dts, p.follower_window)
@@ -133,7 +141,7 @@ class LoopMapper:
             fit = fit_follower(u, d, wheel_base=self.cfg.robot.wheel_base,
                                step_noise=track_step_noise(self.kw["motion_noise"], float(self.mark[2])),
                                command_var_floor=quantisation_variance(meta.get("vscale"), self.cfg.robot.wheel_base))
-        except (ValueError, IndexError) as err:
+        except (ValueError, torch.linalg.LinAlgError) as err:  # LinAlgError: degenerate commands
             self.follower_report["error"] = f"no follower fit: {err}"
             return
         # The observed point's cross-track error: the wheel axis's (world-frame offset), or the
@@ -153,7 +161,7 @@ class LoopMapper:
                 cov[i, :] = 0.0
                 cov[:, i] = 0.0
                 cov[i, i] = fixed[i]
-        self.follower = fit
+        self.follower, self.follower_lift = fit, lift
         self.follower_states = {int(lp.end_seq): (means[t], covs[t]) for t, lp in enumerate(loops)}
         self.follower_report.update(fit=fit.to_dict(), window=p.follower_window, population=pop,
                                     estimate={"offset": mean.tolist(), "cov": cov.tolist(),
@@ -236,18 +244,18 @@ class LoopMapper:
                 per_loop.append(loop_consistency(res.mean, res.cov, truth))
         out = {"mark_model": self.cfg.pose.mark_model,
                "closure": closure_summary(nis, torch.stack(innovations), torch.stack(covs))}
-        out.update(self.mark_report(loops))
+        out.update(self.mark_report())
         if per_loop:
             out.update(pooled_consistency(per_loop))
         return out
 
-    def mark_report(self, loops) -> dict:
+    def mark_report(self) -> dict:
         """The follower fit and the mark check (torchmap.follower.mark_check; no truth needed).
 
         Returns:
             ``{"follower": fit, population and the estimate, "mark_check": the mark model's
-            NEES at the end detections with the truth replaced by the commands' posterior}``;
-            without a fit only ``"follower"`` with the reason.
+            NEES at the end detections the follower was fitted to, with the truth replaced by
+            the commands' posterior}``; without a fit only ``"follower"`` with the reason.
         """
         from torchmap.follower import mark_check
 
@@ -256,18 +264,15 @@ class LoopMapper:
         if self.__dict__.get("follower") is None or not states:
             return {"follower": report}
         p = self.cfg.pose
-        used_mean, used_cov = [], []
-        for lp in loops:
-            state = self.mark_state(lp.end_seq)
-            if state is None:
-                state = (torch.zeros(2, dtype=torch.float64),
-                         torch.diag(torch.tensor([p.mark_cross_sd, p.mark_heading_sd], dtype=torch.float64) ** 2))
-            used_mean.append(state[0])
-            used_cov.append(state[1])
-        post_mean = torch.stack([states[int(lp.end_seq)][0] for lp in loops])
-        post_cov = torch.stack([states[int(lp.end_seq)][1] for lp in loops])
+        fixed = (torch.zeros(2, dtype=torch.float64),
+                 torch.diag(torch.tensor([p.mark_cross_sd, p.mark_heading_sd], dtype=torch.float64) ** 2))
+        seqs = list(states)  # the fit's detections, in its order
+        used = [self.mark_state(seq) or fixed for seq in seqs]
         try:
-            check = mark_check(post_mean, post_cov, torch.stack(used_mean), torch.stack(used_cov))
+            check = mark_check(torch.stack([states[q][0] for q in seqs]), torch.stack([states[q][1] for q in seqs]),
+                               torch.stack([u[0] for u in used]), torch.stack([u[1] for u in used]),
+                               components=report["population"]["identified"], fit=self.follower,
+                               transform=self.follower_lift)
         except ValueError as err:  # a zero spread in the mark model: nothing to normalise by
             check = {"error": str(err)}
         check["mark_spread"] = p.mark_spread
