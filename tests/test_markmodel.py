@@ -62,6 +62,40 @@ def test_detection_model_matches_monte_carlo_of_the_crossing(speed, dt, phi):
     np.testing.assert_array_less(np.abs(Q.numpy() - mc_cov), 5 * se + 1e-12)
 
 
+def test_follower_state_offset_and_covariance_match_monte_carlo():
+    """A follower off the line by a repeated amount, its cross-track and heading errors
+    correlated: ``state_mean`` and ``state_cov`` give the observation's mean and covariance
+    of a Monte Carlo of the crossing (lag uniform on [0, v dt) along the heading, the state
+    drawn across the track and in heading)."""
+    rng = np.random.default_rng(20240612)
+    phi, speed, dt, n = 1.2, 12.0, 0.05, 200_000
+    mark = np.array([21.6, 36.2, phi])
+    sm = np.array([0.18, -0.045])  # [cm, rad]
+    sc = np.array([[0.035**2, 0.6 * 0.035 * 0.012], [0.6 * 0.035 * 0.012, 0.012**2]])
+    e = np.array([math.cos(phi), math.sin(phi)])
+    nrm = np.array([-math.sin(phi), math.cos(phi)])
+    along = rng.uniform(0.0, speed * dt, n)
+    state = rng.multivariate_normal(sm, sc, size=n)
+    obs = np.column_stack([mark[:2] + along[:, None] * e + state[:, :1] * nrm, phi + state[:, 1]])
+    z, Q = mark_observation(torch.tensor(mark), speed, dt, state_mean=torch.tensor(sm), state_cov=torch.tensor(sc))
+    mc_mean = obs.mean(0)
+    dev = obs - mc_mean
+    mc_cov = dev.T @ dev / (n - 1)
+    np.testing.assert_array_less(np.abs(z.numpy() - mc_mean), 5 * np.sqrt(np.diag(mc_cov) / n) + 1e-12)
+    se = (dev[:, :, None] * dev[:, None, :]).std(0) / math.sqrt(n)
+    np.testing.assert_array_less(np.abs(Q.numpy() - mc_cov), 5 * se + 1e-12)
+    # the same as the two spreads when the state is (0, diag)
+    z0, q0 = mark_observation(torch.tensor(mark), speed, dt, state_mean=torch.zeros(2),
+                              state_cov=torch.diag(torch.tensor([0.03**2, 0.01**2])))
+    z1, q1 = mark_observation(torch.tensor(mark), speed, dt, cross_sd=0.03, heading_sd=0.01)
+    torch.testing.assert_close(z0, z1, rtol=0.0, atol=1e-15)
+    torch.testing.assert_close(q0, q1, rtol=0.0, atol=1e-18)
+    with pytest.raises(ValueError, match="cross_sd and heading_sd, or state_cov"):
+        mark_observation(torch.tensor(mark), speed, dt)
+    with pytest.raises(ValueError, match="state_cov"):
+        mark_observation(torch.tensor(mark), speed, dt, state_cov=-torch.eye(2))
+
+
 def test_lag_moments_and_frame():
     mean, var = detection_lag_moments(12.0, 0.05)
     assert mean == pytest.approx(0.3, abs=1e-15)

@@ -93,13 +93,18 @@ def _mark_lines(follower: dict | None, check: dict | None) -> list[str]:
                   f"{est['cross_sd']:.4g}, {est['heading_sd']:.4g}, {est['correlation']:.2f}"],
                  ["identified by the commands (cross-track, heading)", ", ".join(str(v) for v in pop["identified"])]]
     if check and "mean_nees" in check:
-        rows += [["mark check: mean NEES at the mark, commands for truth (2 when honest)",
-                  f"{_fmt(check['mean_nees'])} +- {_fmt(check['mean_nees_se'])}"],
+        k = check["expected_mean_nees"]
+        rows += [[f"mark check: mean NEES at the mark, commands for truth ({k:.0f} when honest, over "
+                  f"{'cross-track and heading' if k == 2 else 'the identified component'})",
+                  f"{_fmt(check['mean_nees'])} +- {_fmt(check['mean_nees_se'])} (low bound {_fmt(check['mean_nees_low'])})"],
                  ["mark check: spread seen / spread modelled (cross-track, heading; 1 when honest)",
                   ", ".join(f"{v:.3g}" for v in check["ratio"])],
-                 ["mark check: healthy (mean NEES <= 2 + 3 se)", str(check["healthy"])]]
+                 [f"mark check: healthy (low bound <= {k:.0f}; above: the mark model is overconfident)",
+                  str(check["healthy"])]]
     elif check and "error" in check:
         rows.append(["mark check", check["error"]])
+    elif check:
+        rows.append(["mark check", "no component identified by the commands: nothing to check"])
     return ["Mark model, from the follower's commands before each detection (no truth needed; a loop's "
             "dead reckoning hides the mark from the NIS above):", ""] + _table(["quantity", "value"], rows) + [""]
 
