@@ -1,6 +1,7 @@
 """Config tree: packaged defaults, TOML files, typed --set overrides, errors naming the key."""
 
 import dataclasses
+import json
 import math
 
 import pytest
@@ -167,3 +168,16 @@ def test_library_and_cli_share_their_defaults():
     assert cfg.fit.map_history_size == 0 and map_solver.auto_history(10**4) == map_solver.DEFAULT_HISTORY and map_solver.DEFAULT_KEEP_CURVATURE == cfg.fit.map_keep_curvature is False
     # "auto" is "learned" for evidence with counts, which every source of the CLI produces
     assert sig["emission"].default == "auto" and cfg.emission.model == "learned"
+
+
+def test_follower_window_must_fit_on_the_straight_before_the_mark():
+    from torchmap.sim.world import PAPER_WORLD
+    from torchmap.sources import SOURCES
+
+    for path in sorted(PAPER_WORLD.parent.glob("*.toml")):  # every shipped world takes the default window
+        SOURCES["sim"].check(load_config(None, [f"sim.world={json.dumps(str(path))}"]))
+    # the paper world has 21 cm of straight before its mark
+    with pytest.raises(ConfigError, match=r"pose\.follower_window must fit on the 21 of straight track"):
+        SOURCES["sim"].check(load_config(None, [f"sim.world={json.dumps(str(PAPER_WORLD))}", "pose.follower_window=25"]))
+    SOURCES["sim"].check(load_config(None, [f"sim.world={json.dumps(str(PAPER_WORLD))}", "pose.follower_window=25",
+                                            'pose.mark_spread="fixed"']))

@@ -221,14 +221,15 @@ class PoseConfig:
     mark_cross_sd: float = 0.034  # cross-track sd at the mark  # [cm] (ours, measured in the simulator)
     mark_heading_sd: float = 0.0113  # heading sd at the mark  # [rad] (ours, measured in the simulator)
     # Where the follower's state at the mark comes from (detection model; torchmap.follower).
-    # "estimate" (ours): fitted to the commands of the last pose.follower_window before every
-    # detection, a linear feedback of the cross-track and heading errors; the mark model then
-    # takes the detections' mean offset and covariance (a follower that has not settled after
-    # a corner arrives off the line by the same amount loop after loop). A component the
-    # commands do not determine falls back to the value above. "fixed": pose.mark_cross_sd and
-    # pose.mark_heading_sd as measured by the user, no offset.
+    # "estimate" (ours): the line follower is fitted to its commands over the last
+    # pose.follower_window before every detection (a linear feedback of its cross-track and
+    # heading errors), and the mark model takes the detections' mean offset (a follower that
+    # has not settled after a corner arrives off the line by the same amount loop after loop)
+    # and their spread, plus the fitted offset's own uncertainty. A component the commands do
+    # not identify, or a run of fewer than 10 loops, keeps the two values above and no offset.
+    # "fixed": pose.mark_cross_sd and pose.mark_heading_sd, no offset (e.g. measured by hand).
     mark_spread: str = "estimate"  # "estimate" or "fixed" (ours)
-    follower_window: float = 8.0  # track before the mark the follower is fitted on; must be straight  # [cm] (ours)
+    follower_window: float = 8.0  # track before the mark the follower is fitted on; must lie on the straight there  # [cm] (ours)
     # A loop starting at sequence number 0 (the recording's first sample: the robot was put
     # down on the mark, as the simulator does) has no detection lag at its start: z = pose.mark,
     # Q = diag(cross_sd^2, cross_sd^2, heading_sd^2). Detection model only.

@@ -9,7 +9,9 @@ from the mark, in the driving direction.
 The mark is a short line on the floor across the track at the mark point, perpendicular to
 the track there; the paper's mark is at (45, 25) where the robot drives towards -x (heading
 -pi). The track must be straight for a while before the mark (the paper: "the part of the
-track in front of the mark is straight"), so that the line follower arrives aligned.
+track in front of the mark is straight"): the line follower arrives aligned after a long
+straight, and on a short one its commands there tell how far it still is from the line
+(torchmap.follower).
 """
 
 from __future__ import annotations
@@ -32,7 +34,9 @@ class Track:
         corner_radius: radius of the arcs that round every corner (0: sharp corners)  # [unit]
         mark: (x, y) of the mark; must lie on a straight part of the track  # [unit]
         mark_half_width: half the length of the mark line across the track  # [unit]
-        min_straight_before_mark: required straight length before the mark  # [unit]
+        min_straight_before_mark: required straight length before the mark: the line
+            follower's commands over its last ``pose.follower_window`` are fitted to find its
+            state at the mark (torchmap.follower), which a corner would spoil  # [unit]
         spacing: target arc-length spacing of the dense polyline  # [unit]
 
     Attributes:
@@ -42,6 +46,7 @@ class Track:
         spacing: actual uniform spacing, ``length / M``  # [unit]
         mark_heading: driving direction at the mark, in [-pi, pi)  # [rad]
         mark_tangent: (2,) unit driving direction at the mark
+        straight_before_mark: length of straight track that leads to the mark  # [unit]
     """
 
     def __init__(
@@ -85,6 +90,7 @@ class Track:
         if dist[i] > 1e-6 * max(1.0, float(np.abs(wp).max())):
             raise ValueError(f"track.mark {mark_xy.tolist()} is not on a straight part of the track")
         before = float(np.linalg.norm(mark_xy - seg_a[i]))
+        self.straight_before_mark = before
         if before < min_straight_before_mark:
             raise ValueError(
                 f"track.mark needs {min_straight_before_mark} of straight track before it, has {before:.3g}"

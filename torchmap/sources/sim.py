@@ -37,7 +37,8 @@ def simulate(cfg: Config):
 
 
 def _check(cfg: Config) -> None:
-    """The world file exists and reads, and ``pose.mark`` does not contradict its mark."""
+    """The world file exists and reads, ``pose.mark`` does not contradict its mark, and the
+    follower window (``pose.mark_spread = "estimate"``) fits on the straight before it."""
     if not Path(cfg.sim.world).is_file():
         raise ConfigError(f"sim.world: world file {cfg.sim.world!r} does not exist")
     import torchmap.sim as sim
@@ -48,6 +49,11 @@ def _check(cfg: Config) -> None:
     except (ValueError, OSError) as err:
         raise ConfigError(f"sim.world: {err}") from None
     mark_geometry(cfg, world)  # a pose.mark that contradicts the world is an error now
+    p = cfg.pose
+    if p.mark_model == "detection" and p.mark_spread == "estimate" and \
+            p.follower_window > world.track.straight_before_mark:
+        raise ConfigError(f"pose.follower_window must fit on the {world.track.straight_before_mark:.3g} of straight track "
+                          f"before the mark of {cfg.sim.world!r}, got {p.follower_window!r}")
 
 
 def _load(ctx: RunContext) -> SourceRun:
