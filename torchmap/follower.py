@@ -27,12 +27,27 @@ and :func:`fit_follower` maximises it over ``(g_e, g_psi, s, mu_0, S_0)`` (LBFGS
 the loops are one batch). Per detection it returns the posterior ``N(state_mean, state_cov)``
 of ``(e, psi)`` at pose n.
 
+The parameters' uncertainty (Laplace, :attr:`FollowerFit.theta_cov`) moves every
+detection's estimate alike; carried to the detections' mean it is the uncertainty of the
+follower's repeated offset (:attr:`FollowerFit.offset_cov`), which :func:`mark_population`
+adds to the spread it gives the mark model. :func:`mark_check` is the mark model's NEES at the
+detections with this posterior in place of the truth.
+
 What it needs: the ``n`` steps lie on the straight before the mark (the world's
 ``min_straight_before_mark``, or a real track's), the robot follows the line by feedback,
 and the motion noise ``R`` is right (the loop-closure NIS checks it). Where the commands do not
-determine the state (a follower that has settled so well that its cross-track error never
-excites the commands), the posterior variance says so; :func:`mark_population` marks such a
-component as not identified.
+determine the state (a follower that has settled so well that its cross-track error hardly
+excites the commands, and few loops), the offset's uncertainty says so, and
+:func:`mark_population` marks the component as not identified.
+
+How well, measured on the simulator (pure pursuit, 12 cm/s, 20 Hz, window 8 cm = 13 steps):
+on ``worlds/corner.toml`` (100 loops) the offset at the mark reads 0.168 +- 0.023 cm and
+-0.042 +- 0.004 rad against the detections' true mean of 0.183 cm and -0.045 rad; on 8 runs
+of 30 loops of the paper world (settled, true offset within 0.014 cm) the cross-track
+offset's errors were 1.6 of its standard errors in RMS (heading: 1.0), and one run left the
+cross-track gain open (offset 1.5 +- 1.4 cm: not identified). On 18 runs of 30 loops of
+the paper, corner, slant, ell and hall worlds the scatter about the offset was 0.76-1.63
+times the truth's across the track and 0.80-1.27 times in heading.
 
 Units: the run's length unit (cm for the paper), seconds, radians; turn rates in rad/s.
 """
@@ -97,7 +112,7 @@ class FollowerFit:
     iterations: int
     theta: torch.Tensor
     theta_cov: torch.Tensor
-    posterior_at: Callable = field(repr=False, compare=False, default=None)  # theta -> (state_mean, state_cov)
+    posterior_at: Callable = field(repr=False, compare=False, default=None)  # theta -> (mean, cov) at the detections
 
     def laplace_sd(self, statistic: Callable) -> float:
         """Standard deviation of a statistic of the detections' posteriors from the fit's uncertainty.
@@ -116,8 +131,8 @@ class FollowerFit:
         """JSON-ready summary (no per-detection arrays)."""
         return {"gains": self.gains.tolist(), "command_sd": self.command_sd, "start_mean": self.start_mean.tolist(),
                 "start_sd": self.start_cov.diagonal().sqrt().tolist(),
-                "offset_sd": self.offset_cov.diagonal().clamp_min(0).sqrt().tolist(), "loglik": self.loglik, "steps": self.steps,
-                "detections": int(self.state_mean.shape[0]), "iterations": self.iterations}
+                "offset_sd": self.offset_cov.diagonal().clamp_min(0).sqrt().tolist(), "loglik": self.loglik,
+                "steps": self.steps, "detections": int(self.state_mean.shape[0]), "iterations": self.iterations}
 
 
 def track_step_noise(motion_noise, heading: float) -> torch.Tensor:
@@ -397,8 +412,8 @@ def mark_population(state_mean, state_cov, offset_cov=None, *, max_offset_ratio:
     (at least ``significance`` of its standard deviations from 0: the follower arrives off
     the line by a repeated amount, however well known). Otherwise the fit has not determined
     it (a settled follower whose cross-track error hardly moves its commands leaves the
-    cross-track gain, and with it the offset, open: measured on 30-loop runs of the paper
-    world, offsets of 1.5 +- 1.4 cm), and the estimate would take the mark's anchoring away.
+    cross-track gain, and with it the offset, open: one of 8 runs of 30 loops of the paper
+    world read 1.5 +- 1.4 cm), and the estimate would take the mark's anchoring away.
 
     Args:
         state_mean: (L, 2) posterior means of ``(e, psi)`` at the detections  # [unit, rad]
@@ -416,7 +431,8 @@ def mark_population(state_mean, state_cov, offset_cov=None, *, max_offset_ratio:
     p = torch.as_tensor(state_cov, dtype=torch.float64)
     if m.ndim != 2 or m.shape[1] != 2 or p.shape != (m.shape[0], 2, 2) or m.shape[0] < 1:
         raise ValueError(f"state_mean (L, 2) and state_cov (L, 2, 2) expected, got {tuple(m.shape)}, {tuple(p.shape)}")
-    oc = torch.zeros(2, 2, dtype=torch.float64) if offset_cov is None else torch.as_tensor(offset_cov, dtype=torch.float64)
+    f64 = torch.float64
+    oc = torch.zeros(2, 2, dtype=f64) if offset_cov is None else torch.as_tensor(offset_cov, dtype=f64)
     if oc.shape != (2, 2):
         raise ValueError(f"offset_cov must be (2, 2), got {tuple(oc.shape)}")
     mean = m.mean(0)
@@ -432,7 +448,8 @@ def mark_population(state_mean, state_cov, offset_cov=None, *, max_offset_ratio:
     var = cov.diagonal()
     corr = float(cov[0, 1] / torch.sqrt(var[0] * var[1])) if bool(torch.all(var > 0)) else 0.0
     return {"mean": mean.tolist(), "cov": cov.tolist(), "rms": second.diagonal().sqrt().tolist(), "correlation": corr,
-            "scatter_sd": sc.sqrt().tolist(), "posterior_sd": post.sqrt().tolist(), "offset_sd": off_var.sqrt().tolist(),
+            "scatter_sd": sc.sqrt().tolist(), "posterior_sd": post.sqrt().tolist(),
+            "offset_sd": off_var.sqrt().tolist(),
             "identified": [bool(known[i] or significant[i]) for i in range(2)]}
 
 

@@ -130,8 +130,8 @@ class LoopMapper:
             self.follower_report["note"] = "pose.mark_model is not \"detection\": no follower fit"
             return
         if len(loops) < _MIN_FOLLOWER_LOOPS:
-            self.follower_report["error"] = (f"no follower fit: {len(loops)} loops, at least {_MIN_FOLLOWER_LOOPS} needed "
-                                             "to fit the follower's gains")
+            self.follower_report["error"] = (f"no follower fit: {len(loops)} loops, at least "
+                                             f"{_MIN_FOLLOWER_LOOPS} needed to fit the follower's gains")
             return
         try:
             controls, dts = [lp.controls for lp in loops], [lp.dt for lp in loops]
@@ -178,7 +178,8 @@ class LoopMapper:
         states = self.__dict__.get("mark_states")
         if states is None:
             if self.cfg.pose.mark_spread == "estimate" and self.cfg.pose.mark_model == "detection":
-                raise RuntimeError("LoopMapper.prepare(loops) must run before poses with pose.mark_spread = \"estimate\"")
+                raise RuntimeError("LoopMapper.prepare(loops) must run before poses with "
+                                   "pose.mark_spread = \"estimate\"")
             return None
         return states.get(int(seq), states.get(None))
 
@@ -191,7 +192,8 @@ class LoopMapper:
                                       mark_noise=self.kw["mark_noise"], cross_sd=p.mark_cross_sd,
                                       heading_sd=p.mark_heading_sd,
                                       placed_start=p.mark_start_placed and loop.start_seq == 0,
-                                      start_state=self.mark_state(loop.start_seq), end_state=self.mark_state(loop.end_seq))
+                                      start_state=self.mark_state(loop.start_seq),
+                                      end_state=self.mark_state(loop.end_seq))
 
     def poses(self, loop, smooth: bool = True, full: bool = False):
         """(mean (K+1, 3), cov (K+1, 3, 3)) of the loop; ``full``: the SmoothedLoop and the end observation."""
