@@ -83,13 +83,15 @@ def _mark_lines(follower: dict | None, check: dict | None) -> list[str]:
     if "error" in follower or "note" in follower:
         rows.append(["follower fit", follower.get("error") or follower.get("note")])
     est, pop = follower.get("estimate"), follower.get("population")
+    used = (", with the offset, used by the mark model" if follower.get("mark_spread") == "estimate" else
+            ", not used: the mark model has pose.mark_cross_sd / pose.mark_heading_sd")
     if est and pop:
         fit = follower.get("fit", {})
         rows += [["follower gains (cross-track, heading) [rad/s per unit, 1/s]", ", ".join(f"{v:.4g}" for v in fit.get("gains", []))],
                  ["window before the mark [unit] / steps", f"{_fmt(follower.get('window'))} / {fit.get('steps', '-')}"],
                  ["offset at the mark (cross-track [unit], heading [rad]) +- sd",
                   ", ".join(f"{m:.4g} +- {s:.2g}" for m, s in zip(pop["mean"], pop["offset_sd"]))],
-                 ["spread used (cross_sd [unit], heading_sd [rad], correlation)",
+                 [f"spread estimated (cross_sd [unit], heading_sd [rad], correlation){used}",
                   f"{est['cross_sd']:.4g}, {est['heading_sd']:.4g}, {est['correlation']:.2f}"],
                  ["identified by the commands (cross-track, heading)", ", ".join(str(v) for v in pop["identified"])]]
     if check and "mean_nees" in check:
