@@ -1,6 +1,7 @@
 """Config tree: packaged defaults, TOML files, typed --set overrides, errors naming the key."""
 
 import dataclasses
+import json
 import math
 
 import pytest
@@ -125,6 +126,8 @@ def test_wrong_types_rejected(override, key):
         ("input.window=0", "input.window"),
         ("input.window=-30.0", "input.window"),
         ("input.laser_range_max=-1.0", "input.laser_range_max"),
+        ('pose.mark_spread="measured"', "pose.mark_spread"),
+        ("pose.follower_window=0", "pose.follower_window"),
     ],
 )
 def test_bad_values_rejected(override, key):
@@ -187,3 +190,16 @@ def test_library_and_cli_share_their_defaults():
     # its first beliefs are fit_map's "learned", the per-cell counts, which is what fit_map's
     # "auto" gives evidence with counts (and what a source without rays is fitted with)
     assert sig["emission"].default == "auto" and cfg.emission.model == "forward"
+
+
+def test_follower_window_must_fit_on_the_straight_before_the_mark():
+    from torchmap.sim.world import PAPER_WORLD
+    from torchmap.sources import SOURCES
+
+    for path in sorted(PAPER_WORLD.parent.glob("*.toml")):  # every shipped world takes the default window
+        SOURCES["sim"].check(load_config(None, [f"sim.world={json.dumps(str(path))}"]))
+    # the paper world has 21 cm of straight before its mark
+    with pytest.raises(ConfigError, match=r"pose\.follower_window must fit on the 21 of straight track"):
+        SOURCES["sim"].check(load_config(None, [f"sim.world={json.dumps(str(PAPER_WORLD))}", "pose.follower_window=25"]))
+    SOURCES["sim"].check(load_config(None, [f"sim.world={json.dumps(str(PAPER_WORLD))}", "pose.follower_window=25",
+                                            'pose.mark_spread="fixed"']))
