@@ -208,7 +208,8 @@ def test_sigint_during_a_fit(tmp_path):
     proc = subprocess.Popen([sys.executable, "-m", "torchmap.fit", *args], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, cwd=Path(__file__).resolve().parents[1])
     try:
-        waiting.wait_for(lambda: (out / "checkpoint" / "fit_state.pt").is_file() or proc.poll() is not None,
+        # the forward model's first fit (the per-cell counts) checkpoints as fit_state_counts.pt
+        waiting.wait_for(lambda: any((out / "checkpoint").glob("fit_state*.pt")) or proc.poll() is not None,
                          120.0, "the first fit checkpoint")
         assert proc.poll() is None, proc.communicate()
         proc.send_signal(signal.SIGINT)
@@ -220,7 +221,7 @@ def test_sigint_during_a_fit(tmp_path):
     assert proc.returncode == 130, err
     assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err
     assert shlex.split(err.strip().split(": ", 2)[-1]) == ["python", "-m", "torchmap.fit", *args, "--resume"]
-    assert (out / "checkpoint" / "fit_state.pt").is_file() and (out / "config.toml").is_file()
+    assert any((out / "checkpoint").glob("fit_state*.pt")) and (out / "config.toml").is_file()
     assert not list(out.rglob("*.tmp"))
 
 
@@ -263,7 +264,9 @@ def test_fit_outputs_honour_the_umask(short_run):
 def test_every_bar_names_its_stage(short_run):
     _, err = short_run
     bars = {m.group(1) for m in re.finditer(r"(?:^|[\r\n])([^\r\n:|]+):\s+\d+%\|", err)}
-    assert {"per-loop grids", "alignment round 1/1 fit (EM)", "fit (EM)"} <= bars, bars
+    # the forward beam model's fits: the counts that give the first beliefs, then its sweeps
+    assert {"per-loop grids", "alignment round 1/1 fit, counts (EM)", "alignment round 1/1 fit, sweep 1/2 (EM)",
+            "alignment round 1/1 fit, sweep 2/2 (EM)", "fit, sweep 1/2 (EM)", "fit, sweep 2/2 (EM)"} <= bars, bars
     assert not bars & {"EM", "MAP", "paper LSM", "independent EM", "loops"}, bars  # no bar without its stage
 
 

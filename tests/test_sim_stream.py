@@ -397,7 +397,7 @@ def test_fit_from_a_clean_recording_equals_the_direct_run(tmp_path, direct_fit):
     assert sim_main(["--write", str(rec), "--config", str(SMALL), *FIT_SETS]) == 0
     report = fit(tmp_path / "replay", "--telemetry", str(rec))
     with np.load(direct_out / "map.npz") as a, np.load(tmp_path / "replay" / "map.npz") as b:
-        assert set(a.files) - set(b.files) == {"truth_labels", "pose_true_xy"}  # no truth without the simulator
+        assert set(a.files) - set(b.files) == {"truth_labels", "pose_true_xy", "identifiable"}  # no truth without the simulator
         assert set(b.files) <= set(a.files)
         for key in b.files:
             if key in ("meta", "history"):  # JSON text holding timings

@@ -70,6 +70,17 @@ class ForwardSweeps:
                    reach=e.forward_reach, surface=e.forward_surface, prior_occ=e.prior_occ, prior_free=e.prior_free,
                    prior_eps=e.prior_eps)
 
+    def checkpoint(self) -> dict:
+        """What :meth:`restore` needs to go on where these sweeps stopped (tensors and plain values)."""
+        return {"params": self.params.to_dict(), "occupancy": self.occupancy, "log_odds": self.log_odds,
+                "history": list(self.history)}
+
+    def restore(self, saved: dict) -> None:
+        """Continue from a :meth:`checkpoint` (a resumed run: the same beliefs give the same messages)."""
+        self.params = ForwardParams(**saved["params"])
+        self.occupancy, self.log_odds = saved["occupancy"], saved["log_odds"]
+        self.history = list(saved.get("history") or [])
+
     def state(self) -> dict:
         """JSON-able summary for the report: the parameters and every sweep's numbers."""
         return {"params": self.params.to_dict(), "sweeps": self.sweeps, "damping": self.damping,
@@ -96,7 +107,7 @@ class ForwardSweeps:
             from torchmap.posterior import step_posteriors
 
             dm, resumed = fit(evidence, state_name=state_name.replace(".pt", "_counts.pt"), warm=warm,
-                              max_iter=max_iter, label=f"{label} (counts)", emission="learned")
+                              max_iter=max_iter, label=f"{label}, counts", emission="learned")
             em = dm.meta.get("emission") or {}
             if "q_occ" in em:
                 q_occ, q_free = float(em["q_occ"][0]), max(float(em["q_free"][0]), self.q_free_floor)
@@ -119,7 +130,7 @@ class ForwardSweeps:
             soft = Evidence(grid, L, meta=dict(evidence.meta, emission="forward"))
             t1 = time.perf_counter()
             dm, resumed = fit(soft, state_name=state_name.replace(".pt", f"_sweep{k}.pt"), warm=dm, max_iter=max_iter,
-                              label=f"{label} sweep {k + 1}/{self.sweeps}", emission="paper")
+                              label=f"{label}, sweep {k + 1}/{self.sweeps}", emission="paper")
             self.occupancy = step_posteriors(dm, soft, "smoothed").reshape(T, H * W)
             st = msg.stats
             self.history.append({

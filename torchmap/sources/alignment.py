@@ -94,7 +94,9 @@ class AlignRounds:
                     if saved.get("fingerprint") == fingerprint and len(saved["poses"]) == len(loops):
                         poses, stats, first = list(saved["poses"]), list(saved["stats"]), r + 1
                         evidence = rebuild(r)
-                        rays = mapper.rays(loops, poses) if sweeps is not None else None
+                        if sweeps is not None:
+                            rays = mapper.rays(loops, poses)
+                            sweeps.restore(saved["forward"])
                         break
         for r, range_sd in enumerate(a.range_sd):
             if r < first:
@@ -117,7 +119,8 @@ class AlignRounds:
                 st["position_error_after"] = _pose_error(poses, loops, truth_poses)
             stats.append(st)
             buf = io.BytesIO()
-            torch.save({"fingerprint": fingerprint, "poses": poses, "stats": stats}, buf)
+            torch.save({"fingerprint": fingerprint, "poses": poses, "stats": stats,
+                        "forward": None if sweeps is None else sweeps.checkpoint()}, buf)
             atomic_write_bytes(ckpt / f"align_round{r}.pt", buf.getvalue())
             lap(f"align_round{r}")
             evidence = rebuild(r)
