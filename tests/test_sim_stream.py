@@ -403,7 +403,7 @@ def test_fit_from_a_clean_recording_equals_the_direct_run(tmp_path, direct_fit):
             if key in ("meta", "history"):  # JSON text holding timings
                 assert without_timings(json.loads(str(a[key]))) == without_timings(json.loads(str(b[key]))), key
             else:
-                assert a[key].dtype == b[key].dtype and np.array_equal(a[key], b[key]), key
+                assert a[key].dtype == b[key].dtype and np.array_equal(a[key], b[key], equal_nan=a[key].dtype.kind == "f"), key
         assert b["observed"].any() and np.isfinite(b["logit_a11"]).all()
     counts = report["telemetry_counts"]
     assert counts["samples"] == read_recording(rec)[1]["samples"] > 500
