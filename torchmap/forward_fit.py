@@ -136,7 +136,7 @@ class ForwardSweeps:
             self.history.append({
                 "label": label, "sweep": k, "params_used": used.to_dict(), "params_after": self.params.to_dict(),
                 "expected_loglik": msg.expected_loglik, "mean_junk": st["mean_junk"], "readings": st["readings"],
-                "messages_s": t1 - t0, "fit_s": time.perf_counter() - t1,
+                "timings": {"messages_s": t1 - t0, "fit_s": time.perf_counter() - t1},
             })
         dm.meta["forward"] = self.state()
         return dm, soft, resumed
