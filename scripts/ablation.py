@@ -49,6 +49,8 @@ VARIANTS: dict[str, tuple[str, list[str]]] = {
     "counts": ("per-cell hit / pass counts (emission.model=\"learned\")", ['emission.model="learned"']),
     "margin": ("counts with DUFOMap's margin rule: no pass within 1 cm before a reading", [
         'emission.model="learned"', "sensor.pass_margin=1.0"]),
+    "no_prior": ("no GRF prior: per-cell Baum-Welch (fit.solver=\"independent\")", ['fit.solver="independent"']),
+    "short_prior": ("a GRF of length-scale 1 cell instead of 3 (prior.lengthscale=1)", ["prior.lengthscale=1.0"]),
     "table2": ("Table 2 on the point estimates (classify.rule=\"table2\")", ['classify.rule="table2"']),
     "no_gauge": ("alignment without the mean-correction gauge (align.gauge=\"none\")", ['align.gauge="none"']),
     "forward_oracle": ("forward model with the simulator's true poses", ['emission.model="forward"',
