@@ -26,8 +26,8 @@ Usage::
 Exit status: 1 if any mutation survived, 2 if none survived but some are invalid, errored or
 have a failing baseline, 0 when every selected mutation was killed.
 
-Last full run (73 mutations, 2-core development machine): "73 killed, 0
-survived, 0 invalid, 0 error, 0 baseline-fails of 73 in 732 s". Too long for every CI run at
+Last full run (77 mutations, 2-core development machine, another job beside it): "77 killed,
+0 survived, 0 invalid, 0 error, 0 baseline-fails of 77 in 828 s". Too long for every CI run at
 present; run it by hand after changing a listed module or its tests.
 """
 
