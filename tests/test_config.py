@@ -121,7 +121,6 @@ def test_wrong_types_rejected(override, key):
         ("run.device=tpu", "run.device"),
         ("run.loops=1", "run.loops"),
         ("grid.resolution=-1", "grid.resolution"),
-        ("input.source=telemetry", "input.path"),
         ('input.window="automatic"', "input.window"),
         ("input.window=0", "input.window"),
         ("input.window=-30.0", "input.window"),

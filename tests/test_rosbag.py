@@ -546,10 +546,12 @@ def test_without_rosbags_the_error_says_what_to_install(tmp_path, monkeypatch, c
                                            ('input.unit="cm"', "input.unit")])
 def test_config_keys_validated(override, key):
     from torchmap.config import ConfigError, load_config
+    from torchmap.sources import validate
 
     with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
-        load_config(ROSBAG_TOML, ['input.path="x.bag"', override])
+        validate(load_config(ROSBAG_TOML, ['input.path="x.bag"', override]))
     cfg = load_config(ROSBAG_TOML, ['input.path="x.bag"'])
+    validate(cfg)
     assert (cfg.input.source, cfg.input.scan_topic, cfg.input.pose_source, cfg.input.map_frame) == \
         ("rosbag", "/scan", "tf", "map")
 

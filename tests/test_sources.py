@@ -10,19 +10,27 @@ import pytest
 import torch
 
 from torchmap.config import ConfigError, load_config
-from torchmap.sources import SOURCES, Source, SourceRun
+from torchmap.sources import SOURCES, Source, SourceRun, validate
 
 
-def test_registry_holds_the_four_sources_and_config_checks_against_it():
+def test_registry_holds_the_four_sources_and_validate_checks_against_it():
     assert list(SOURCES) == ["sim", "telemetry", "carmen", "rosbag"]
     assert all(isinstance(s, Source) and s.name == name for name, s in SOURCES.items())
     with pytest.raises(ConfigError, match=r'input\.source must be "sim", "telemetry", "carmen" or "rosbag"'):
-        load_config(None, ['input.source="bogus"'])
-    # each source checks its own keys at load_config time
+        validate(load_config(None, ['input.source="bogus"']))
+    # each source checks its own keys
     with pytest.raises(ConfigError, match=r"input\.path must be a CARMEN log"):
-        load_config(None, ['input.source="carmen"'])
+        validate(load_config(None, ['input.source="carmen"']))
+    with pytest.raises(ConfigError, match=r"input\.path must be a recording file"):
+        validate(load_config(None, ["input.source=telemetry"]))
     with pytest.raises(ConfigError, match=r"input\.unit must be \"m\""):
-        load_config(None, ['input.source="rosbag"', 'input.path="x.bag"'])
+        validate(load_config(None, ['input.source="rosbag"', 'input.path="x.bag"']))
+    validate(load_config(None))  # the default, "sim", needs no input.path
+    # the pipeline validates before any work
+    from torchmap import pipeline
+
+    with pytest.raises(ConfigError, match=r"input\.source must be"):
+        pipeline.run(load_config(None, ['input.source="bogus"', 'run.out="/nonexistent/never/written"']))
 
 
 def test_registry_and_config_import_no_torch():

@@ -10,7 +10,9 @@ written as a TOML literal (``3``, ``0.5``, ``true``, ``"em"``, ``[1, 2]``; a bar
 Everything is checked before any work: an unknown section or key (in a file or an override)
 raises :class:`ConfigError` naming the dotted key and the closest valid one, a value of the
 wrong type raises naming the key and the expected type, and :func:`validate` checks the values
-(probabilities in (0, 1), positive lengths, ...).
+(probabilities in (0, 1), positive lengths, ...). The name ``input.source`` and the keys only
+one source reads (``input.path``, ...) are the sources' to check (``torchmap.sources.validate``,
+called by the CLI and by the pipeline): this module imports no other torchmap module.
 
 Example:
     >>> cfg = load_config(None, ["run.loops=5", "fit.solver=map"])
@@ -528,13 +530,8 @@ def validate(cfg: Config) -> Config:
     need(r.out != "", "run.out", "a non-empty directory path")
     need(r.checkpoint_every >= 1, "run.checkpoint_every", "an integer >= 1")
     need(r.threads >= 0, "run.threads", "an integer >= 0 (0 = torch's default)")
-    # The sources' registry (torchmap.sources, which imports no torch): the name must be in it,
-    # and the source checks its own keys (input.path, ...).
-    from torchmap.sources import SOURCES
-
-    names = [f'"{name}"' for name in SOURCES]
-    need(cfg.input.source in SOURCES, "input.source", ", ".join(names[:-1]) + " or " + names[-1])
-    SOURCES[cfg.input.source].validate(cfg)
+    # input.source and the keys only one source reads (input.path, ...) are checked by
+    # torchmap.sources.validate (the CLI and the pipeline call it): this module imports no source.
     need(cfg.input.scan_topic != "", "input.scan_topic", "a topic name such as \"/scan\"")
     need(cfg.input.pose_source != "", "input.pose_source", '"tf" or a pose topic name such as "/odom"')
     need(cfg.input.map_frame.lstrip("/") != "", "input.map_frame", "a frame id such as \"map\"")

@@ -39,7 +39,8 @@ from torchmap.config import Config, ConfigError, load_config
 from torchmap.interrupt import sigint_guard
 from torchmap.io import atomic_write_bytes
 from torchmap.pipeline import prior_name, run
-from torchmap.sources import SOURCES, InputError
+from torchmap import sources
+from torchmap.sources import InputError
 
 __all__ = ["main", "run", "InputError"]
 
@@ -104,7 +105,7 @@ def _check_out(out: str) -> None:
 
 def _check_runnable(cfg: Config) -> None:
     """Checks that need the file system or this CLI's scope; still before any work."""
-    SOURCES[cfg.input.source].check(cfg)  # the input exists and opens (the source's own checks)
+    sources.check(cfg)  # input.source, its keys, and the input exists and opens (the source's own checks)
     if cfg.run.device.startswith("cuda") and not torch.cuda.is_available():
         raise ConfigError(f"run.device: {cfg.run.device!r} requested but CUDA is not available")
     if cfg.fit.solver == "paper" and cfg.prior.kind != "dense" and cfg.prior.kind != "auto":

@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from torchmap import interrupt
+from torchmap import interrupt, sources
 from torchmap.config import Config, ConfigError, config_to_dict, config_to_toml
 from torchmap.io import atomic_savez, atomic_write_bytes, atomic_write_text
 from torchmap.sources import SOURCES, RunContext, SourceRun
@@ -458,14 +458,16 @@ def run(cfg: Config, *, resume: bool = False) -> dict:
     """Run every stage with a resolved config; returns the report dict (also written to disk).
 
     Args:
-        cfg: a config from :func:`torchmap.config.load_config` (already validated)
+        cfg: a config from :func:`torchmap.config.load_config` (its source keys are checked here,
+            :func:`torchmap.sources.validate`)
         resume: reuse ``OUT/checkpoint/`` when it was written under the same config
     Returns:
         the content of ``report.json``
     Raises:
         torchmap.sources.InputError: the input cannot give a map
-        ConfigError: the output folder cannot be written
+        ConfigError: a bad ``input.source`` or source key, or the output folder cannot be written
     """
+    sources.validate(cfg)
     if cfg.run.threads > 0:
         # Many tiny ops (3x3 sigma-point algebra per step): extra threads only add hand-offs.
         torch.set_num_threads(cfg.run.threads)

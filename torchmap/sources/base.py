@@ -8,7 +8,7 @@ on its grid, the source's own report entries, and what only some sources have (t
 a simulated run, one loop's poses for Figures 10-11, a refinement of the fit). Everything
 after that is :mod:`torchmap.pipeline`'s, the same for every source.
 
-This module imports no torch (the registry is read by ``torchmap.config.validate``).
+This module imports no torch (the registry is read by ``torchmap.sources.validate``).
 """
 
 from __future__ import annotations
@@ -182,7 +182,7 @@ class Source:
         load: ``load(ctx: RunContext) -> SourceRun``; raises :class:`InputError` for an input
             that cannot give a map (one line, exit status 2)
         validate: ``validate(cfg)`` checks this source's config keys (``torchmap.config.require``);
-            called by ``config.validate``, so ``load_config`` refuses a bad value
+            called by ``torchmap.sources.validate`` (the CLI, the pipeline)
         check: ``check(cfg)`` checks what needs the file system (the input exists, opens),
             raising ConfigError; called by the CLI before any work
         description: one line for the docs and error messages
