@@ -1,6 +1,6 @@
 """Ablation of the pieces that find the objects: each piece on and off, on every world.
 
-Runs ``torchmap.fit.run`` (the default command's pipeline) once per (world, variant) and prints
+Runs ``torchmap.pipeline.run.run`` (the default command's pipeline) once per (world, variant) and prints
 precision and recall per class on the "identifiable" cells (free / occupied / low / high
 dynamic), the share of them called dynamic (on the static world: the false alarm rate), the
 identifiable and observed-space accuracy, and the wall time, as a Markdown table (the README's
@@ -26,7 +26,7 @@ from pathlib import Path
 import torch
 
 from torchmap.config import load_config
-from torchmap.fit import run
+from torchmap.pipeline.run import run
 
 WORLDS_DIR = Path(__file__).resolve().parent.parent / "torchmap" / "configs" / "worlds"
 

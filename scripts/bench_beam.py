@@ -16,9 +16,9 @@ import time
 
 import torch
 
-from torchmap.beam import BeamModel, ScanLayout, traverse
-from torchmap.grid import Grid
-from torchmap.loopgrid import loop_log_odds
+from torchmap.sensing.beam import BeamModel, ScanLayout, traverse
+from torchmap.model.grid import Grid
+from torchmap.sensing.step_evidence import loop_log_odds
 
 
 def _best(fn, repeats):

@@ -7,9 +7,9 @@ log's maps per model as figures::
     python scripts/carmen_benchmark.py [--out runs/carmen_benchmark] [--logs LOG ...] [--figure-log fhw]
 
 Per log (``../shared/data/carmen/`` by default): read -> steps (120 s windows where the
-timestamps are usable, else 40 scans per step; :func:`torchmap.carmen.step_indices`) ->
+timestamps are usable, else 40 scans per step; :func:`torchmap.readers.carmen.step_indices`) ->
 per-step evidence -> baselines and HMMs -> scores of the second half of the steps, each step
-predicted from the steps before it only (:mod:`torchmap.heldout`).
+predicted from the steps before it only (:mod:`torchmap.evaluation.heldout`).
 
 Every choice is made on a validation split inside the training steps: the models see steps
 ``0 .. n_fit - 1`` (n_fit = 60 % of the n_train training steps) and are scored on steps
@@ -34,12 +34,12 @@ from pathlib import Path
 
 import torch
 
-from torchmap.baselines import octomap_states, predict_forgetting, predict_fremen, predict_from_states, predict_imac
+from torchmap.evaluation.baselines import octomap_states, predict_forgetting, predict_fremen, predict_from_states, predict_imac
 from torchmap.config import SensorConfig
-from torchmap.carmen import build_window_grids, grid_for_scans, lidar_beam_model, read_carmen, step_indices
-from torchmap.evidence import Evidence
-from torchmap.forecast import chain_forecast, persistence_forecasts
-from torchmap.heldout import (
+from torchmap.readers.carmen import build_window_grids, grid_for_scans, lidar_beam_model, read_carmen, step_indices
+from torchmap.model.evidence import Evidence
+from torchmap.model.forecast import chain_forecast, persistence_forecasts
+from torchmap.evaluation.heldout import (
     ALL_MODELS,
     METRICS,
     block_groups,
@@ -105,8 +105,8 @@ def baseline_predictions(name: str, choice, L: torch.Tensor, states: torch.Tenso
 
 
 def fit_hmm(name: str, ev: Evidence, n_fit: int, grid, emission: str, means, args, max_iter: int | None = None):
-    from torchmap.estimate import fit_map
-    from torchmap.heldout import _default_grf_prior
+    from torchmap.inference.fit import fit_map
+    from torchmap.evaluation.heldout import _default_grf_prior
 
     sub = ev.steps(slice(0, n_fit))
     kw = {"lengthscale": args.lengthscale, "variance": args.variance, "progress": False, "emission": emission}

@@ -22,8 +22,8 @@ from pathlib import Path
 
 import torch
 
-from torchmap.carmen import build_window_grids, grid_for_scans, lidar_beam_model, read_carmen, step_indices
-from torchmap.heldout import MODELS, heldout_evaluation, plot_heldout_logloss
+from torchmap.readers.carmen import build_window_grids, grid_for_scans, lidar_beam_model, read_carmen, step_indices
+from torchmap.evaluation.heldout import MODELS, heldout_evaluation, plot_heldout_logloss
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "carmen"
 LOGS = ("aces-corrected.log.gz", "fhw-corrected.log.gz")

@@ -3,7 +3,7 @@
 The target: ``fit_map`` with its defaults (solver "map", its default iteration cap and
 stopping rule) on 10^6 cells x 100 loops in under 5 minutes and 4 GiB. The prior is the
 matrix-free FFT prior ("fft"); its predictive variance is left out here (``variance_samples=0``)
-and measured by ``python -m torchmap.bench --sections dense_vs_fft``. Peak memory is this
+and measured by ``python benchmarks/bench.py --sections dense_vs_fft``. Peak memory is this
 process's own VmHWM; one torch thread.
 
 Usage: ``python scripts/fit_million.py [side] [--solver map] [--max-iter N] [--dtype float64]
@@ -13,14 +13,18 @@ default 1).
 """
 
 import argparse
+import sys
 import time
+from pathlib import Path
 
 import torch
 
-from torchmap.bench import synthetic_problem
-from torchmap.estimate import fit_map
-from torchmap.fftprior import FFTGRFPrior
-from torchmap.grf import OUKernel
+from torchmap.inference.fit import fit_map
+from torchmap.prior.fft import FFTGRFPrior
+from torchmap.prior.kernel import OUKernel
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+from bench import synthetic_problem  # noqa: E402  (benchmarks/bench.py)
 
 
 def _hwm_gib() -> float:

@@ -34,27 +34,29 @@ A small run of the paper's simulated experiment (Section 6): a 3pi robot drives 
 two IR sensors look at nine objects, some of which appear and disappear between loops. Each
 stage below calls the torchmap module that implements it and draws what it produced:
 
-1. the world and the simulated robot (`torchmap.sim`), split into loops at the mark (`torchmap.loops`);
-2. poses of one loop, predicted from the wheel speeds and smoothed by the loop closure (`torchmap.smoother`, eqs 80-96);
-3. one loop's log-odds grid (`torchmap.loopgrid`, eq 74/97);
-4. the EM fit with the GRF prior (`torchmap.estimate`, eqs 53-62) and its convergence;
-5. emissions and posterior of a few cells (`torchmap.hmm`, eqs 20-31);
+1. the world and the simulated robot (`torchmap.sim`), split into loops at the mark (`torchmap.readers.loops`);
+2. poses of one loop, predicted from the wheel speeds and smoothed by the loop closure (`torchmap.poses.smoother`, eqs 80-96);
+3. one loop's log-odds grid (`torchmap.sensing.step_evidence`, eq 74/97);
+4. the EM fit with the GRF prior (`torchmap.inference.fit`, eqs 53-62) and its convergence;
+5. emissions and posterior of a few cells (`torchmap.model.hmm`, eqs 20-31);
 6. the a11 / a22 maps, the classes against the truth (Table 2) and the expected duration (eq 4).
 
 The config is the packaged `small.toml` with 12 loops and 2 cm cells, so that it runs in well under a minute."""),
     ("code", SETUP + '''
-from torchmap import hmm, plots, sim
-from torchmap.beam import BeamModel, ScanLayout
+from torchmap import sim
 from torchmap.config import default_config_path, load_config
-from torchmap.estimate import fit_map
-from torchmap.evaluate import evaluate_map
-from torchmap.grid import Grid
-from torchmap.irsensor import SharpIR, adc_u16_to_volts
-from torchmap.loopgrid import loop_log_odds, stack_loops
-from torchmap.loops import split_loops
-from torchmap.smoother import predict_loop, smooth_loop
+from torchmap.evaluation.metrics import evaluate_map
+from torchmap.inference.fit import fit_map
+from torchmap.model import hmm
+from torchmap.model.grid import Grid
+from torchmap.pipeline import figures
+from torchmap.poses.smoother import predict_loop, smooth_loop
+from torchmap.readers.loops import split_loops
+from torchmap.sensing.beam import BeamModel, ScanLayout
+from torchmap.sensing.irsensor import SharpIR, adc_u16_to_volts
+from torchmap.sensing.step_evidence import loop_log_odds, stack_loops
 
-# Inline figures; selected after the imports because importing torchmap.plots selects Agg.
+# Inline figures; selected after the imports because importing torchmap.pipeline.figures selects Agg.
 %matplotlib inline
 
 cfg = load_config(default_config_path().parent / "small.toml", ["run.loops=12"])
@@ -67,7 +69,7 @@ truth = run.truth.labels(grid)
 print(f"{len(loops)} loops, {len(run.samples.t)} samples, grid {grid.shape} of {grid.resolution} cm")
 
 fig, ax = plt.subplots(figsize=(7, 5.5))
-plots.plot_world(ax, world, grid=grid, truth_labels=truth.numpy());'''),
+figures.plot_world(ax, world, grid=grid, truth_labels=truth.numpy());'''),
     ("md", """\
 ## Poses of loop 0: prediction, then loop closure
 
@@ -96,8 +98,8 @@ pred_mean, pred_cov = loop_poses(loops[0], smooth=False)
 smooth_mean, smooth_cov = loop_poses(loops[0])
 true_xy = run.truth.poses[loops[0].samples.seq.astype(np.int64), :2]
 fig, axes = plt.subplots(1, 2, figsize=(13, 5))
-plots.plot_pose_prediction(axes[0], pred_mean, pred_cov, mark=p.mark[:2], true_xy=true_xy)
-plots.plot_corrected_poses(axes[1], smooth_mean, smooth_cov, mark=p.mark[:2], true_xy=true_xy,
+figures.plot_pose_prediction(axes[0], pred_mean, pred_cov, mark=p.mark[:2], true_xy=true_xy)
+figures.plot_corrected_poses(axes[1], smooth_mean, smooth_cov, mark=p.mark[:2], true_xy=true_xy,
                            predicted_xy=pred_mean[:, :2])
 err_pred = np.linalg.norm(pred_mean[:, :2].numpy() - true_xy, axis=1).max()
 err_smooth = np.linalg.norm(smooth_mean[:, :2].numpy() - true_xy, axis=1).max()
@@ -145,7 +147,7 @@ dm = fit_map(L, grid, solver="em", lengthscale=q.lengthscale, variance=q.varianc
              mean_a22=q.mean_a22, max_iter=30)
 history = dm.history["em"]["history"]
 fig, ax = plt.subplots(figsize=(7, 4))
-plots.plot_convergence(ax, history, name=dm.history["em"].get("name", "objective"))
+figures.plot_convergence(ax, history, name=dm.history["em"].get("name", "objective"))
 print(f"{dm.meta['iterations']} iterations; objective increased at every step: {bool(np.all(np.diff(history) >= -1e-9 * abs(history[-1])))}")'''),
     ("md", """\
 ## Emissions and posterior of a few cells
@@ -187,15 +189,15 @@ so do not expect the paper's numbers here."""),
     ("code", '''\
 observed = dm.observed.numpy()
 fig, axes = plt.subplots(1, 2, figsize=(13, 4.5))
-plots.plot_probability_map(axes[0], dm.a11.numpy(), grid, hide=~observed, title="a11 (observed space)", label="a11")
-plots.plot_probability_map(axes[1], dm.a22.numpy(), grid, hide=~observed, title="a22 (observed space)", label="a22")
+figures.plot_probability_map(axes[0], dm.a11.numpy(), grid, hide=~observed, title="a11 (observed space)", label="a11")
+figures.plot_probability_map(axes[1], dm.a22.numpy(), grid, hide=~observed, title="a22 (observed space)", label="a22")
 fig, axes = plt.subplots(1, 2, figsize=(13, 4.5))
-plots.plot_class_map(axes[0], dm.classify().numpy(), grid, title="classification", legend=False)
-plots.plot_class_map(axes[1], truth.numpy(), grid, title="truth")
+figures.plot_class_map(axes[0], dm.classify().numpy(), grid, title="classification", legend=False)
+figures.plot_class_map(axes[1], truth.numpy(), grid, title="truth")
 scores = evaluate_map(dm, truth)
 print({block: round(scores[block]["accuracy"], 3) for block in ("observed", "unobserved", "all") if block in scores})
 fig, ax = plt.subplots(figsize=(7, 4.5))
-plots.plot_expected_duration(ax, dm.expected_duration().numpy(), grid, log=True);'''),
+figures.plot_expected_duration(ax, dm.expected_duration().numpy(), grid, log=True);'''),
 ]
 
 PRIOR = [
@@ -209,11 +211,11 @@ columns never. We compare per-cell EM (`solver="independent"`, the closed-form B
 eqs 18-19, what plain HMM grids do) with EM under the GRF prior (`solver="em"`, Section 4.1),
 then look at the prior's two parameters and at the GP prediction variance of unobserved cells."""),
     ("code", SETUP + '''
-from torchmap import plots
-from torchmap.estimate import fit_map
-from torchmap.grid import Grid
+from torchmap.inference.fit import fit_map
+from torchmap.model.grid import Grid
+from torchmap.pipeline import figures
 
-# Inline figures; selected after the imports because importing torchmap.plots selects Agg.
+# Inline figures; selected after the imports because importing torchmap.pipeline.figures selects Agg.
 %matplotlib inline
 
 rng = np.random.default_rng(0)
@@ -250,9 +252,9 @@ independent = fit_map(L, grid, solver="independent")
 with_prior = fit_map(L, grid, solver="em", lengthscale=3.0, variance=25.0, max_iter=40)
 
 fig, axes = plt.subplots(1, 3, figsize=(16, 4))
-plots.plot_probability_map(axes[0], a11, grid, title="true a11", label="a11")
-plots.plot_probability_map(axes[1], independent.a11.numpy(), grid, title="per-cell EM a11", label="a11")
-plots.plot_probability_map(axes[2], with_prior.a11.numpy(), grid, title="GRF EM a11", label="a11")
+figures.plot_probability_map(axes[0], a11, grid, title="true a11", label="a11")
+figures.plot_probability_map(axes[1], independent.a11.numpy(), grid, title="per-cell EM a11", label="a11")
+figures.plot_probability_map(axes[2], with_prior.a11.numpy(), grid, title="GRF EM a11", label="a11")
 
 groups = [(40, "40 loops"), (12, "12 loops"), (4, "4 loops"), (2, "2 loops")]
 rows = []
@@ -285,7 +287,7 @@ fig, axes = plt.subplots(1, len(settings), figsize=(18, 3.8))
 for ax, (lengthscale, variance) in zip(axes, settings):
     dm = fit_map(L, grid, solver="em", lengthscale=lengthscale, variance=variance, max_iter=25)
     err = np.abs(dm.a11.numpy() - a11)[:, n_seen > 0].mean()
-    plots.plot_probability_map(ax, dm.a11.numpy(), grid, label="a11",
+    figures.plot_probability_map(ax, dm.a11.numpy(), grid, label="a11",
                                title=f"l = {lengthscale:g}, var = {variance:g}: err {err:.3f}")'''),
     ("md", """\
 ## Prediction variance against distance to observed space
@@ -318,18 +320,18 @@ LIDAR = [
 
 A CARMEN log (`data/carmen/fhw-corrected.log.gz`, the FHW museum from the Radish data set, 488
 scans of 180 beams with SLAM-corrected poses) through the same estimator: one log-odds grid per
-120 s window (`torchmap.carmen`, the beam model of `torchmap.beam`), the GRF-HMM fit
-(`torchmap.estimate`), and the held-out test of `torchmap.heldout`: every later window is
+120 s window (`torchmap.readers.carmen`, the beam model of `torchmap.sensing.beam`), the GRF-HMM fit
+(`torchmap.inference.fit`), and the held-out test of `torchmap.evaluation.heldout`: every later window is
 predicted from the windows before it only and scored on its own confident cells, against a static
 occupancy grid and the per-cell HMM. Coarse settings (0.5 m cells, every 4th beam, short fits)
 keep it under a minute; `python -m torchmap.fit --config configs/carmen.toml` runs the full one."""),
     ("code", SETUP + '''
 from pathlib import Path
 
-from torchmap import plots
-from torchmap.carmen import build_window_grids, grid_for_scans, lidar_beam_model, read_carmen, window_indices
-from torchmap.estimate import fit_map
-from torchmap.heldout import heldout_evaluation, plot_heldout_logloss
+from torchmap.evaluation.heldout import heldout_evaluation, plot_heldout_logloss
+from torchmap.inference.fit import fit_map
+from torchmap.pipeline import figures
+from torchmap.readers.carmen import build_window_grids, grid_for_scans, lidar_beam_model, read_carmen, window_indices
 
 log = Path("..") / "data" / "carmen" / "fhw-corrected.log.gz"
 scans, counts = read_carmen(log)
@@ -363,9 +365,9 @@ paper's 0.9 / 0.99)."""),
 dm = fit_map(L, grid, solver="map", lengthscale=1.0, variance=25.0, mean_a11=0.5, mean_a22=0.5, max_iter=40)
 observed = dm.observed.numpy()
 fig, axes = plt.subplots(1, 3, figsize=(13, 5))
-plots.plot_probability_map(axes[0], dm.stationary().numpy(), grid, hide=~observed, title="stationary occupancy", label="P(occupied)")
-plots.plot_class_map(axes[1], dm.classify().numpy(), grid, title="classes")
-plots.plot_expected_duration(axes[2], dm.expected_duration().numpy(), grid, log=True)
+figures.plot_probability_map(axes[0], dm.stationary().numpy(), grid, hide=~observed, title="stationary occupancy", label="P(occupied)")
+figures.plot_class_map(axes[1], dm.classify().numpy(), grid, title="classes")
+figures.plot_expected_duration(axes[2], dm.expected_duration().numpy(), grid, log=True)
 print(f"{dm.meta['iterations']} LBFGS iterations; {int(observed.sum())} observed cells")'''),
     ("md", """\
 ## Held-out prediction

@@ -21,8 +21,8 @@ import time
 
 import torch
 
-from torchmap.motion import wrap_angle
-from torchmap.smoother import smooth_loop
+from torchmap.poses.motion import wrap_angle
+from torchmap.poses.smoother import smooth_loop
 
 torch.set_default_dtype(torch.float64)
 

@@ -1,11 +1,11 @@
 """Write a static recorded scene: a ROS 1 bag of a simulated 2-D lidar in a room where nothing moves.
 
-A 12 m x 8 m room with two wall stubs and five boxes (torchmap.lidarsim.static_room); the
+A 12 m x 8 m room with two wall stubs and five boxes (torchmap.sim.lidar.static_room); the
 robot drives an ellipse through it for ``--duration`` seconds (a loop a minute); the laser
 (240 beams over 240 degrees, range_max 5 m, 2 cm range noise, 2 % no-returns and 2 % invalid
 readings on surfaces within range) reports every no-return as its range_max, as many drivers
 do. Writes ``BAG`` (/scan, /odom, /tf, /tf_static; ground-truth poses) and ``BAG_truth.npz``
-beside it (the wall segments, a wall mask at 0.25 m, the true poses: torchmap.lidarsim.write_truth).
+beside it (the wall segments, a wall mask at 0.25 m, the true poses: torchmap.sim.lidar.write_truth).
 
 Usage::
 
@@ -18,7 +18,7 @@ import argparse
 import math
 from pathlib import Path
 
-from torchmap.lidarsim import simulate_lidar, write_ros1_bag, write_truth
+from torchmap.sim.lidar import simulate_lidar, write_ros1_bag, write_truth
 
 
 def truth_path(bag: Path) -> Path:

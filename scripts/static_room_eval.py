@@ -9,7 +9,7 @@ missing), then prints, from the run's map.npz and report.json:
 * the share of wall cells called occupied, for three sets of wall cells: from the evidence
   alone, the cells hit and never passed through (raw counts over all steps) and the cells that
   read occupied in every step that saw them (the step's log-odds > 0); and the observed cells
-  of the truth mask (cells a wall or box segment passes through, torchmap.lidarsim.truth_mask);
+  of the truth mask (cells a wall or box segment passes through, torchmap.sim.lidar.truth_mask);
 * the held-out AUC / log-loss / Brier of every model of the report (the GRF-HMM against the
   static grid, which a static scene favours);
 * the steps "auto" chose and the lidar input lines of report.md.
@@ -35,9 +35,9 @@ sys.path.insert(0, str(ROOT / "scripts"))
 
 from static_room_bag import main as write_bag, truth_path  # noqa: E402
 
-from torchmap.dynmap import CLASS_NAMES, OCCUPIED  # noqa: E402
-from torchmap.grid import Grid  # noqa: E402
-from torchmap.lidarsim import truth_mask  # noqa: E402
+from torchmap.model.dynmap import CLASS_NAMES, OCCUPIED  # noqa: E402
+from torchmap.model.grid import Grid  # noqa: E402
+from torchmap.sim.lidar import truth_mask  # noqa: E402
 
 
 def shares(labels: np.ndarray, mask: np.ndarray) -> dict[str, float]:

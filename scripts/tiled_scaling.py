@@ -1,13 +1,13 @@
 """Untiled against tiled fits as the map grows: wall time, peak memory, speed-up with workers.
 
-For each map size (a synthetic problem of ``torchmap.bench.synthetic_problem``, T loops) the
-script runs, each in a fresh interpreter (so that peak memory is per run: VmHWM, as
-``torchmap.bench`` measures it):
+For each map size (a synthetic problem of ``benchmarks/bench.py``'s ``synthetic_problem``, T
+loops) the script runs, each in a fresh interpreter (so that peak memory is per run: VmHWM, as
+``benchmarks/bench.py`` measures it):
 
 - ``untiled``: ``fit_map`` on the whole map, 1 torch thread (and, with ``--untiled-threads 2``,
   2 threads: what the second core gives without tiles);
 - ``tiled``: ``fit_tiled(client=None)``, the tiles one after the other in that process;
-- ``dask N``: ``fit_tiled`` on ``torchmap.tiles.local_client(N)`` (a ``LocalCluster`` of N
+- ``dask N``: ``fit_tiled`` on ``torchmap.inference.tiles.local_client(N)`` (a ``LocalCluster`` of N
   worker processes, one thread each, started without Dask's ``MALLOC_TRIM_THRESHOLD_``;
   ``--malloc-trim`` keeps it); the time excludes the cluster's start-up (reported apart), and
   the peak memory is the client's and each worker's own VmHWM.
@@ -47,7 +47,7 @@ def _vmhwm_kib() -> int:
 
 def _fft_prior_no_variance(grid, cells, kernel, dtype, device):
     """PRIORS-style builder: the FFT prior without pathwise variance (pickled to the workers)."""
-    from torchmap.fftprior import FFTGRFPrior
+    from torchmap.prior.fft import FFTGRFPrior
 
     return FFTGRFPrior(grid, kernel, 0.0, variance_samples=0, dtype=dtype, device=device)
 
@@ -57,9 +57,10 @@ def _child(a) -> None:
     import torch
 
     torch.set_num_threads(a.threads)
-    from torchmap.bench import synthetic_problem
-    from torchmap.estimate import fit_map
-    from torchmap.tiles import fit_tiled
+    sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "benchmarks"))
+    from bench import synthetic_problem
+    from torchmap.inference.fit import fit_map
+    from torchmap.inference.tiles import fit_tiled
 
     H = int(round(math.sqrt(a.n)))
     W = int(round(a.n / H))
@@ -69,7 +70,7 @@ def _child(a) -> None:
     tile = (math.ceil(H / a.tiles_per_side), math.ceil(W / a.tiles_per_side))
     out = {"H": H, "W": W}
     if a.child == "untiled":
-        from torchmap.grf import OUKernel
+        from torchmap.prior.kernel import OUKernel
 
         p = _fft_prior_no_variance(grid, None, OUKernel(kw["lengthscale"], kw["variance"]), torch.float64, None) if a.prior == "fft" else a.prior
         t0 = time.perf_counter()
@@ -80,7 +81,7 @@ def _child(a) -> None:
         m = fit_tiled(lo, grid, tile_shape=tile, prior=prior, **fit)
         out["fit_s"] = time.perf_counter() - t0
     else:
-        from torchmap.tiles import local_client
+        from torchmap.inference.tiles import local_client
 
         t0 = time.perf_counter()
         client = local_client(a.workers[0], processes=True, threads_per_worker=1)
@@ -90,7 +91,7 @@ def _child(a) -> None:
             from distributed import Client, LocalCluster
 
             client = Client(LocalCluster(n_workers=a.workers[0], threads_per_worker=1, processes=True, dashboard_address=None))
-        client.run(lambda: __import__("torchmap.estimate") and None)  # workers import torch before the clock starts
+        client.run(lambda: __import__("torchmap.inference.fit") and None)  # workers import torch before the clock starts
         out["start_s"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         m = fit_tiled(lo, grid, tile_shape=tile, prior=prior, client=client, **fit)
@@ -151,8 +152,8 @@ def main(argv=None) -> int:
 
     import numpy as np
 
-    from torchmap.grid import Grid
-    from torchmap.tiles import border_distance, plan_tiles
+    from torchmap.model.grid import Grid
+    from torchmap.inference.tiles import border_distance, plan_tiles
 
     common = (["--malloc-trim"] if a.malloc_trim else []) + ["--T", str(a.T), "--max-iter", str(a.max_iter), "--solver", a.solver, "--prior", a.prior,
               "--tiles-per-side", str(a.tiles_per_side), "--seed", str(a.seed)]

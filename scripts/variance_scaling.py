@@ -1,11 +1,11 @@
 """Time and peak memory of the FFT prior's predictive variance (eq 67) as the map grows.
 
 For each size the script builds, in a fresh interpreter (peak memory per run: VmHWM, as
-``torchmap.bench`` measures it), the observed mask that ``torchmap.bench.synthetic_problem``
+``benchmarks/bench.py`` measures it), the observed mask that its ``synthetic_problem``
 would give after T loops (each cell observed at least once with probability
 1 - (1 - coverage)^T, ``bench.coverage_pattern``: dense, sparse and rare bands, an interior hole
 and never-observed right-hand columns) and the ``FFTGRFPrior`` of the grid, then times
-``fftprior.local_posterior_variance`` (the default ``predictive_variance``) and, with
+``prior.variance.local_posterior_variance`` (the default ``predictive_variance``) and, with
 ``--pathwise-up-to N``, the pathwise Monte Carlo estimate (64 samples, as the old default) at the
 sizes up to N, in the same process.
 
@@ -20,14 +20,17 @@ import json
 import math
 import subprocess
 import sys
+from pathlib import Path
 
 _CHILD = r"""
-import json, math, time, torch
+import json, math, sys, time, torch
 torch.set_num_threads({threads})
-from torchmap.bench import coverage_pattern
-from torchmap.fftprior import FFTGRFPrior, local_posterior_variance, sample_posterior_variance
-from torchmap.grf import OUKernel
-from torchmap.grid import Grid
+sys.path.insert(0, {bench_dir!r})
+from bench import coverage_pattern
+from torchmap.prior.fft import FFTGRFPrior
+from torchmap.prior.kernel import OUKernel
+from torchmap.prior.variance import local_posterior_variance, sample_posterior_variance
+from torchmap.model.grid import Grid
 H, W, T = {H}, {W}, {T}
 g = torch.Generator().manual_seed({seed})
 observed = torch.rand(H, W, generator=g, dtype=torch.float64) < 1 - (1 - coverage_pattern(H, W)) ** T
@@ -76,7 +79,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
         H = int(round(math.sqrt(n)))
         W = int(round(n / H))
         code = _CHILD.format(H=H, W=W, T=args.T, seed=args.seed, threads=args.threads, lengthscale=args.lengthscale,
-                             variance=args.variance, pathwise=bool(H * W <= args.pathwise_up_to))
+                             variance=args.variance, pathwise=bool(H * W <= args.pathwise_up_to),
+                             bench_dir=str(Path(__file__).resolve().parents[1] / "benchmarks"))
         proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=args.timeout)
         if proc.returncode != 0:
             row = {"cells": H * W, "error": (proc.stderr.strip().splitlines() or ["failed"])[-1]}

@@ -1,10 +1,16 @@
 """Shared test set-up: float64 by default, explicit seeds printed on failure."""
 
+import sys
 import zlib
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+
+# benchmarks/bench.py (``python benchmarks/bench.py``) is a script, not a package module: its
+# synthetic problems are imported by the tests as ``bench``.
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 
 
 # The tests run many small tensor operations, for which intra-op threads only add

@@ -14,8 +14,8 @@ from dataclasses import dataclass
 
 import torch
 
-from torchmap.bench import coverage_pattern  # noqa: F401  (used below and re-exported)
-from torchmap.grid import Grid
+from bench import coverage_pattern  # noqa: F401  (used below and re-exported)
+from torchmap.model.grid import Grid
 
 
 @dataclass

@@ -1,12 +1,12 @@
-"""Map-based pose refinement (torchmap.align) on a robot driving along a wall of a known map."""
+"""Map-based pose refinement (torchmap.poses.align) on a robot driving along a wall of a known map."""
 
 import math
 
 import pytest
 import torch
 
-from torchmap.align import LoopTrack, align_loops
-from torchmap.grid import Grid
+from torchmap.poses.align import LoopTrack, align_loops
+from torchmap.model.grid import Grid
 
 torch.set_num_threads(1)
 F64 = torch.float64
@@ -132,7 +132,7 @@ def test_the_anchor_keeps_the_mean_over_loops_and_fixes_each_loops_deviation():
 
 
 def test_remove_mean_correction_takes_out_the_common_shift_and_keeps_each_loop_s_own(seed):
-    from torchmap.align import remove_mean_correction
+    from torchmap.poses.align import remove_mean_correction
 
     g = torch.Generator().manual_seed(seed)
     T = 40

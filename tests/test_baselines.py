@@ -1,11 +1,11 @@
-"""Tests for torchmap.baselines: each baseline against a hand-computed case."""
+"""Tests for torchmap.evaluation.baselines: each baseline against a hand-computed case."""
 
 import math
 
 import pytest
 import torch
 
-from torchmap.baselines import (
+from torchmap.evaluation.baselines import (
     OCTOMAP_DEFAULTS,
     clamped_updates,
     forgetting_weights,
@@ -22,8 +22,8 @@ from torchmap.baselines import (
     predict_imac,
     ray_events,
 )
-from torchmap.carmen import LaserScans, build_window_grids, carmen_beam_angles, lidar_beam_model, window_indices
-from torchmap.grid import Grid
+from torchmap.readers.carmen import LaserScans, build_window_grids, carmen_beam_angles, lidar_beam_model, window_indices
+from torchmap.model.grid import Grid
 
 L_HIT, L_MISS = math.log(0.7 / 0.3), math.log(0.4 / 0.6)
 L_MIN, L_MAX = math.log(0.12 / 0.88), math.log(0.97 / 0.03)
@@ -159,7 +159,7 @@ def test_fremen_recovers_a_pure_sinusoid():
     obs = torch.ones(T, 1, dtype=torch.int8)  # all observed
     model = fremen_fit(obs, periods, order=1)  # constant signal: no component
     assert float(model["amp"].abs().max()) == pytest.approx(0.0, abs=1e-12)
-    from torchmap import baselines
+    from torchmap.evaluation import baselines
 
     m = baselines._fremen_fit_values(s.reshape(T, 1), torch.ones(T, 1, dtype=torch.bool), periods, order=1)
     assert float(m["alpha0"]) == pytest.approx(0.5, abs=1e-12)

@@ -1,4 +1,4 @@
-"""Tests of torchmap.beam: traversal against dense sampling and an exact rational reference,
+"""Tests of torchmap.sensing.beam: traversal against dense sampling and an exact rational reference,
 the inverse sensor model's range rules, and the scan geometry against hand-computed poses."""
 
 import math
@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from torchmap.beam import BeamModel, ScanLayout, beam_segments, sensor_poses, traverse
-from torchmap.grid import Grid
+from torchmap.sensing.beam import BeamModel, ScanLayout, beam_segments, sensor_poses, traverse
+from torchmap.model.grid import Grid
 
 
 # --------------------------------------------------------------------------------------
@@ -279,7 +279,7 @@ def test_fan_layout_like_carmen():
 # --------------------------------------------------------------------------------------
 # traverse_entries (entry parameter of every traversal slot)
 # --------------------------------------------------------------------------------------
-from torchmap.beam import traverse_entries, traverse_steps  # noqa: E402
+from torchmap.sensing.beam import traverse_entries, traverse_steps  # noqa: E402
 
 
 def _dense_first_samples(grid, s, e, n):
@@ -381,7 +381,7 @@ def test_traverse_entries_hand_made_exact_cases():
 
 def test_compose_poses_equals_homogeneous_matrix_product():
     """a (+) b against 3 x 3 homogeneous transforms (numpy), for random poses in every quadrant."""
-    from torchmap.beam import compose_poses
+    from torchmap.sensing.beam import compose_poses
 
     rng = np.random.default_rng(5)
     a = rng.uniform([-5, -5, -4], [5, 5, 4], size=(50, 3))

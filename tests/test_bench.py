@@ -1,4 +1,4 @@
-"""Tests of ``python -m torchmap.bench`` at tiny sizes: what each section computes (the same answers
+"""Tests of ``python benchmarks/bench.py`` at tiny sizes: what each section computes (the same answers
 as independent fits, ratios of spans timed on a scripted clock, the JSON schema); no timing thresholds."""
 
 from __future__ import annotations
@@ -8,7 +8,7 @@ import json
 import pytest
 import torch
 
-from torchmap import bench
+import bench
 
 
 def test_synthetic_problem_shapes_and_coverage():
@@ -26,7 +26,7 @@ def test_synthetic_problem_shapes_and_coverage():
 
 
 class SquareClock:
-    """Stands in for ``time`` in torchmap.bench: call n of perf_counter() returns n^2 ms, so each
+    """Stands in for ``time`` in bench.py: call n of perf_counter() returns n^2 ms, so each
     span the bench measures is known from the call count alone and no two spans are equal."""
 
     def __init__(self):
@@ -89,7 +89,7 @@ def test_time_to_reach_uses_the_relative_tolerance():
 
 
 def test_solvers_section_tiny():
-    pytest.importorskip("torchmap.estimate")
+    pytest.importorskip("torchmap.inference.fit")
     r = bench.bench_solvers(6, 8, 8, paper_max_iter=3, seed=0)
     assert r["paper"]["iterations"] >= 1
     for k in ("em_dense", "map_dense", "em_fft"):
@@ -98,8 +98,8 @@ def test_solvers_section_tiny():
 
 
 def test_dense_vs_fft_section_tiny(monkeypatch):
-    pytest.importorskip("torchmap.estimate")
-    from torchmap.estimate import fit_map
+    pytest.importorskip("torchmap.inference.fit")
+    from torchmap.inference.fit import fit_map
 
     # The test's own fits of the section's problem (synthetic_problem at seed + 1), counting the
     # callbacks that timestamp an objective (one perf_counter call each in the bench).
@@ -136,10 +136,10 @@ def test_dense_vs_fft_section_tiny(monkeypatch):
 
 def test_main_writes_json(tmp_path, capsys, monkeypatch):
     """The JSON file: its schema, the sections not asked for, the pipeline section's arithmetic
-    (torchmap.fit.run stubbed: a real fit is tested in test_fit.py; here its report's timings are
+    (torchmap.cli.fit.run stubbed: a real fit is tested in test_fit.py; here its report's timings are
     the stub's) and wall_s from the scripted clock."""
     pytest.importorskip("hmmlearn")
-    import torchmap.fit
+    import torchmap.cli.fit
     from torchmap.config import load_config
 
     seen = {}
@@ -148,7 +148,7 @@ def test_main_writes_json(tmp_path, capsys, monkeypatch):
         seen["cfg"] = cfg
         return {"timings": {"simulate": 1.0, "poses_and_grids": 5.0, "fit": 2.0, "total": 8.0}}
 
-    monkeypatch.setattr(torchmap.fit, "run", fake_run)
+    monkeypatch.setattr(torchmap.cli.fit, "run", fake_run)
     clock = SquareClock()
     monkeypatch.setattr(bench, "time", clock)
     out = tmp_path / "bench.json"
@@ -157,7 +157,7 @@ def test_main_writes_json(tmp_path, capsys, monkeypatch):
     assert loaded == json.loads(json.dumps(results, default=str))  # the file is the returned results
     assert set(loaded) == {"command", "machine", "quick", "estep", "solvers", "dense_vs_fft", "scaling",
                            "pipeline", "wall_s"}
-    assert loaded["command"] == "python -m torchmap.bench --quick --sections estep,pipeline --json " + str(out)
+    assert loaded["command"] == "python benchmarks/bench.py --quick --sections estep,pipeline --json " + str(out)
     assert set(loaded["machine"]) == {"platform", "python", "torch", "threads", "cpus"}
     assert loaded["machine"]["torch"] == torch.__version__ and loaded["quick"] is True
     for name in ("solvers", "dense_vs_fft", "scaling"):
@@ -186,7 +186,7 @@ def test_main_writes_json(tmp_path, capsys, monkeypatch):
 
 def test_scaling_section_runs_its_child_process():
     """bench_scaling's child script end to end at one tiny size (a fresh interpreter)."""
-    pytest.importorskip("torchmap.estimate")
+    pytest.importorskip("torchmap.inference.fit")
     r = bench.bench_scaling([30], 3, max_iter=1, seed=0)
     (row,) = r["rows"]
     assert "error" not in row, row
@@ -202,7 +202,7 @@ def test_scaling_rows_ratios_and_errors(monkeypatch):
     ratios to the smallest successful size, a failed child and a timed-out child as errors."""
     import subprocess
 
-    pytest.importorskip("torchmap.estimate")
+    pytest.importorskip("torchmap.inference.fit")
     outputs = {  # child's H, W (from the code it is given) -> what it prints or does
         (5, 5): {"fit_s": 2.0, "iterations": 3, "converged": False, "timings": {}, "maxrss_kib": 1000},
         (7, 7): "fail",

@@ -21,9 +21,10 @@ import pytest
 import torch
 
 import torchmap
-from torchmap import export, fit
-from torchmap.dynmap import DynamicMap
-from torchmap.grid import Grid
+from torchmap.cli import export, fit
+from torchmap.pipeline import export as ros_export
+from torchmap.model.dynmap import DynamicMap
+from torchmap.model.grid import Grid
 
 import waiting  # tests/waiting.py
 
@@ -45,9 +46,9 @@ def _one_line(capsys, *needles) -> str:
 # --------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def recordings(tmp_path_factory):
-    from torchmap.loops import split_loops
+    from torchmap.readers.loops import split_loops
     from torchmap.sim import World, simulate
-    from torchmap.telemetry import encode_samples
+    from torchmap.readers.telemetry import encode_samples
 
     d = tmp_path_factory.mktemp("recordings")
     (d / "empty.tm1").write_bytes(b"")
@@ -88,9 +89,9 @@ def test_bad_recording_keeps_what_the_out_folder_held(recordings, tmp_path, caps
 
 
 def test_recording_with_other_sensor_count_is_one_line(recordings, tmp_path, capsys):
-    from torchmap.samples import RobotSamples
+    from torchmap.readers.samples import RobotSamples
     from torchmap.sim import World, simulate
-    from torchmap.telemetry import encode_samples
+    from torchmap.readers.telemetry import encode_samples
 
     s = simulate(World.paper(), loops=2, seed=1).samples
     three = RobotSamples(seq=s.seq, t=s.t, wheel_speed=s.wheel_speed, mark=s.mark,
@@ -104,8 +105,8 @@ def test_recording_with_other_sensor_count_is_one_line(recordings, tmp_path, cap
 
 def test_empty_samples_construct():
     # The reader's empty result (it raised "cannot reshape array of size 0" before).
-    from torchmap.samples import RobotSamples
-    from torchmap.telemetry import decode_bytes
+    from torchmap.readers.samples import RobotSamples
+    from torchmap.readers.telemetry import decode_bytes
 
     s, counts = decode_bytes(b"")
     assert len(s) == 0 and s.ir_adc.shape == (0, 2) and counts["samples"] == 0
@@ -213,7 +214,7 @@ def test_sigint_during_a_fit(tmp_path):
                          120.0, "the first fit checkpoint")
         assert proc.poll() is None, proc.communicate()
         proc.send_signal(signal.SIGINT)
-        _, err = proc.communicate(timeout=120)  # a swallowed SIGINT stops at the next iteration (torchmap.interrupt)
+        _, err = proc.communicate(timeout=120)  # a swallowed SIGINT stops at the next iteration (torchmap.pipeline.interrupt)
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -313,14 +314,14 @@ def test_export_failing_midway_leaves_nothing_half_written(run_dir, tmp_path, mo
     (tmp_path / "ros").mkdir()
     old = tmp_path / "ros" / "map_class.pgm"  # an earlier export's file: kept
     old.write_bytes(b"earlier")
-    real = export.atomic_write_text
+    real = ros_export.atomic_write_text
 
     def full_disk_on_second_yaml(path, text, **kw):
         if Path(path).name == "map_duration.yaml":
             raise OSError(28, "No space left on device")
         return real(path, text, **kw)
 
-    monkeypatch.setattr(export, "atomic_write_text", full_disk_on_second_yaml)
+    monkeypatch.setattr(ros_export, "atomic_write_text", full_disk_on_second_yaml)
     assert export.main([str(run_dir), "--ros", str(tmp_path / "ros" / "map"), "--layers", "duration,class"]) == 2
     _one_line(capsys, "No space left on device")
     assert [p.name for p in (tmp_path / "ros").iterdir()] == ["map_class.pgm"] and old.read_bytes() == b"earlier"

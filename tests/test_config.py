@@ -174,8 +174,8 @@ def test_library_and_cli_share_their_defaults():
     import inspect
 
     from torchmap.config import Config
-    from torchmap.estimate import fit_map
-    from torchmap.solvers import map as map_solver
+    from torchmap.inference.fit import fit_map
+    from torchmap.inference.solvers import map as map_solver
 
     cfg = Config()
     sig = inspect.signature(fit_map).parameters
@@ -185,7 +185,7 @@ def test_library_and_cli_share_their_defaults():
     assert sig["init_a"].default == cfg.prior.init_a
     assert map_solver.DEFAULT_MAX_ITER == cfg.fit.map_max_iter and map_solver.DEFAULT_TOL == cfg.fit.map_tol
     assert cfg.fit.map_history_size == 0 and map_solver.auto_history(10**4) == map_solver.DEFAULT_HISTORY and map_solver.DEFAULT_KEEP_CURVATURE == cfg.fit.map_keep_curvature is False
-    # The CLI's "forward" is the forward beam model's sweeps (torchmap.forward_fit) over fit_map:
+    # The CLI's "forward" is the forward beam model's sweeps (torchmap.inference.forward_sweeps) over fit_map:
     # its first beliefs are fit_map's "learned", the per-cell counts, which is what fit_map's
     # "auto" gives evidence with counts (and what a source without rays is fitted with)
     assert sig["emission"].default == "auto" and cfg.emission.model == "forward"

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from torchmap.consistency import (
+from torchmap.poses.consistency import (
     chi2_quantile,
     closure_nis,
     closure_summary,
@@ -129,7 +129,7 @@ def test_smoother_is_honest_on_simulated_loops_with_the_detection_model():
     mean NEES 325.
     """
     import torchmap.sim as sim
-    from torchmap.loops import split_loops
+    from torchmap.readers.loops import split_loops
 
     world = sim.World.from_toml(sim.PAPER_WORLD)
     run = sim.simulate(world, loops=14, seed=5)
@@ -175,8 +175,8 @@ def test_mark_check_sees_an_unsettled_follower_that_the_closure_misses(name, ove
     uses) and that spread covers the truth's."""
     import torchmap.sim as sim
     from torchmap.config import load_config
-    from torchmap.follower import mark_check
-    from torchmap.loops import split_loops
+    from torchmap.poses.follower import mark_check
+    from torchmap.readers.loops import split_loops
     from torchmap.sources.robot import LoopMapper
 
     world = sim.World.from_toml(sim.PAPER_WORLD.parent / f"{name}.toml")

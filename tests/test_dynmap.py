@@ -1,4 +1,4 @@
-"""Tests of torchmap.dynmap: derived maps on hand-computed cases, Table 2 edges, npz round trip."""
+"""Tests of torchmap.model.dynmap: derived maps on hand-computed cases, Table 2 edges, npz round trip."""
 
 import math
 import os
@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from torchmap.dynmap import (
+from torchmap.model.dynmap import (
     FORMAT_VERSION,
     FREE,
     HIGH_DYNAMIC,
@@ -21,7 +21,7 @@ from torchmap.dynmap import (
     classify_probabilities,
     classify_record,
 )
-from torchmap.grid import Grid
+from torchmap.model.grid import Grid
 
 
 def logit(p):
@@ -205,7 +205,7 @@ def test_save_rejects_non_json_meta(tmp_path):
 
 
 def _ou_gp_oracle(train_xy, train_y, test_xy, lengthscale, variance, mean):
-    """Noise-free GP prediction in numpy (eqs 66-67), written independently of torchmap.grf."""
+    """Noise-free GP prediction in numpy (eqs 66-67), written independently of torchmap.prior.kernel."""
     def k(a, b):
         d = np.sqrt(((a[:, None, :] - b[None, :, :]) ** 2).sum(-1))
         return variance * np.exp(-d / lengthscale)
@@ -301,7 +301,7 @@ def test_save_honours_the_umask(tmp_path):
     import os
     import stat
 
-    from torchmap.grid import Grid
+    from torchmap.model.grid import Grid
 
     grid = Grid((0.0, 0.0), 1.0, (2, 3))
     z = torch.zeros(2, 3, dtype=torch.float64)
@@ -368,7 +368,7 @@ def test_box_probabilities_match_the_beta_posteriors(counts):
         "occupied": b11.sf(t.occ_a11_above) * b22.cdf(t.occ_a22_below),
         "low_dynamic": b11.sf(t.ld_above) * b22.sf(t.ld_above),
     }
-    from torchmap.dynmap import _logit_beta_moments
+    from torchmap.model.dynmap import _logit_beta_moments
 
     m11, v11 = _logit_beta_moments(torch.tensor(1 + n_oo), torch.tensor(1 + n_of))
     m22, v22 = _logit_beta_moments(torch.tensor(1 + n_ff), torch.tensor(1 + n_fo))

@@ -29,7 +29,7 @@ import pytest
 import torch
 
 from torchmap.config import load_config
-from torchmap.fit import run
+from torchmap.cli.fit import run
 
 ROOT = Path(__file__).resolve().parent.parent
 FHW = ROOT / "data" / "carmen" / "fhw-corrected.log.gz"

@@ -1,4 +1,4 @@
-"""Tests of the "em" solver's SQUAREM acceleration (torchmap/solvers/em.py, options["accelerate"]).
+"""Tests of the "em" solver's SQUAREM acceleration (torchmap/inference/solvers/em.py, options["accelerate"]).
 
 Oracles: the "map" solver run to tight convergence (the same log posterior F maximised directly
 by LBFGS), the monitor's history (F must never decrease: an ObjectiveDecreaseWarning is an
@@ -13,8 +13,8 @@ import torch
 
 from reference_problems import make_reference_problem
 from test_emission import simulate
-from torchmap.estimate import fit_map
-from torchmap.monitor import ObjectiveDecreaseWarning
+from torchmap.inference.fit import fit_map
+from torchmap.inference.monitor import ObjectiveDecreaseWarning
 
 MEANS = dict(mean_a11=0.5, mean_a22=0.5)
 

@@ -1,4 +1,4 @@
-"""Tests of torchmap.emission and fit_map(emission=...): learned hit rates against data drawn
+"""Tests of torchmap.model.emission and fit_map(emission=...): learned hit rates against data drawn
 from the model (within stated sampling standard errors), the closed-form M-step against a
 numerical maximiser (scipy), the paper's rates, counts_fixed, the solvers' monotone objective,
 EM and MAP at one optimum, resume, and bad input.
@@ -24,12 +24,12 @@ import torch
 from scipy import optimize, stats
 from torch.nn.functional import logsigmoid
 
-from torchmap import hmm
-from torchmap.emission import EMISSIONS, FixedLogOdds, LearnedHitRate, paper_hit_rates
-from torchmap.estimate import fit_map
-from torchmap.evidence import Evidence
-from torchmap.grid import Grid
-from torchmap.monitor import ObjectiveDecreaseWarning
+from torchmap.model import hmm
+from torchmap.model.emission import EMISSIONS, FixedLogOdds, LearnedHitRate, paper_hit_rates
+from torchmap.inference.fit import fit_map
+from torchmap.model.evidence import Evidence
+from torchmap.model.grid import Grid
+from torchmap.inference.monitor import ObjectiveDecreaseWarning
 
 torch.set_num_threads(1)
 

@@ -1,4 +1,4 @@
-"""Tests of torchmap.evidence.Evidence: validation of every documented bad input, a bit-exact
+"""Tests of torchmap.model.evidence.Evidence: validation of every documented bad input, a bit-exact
 save / load round trip, step slicing and stacking, and the seen / observed views."""
 
 import json
@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 import torch
 
-from torchmap.evidence import EVIDENCE_FORMAT, Evidence
-from torchmap.grid import Grid
+from torchmap.model.evidence import EVIDENCE_FORMAT, Evidence
+from torchmap.model.grid import Grid
 
 torch.set_num_threads(1)
 
@@ -75,7 +75,7 @@ def test_refuses_mismatched_shapes_and_wrong_grid():
         Evidence(GRID, L, h[:, :, :3], m[:, :, :3])
     with pytest.raises(ValueError, match=r"log_odds must have shape"):
         Evidence(GRID, L[0])  # (H, W), not (T, H, W)
-    with pytest.raises(ValueError, match="grid must be a torchmap.grid.Grid"):
+    with pytest.raises(ValueError, match="grid must be a torchmap.model.grid.Grid"):
         Evidence({"shape": (3, 4)}, L)
     with pytest.raises(ValueError, match=r"log_odds must have shape \(T, 4, 4\)"):
         Evidence(Grid(origin=(0.0, 0.0), resolution=1.0, shape=(4, 4)), L)

@@ -4,7 +4,7 @@ The loader below follows ROS 1 map_server's ``image_loader.cpp`` (noetic) for on
 channel: occ = (255 - pixel) / 255 with negate 0; trinary: occ > occupied_thresh -> 100,
 occ < free_thresh -> 0, else -1; scale: the same ends, in between ``1 + 98 * ratio`` truncated
 to an integer; raw: the pixel value, stored in an int8 grid (255 -> -1); image row j is grid
-row H - 1 - j. The P5 header and the YAML are parsed by hand (no code from torchmap.export).
+row H - 1 - j. The P5 header and the YAML are parsed by hand (no code from torchmap.pipeline.export).
 """
 
 import json
@@ -14,9 +14,10 @@ import numpy as np
 import pytest
 import torch
 
-from torchmap import export
-from torchmap.dynmap import DynamicMap
-from torchmap.grid import Grid
+from torchmap.cli import export as export_cli
+from torchmap.pipeline import export
+from torchmap.model.dynmap import DynamicMap
+from torchmap.model.grid import Grid
 
 # A non-square grid with a non-zero origin, in centimetres, so a transposition, a missing flip
 # or a missing unit conversion shows.
@@ -218,8 +219,8 @@ def _run_dir(tmp_path, dm, unit="cm"):
 def test_cli_predicted_and_unknown_unobserved(tmp_path, capsys):
     dm = _dynmap(seed=5)
     run = _run_dir(tmp_path, dm, unit="cm")
-    assert export.main([str(run), "--ros", str(tmp_path / "a" / "map"), "--layers", "class"]) == 0
-    assert export.main([str(run), "--ros", str(tmp_path / "b" / "map"), "--predicted-unobserved",
+    assert export_cli.main([str(run), "--ros", str(tmp_path / "a" / "map"), "--layers", "class"]) == 0
+    assert export_cli.main([str(run), "--ros", str(tmp_path / "b" / "map"), "--predicted-unobserved",
                         "--occupied-thresh", "0.7", "--free-thresh", "0.1"]) == 0
     a, meta_a = load_map(tmp_path / "a" / "map.yaml")
     b, meta_b = load_map(tmp_path / "b" / "map.yaml")
@@ -240,9 +241,9 @@ def test_unit_from_meta_and_explicit_unit(tmp_path):
     run = tmp_path / "run"
     run.mkdir()
     dm.save(run / "map.npz")  # no report.json: the unit comes from the map's meta
-    assert export.main([str(run), "--ros", str(tmp_path / "m")]) == 0
+    assert export_cli.main([str(run), "--ros", str(tmp_path / "m")]) == 0
     assert read_yaml(tmp_path / "m.yaml")["resolution"] == pytest.approx(2.5, rel=1e-12)
-    assert export.main([str(run), "--ros", str(tmp_path / "c"), "--unit", "cm"]) == 0
+    assert export_cli.main([str(run), "--ros", str(tmp_path / "c"), "--unit", "cm"]) == 0
     assert read_yaml(tmp_path / "c.yaml")["resolution"] == pytest.approx(0.025, rel=1e-12)
 
 
@@ -264,14 +265,14 @@ def test_bad_arguments(tmp_path, capsys):
         export.export_ros(dm, tmp_path / "m", unit="cm", layers=("duration",), duration_max=1.0)
     assert not (tmp_path / "m.pgm").exists()  # nothing written before the checks
     run = _run_dir(tmp_path, dm)
-    assert export.main([str(run), "--ros", str(tmp_path / "x"), "--free-thresh", "0.3"]) == 2
+    assert export_cli.main([str(run), "--ros", str(tmp_path / "x"), "--free-thresh", "0.3"]) == 2
     assert "free_thresh" in capsys.readouterr().err
-    assert export.main([str(tmp_path / "nowhere"), "--ros", str(tmp_path / "x")]) == 2
+    assert export_cli.main([str(tmp_path / "nowhere"), "--ros", str(tmp_path / "x")]) == 2
 
 
 def test_help_explains_every_option(capsys):
     with pytest.raises(SystemExit):
-        export.main(["--help"])
+        export_cli.main(["--help"])
     text = capsys.readouterr().out
     for option in ("--ros", "--mode", "--occupied-thresh", "--free-thresh", "--layers", "--duration-max",
                    "--unknown-unobserved", "--predicted-unobserved", "--unit"):
@@ -287,7 +288,7 @@ def test_cli_mode_duration_max_and_unknown_unobserved(tmp_path, capsys):
     obs = dm.observed.numpy()
     p = stationary_oracle(dm)
     cli = tmp_path / "cli" / "map"
-    assert export.main([str(run), "--ros", str(cli), "--mode", "raw", "--layers", "duration",
+    assert export_cli.main([str(run), "--ros", str(cli), "--mode", "raw", "--layers", "duration",
                         "--duration-max", "50", "--unknown-unobserved"]) == 0
     names = ["map.pgm", "map.yaml", "map_duration.pgm", "map_duration.yaml"]
     assert capsys.readouterr().out.split() == [str(cli.parent / n) for n in names]
@@ -312,19 +313,19 @@ def test_cli_mode_duration_max_and_unknown_unobserved(tmp_path, capsys):
     for n in names:
         assert (cli.parent / n).read_bytes() == (api.parent / n).read_bytes(), n
     # --unknown-unobserved is the default; --predicted-unobserved is not
-    assert export.main([str(run), "--ros", str(tmp_path / "dflt" / "map"), "--mode", "raw"]) == 0
+    assert export_cli.main([str(run), "--ros", str(tmp_path / "dflt" / "map"), "--mode", "raw"]) == 0
     assert (tmp_path / "dflt" / "map.pgm").read_bytes() == (cli.parent / "map.pgm").read_bytes()
-    assert export.main([str(run), "--ros", str(tmp_path / "pred" / "map"), "--mode", "raw",
+    assert export_cli.main([str(run), "--ros", str(tmp_path / "pred" / "map"), "--mode", "raw",
                         "--predicted-unobserved"]) == 0
     assert (tmp_path / "pred" / "map.pgm").read_bytes() != (cli.parent / "map.pgm").read_bytes()
     # --mode scale from the command line
-    assert export.main([str(run), "--ros", str(tmp_path / "sc" / "map"), "--mode", "scale"]) == 0
+    assert export_cli.main([str(run), "--ros", str(tmp_path / "sc" / "map"), "--mode", "scale"]) == 0
     assert load_map(tmp_path / "sc" / "map.yaml")[1]["mode"] == "scale"
     capsys.readouterr()
     # bad values: a refusal with a reason, not a traceback
-    assert export.main([str(run), "--ros", str(tmp_path / "x"), "--layers", "duration", "--duration-max", "1"]) == 2
+    assert export_cli.main([str(run), "--ros", str(tmp_path / "x"), "--layers", "duration", "--duration-max", "1"]) == 2
     assert "duration_max" in capsys.readouterr().err
     for bad in (["--mode", "binary"], ["--unknown-unobserved", "--predicted-unobserved"]):
         with pytest.raises(SystemExit) as exc:
-            export.main([str(run), "--ros", str(tmp_path / "x"), *bad])
+            export_cli.main([str(run), "--ros", str(tmp_path / "x"), *bad])
         assert exc.value.code == 2, bad

@@ -8,9 +8,9 @@ import pytest
 import torch
 from matplotlib.image import imread
 
-from torchmap.dynmap import DynamicMap
-from torchmap.evaluate import TABLE3_KEYS, confusion
-from torchmap.fit import main
+from torchmap.model.dynmap import DynamicMap
+from torchmap.evaluation.metrics import TABLE3_KEYS, confusion
+from torchmap.cli.fit import main
 
 SMALL = str(Path(__file__).resolve().parent.parent / "torchmap" / "configs" / "small.toml")
 

@@ -14,9 +14,9 @@ import pytest
 import torch
 from matplotlib.image import imread
 
-from torchmap.dynmap import DynamicMap
-from torchmap.fit import main
-from torchmap.heldout import MODELS
+from torchmap.model.dynmap import DynamicMap
+from torchmap.cli.fit import main
+from torchmap.evaluation.heldout import MODELS
 
 CARMEN = str(Path(__file__).resolve().parent.parent / "configs" / "carmen.toml")
 N_BEAMS = 91
@@ -117,8 +117,8 @@ def test_missing_log_is_a_config_error(tmp_path, capsys):
 
 
 def test_predict_bma_against_a_hand_computed_model_average():
-    # (torchmap.heldout.predict_bma; kept here with the CLI that uses it.) One cell, three windows.
-    from torchmap.heldout import predict_bma, predict_static
+    # (torchmap.evaluation.heldout.predict_bma; kept here with the CLI that uses it.) One cell, three windows.
+    from torchmap.evaluation.heldout import predict_bma, predict_static
 
     L = torch.tensor([2.0, -1.0, 0.5], dtype=torch.float64).reshape(3, 1, 1)
     p_model = torch.tensor([0.5, 0.8, 0.3], dtype=torch.float64).reshape(3, 1, 1)

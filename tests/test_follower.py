@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from torchmap.follower import (
+from torchmap.poses.follower import (
     fit_follower,
     follower_windows,
     mark_check,

@@ -1,12 +1,12 @@
-"""Tests for torchmap.forecast: k-step chain forecasts against matrix powers and the filter."""
+"""Tests for torchmap.model.forecast: k-step chain forecasts against matrix powers and the filter."""
 
 import pytest
 import torch
 
-from torchmap.dynmap import DynamicMap
-from torchmap.forecast import chain_forecast, forecast_map, hmm_forecasts, persistence_forecasts
-from torchmap.grid import Grid
-from torchmap.heldout import predict_hmm
+from torchmap.model.dynmap import DynamicMap
+from torchmap.model.forecast import chain_forecast, forecast_map, hmm_forecasts, persistence_forecasts
+from torchmap.model.grid import Grid
+from torchmap.evaluation.heldout import predict_hmm
 
 
 def test_chain_forecast_equals_matrix_power(seed):

@@ -1,4 +1,4 @@
-"""Tests of torchmap.forward_model and torchmap.forward_fit (the forward beam model).
+"""Tests of torchmap.sensing.forward_model and torchmap.inference.forward_sweeps (the forward beam model).
 
 Oracles that share no code with the module: numerical integration of the reading density,
 brute-force enumeration of every joint state of a short ray (the mean-field messages are
@@ -18,14 +18,14 @@ import pytest
 import torch
 from scipy import integrate, stats
 
-from torchmap import hmm
-from torchmap.dynmap import FREE, HIGH_DYNAMIC, LOW_DYNAMIC, OCCUPIED
-from torchmap.estimate import fit_map
-from torchmap.evidence import Evidence
-from torchmap.forward_fit import ForwardSweeps
-from torchmap.forward_model import (ForwardParams, Rays, log_reading_density, ray_messages, trace_rays,
+from torchmap.model import hmm
+from torchmap.model.dynmap import FREE, HIGH_DYNAMIC, LOW_DYNAMIC, OCCUPIED
+from torchmap.inference.fit import fit_map
+from torchmap.model.evidence import Evidence
+from torchmap.inference.forward_sweeps import ForwardSweeps
+from torchmap.sensing.forward_model import (ForwardParams, Rays, log_reading_density, ray_messages, trace_rays,
                                     update_parameters)
-from torchmap.grid import Grid
+from torchmap.model.grid import Grid
 
 MEANS = dict(mean_a11=0.5, mean_a22=0.5)
 

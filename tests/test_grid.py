@@ -1,7 +1,7 @@
 import pytest
 import torch
 
-from torchmap.grid import Grid
+from torchmap.model.grid import Grid
 
 
 def test_centers_flat_order_and_cell_of_roundtrip():

@@ -1,4 +1,4 @@
-"""Tests for torchmap.heldout: the scores, the one-step predictions, the evaluation protocol."""
+"""Tests for torchmap.evaluation.heldout: the scores, the one-step predictions, the evaluation protocol."""
 
 import itertools
 import math
@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from torchmap.heldout import (
+from torchmap.evaluation.heldout import (
     brier_score,
     heldout_evaluation,
     log_loss,
@@ -171,9 +171,9 @@ def _door_world_log_odds():
     door (a wall at x = 4) is closed; odd windows: it is open and the beams reach the end
     wall at x = 8. Three scans per 10 s window, 10 windows.
     """
-    from torchmap.beam import BeamModel
-    from torchmap.carmen import LaserScans, build_window_grids, window_indices
-    from torchmap.grid import Grid
+    from torchmap.sensing.beam import BeamModel
+    from torchmap.readers.carmen import LaserScans, build_window_grids, window_indices
+    from torchmap.model.grid import Grid
 
     angles = torch.linspace(-0.2, 0.2, 9, dtype=torch.float64)
     T, per = 10, 3
@@ -194,7 +194,7 @@ FIT = {"lengthscale": 1.0, "max_iter": 10, "tol": 1e-6}
 
 
 def test_end_to_end_door_world():
-    pytest.importorskip("torchmap.estimate")
+    pytest.importorskip("torchmap.inference.fit")
     L, grid = _door_world_log_odds()
     assert L.shape == (10, 8, 20)
     res = heldout_evaluation(L, grid, n_train=5, threshold=1.0, fit_kwargs=FIT)
@@ -221,7 +221,7 @@ def test_end_to_end_door_world():
 
 
 def test_heldout_bad_arguments():
-    from torchmap.grid import Grid
+    from torchmap.model.grid import Grid
 
     grid = Grid(origin=(0.0, 0.0), resolution=1.0, shape=(2, 2))
     with pytest.raises(ValueError, match="n_train"):
@@ -238,7 +238,7 @@ def test_heldout_bad_arguments():
 def test_bootstrap_matches_the_known_sampling_distribution(seed):
     """Constant predictions q: Brier and log-loss are linear in the label mean, whose
     bootstrap distribution (one group per pair) is Binomial(n, ybar) / n: known SE."""
-    from torchmap.heldout import bootstrap_scores
+    from torchmap.evaluation.heldout import bootstrap_scores
 
     g = torch.Generator().manual_seed(seed)
     n = 400
@@ -270,7 +270,7 @@ def test_bootstrap_matches_the_known_sampling_distribution(seed):
 
 def test_bootstrap_weighted_auc_equals_plain_auc_without_resampling(seed):
     """With every weight 1 the weighted Mann-Whitney of the bootstrap is roc_auc (ties included)."""
-    from torchmap.heldout import _weighted_scores
+    from torchmap.evaluation.heldout import _weighted_scores
 
     g = torch.Generator().manual_seed(seed)
     n = 300
@@ -292,7 +292,7 @@ def test_bootstrap_weighted_auc_equals_plain_auc_without_resampling(seed):
 
 
 def test_bootstrap_winner_needs_the_interval_to_exclude_zero(seed):
-    from torchmap.heldout import bootstrap_scores, bootstrap_winner
+    from torchmap.evaluation.heldout import bootstrap_scores, bootstrap_winner
 
     g = torch.Generator().manual_seed(seed)
     n = 2000
@@ -309,9 +309,9 @@ def test_bootstrap_winner_needs_the_interval_to_exclude_zero(seed):
 
 
 def test_hmm_horizon_predictions_bma_weights_lag_with_k(seed):
-    from torchmap.dynmap import DynamicMap
-    from torchmap.grid import Grid
-    from torchmap.heldout import hmm_horizon_predictions, predict_bma
+    from torchmap.model.dynmap import DynamicMap
+    from torchmap.model.grid import Grid
+    from torchmap.evaluation.heldout import hmm_horizon_predictions, predict_bma
 
     g = torch.Generator().manual_seed(seed)
     T, H, W = 6, 2, 2
@@ -328,9 +328,9 @@ def test_hmm_horizon_predictions_bma_weights_lag_with_k(seed):
 
 
 def test_emission_log_odds_of_learned_hit_rates_by_hand():
-    from torchmap.evidence import Evidence
-    from torchmap.grid import Grid
-    from torchmap.heldout import emission_log_odds
+    from torchmap.model.evidence import Evidence
+    from torchmap.model.grid import Grid
+    from torchmap.evaluation.heldout import emission_log_odds
 
     grid = Grid(origin=(0.0, 0.0), resolution=1.0, shape=(1, 2))
     hits = torch.tensor([[[2.0, 0.0]], [[0.0, 1.0]]], dtype=torch.float64)
@@ -346,7 +346,7 @@ def test_emission_log_odds_of_learned_hit_rates_by_hand():
 
 def test_each_heldout_fit_names_itself_on_its_bar(capsys):
     """The held-out fits' bars say which model they fit, not just "MAP:" like the main fit."""
-    from torchmap.grid import Grid
+    from torchmap.model.grid import Grid
 
     g = torch.Generator().manual_seed(4)
     L = torch.randn(6, 3, 4, generator=g, dtype=torch.float64) * 2.0

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from torchmap.hmm import (
+from torchmap.model.hmm import (
     baum_welch_update,
     forward_backward,
     forward_filter,
@@ -238,7 +238,7 @@ def test_leave_one_out_against_enumeration():
     # p(m_t | every observation but y_t), by summing over all 2^T paths (independent oracle).
     import itertools
 
-    from torchmap.hmm import leave_one_out
+    from torchmap.model.hmm import leave_one_out
 
     gen = torch.Generator().manual_seed(11)
     T, n = 6, 3

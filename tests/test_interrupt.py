@@ -1,11 +1,11 @@
-"""torchmap.interrupt: a SIGINT swallowed by Python still stops the fit at its next callback."""
+"""torchmap.pipeline.interrupt: a SIGINT swallowed by Python still stops the fit at its next callback."""
 
 import os
 import signal
 
 import pytest
 
-from torchmap import interrupt
+from torchmap.pipeline import interrupt
 
 
 def test_a_swallowed_sigint_is_raised_again_by_check():

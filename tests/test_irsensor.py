@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from torchmap.irsensor import SharpIR, adc_u16_to_volts, volts_to_adc_u16
+from torchmap.sensing.irsensor import SharpIR, adc_u16_to_volts, volts_to_adc_u16
 
 
 def test_power_law_roundtrip_and_datasheet_points():

@@ -5,10 +5,10 @@ import json
 import numpy as np
 import pytest
 
-from torchmap.faults import miss_marks
-from torchmap.loops import split_loops
-from torchmap.samples import RobotSamples
-from torchmap.telemetry import decode_bytes, encode_samples, quantize_wheel_speed
+from torchmap.sim.faults import miss_marks
+from torchmap.readers.loops import split_loops
+from torchmap.readers.samples import RobotSamples
+from torchmap.readers.telemetry import decode_bytes, encode_samples, quantize_wheel_speed
 
 L = 100  # steps per loop
 DT_MS = 50

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from torchmap.config import PoseConfig
-from torchmap.markmodel import (
+from torchmap.poses.markmodel import (
     detection_lag_moments,
     detection_speed,
     loop_mark_observations,

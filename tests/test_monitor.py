@@ -1,11 +1,11 @@
-"""Tests of torchmap.monitor.ConvergenceMonitor."""
+"""Tests of torchmap.inference.monitor.ConvergenceMonitor."""
 
 import json
 import warnings
 
 import pytest
 
-from torchmap.monitor import ConvergenceMonitor, ObjectiveDecreaseWarning
+from torchmap.inference.monitor import ConvergenceMonitor, ObjectiveDecreaseWarning
 
 
 def test_converges_on_relative_change():

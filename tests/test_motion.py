@@ -6,7 +6,7 @@ import mpmath
 import pytest
 import torch
 
-from torchmap.motion import diff_drive_step, diff_drive_step_delta, rollout, wrap_angle
+from torchmap.poses.motion import diff_drive_step, diff_drive_step_delta, rollout, wrap_angle
 
 W = 8.2  # paper's wheel base [cm]
 

@@ -1,4 +1,4 @@
-"""The compiled forward-backward (torchmap.native) against the torch recursions and enumeration."""
+"""The compiled forward-backward (torchmap.model.native) against the torch recursions and enumeration."""
 
 import itertools
 import math
@@ -6,7 +6,7 @@ import math
 import pytest
 import torch
 
-from torchmap import hmm, native
+from torchmap.model import hmm, native
 
 pytestmark = pytest.mark.skipif(not native.available(), reason=f"compiled kernel unavailable: {native.status()}")
 
@@ -211,7 +211,7 @@ def test_scaled_torch_fallback_equals_the_kernel(monkeypatch):
 
 
 def test_scale_log_odds_matches_the_pairs_and_the_hit_rate_model():
-    from torchmap.emission import LearnedHitRate
+    from torchmap.model.emission import LearnedHitRate
 
     g = torch.Generator().manual_seed(17)
     L = torch.randn(70, 20, generator=g, dtype=torch.float64) * 4
@@ -231,3 +231,24 @@ def test_scale_log_odds_matches_the_pairs_and_the_hit_rate_model():
     torch.testing.assert_close(model.scaled().ratio, hmm.scale_emission(model.log_emission()).ratio, rtol=1e-12, atol=1e-300)
     with pytest.raises(ValueError, match="NaN"):
         hmm.scale_log_odds(torch.tensor([[0.0, math.nan]]))
+
+
+def test_the_kernel_is_built_from_its_package_file_and_cached_by_its_text(tmp_path, monkeypatch):
+    """forward_backward.c is what gets compiled; the cached library is named by a hash of its
+    text, so a changed source is built anew (and the unchanged one reused)."""
+    from pathlib import Path
+
+    source = native._source()
+    assert source == (Path(native.__file__).parent / native.SOURCE_FILE).read_text(encoding="utf-8")
+    assert "torchmap_fbr_r64_s64" in source and "torchmap_scale_f64" in source
+    changed = source + "\n/* a comment is a change */\n"
+    assert native._library_path(changed) != native._library_path(source)
+    monkeypatch.setenv("TORCHMAP_CACHE", str(tmp_path))
+    monkeypatch.setattr(native, "_state", {})
+    monkeypatch.setattr(native, "_source", lambda: changed)
+    assert native._build() is not None, native._state.get("why")
+    assert [p.name for p in tmp_path.glob("*.so")] == [native._library_path(changed).name]
+    monkeypatch.setattr(native, "_source", lambda: source)
+    assert native._build() is not None
+    assert sorted(p.name for p in tmp_path.glob("*.so")) == sorted(
+        {native._library_path(changed).name, native._library_path(source).name})

@@ -13,10 +13,10 @@ import pytest
 import torch
 
 import torchmap
-from torchmap import plot
-from torchmap.dynmap import DynamicMap
-from torchmap.fit import main as fit_main
-from torchmap.grid import Grid
+from torchmap.cli import plot
+from torchmap.model.dynmap import DynamicMap
+from torchmap.cli.fit import main as fit_main
+from torchmap.model.grid import Grid
 
 SMALL = Path(torchmap.__file__).parent / "configs" / "small.toml"  # from any working directory
 SMALL_FAST = ["--set", "grid.from_world=false", "--set", "grid.resolution=5.0", "--set", "grid.shape=[14, 18]",

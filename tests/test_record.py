@@ -13,9 +13,10 @@ import numpy as np
 import pytest
 import serial
 
-from torchmap.record import RecorderError, main, record
-from torchmap.samples import RobotSamples
-from torchmap.telemetry import encode_samples, quantize_wheel_speed
+from torchmap.cli.record import main
+from torchmap.readers.record import RecorderError, record
+from torchmap.readers.samples import RobotSamples
+from torchmap.readers.telemetry import encode_samples, quantize_wheel_speed
 
 import waiting  # tests/waiting.py
 
@@ -233,7 +234,7 @@ def test_fsync_runs_once_per_flushed_interval_and_at_stop(tmp_path, monkeypatch)
     fsync from it, unlike a SIGKILL test): while data flows an fsync follows every interval of
     fsync_interval (each covering every byte read before it), none while the port is idle, and
     one at stop covers the tail."""
-    import torchmap.record as rec
+    import torchmap.readers.record as rec
 
     step, interval = 0.0625, 0.5  # exact binary fractions: 8 reads per interval
     clock = [0.0]
@@ -302,7 +303,7 @@ def test_short_writes_lose_nothing(tmp_path, monkeypatch):
     write the rest instead of dropping it."""
     import builtins
 
-    import torchmap.record as rec
+    import torchmap.readers.record as rec
 
     real_open = builtins.open
     monkeypatch.setattr(rec, "open", lambda *a, **kw: ShortWriteFile(real_open(*a, **kw)), raising=False)

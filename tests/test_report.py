@@ -8,9 +8,9 @@ import pytest
 import torch
 
 from torchmap.config import config_to_dict, load_config
-from torchmap.evaluate import TABLE3_KEYS, confusion
+from torchmap.evaluation.metrics import TABLE3_KEYS, confusion
 from torchmap.io import atomic_savez, atomic_write_bytes, atomic_write_json, atomic_write_text, save_figure
-from torchmap.report import write_report
+from torchmap.pipeline.report import write_report
 
 
 def _evaluation(seed=0):

@@ -1,9 +1,9 @@
-"""ROS bags in (torchmap.rosbag): bags written here with rosbags itself, read back exactly.
+"""ROS bags in (torchmap.readers.rosbag): bags written here with rosbags itself, read back exactly.
 
 Oracles that do not share the reader's code: poses composed by hand in 2-D (rotations about z
 and translations) for trajectories that linear / slerp interpolation reproduces exactly
 (constant velocity, constant turn rate); beam end points of an upside-down laser computed with
-3-D rotation matrices; and the shipped CARMEN log read by torchmap.carmen, whose evidence
+3-D rotation matrices; and the shipped CARMEN log read by torchmap.readers.carmen, whose evidence
 the same log converted to a bag must reproduce.
 """
 
@@ -23,10 +23,10 @@ from rosbags.rosbag1 import Writer as Writer1  # noqa: E402
 from rosbags.rosbag2 import StoragePlugin, Writer as Writer2  # noqa: E402
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore  # noqa: E402
 
-from torchmap.beam import BeamModel  # noqa: E402
-from torchmap.carmen import build_window_grids, grid_for_scans, lidar_beam_model, read_carmen, window_indices  # noqa: E402
-from torchmap.fit import main  # noqa: E402
-from torchmap.rosbag import RosbagWarning, TransformTree, bag_topics, read_rosbag  # noqa: E402
+from torchmap.sensing.beam import BeamModel  # noqa: E402
+from torchmap.readers.carmen import build_window_grids, grid_for_scans, lidar_beam_model, read_carmen, window_indices  # noqa: E402
+from torchmap.cli.fit import main  # noqa: E402
+from torchmap.readers.rosbag import RosbagWarning, bag_topics, read_rosbag  # noqa: E402
 
 torch.set_num_threads(1)
 ROOT = Path(__file__).resolve().parent.parent
@@ -178,24 +178,6 @@ def test_tf_chain_interpolated_at_scan_stamps(tmp_path, kind):
     assert torch.equal(scans.angles, torch.tensor(want_a, dtype=torch.float64))
     assert scans.meta["range_max"] == [30.0, 30.0] and scans.meta["layouts"][0]["scans"] == 12
     assert scans.meta["mirrored"] is False and scans.meta["max_tilt_deg"] < 1e-6
-
-
-def test_transform_tree_inverse_chain_and_cycles():
-    tree = TransformTree()
-    tree.add("map", "odom", 0, (0, 0, math.sin(0.25), math.cos(0.25)), (1.0, 2.0, 0.0), static=True)
-    tree.add("odom", "a", 0, (0, 0, 0, 1), (1.0, 0.0, 0.0), static=True)
-    tree.add("odom", "b", 0, (0, 0, math.sin(0.5), math.cos(0.5)), (0.0, 1.0, 0.0), static=True)
-    # a in b: siblings under odom, through their common parent.
-    (q, p), ok = tree.lookup("b", "a", np.array([5]))
-    # b = (0, 1, 1 rad) in odom; a = (1, 0, 0): a in b = R(-1) (a - b)
-    d = np.array([1.0, -1.0])
-    want = np.array([math.cos(1) * d[0] + math.sin(1) * d[1], -math.sin(1) * d[0] + math.cos(1) * d[1]])
-    np.testing.assert_allclose(p[0, :2], want, rtol=0, atol=1e-12)
-    assert ok.all() and tree.connected("map", "a") and not tree.connected("map", "nowhere")
-    with pytest.raises(ValueError, match="two parents"):
-        tree.add("map", "a", 0, (0, 0, 0, 1), (0, 0, 0), static=True)
-    with pytest.raises(ValueError, match="no chain"):
-        tree.lookup("map", "nowhere", np.array([0]))
 
 
 @pytest.mark.parametrize("kind", ["ros1", "ros2-mcap"])
@@ -439,7 +421,7 @@ def carmen_to_bag(scans, path: Path, kind: str) -> Path:
 def fhw():
     scans, _ = read_carmen(FHW)
     idx = torch.arange(N_FHW)
-    from torchmap.carmen import LaserScans
+    from torchmap.readers.carmen import LaserScans
 
     return LaserScans(t=scans.t[idx], pose=scans.pose[idx], ranges=scans.ranges[idx], angles=scans.angles,
                       max_reading=scans.max_reading, meta=scans.meta)
@@ -565,7 +547,7 @@ WALL_Y = 2.0  # a wall along y = 2 m; the laser drives along y = 0
 def corridor_bag(tmp_path, *, range_max=4.0, n_beams=37, seconds=60) -> Path:
     """A laser driving along x (0 to 9 m in ``seconds``) beside a wall at y = 2 m, every
     no-return reported as the message's range_max (as many drivers do)."""
-    from torchmap.lidarsim import raycast
+    from torchmap.sim.lidar import raycast
 
     m = Msgs("ros1")
     wall = np.array([[(-20.0, WALL_Y), (30.0, WALL_Y)]])
@@ -584,7 +566,7 @@ def corridor_bag(tmp_path, *, range_max=4.0, n_beams=37, seconds=60) -> Path:
 
 def load_source(tmp_path, bag, *overrides, name="run"):
     from torchmap.config import load_config
-    from torchmap.pipeline import start_run
+    from torchmap.pipeline.run import start_run
     from torchmap.sources import SOURCES
 
     cfg = load_config(ROSBAG_TOML, [f"input.path={json.dumps(str(bag))}", f"run.out={json.dumps(str(tmp_path / name))}",
@@ -623,7 +605,7 @@ def test_range_max_below_max_range_warns_and_makes_no_returns(tmp_path, capsys):
 
 
 def test_three_minute_bag_gets_ten_steps_with_auto(tmp_path, capsys):
-    from torchmap.lidarsim import simulate_lidar, write_ros1_bag
+    from torchmap.sim.lidar import simulate_lidar, write_ros1_bag
 
     sim = simulate_lidar(duration=180.0, scan_rate=2.0, n_beams=60, seed=4)
     bag = write_ros1_bag(sim, tmp_path / "room.bag")

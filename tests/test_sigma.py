@@ -7,7 +7,7 @@ import pytest
 import torch
 from filterpy.kalman import MerweScaledSigmaPoints
 
-from torchmap.sigma import MerweSigmaPoints, check_covariance, residual, unscented_transform, weighted_moments
+from torchmap.poses.sigma import MerweSigmaPoints, check_covariance, residual, unscented_transform, weighted_moments
 
 
 def _random_spd(batch, n, scale=1.0):

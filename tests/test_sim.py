@@ -9,9 +9,9 @@ import pytest
 import torch
 from matplotlib.path import Path as MplPath
 
-from torchmap.grid import Grid
-from torchmap.irsensor import SharpIR, adc_u16_to_volts
-from torchmap.motion import diff_drive_step, rollout
+from torchmap.model.grid import Grid
+from torchmap.sensing.irsensor import SharpIR, adc_u16_to_volts
+from torchmap.poses.motion import diff_drive_step, rollout
 from torchmap.sim import (
     PAPER_WORLD,
     SimParams,
@@ -373,7 +373,7 @@ def test_bad_parameters_are_named():
 
 
 def test_scalar_step_equals_the_motion_model(seed):
-    """The simulator's per-step scalar form against torchmap.motion on random controls."""
+    """The simulator's per-step scalar form against torchmap.poses.motion on random controls."""
     from torchmap.sim.run import _diff_drive_scalar
 
     rng = np.random.default_rng(seed)

@@ -26,12 +26,12 @@ import pytest
 import torch
 
 import torchmap
-from torchmap.loops import split_loops
-from torchmap.motion import rollout
-from torchmap.samples import RobotSamples
+from torchmap.readers.loops import split_loops
+from torchmap.poses.motion import rollout
+from torchmap.readers.samples import RobotSamples
 from torchmap.sim import SimParams, World, simulate
 from torchmap.sim.__main__ import FAULT_KEYS, main as sim_main, parse_faults
-from torchmap.telemetry import (BAD_LINE_KEYS, decode_bytes, encode_samples, quantize_time,
+from torchmap.readers.telemetry import (BAD_LINE_KEYS, decode_bytes, encode_samples, quantize_time,
                                 quantize_wheel_speed, read_recording)
 
 import waiting  # tests/waiting.py
@@ -369,7 +369,7 @@ FIT_SETS = ["--set", "run.loops=2", "--set", "run.threads=1", "--set", "fit.max_
 
 
 def fit(out: Path, *extra: str) -> dict:
-    from torchmap.fit import main as fit_main
+    from torchmap.cli.fit import main as fit_main
 
     assert fit_main(["--config", str(SMALL), "--out", str(out), "--quiet", "--set", "run.figures=false",
                      *FIT_SETS, *extra]) == 0

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from torchmap.motion import rollout, wrap_angle
-from torchmap.smoother import predict_loop, smooth_loop, smooth_loop_full
+from torchmap.poses.motion import rollout, wrap_angle
+from torchmap.poses.smoother import predict_loop, smooth_loop, smooth_loop_full
 
 W = 8.2  # wheel base [cm]
 OFFSET = torch.tensor([-4.75, 0.0, 0.0])

@@ -27,10 +27,10 @@ def test_registry_holds_the_four_sources_and_validate_checks_against_it():
         validate(load_config(None, ['input.source="rosbag"', 'input.path="x.bag"']))
     validate(load_config(None))  # the default, "sim", needs no input.path
     # the pipeline validates before any work
-    from torchmap import pipeline
+    from torchmap.pipeline.run import run
 
     with pytest.raises(ConfigError, match=r"input\.source must be"):
-        pipeline.run(load_config(None, ['input.source="bogus"', 'run.out="/nonexistent/never/written"']))
+        run(load_config(None, ['input.source="bogus"', 'run.out="/nonexistent/never/written"']))
 
 
 def test_registry_and_config_import_no_torch():
@@ -44,8 +44,8 @@ def test_registry_and_config_import_no_torch():
 def _toy_evidence():
     """6 steps on a 4 x 5 grid: a cell hit in every step, one passed in every step, one hit in
     every other step, one seen once; the rest never observed."""
-    from torchmap.evidence import Evidence
-    from torchmap.grid import Grid
+    from torchmap.model.evidence import Evidence
+    from torchmap.model.grid import Grid
 
     grid = Grid(origin=(0.0, 0.0), resolution=1.0, shape=(4, 5))
     T = 6
@@ -61,9 +61,9 @@ def _toy_evidence():
 
 
 def test_a_new_source_is_one_registry_entry(tmp_path, monkeypatch):
-    from torchmap import pipeline
-    from torchmap.dynmap import DynamicMap
-    from torchmap.evaluate import observation_counts
+    from torchmap.pipeline.run import run
+    from torchmap.model.dynmap import DynamicMap
+    from torchmap.evaluation.metrics import observation_counts
 
     evidence = _toy_evidence()
     calls = []
@@ -77,7 +77,7 @@ def test_a_new_source_is_one_registry_entry(tmp_path, monkeypatch):
     out = tmp_path / "toy"
     cfg = load_config(None, ['input.source="toy"', f"run.out={json.dumps(str(out))}", "run.progress=false",
                              "fit.map_max_iter=20"])
-    report = pipeline.run(cfg)
+    report = run(cfg)
     assert calls == ["toy"]
     assert report == json.loads((out / "report.json").read_text())
     assert report["toy_counts"] == {"steps": 6} and report["extra"]["reading_counts"] == {"hits": 1}

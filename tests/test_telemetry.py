@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from torchmap.faults import FaultSpec, inject_faults
-from torchmap.samples import RobotSamples
-from torchmap.telemetry import (BAD_LINE_KEYS, COUNT_KEYS, StreamParser, crc16, decode_bytes,
+from torchmap.sim.faults import FaultSpec, inject_faults
+from torchmap.readers.samples import RobotSamples
+from torchmap.readers.telemetry import (BAD_LINE_KEYS, COUNT_KEYS, StreamParser, crc16, decode_bytes,
                                 encode_header, encode_sample, encode_samples, quantize_time,
                                 quantize_wheel_speed, read_recording, stream_samples)
 
@@ -305,7 +305,7 @@ def test_stream_samples_paces_lines_and_logs_faults():
         sleeps.append(x)
         clock["now"] += x
 
-    import torchmap.telemetry as tel
+    import torchmap.readers.telemetry as tel
     real_monotonic = tel.time.monotonic
     tel.time.monotonic = lambda: clock["now"]
     try:

@@ -1,4 +1,4 @@
-"""Tests of torchmap.tiles (the tiled fit) and Evidence.crop.
+"""Tests of torchmap.inference.tiles (the tiled fit) and Evidence.crop.
 
 The oracle is the untiled ``fit_map`` on the same evidence. Both are run to a tight tolerance
 (solver "map", tol 1e-14) so that the difference is the tiling's, not the optimiser's stopping
@@ -16,11 +16,12 @@ import numpy as np
 import pytest
 import torch
 
-from torchmap.bench import synthetic_problem
-from torchmap.estimate import PRIORS, fit_map
-from torchmap.evidence import Evidence
-from torchmap.grid import Grid
-from torchmap.tiles import OVERLAP_LENGTHSCALES, _fit_tile, border_distance, fit_tiled, local_client, plan_tiles
+from bench import synthetic_problem
+from torchmap.inference.fit import fit_map
+from torchmap.prior import PRIORS
+from torchmap.model.evidence import Evidence
+from torchmap.model.grid import Grid
+from torchmap.inference.tiles import OVERLAP_LENGTHSCALES, _fit_tile, border_distance, fit_tiled, local_client, plan_tiles
 
 torch.set_num_threads(1)
 

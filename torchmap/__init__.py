@@ -14,15 +14,15 @@ __version__ = "0.1.0"
 
 # public name -> module that defines it
 _EXPORTS = {
-    "Grid": "torchmap.grid",
-    "RobotSamples": "torchmap.samples",
-    "forward_backward": "torchmap.hmm",
-    "OUKernel": "torchmap.grf",
-    "fit_map": "torchmap.estimate",
-    "DynamicMap": "torchmap.dynmap",
-    "smooth_loop": "torchmap.smoother",
-    "loop_log_odds": "torchmap.loopgrid",
-    "BeamModel": "torchmap.beam",
+    "Grid": "torchmap.model.grid",
+    "RobotSamples": "torchmap.readers.samples",
+    "forward_backward": "torchmap.model.hmm",
+    "OUKernel": "torchmap.prior.kernel",
+    "fit_map": "torchmap.inference.fit",
+    "DynamicMap": "torchmap.model.dynmap",
+    "smooth_loop": "torchmap.poses.smoother",
+    "loop_log_odds": "torchmap.sensing.step_evidence",
+    "BeamModel": "torchmap.sensing.beam",
     "load_config": "torchmap.config",
 }
 

@@ -86,9 +86,9 @@ class InputConfig:
     source: str = "sim"  # a name in torchmap.sources.SOURCES: "sim" (simulate the experiment), "telemetry" (a recording), "carmen" (a lidar log), "rosbag" (a ROS 1 / ROS 2 bag) (ours)
     path: str = ""  # recording or log file for source != "sim", relative to the config file (ours)
     unit: str = "cm"  # length unit of poses, ranges and the grid; cm for the paper's experiment (paper)
-    # The keys below apply to the lidar sources, "carmen" and "rosbag" (torchmap.carmen).
+    # The keys below apply to the lidar sources, "carmen" and "rosbag" (torchmap.readers.carmen).
     # Length of one time window = one step of every cell's chain [s], or "auto": the longest of
-    # 120, 90, 60, ... s giving at least 10 steps and a held-out split (torchmap.carmen.auto_window);
+    # 120, 90, 60, ... s giving at least 10 steps and a held-out split (torchmap.readers.carmen.auto_window);
     # without usable timestamps, "auto" also shortens the scan-count steps (input.step = "auto").
     window: float | str = 120.0  # (ours)
     keep_empty_windows: bool = True  # an empty window stays a step with no observation (ours; see carmen.window_indices)
@@ -97,7 +97,7 @@ class InputConfig:
     # no-returns, and no-returns are free only out to it. 0 = from the data: a ROS bag's
     # LaserScan range_max, a CARMEN log's pile-up of readings at one top value (carmen.detect_range_max).
     laser_range_max: float = 0.0  # (ours)
-    # How a CARMEN log is cut into steps (torchmap.carmen.step_indices): "time" (windows of
+    # How a CARMEN log is cut into steps (torchmap.readers.carmen.step_indices): "time" (windows of
     # input.window s), "scans" (input.scans_per_step scans each), "passes" (a new step when the
     # robot comes back within input.pass_radius m of a place of the current step after more
     # than input.pass_min_travel m of travel) or "auto" (time when the timestamps are usable,
@@ -106,7 +106,7 @@ class InputConfig:
     scans_per_step: int = 40  # (ours: about 120 s at the timed Radish logs' median of 3 s per scan)
     pass_radius: float = 3.0  # [m] (ours)
     pass_min_travel: float = 20.0  # [m] (ours)
-    # The keys below apply to source = "rosbag" only (torchmap.rosbag; the steps and grids are
+    # The keys below apply to source = "rosbag" only (torchmap.readers.rosbag; the steps and grids are
     # those of a CARMEN log, with the keys above: torchmap.sources.lidar).
     scan_topic: str = "/scan"  # the sensor_msgs/LaserScan topic (ours)
     pose_source: str = "tf"  # "tf" (/tf + /tf_static, map frame -> scan frame) or a nav_msgs/Odometry, PoseStamped or PoseWithCovarianceStamped topic (ours)
@@ -168,7 +168,7 @@ class SensorConfig:
 
 @dataclass
 class EmissionConfig:
-    # The observation model (torchmap.emission) mapped onto fit_map(emission=..., emission_options=...).
+    # The observation model (torchmap.model.emission) mapped onto fit_map(emission=..., emission_options=...).
     # "paper": the fixed log-odds of sensor.p_* (eqs 26-31). "learned" (ours): per-step hit and
     # pass counts with hit rates q_occ, q_free learned in the same objective as the chains.
     # "counts_fixed": the same counts model with the rates held at init_q_*. "forward" (ours, the
@@ -180,13 +180,13 @@ class EmissionConfig:
     prior_occ: tuple[float, float] = (1.0, 1.0)  # Beta (a, b) prior of q_occ; (1, 1) is flat (ours)
     prior_free: tuple[float, float] = (1.0, 1.0)  # Beta (a, b) prior of q_free (ours)
     every: int = 10  # "map" solver: LBFGS iterations between emission updates (ours)
-    # "forward" (ours; torchmap.forward_model): a reading is explained by the cells along its
+    # "forward" (ours; torchmap.sensing.forward_model): a reading is explained by the cells along its
     # ray (first stopping cell, range noise, junk readings), coupled to the chains by mean field.
     forward_sweeps: int = 2  # mean-field sweeps per fit (per alignment round for the robot) (ours)
     forward_damping: float = 0.5  # weight of a sweep's new messages against the previous ones (ours)
     forward_window: int = 5  # most cells around a reading whose joint states are enumerated (ours)
     forward_reach: float = 3.0  # the window holds the cells within this many sigma of the reading (ours)
-    # Where a stopping cell's surface lies (torchmap.forward_model.SURFACES): "entry" (ours) where
+    # Where a stopping cell's surface lies (torchmap.sensing.forward_model.SURFACES): "entry" (ours) where
     # the ray enters it, the entry hit rule's model; "chord" anywhere along the ray's chord.
     forward_surface: str = "entry"
     forward_sigma: float = 0.5  # starting range noise sd, learned  # [cells] (ours)
@@ -197,19 +197,19 @@ class EmissionConfig:
 
 @dataclass
 class AlignConfig:
-    # Map-based refinement of every loop's poses (torchmap.align, ours): after a first fit, each
+    # Map-based refinement of every loop's poses (torchmap.poses.align, ours): after a first fit, each
     # loop's trajectory is re-estimated against the map the other loops predict for it, then
     # the evidence is rebuilt at the refined poses and the map refitted (warm-started), once per
     # entry of range_sd: the spread s of a reading about the surface in that round, coarse to
     # fine, so that a first, smeared map still pulls the loops in ([] = off: the paper's poses).
     range_sd: tuple[float, ...] = (1.5, 0.8, 0.5)  # [unit] (ours: from a loop's smoother spread down to the IR noise)
     outlier: float = 0.01  # likelihood floor of a reading far from any predicted surface (ours)
-    # Keep each step's correction, averaged over loops, within anchor_sd of 0 (torchmap.align).
+    # Keep each step's correction, averaged over loops, within anchor_sd of 0 (torchmap.poses.align).
     # Off (0) by default: on the ell world 0.02 kept the position error from growing over the
     # rounds (0.72 -> 0.68 -> 0.67 -> 0.71 cm, without: 0.72 -> 0.64 -> 0.69 -> 0.80) but did not
     # win on recall (occupied +0.02, low dynamic -0.05, high dynamic -0.02).
     anchor_sd: float = 0.0  # [unit] (ours)
-    # After each round, subtract the loops' mean correction along the loop (torchmap.align.
+    # After each round, subtract the loops' mean correction along the loop (torchmap.poses.align.
     # remove_mean_correction): the trajectories and the map can drift together between the marks
     # (paper world: +0.43 cm by the first box after three rounds without it). "mean" (ours) or "none".
     gauge: str = "mean"
@@ -240,7 +240,7 @@ class PoseConfig:
     # DESIGN.md), "mean" (the mean pose alone) or a sample count. Ours: "mean" - the mixture
     # spreads every hit over the pose spread and lowered free recall on every world (README ablation).
     pose_points: str = "mean"
-    # The mark observation (torchmap.markmodel). "fixed" is the paper: z = pose.mark and
+    # The mark observation (torchmap.poses.markmodel). "fixed" is the paper: z = pose.mark and
     # Q = pose.mark_noise at both loop ends. "detection" (ours) models how the mark is seen:
     # the flag comes at the first sample after the sensors cross the line, so the pose lies
     # past the mark by U[0, v dt] along the heading (v, dt from the loop's commands and
@@ -253,7 +253,7 @@ class PoseConfig:
     # 0.0112 +- 0.0003). With offset_frame = "body" give the sensors' spread instead (~0.066 cm).
     mark_cross_sd: float = 0.034  # cross-track sd at the mark  # [cm] (ours, measured in the simulator)
     mark_heading_sd: float = 0.0113  # heading sd at the mark  # [rad] (ours, measured in the simulator)
-    # Where the follower's state at the mark comes from (detection model; torchmap.follower).
+    # Where the follower's state at the mark comes from (detection model; torchmap.poses.follower).
     # "estimate" (ours): the line follower is fitted to its commands over the last
     # pose.follower_window before every detection (a linear feedback of its cross-track and
     # heading errors), and the mark model takes the detections' mean offset (a follower that
@@ -297,7 +297,7 @@ class PriorConfig:
 
 @dataclass
 class FitConfig:
-    # Mapped onto torchmap.estimate.fit_map(solver, max_iter, tol, options).
+    # Mapped onto torchmap.inference.fit.fit_map(solver, max_iter, tol, options).
     # "map" (ours) maximises the same posterior as "em" (tests show the same optimum) but by
     # LBFGS on all parameters at once, which converges in far fewer passes over the data than
     # EM, whose rate is slow for the nearly uninformed a11 of free cells. "paper" reproduces
@@ -317,7 +317,7 @@ class FitConfig:
 
 @dataclass
 class ClassifyConfig:
-    # Field names are those of torchmap.dynmap.ClassThresholds; all inequalities are strict.
+    # Field names are those of torchmap.model.dynmap.ClassThresholds; all inequalities are strict.
     free_a11_below: float = 0.6  # free: a11 < this and a22 > free_a22_above (paper, Table 2)
     free_a22_above: float = 0.85  # (paper, Table 2)
     occ_a11_above: float = 0.85  # occupied: a11 > this and a22 < occ_a22_below (paper, Table 2)
@@ -325,7 +325,7 @@ class ClassifyConfig:
     ld_above: float = 0.85  # low dynamic: a11 > this and a22 > this (paper, Table 2)
     unknown_low: float = 0.47  # unknown: both in (unknown_low, unknown_high) (paper, Table 2)
     unknown_high: float = 0.53  # (paper, Table 2)
-    # What the boxes are applied to (torchmap.dynmap.classify_record): "record" (ours) the
+    # What the boxes are applied to (torchmap.model.dynmap.classify_record): "record" (ours) the
     # posterior of each cell's own record (a wall never seen free is occupied whatever its
     # a22; a class needs posterior probability >= decide, else unknown), "table2" the point
     # estimates a11, a22 (the paper).
@@ -343,7 +343,7 @@ class EvaluateConfig:
 
 @dataclass
 class HeldoutConfig:
-    # Held-out prediction without ground truth (torchmap.heldout), run for the lidar sources ("carmen", "rosbag").
+    # Held-out prediction without ground truth (torchmap.evaluation.heldout), run for the lidar sources ("carmen", "rosbag").
     enabled: bool = True  # score static / independent / GRF-HMM one-step predictions (ours)
     train_fraction: float = 0.5  # parameters are fitted on the first this fraction of the windows (ours)
     threshold: float = 2.0  # a cell is a confident label of window t where |L_t| > threshold (ours)

@@ -39,8 +39,8 @@ __all__ = ["FAULT_KEYS", "parse_faults", "sim_params_from_config", "simulate_con
 
 _PROG = "torchmap.sim"
 
-#: Keys of ``--faults``: the three byte faults of :class:`torchmap.faults.FaultSpec` and the
-#: missed marks of :func:`torchmap.faults.miss_marks`.
+#: Keys of ``--faults``: the three byte faults of :class:`torchmap.sim.faults.FaultSpec` and the
+#: missed marks of :func:`torchmap.sim.faults.miss_marks`.
 FAULT_KEYS = ("bit_flips", "dropped_bytes", "garbage_bursts", "missed_marks")
 
 _META_BAD = re.compile(r"[^A-Za-z0-9_.:/+\-]")  # characters a TM1 header token may not hold
@@ -233,8 +233,8 @@ def main(argv: list[str] | None = None) -> int:
     import numpy as np
     import serial
 
-    from torchmap.faults import FaultLog, FaultSpec, miss_marks
-    from torchmap.telemetry import stream_samples
+    from torchmap.sim.faults import FaultLog, FaultSpec, miss_marks
+    from torchmap.readers.telemetry import stream_samples
 
     try:
         run = simulate_config(cfg)

@@ -10,7 +10,7 @@ speed limits. With L close to the head offset (4.75 cm) it behaves like a line f
 steers its head onto the line, and it re-aligns with the line after any drift.
 
 IR chain. True distance d -> Sharp GP2Y0A41SK0F voltage V(d) (the calibration of
-``torchmap.irsensor``) -> Gaussian noise -> 12-bit ADC -> ``read_u16``. The noise has two
+``torchmap.sensing.irsensor``) -> Gaussian noise -> 12-bit ADC -> ``read_u16``. The noise has two
 independent parts: a constant electrical part ``noise_volts`` and an optical part whose
 standard deviation is ``noise_rel * d`` in distance, carried to volts through the slope
 ``|dV/dd| = V / (|power| d)``:
@@ -30,7 +30,7 @@ import math
 
 import numpy as np
 
-from torchmap.irsensor import ADC_BITS, ADC_VREF, SharpIR, volts_to_adc_u16
+from torchmap.sensing.irsensor import ADC_BITS, ADC_VREF, SharpIR, volts_to_adc_u16
 from torchmap.sim.track import Track
 
 __all__ = ["PurePursuit", "ir_voltage_std", "ir_adc"]

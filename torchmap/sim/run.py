@@ -8,7 +8,7 @@ Time line of one run, sample k at ``t_k = k dt``:
    rounds them to the wire's resolution (``1 / vscale``: whole mm/s for a cm run) and
    commands those, ``u_k``; they are held until ``t_{k+1}``;
 3. the robot moves: ``P_{k+1} = F(P_k, u_k) + w_k``, F the motion model of eqs 76-78
-   (``torchmap.motion.diff_drive_step``, evaluated in scalar form), ``w_k ~ N(0, R)`` (eq 79);
+   (``torchmap.poses.motion.diff_drive_step``, evaluated in scalar form), ``w_k ~ N(0, R)`` (eq 79);
 4. sample k+1 has the mark flag when the head (``head_offset`` ahead of the centre, where the
    reflectance sensors are) crossed the mark line between ``P_k`` and ``P_{k+1}``.
 
@@ -38,9 +38,9 @@ from dataclasses import asdict, dataclass, fields
 import numpy as np
 import torch
 
-from torchmap.grid import Grid
-from torchmap.irsensor import SharpIR
-from torchmap.samples import RobotSamples
+from torchmap.model.grid import Grid
+from torchmap.sensing.irsensor import SharpIR
+from torchmap.readers.samples import RobotSamples
 from torchmap.sim.robot import PurePursuit, ir_adc
 from torchmap.sim.world import World
 
@@ -126,7 +126,7 @@ class SimParams:
 
 
 def _quantize_speed(v: float, vscale: int) -> float:
-    """Scalar :func:`torchmap.telemetry.quantize_wheel_speed`: ``round_half_even(v * vscale) / vscale``.
+    """Scalar :func:`torchmap.readers.telemetry.quantize_wheel_speed`: ``round_half_even(v * vscale) / vscale``.
 
     Python's ``round`` rounds half to even like ``numpy.round``, and an integer divided by
     ``vscale`` is one correctly rounded division either way, so both give the same float
@@ -194,11 +194,11 @@ class SimRun:
 
 def _diff_drive_scalar(x: float, y: float, phi: float, vl: float, vr: float, dt: float,
                        wheel_base: float) -> tuple[float, float, float]:
-    """Scalar form of :func:`torchmap.motion.diff_drive_step` (eqs 76-78, division-free).
+    """Scalar form of :func:`torchmap.poses.motion.diff_drive_step` (eqs 76-78, division-free).
 
     Same formula, in Python floats: one torch call per step costs ~60 us, which is most of a
     100-loop run. ``tests/test_sim.py`` checks that the true poses replay exactly through
-    ``torchmap.motion`` and that their one-step residuals against it have covariance R.
+    ``torchmap.poses.motion`` and that their one-step residuals against it have covariance R.
     """
     dphi = (vr - vl) * dt / wheel_base
     half = 0.5 * dphi

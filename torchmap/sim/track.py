@@ -11,7 +11,7 @@ the track there; the paper's mark is at (45, 25) where the robot drives towards 
 -pi). The track must be straight for a while before the mark (the paper: "the part of the
 track in front of the mark is straight"): the line follower arrives aligned after a long
 straight, and on a short one its commands there tell how far it still is from the line
-(torchmap.follower).
+(torchmap.poses.follower).
 """
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ class Track:
         mark_half_width: half the length of the mark line across the track  # [unit]
         min_straight_before_mark: required straight length before the mark: the line
             follower's commands over its last ``pose.follower_window`` are fitted to find its
-            state at the mark (torchmap.follower), which a corner would spoil  # [unit]
+            state at the mark (torchmap.poses.follower), which a corner would spoil  # [unit]
         spacing: target arc-length spacing of the dense polyline  # [unit]
 
     Attributes:

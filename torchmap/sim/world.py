@@ -9,7 +9,7 @@ An object is a polygon or a circle with an integer id, a switching period ``p`` 
 so an object with p = 1 changes at every loop, p = 2 every second loop, and so on (paper
 Section 6.2). Its truth class follows the paper's assignment (DESIGN.md): static -> occupied,
 switching every p <= ``high_dynamic_max_period`` loops (10 in the paper: 1, 2, 5, 10) -> high
-dynamic, slower (20, 50) -> low dynamic. Label codes are those of ``evaluate``: 0 free,
+dynamic, slower (20, 50) -> low dynamic. Label codes are those of ``evaluation.metrics``: 0 free,
 1 occupied, 2 low dynamic, 3 high dynamic.
 
 Worlds are data: ``World.from_toml(path)`` reads a file such as
@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from torchmap.grid import Grid
+from torchmap.model.grid import Grid
 from torchmap.sim.geometry import (
     points_in_circles,
     points_in_polygons,

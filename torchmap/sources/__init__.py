@@ -2,7 +2,7 @@
 
 A source turns one kind of input into a :class:`~torchmap.sources.base.SourceRun` (per-step
 evidence on a grid, its report entries, optional truth, poses and refinement), which
-:mod:`torchmap.pipeline` fits, evaluates and writes the same way for every source.
+:mod:`torchmap.pipeline.run` fits, evaluates and writes the same way for every source.
 
 - ``"sim"`` (:mod:`.sim`) and ``"telemetry"`` (:mod:`.telemetry`): a robot's samples, cut into
   loops at the marks and mapped loop by loop (:mod:`.robot`; the alignment rounds of

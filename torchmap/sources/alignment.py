@@ -1,4 +1,4 @@
-"""Map-based pose alignment rounds: the robot sources' refinement of the fit (torchmap.align).
+"""Map-based pose alignment rounds: the robot sources' refinement of the fit (torchmap.poses.align).
 
 Fit, align every loop's poses to the map the other loops predict, rebuild the evidence at the
 aligned poses and refit (warm-started), once per entry of ``align.range_sd``. The pipeline
@@ -56,10 +56,10 @@ class AlignRounds:
             Refined(evidence at the last round's poses, the final map, whether the final fit
             resumed, one stats dict per round)
         """
-        from torchmap.align import align_loops, remove_mean_correction
-        from torchmap.evidence import Evidence
-        from torchmap.forward_fit import ForwardSweeps
-        from torchmap.posterior import step_posteriors
+        from torchmap.poses.align import align_loops, remove_mean_correction
+        from torchmap.model.evidence import Evidence
+        from torchmap.inference.forward_sweeps import ForwardSweeps
+        from torchmap.model.posterior import step_posteriors
 
         cfg, ckpt, fingerprint, lap = ctx.cfg, ctx.ckpt, ctx.fingerprint, ctx.lap
         mapper, loops, truth_poses = self.mapper, self.loops, self.truth_poses

@@ -6,7 +6,7 @@ A source (the simulator, a telemetry recording, a CARMEN log, a ROS bag, ...) is
 resume, the stage clock) and returns one :class:`SourceRun`: the per-step :class:`Evidence`
 on its grid, the source's own report entries, and what only some sources have (the truth of
 a simulated run, one loop's poses for Figures 10-11, a refinement of the fit). Everything
-after that is :mod:`torchmap.pipeline`'s, the same for every source.
+after that is :mod:`torchmap.pipeline.run`'s, the same for every source.
 
 This module imports no torch (the registry is read by ``torchmap.sources.validate``).
 """
@@ -24,9 +24,9 @@ if TYPE_CHECKING:
     import torch
 
     from torchmap.config import Config
-    from torchmap.dynmap import DynamicMap
-    from torchmap.evidence import Evidence
-    from torchmap.grid import Grid
+    from torchmap.model.dynmap import DynamicMap
+    from torchmap.model.evidence import Evidence
+    from torchmap.model.grid import Grid
 
 __all__ = ["InputError", "RunContext", "Truth", "LoopPoses", "Refined", "Refinement", "SourceRun", "Source",
            "check_input_file", "progress"]
@@ -125,7 +125,7 @@ class Refinement(Protocol):
 
 @dataclass
 class SourceRun:
-    """What every source produces; :func:`torchmap.pipeline.run_source` takes it from here.
+    """What every source produces; :func:`torchmap.pipeline.run.run_source` takes it from here.
 
     Attributes:
         evidence: per-step hits, passes and log-odds (T, H, W) on the source's grid
@@ -141,12 +141,12 @@ class SourceRun:
         arrays: further map.npz arrays ("observations" of a lidar run)
         paper: the paper's experiment: Table 1's free points, their per-cell traces and the
             paper's figures only; False adds the stationary occupancy figure instead
-        heldout: score held-out one-step predictions (torchmap.heldout) when
+        heldout: score held-out one-step predictions (torchmap.evaluation.heldout) when
             ``heldout.enabled`` (a source without truth)
         map_variance: the outputs need the map's predictive variance; False lets an FFT prior
             skip its pathwise variance (lidar-sized maps: several times the fit; the variance
             layer of covered unobserved cells is then NaN)
-        rays: the readings as rays (torchmap.forward_model.Rays) for ``emission.model =
+        rays: the readings as rays (torchmap.sensing.forward_model.Rays) for ``emission.model =
             "forward"`` when the single fit runs (a refinement builds its own), or None
     """
 

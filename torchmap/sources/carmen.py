@@ -1,4 +1,4 @@
-"""A CARMEN log as a source: FLASER lines with corrected poses (torchmap.carmen), windowed in time."""
+"""A CARMEN log as a source: FLASER lines with corrected poses (torchmap.readers.carmen), windowed in time."""
 
 from __future__ import annotations
 
@@ -18,11 +18,11 @@ def _check(cfg: Config) -> None:
 
 
 def _load(ctx: RunContext) -> SourceRun:
-    from torchmap.carmen import read_carmen
+    from torchmap.readers.carmen import read_carmen
     from torchmap.sources.lidar import scans_run
 
     return scans_run(ctx, lambda: read_carmen(ctx.cfg.input.path))
 
 
 SOURCE = Source("carmen", load=_load, validate=_validate, check=_check,
-                description="a CARMEN 2-D lidar log (torchmap.carmen)")
+                description="a CARMEN 2-D lidar log (torchmap.readers.carmen)")

@@ -1,11 +1,11 @@
 """Laser scans -> steps -> per-step evidence: the half the lidar sources share.
 
-A lidar source (CARMEN logs, ROS bags) reads its input into ``torchmap.carmen.LaserScans``
+A lidar source (CARMEN logs, ROS bags) reads its input into ``torchmap.readers.carmen.LaserScans``
 (poses, ranges, beam angles) and reader counts; :func:`scans_run` puts a grid around the
 scans (``grid.resolution``, ``grid.margin``), applies the laser's own range_max
 (:func:`laser_range`), cuts the scans into steps (``input.step``, ``input.window``: time
-windows, scan counts or passes, torchmap.carmen.step_indices) and builds one step of evidence
-per window (torchmap.carmen.build_window_grids). What was read, used and left out, by which
+windows, scan counts or passes, torchmap.readers.carmen.step_indices) and builds one step of evidence
+per window (torchmap.readers.carmen.build_window_grids). What was read, used and left out, by which
 rule, goes to report.json "lidar_input" (:func:`input_summary`; report.md "Lidar input").
 A lidar run has no truth: the pipeline scores held-out one-step predictions instead
 (``SourceRun.heldout``), and draws the stationary map. Stages: "read_carmen" (reading and the
@@ -32,15 +32,15 @@ def laser_range(cfg: Config, scans) -> dict:
 
     From ``input.laser_range_max`` when > 0, else a ROS bag's LaserScan ``range_max`` (each
     scan's own, ``scans.meta["scan_range_max"]``; the smallest is reported), else the readings'
-    pile-up (:func:`torchmap.carmen.detect_range_max`, CARMEN logs). Readings at or beyond
-    ``threshold`` = range_max - :func:`torchmap.carmen.range_max_tolerance` are no-returns
+    pile-up (:func:`torchmap.readers.carmen.detect_range_max`, CARMEN logs). Readings at or beyond
+    ``threshold`` = range_max - :func:`torchmap.readers.carmen.range_max_tolerance` are no-returns
     (:func:`apply_laser_range`). The modelling range is ``sensor.max_range``, cut to
     ``threshold`` where it reaches beyond: the laser says nothing about space past its
     range_max, so a no-return is free only up to there.
 
     Args:
         cfg: the run's config (``input.laser_range_max``, ``sensor.max_range``, ``sensor.min_range``)
-        scans: torchmap.carmen.LaserScans
+        scans: torchmap.readers.carmen.LaserScans
     Returns:
         dict: ``value`` (the laser's range_max [m], None when unknown), ``source``
         ("input.laser_range_max", "LaserScan range_max", "detected", or None), ``tolerance``,
@@ -51,7 +51,7 @@ def laser_range(cfg: Config, scans) -> dict:
     Raises:
         InputError: a range_max at or below ``sensor.min_range`` (nothing left to map).
     """
-    from torchmap.carmen import detect_range_max, range_max_tolerance
+    from torchmap.readers.carmen import detect_range_max, range_max_tolerance
 
     e = cfg.sensor
     value, source, detection = None, None, None
@@ -92,7 +92,7 @@ def apply_laser_range(scans, info: dict, beam_step: int = 1):
     """Readings at or beyond the laser's range_max made no-returns (+inf).
 
     Args:
-        scans: torchmap.carmen.LaserScans, ranges (N, B) [m]
+        scans: torchmap.readers.carmen.LaserScans, ranges (N, B) [m]
         info: :func:`laser_range`'s dict
         beam_step: the beams the run uses, for the counts
     Returns:
@@ -100,7 +100,7 @@ def apply_laser_range(scans, info: dict, beam_step: int = 1):
         or beyond the threshold, "hits_removed": those of them below sensor.max_range, which
         the beam model would have taken as hits})
     """
-    from torchmap.carmen import RANGE_MAX_ATOL, RANGE_MAX_RTOL
+    from torchmap.readers.carmen import RANGE_MAX_ATOL, RANGE_MAX_RTOL
 
     if info["threshold"] is None:
         return scans, {"no_return": 0, "hits_removed": 0}
@@ -126,7 +126,7 @@ def window_evidence(cfg: Config, scans, grid, *, max_range: float | None = None)
     Args:
         cfg: the run's config ([input] steps, [sensor] beam model, ``sensor.hit_rule``,
             ``heldout.train_fraction`` for ``input.window = "auto"``)
-        scans: torchmap.carmen.LaserScans
+        scans: torchmap.readers.carmen.LaserScans
         grid: the Grid around the scans
         max_range: the modelling range [m]; None = ``sensor.max_range``
     Returns:
@@ -136,7 +136,7 @@ def window_evidence(cfg: Config, scans, grid, *, max_range: float | None = None)
     Raises:
         InputError: timestamps unusable for ``input.step = "time"``, or fewer than 2 steps.
     """
-    from torchmap.carmen import build_window_grids, lidar_beam_model, min_steps_for, step_indices
+    from torchmap.readers.carmen import build_window_grids, lidar_beam_model, min_steps_for, step_indices
 
     e = cfg.sensor
     model = lidar_beam_model(p_occ_hit=e.p_occ_hit, p_free_hit=e.p_free_hit, p_occ_pass=e.p_occ_pass,
@@ -171,7 +171,7 @@ def window_evidence(cfg: Config, scans, grid, *, max_range: float | None = None)
             readings[key] = readings.get(key, 0) + v
         n_scans += st["n_scans"]
         n_beams = st["n_beams"]
-    from torchmap.evidence import Evidence
+    from torchmap.model.evidence import Evidence
 
     meta = {"source": "carmen", "unit": cfg.input.unit, "step": step_info["description"],
             "step_kind": step_info["kind"], "step_message": step_info["message"],
@@ -181,8 +181,8 @@ def window_evidence(cfg: Config, scans, grid, *, max_range: float | None = None)
                       "hits": hits.sum(dim=0), "passes": passes.sum(dim=0), "step_info": step_info}
 
 
-# Reader counts of scans left out, by reader: CARMEN (torchmap.carmen.MALFORMED_KINDS) and ROS
-# bags (torchmap.rosbag.SKIP_KINDS), and what each kind means in the report.
+# Reader counts of scans left out, by reader: CARMEN (torchmap.readers.carmen.MALFORMED_KINDS) and ROS
+# bags (torchmap.readers.rosbag.SKIP_KINDS), and what each kind means in the report.
 _DROPPED = {
     "wrong_count": "FLASER line with a wrong token count",
     "non_numeric": "FLASER field not a number",
@@ -307,7 +307,7 @@ def scans_run(ctx: RunContext, read: Callable[[], tuple]) -> SourceRun:
     Raises:
         InputError: unreadable input, no usable scan, unusable steps.
     """
-    from torchmap.carmen import grid_for_scans
+    from torchmap.readers.carmen import grid_for_scans
 
     cfg = ctx.cfg
     try:

@@ -1,9 +1,9 @@
 """A robot's loops -> poses -> per-loop evidence: the half the sim and telemetry sources share.
 
-The robot (simulated or recorded) sends samples (torchmap.samples); :func:`split_loops` cuts
+The robot (simulated or recorded) sends samples (torchmap.readers.samples); :func:`split_loops` cuts
 them at the marks into loops, and :class:`LoopMapper` turns each loop into poses (the unscented
-loop-closure smoother, torchmap.smoother, with the mark observations of torchmap.markmodel) and
-those into one step of evidence (torchmap.loopgrid). :func:`loops_run` assembles the
+loop-closure smoother, torchmap.poses.smoother, with the mark observations of torchmap.poses.markmodel) and
+those into one step of evidence (torchmap.sensing.step_evidence). :func:`loops_run` assembles the
 :class:`~torchmap.sources.base.SourceRun`: the per-loop evidence (checkpointed every few loops
 for ``--resume``), loop 0's poses for Figures 10-11, the map-based pose alignment as the fit's
 refinement (torchmap.sources.alignment) and the pose-consistency diagnostic.
@@ -67,7 +67,7 @@ def mark_geometry(cfg: Config, world=None) -> tuple[tuple[float, float, float], 
 
 def grid_for(cfg: Config, world=None):
     """The run's Grid: the world's own (``grid.from_world``, a simulated run) or the [grid] section's."""
-    from torchmap.grid import Grid
+    from torchmap.model.grid import Grid
 
     if cfg.grid.from_world and world is not None and world.grid is not None:
         return world.grid
@@ -81,8 +81,8 @@ class LoopMapper:
     truth_poses = None  # (N, 3) the simulator's true poses when mapping with pose.oracle_poses
 
     def __init__(self, cfg: Config, grid, world=None):
-        from torchmap.beam import BeamModel, ScanLayout
-        from torchmap.irsensor import SharpIR
+        from torchmap.sensing.beam import BeamModel, ScanLayout
+        from torchmap.sensing.irsensor import SharpIR
 
         e, p = cfg.sensor, cfg.pose
         self.cfg, self.grid = cfg, grid
@@ -101,14 +101,14 @@ class LoopMapper:
 
     def ranges(self, loop) -> torch.Tensor:
         """(K+1, S) distances [cm] from the loop's raw read_u16 values through the calibration."""
-        from torchmap.irsensor import adc_u16_to_volts
+        from torchmap.sensing.irsensor import adc_u16_to_volts
 
         volts = adc_u16_to_volts(loop.readings, vref=self.cfg.sensor.adc_vref, bits=self.cfg.sensor.adc_bits)
         with np.errstate(divide="ignore"):
             return torch.as_tensor(self.sharp.distance(volts), dtype=torch.float64)
 
     def prepare(self, loops) -> None:
-        """Fit the line follower to the commands before every detection (torchmap.follower).
+        """Fit the line follower to the commands before every detection (torchmap.poses.follower).
 
         Call once with all loops before any pose is computed. With ``pose.mark_spread =
         "estimate"`` (detection model) the mark observations then take the detections' mean
@@ -118,7 +118,7 @@ class LoopMapper:
         cannot be made (fewer than 10 loops, loops shorter than three steps, degenerate
         commands) leaves the fixed values, and says why in :attr:`follower_report`.
         """
-        from torchmap.follower import (fit_follower, follower_windows, mark_population, quantisation_variance,
+        from torchmap.poses.follower import (fit_follower, follower_windows, mark_population, quantisation_variance,
                                        track_step_noise, window_steps)
 
         p = self.cfg.pose
@@ -184,8 +184,8 @@ class LoopMapper:
         return states.get(int(seq), states.get(None))
 
     def observations(self, loop):
-        """The loop's two mark observations under ``pose.mark_model`` (torchmap.markmodel)."""
-        from torchmap.markmodel import loop_mark_observations
+        """The loop's two mark observations under ``pose.mark_model`` (torchmap.poses.markmodel)."""
+        from torchmap.poses.markmodel import loop_mark_observations
 
         p = self.cfg.pose
         return loop_mark_observations(self.mark, loop.controls, loop.dt, model=p.mark_model,
@@ -197,7 +197,7 @@ class LoopMapper:
 
     def poses(self, loop, smooth: bool = True, full: bool = False):
         """(mean (K+1, 3), cov (K+1, 3, 3)) of the loop; ``full``: the SmoothedLoop and the end observation."""
-        from torchmap.smoother import predict_loop, smooth_loop_full
+        from torchmap.poses.smoother import predict_loop, smooth_loop_full
 
         u = torch.as_tensor(loop.controls, dtype=torch.float64)
         dt = torch.as_tensor(loop.dt, dtype=torch.float64)
@@ -215,7 +215,7 @@ class LoopMapper:
         return predict_loop(u, dt, obs.z_start, **kw)
 
     def consistency(self, loops, truth_poses=None) -> dict:
-        """Is the pose covariance honest? (torchmap.consistency; JSON-ready)
+        """Is the pose covariance honest? (torchmap.poses.consistency; JSON-ready)
 
         Args:
             loops: the loops to smooth again (about 0.1 s each)
@@ -228,8 +228,8 @@ class LoopMapper:
             was not) plus, with the truth, ``"pooled"`` (NEES, ellipse coverage, median
             position error over every step) and ``"per_loop"`` lists.
         """
-        from torchmap.consistency import closure_nis, closure_summary, loop_consistency, pooled_consistency
-        from torchmap.motion import wrap_angle
+        from torchmap.poses.consistency import closure_nis, closure_summary, loop_consistency, pooled_consistency
+        from torchmap.poses.motion import wrap_angle
 
         if "mark_states" not in self.__dict__:
             self.prepare(loops)
@@ -252,14 +252,14 @@ class LoopMapper:
         return out
 
     def mark_report(self) -> dict:
-        """The follower fit and the mark check (torchmap.follower.mark_check; no truth needed).
+        """The follower fit and the mark check (torchmap.poses.follower.mark_check; no truth needed).
 
         Returns:
             ``{"follower": fit, population and the estimate, "mark_check": the mark model's
             NEES at the end detections the follower was fitted to, with the truth replaced by
             the commands' posterior}``; without a fit only ``"follower"`` with the reason.
         """
-        from torchmap.follower import mark_check
+        from torchmap.poses.follower import mark_check
 
         report = dict(self.__dict__.get("follower_report") or {"note": "LoopMapper.prepare was not run"})
         states = self.__dict__.get("follower_states")
@@ -281,9 +281,9 @@ class LoopMapper:
         return {"follower": report, "mark_check": check}
 
     def track(self, loop, init: torch.Tensor):
-        """The loop as torchmap.align needs it, starting from the trajectory ``init`` (K+1, 3),
+        """The loop as torchmap.poses.align needs it, starting from the trajectory ``init`` (K+1, 3),
         anchored (over all loops) at its smoothed trajectory."""
-        from torchmap.align import LoopTrack
+        from torchmap.poses.align import LoopTrack
 
         obs = self.observations(loop)
         ranges = self.ranges(loop)
@@ -317,7 +317,7 @@ class LoopMapper:
     def evidence(self, loop, seed: int, poses: torch.Tensor | None = None):
         """The loop's LoopEvidence (hits, passes, the paper's log-odds) at its smoothed poses,
         or at ``poses`` (K+1, 3) taken as exact (map-aligned poses, ``align.pose_points``)."""
-        from torchmap.loopgrid import loop_evidence
+        from torchmap.sensing.step_evidence import loop_evidence
 
         mean, cov, pose_points, ranges = self._beam_poses(loop, poses)
         gen = torch.Generator().manual_seed(seed)  # only used by a sampled pose point set
@@ -332,9 +332,9 @@ class LoopMapper:
         of it is left after an alignment; none with the simulator's true poses).
 
         Returns:
-            torchmap.forward_model.Rays
+            torchmap.sensing.forward_model.Rays
         """
-        from torchmap.forward_model import loop_rays
+        from torchmap.sensing.forward_model import loop_rays
 
         means, covs, ranges, steps = [], [], [], []
         for t, loop in enumerate(loops):
@@ -353,7 +353,7 @@ class LoopMapper:
 
 def split_loops(cfg: Config, samples):
     """(loops, report) of ``loops.split_loops``, at most ``run.loops`` loops kept."""
-    from torchmap.loops import split_loops as split
+    from torchmap.readers.loops import split_loops as split
 
     loops, loop_report = split(samples)
     if len(loops) > cfg.run.loops:
@@ -375,7 +375,7 @@ def per_loop_grids(ctx: RunContext, grid, loops, mapper: LoopMapper, truth_poses
         (Evidence (T, H, W), reading counts {readings, valid, hits, no_return, ...}, number of
         loops taken from the checkpoint)
     """
-    from torchmap.evidence import Evidence
+    from torchmap.model.evidence import Evidence
 
     cfg = ctx.cfg
     path = ctx.ckpt / "grids.npz"
@@ -413,7 +413,7 @@ def loops_run(ctx: RunContext, grid, loops, loop_report, *, world=None, truth=No
     Args:
         ctx: the run
         grid: the Grid
-        loops: at least two loops (torchmap.loops.Loop), one step each
+        loops: at least two loops (torchmap.readers.loops.Loop), one step each
         loop_report: the splitter's report (its ``summary`` goes to report.json "loop_report")
         world: the simulated world, or None for a recording
         truth: the simulator's SimTruth, or None

@@ -1,4 +1,4 @@
-"""A ROS bag as a source: sensor_msgs/LaserScan with poses from /tf or a pose topic (torchmap.rosbag).
+"""A ROS bag as a source: sensor_msgs/LaserScan with poses from /tf or a pose topic (torchmap.readers.rosbag).
 
 Read with the pure-Python ``rosbags`` package (``pip install torchmap[ros]``) into the same
 LaserScans a CARMEN log gives, then windowed and mapped as one (torchmap.sources.lidar).
@@ -20,7 +20,7 @@ def _validate(cfg: Config) -> None:
 
 def _check(cfg: Config) -> None:
     """The bag opens and holds the topics, before any work."""
-    from torchmap.rosbag import bag_topics, check_topics
+    from torchmap.readers.rosbag import bag_topics, check_topics
 
     try:
         topics = bag_topics(cfg.input.path)
@@ -35,7 +35,7 @@ def _check(cfg: Config) -> None:
 
 
 def _load(ctx: RunContext) -> SourceRun:
-    from torchmap.rosbag import read_rosbag
+    from torchmap.readers.rosbag import read_rosbag
     from torchmap.sources.lidar import scans_run
 
     i = ctx.cfg.input
@@ -45,4 +45,4 @@ def _load(ctx: RunContext) -> SourceRun:
 
 
 SOURCE = Source("rosbag", load=_load, validate=_validate, check=_check,
-                description="a ROS 1 / ROS 2 bag of sensor_msgs/LaserScan (torchmap.rosbag)")
+                description="a ROS 1 / ROS 2 bag of sensor_msgs/LaserScan (torchmap.readers.rosbag)")

@@ -1,4 +1,4 @@
-"""A telemetry recording as a source: a robot's TM1 byte stream (torchmap.telemetry), loop by loop.
+"""A telemetry recording as a source: a robot's TM1 byte stream (torchmap.readers.telemetry), loop by loop.
 
 The recorded samples go through the robot sources' half (torchmap.sources.robot); there is no
 truth, so the report has no Table 3 and the pose consistency is the loop-closure NIS alone.
@@ -43,7 +43,7 @@ def _check_loops(cfg: Config, samples, loops, counts: dict | None) -> None:
 
 def _load(ctx: RunContext) -> SourceRun:
     from torchmap.sources import robot
-    from torchmap.telemetry import read_recording
+    from torchmap.readers.telemetry import read_recording
 
     cfg = ctx.cfg
     samples, counts = read_recording(cfg.input.path)
@@ -56,4 +56,4 @@ def _load(ctx: RunContext) -> SourceRun:
 
 
 SOURCE = Source("telemetry", load=_load, validate=_validate, check=_check,
-                description="a robot's TM1 telemetry recording (torchmap.telemetry, torchmap.record)")
+                description="a robot's TM1 telemetry recording (torchmap.readers.telemetry, torchmap.record)")

@@ -1,0 +1,540 @@
+"""Benchmarks of the estimator, every figure a ratio to a baseline measured in the same run.
+
+    python benchmarks/bench.py [--quick] [--json FILE]
+
+Sections:
+
+1. ``estep``: E-step throughput (cell-loops per second) of the batched ``hmm.forward_backward``
+   against a per-cell Python loop over hmmlearn's compiled lattice code
+   (``hmmlearn._hmmc.forward_log / backward_log / compute_log_xi_sum``) on a subset of the same
+   data; the subset's expected transition counts are checked to agree. Also the torch
+   recursions, one copy of the input, and the pass on ``hmm.ScaledEmission`` (what a fit reads
+   at every evaluation; built once per emission model). Best of three calls each.
+2. ``solvers``: time and iterations for ``fit_map`` solvers "em" (dense), "map" (dense) and "em"
+   with the FFT prior to reach the log posterior that ``solver="paper"`` reaches (within 1e-6
+   relative), on a paper-sized synthetic problem (about 7,000 cells, 100 loops). The paper
+   solver runs with ``fake_n = 0`` so that all solvers maximise the same function of the same
+   data (the fake 'unknown' observations change the data).
+   ``dense_vs_fft``: dense against FFT at 10^4 cells, the same EM iterations each: the whole
+   ``fit_map`` time (predictive variance included) and without the variance, the relative
+   difference of the objectives, and the FFT prior's local-kriging variance against the dense
+   eq 67 relative to sigma_f^2.
+3. ``scaling``: wall time and peak resident memory (VmHWM of a fresh subprocess per size,
+   since tracemalloc does not see torch's allocations) of ``fit_map(solver="em",
+   prior="fft")`` as N grows at T = 100 loops; ratios to the smallest size.
+4. ``pipeline``: stage timings of a whole ``python -m torchmap.fit`` run of the paper config (``--quick``:
+   10 loops, no figures) and the fit's share of the total.
+
+Synthetic problems are drawn from the model itself: a GRF of logits (sampled matrix-free with
+``FFTGRFPrior``), one Markov chain per cell, noisy log-odds +-(2..6) with the uneven coverage of
+``tests/reference_problems.py`` (dense, sparse, rare and never-observed regions).
+
+A script, not a module of the package: the tests and the measurement scripts import its
+synthetic problems with this folder on ``sys.path`` (``import bench``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+import torch
+
+from torchmap.cli import fit as fit_cli
+from torchmap.config import load_config
+from torchmap.inference.fit import fit_map
+from torchmap.model import hmm, native
+from torchmap.model.grid import Grid
+from torchmap.prior.fft import FFTGRFPrior
+from torchmap.prior.kernel import OUKernel
+
+__all__ = ["main", "synthetic_problem", "coverage_pattern", "bench_estep", "bench_solvers", "bench_scaling", "bench_pipeline"]
+
+#: Relative tolerance for "reached the same objective".
+OBJECTIVE_RTOL = 1e-6
+
+
+def coverage_pattern(H: int, W: int) -> torch.Tensor:
+    """(H, W) per-loop observation probability of the synthetic problems: dense on the left
+    (0.9), sparse (0.12), rare (0.04), never on the right quarter, and an interior hole in the
+    dense block (never observed but surrounded by observed cells)."""
+    cov = torch.zeros(H, W, dtype=torch.float64)
+    c1, c2, c3 = int(0.35 * W), int(0.55 * W), int(0.75 * W)
+    cov[:, :c1] = 0.9
+    cov[:, c1:c2] = 0.12
+    cov[:, c2:c3] = 0.04
+    r0, r1 = int(0.4 * H), int(0.6 * H)
+    cov[r0:r1, 1 : max(2, c1 - 2)] = 0.0
+    return cov  # columns c3.. are never observed
+
+
+def synthetic_problem(
+    H: int,
+    W: int,
+    T: int,
+    *,
+    seed: int = 0,
+    lengthscale: float = 3.0,
+    variance: float = 2.0,
+    mean_a11: float = 0.8,
+    mean_a22: float = 0.9,
+    flip: float = 0.05,
+) -> tuple[Grid, torch.Tensor, dict]:
+    """A problem drawn from the model, at any size (the GRF is sampled by FFT, not Cholesky).
+
+    Args:
+        H, W: grid shape (unit cells)
+        T: loops
+        seed: torch generator seed
+        lengthscale, variance, mean_a11, mean_a22: the prior the fields are drawn from
+        flip: probability that an observation's sign is wrong
+    Returns:
+        (grid, log_odds (T, H, W) float64, fit keywords of the generating prior)
+    """
+    g = torch.Generator().manual_seed(seed)
+    grid = Grid((0.0, 0.0), 1.0, (H, W))
+    n = H * W
+    mu = torch.tensor([math.log(mean_a11 / (1 - mean_a11)), math.log(mean_a22 / (1 - mean_a22))], dtype=torch.float64)
+    prior = FFTGRFPrior(grid, OUKernel(lengthscale, variance), mu[:, None], variance_samples=0)
+    logits = prior.to_logit(torch.randn(2, prior.n, generator=g, dtype=torch.float64))  # (2, n)
+    a11, a22 = torch.sigmoid(logits[0]), torch.sigmoid(logits[1])
+    occ = torch.rand(n, generator=g, dtype=torch.float64) < (1 - a22) / (2 - a11 - a22)  # stationary start
+    cov = coverage_pattern(H, W).reshape(-1)
+    log_odds = torch.empty(T, n, dtype=torch.float64)
+    for t in range(T):  # loop over time, vectorised over cells
+        if t > 0:
+            keep = torch.rand(n, generator=g, dtype=torch.float64) < torch.where(occ, a11, a22)
+            occ = torch.where(keep, occ, ~occ)
+        seen = torch.rand(n, generator=g, dtype=torch.float64) < cov
+        mag = 2.0 + 4.0 * torch.rand(n, generator=g, dtype=torch.float64)
+        wrong = torch.rand(n, generator=g, dtype=torch.float64) < flip
+        sign = torch.where(occ ^ wrong, 1.0, -1.0).to(torch.float64)
+        log_odds[t] = torch.where(seen, sign * mag, torch.zeros_like(mag))
+    kw = {"lengthscale": lengthscale, "variance": variance, "mean_a11": mean_a11, "mean_a22": mean_a22}
+    return grid, log_odds.reshape(T, H, W), kw
+
+
+# --------------------------------------------------------------------------------------
+# 1. E-step throughput
+# --------------------------------------------------------------------------------------
+def bench_estep(n_cells: int, T: int, n_baseline: int, *, seed: int = 0) -> dict:
+    """forward_backward on n_cells chains against a per-cell hmmlearn loop on n_baseline of them."""
+    try:
+        from hmmlearn import _hmmc
+    except ImportError:  # hmmlearn is a test extra: pip install -e ".[test]"
+        return {"skipped": 'the baseline needs hmmlearn (pip install -e ".[test]")'}
+
+    gen = torch.Generator().manual_seed(seed)
+    H = max(1, int(math.sqrt(n_cells)))
+    W = max(1, n_cells // H)
+    grid, log_odds, _ = synthetic_problem(H, W, T, seed=seed)
+    L = log_odds.reshape(T, -1).T.contiguous()  # (n, T)
+    n = L.shape[0]
+    log_em = hmm.log_emission_from_log_odds(L)  # (n, T, 2)
+    l11 = 3.0 * torch.randn(n, generator=gen, dtype=torch.float64)
+    l22 = 3.0 * torch.randn(n, generator=gen, dtype=torch.float64)
+    log_a = hmm.log_transition_from_logits(l11, l22)  # (n, 2, 2)
+    log_rho = torch.full((n, 2), math.log(0.5), dtype=torch.float64)
+
+    hmm.forward_backward(log_em[:16], log_a[:16], log_rho[:16], full_gamma=False)  # warm-up (builds the kernel)
+
+    def best_of(f, repeats=3):
+        """(result, least wall time of ``repeats`` calls): one noisy call is not a measurement."""
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            out = f()
+            times.append(time.perf_counter() - t0)
+        return out, min(times)
+
+    # log-emission pairs in (scaled block by block inside), the compiled kernel where available
+    fb, t_torch = best_of(lambda: hmm.forward_backward(log_em, log_a, log_rho, full_gamma=False))
+    ref, t_recursions = best_of(lambda: hmm._forward_backward(log_em, log_a, log_rho, False), 1)  # torch recursions
+    _, t_copy = best_of(log_em.clone)  # reading and writing the input once: the memory-bound floor
+    # what a fit does: the scaled emissions are built once per emission model and read at every
+    # evaluation of the objective
+    scaled, t_scale = best_of(lambda: hmm.scale_emission(log_em))
+    fb_s, t_scaled = best_of(lambda: hmm.forward_backward(scaled, log_a, log_rho, full_gamma=False))
+    _, t_copy_scaled = best_of(scaled.ratio.clone)
+
+    k = min(n_baseline, n)
+    em_np, a_np = log_em[:k].numpy(), np.exp(log_a[:k].numpy())
+    start = np.array([0.5, 0.5])
+    xi_ref = np.empty((k, 2, 2))
+    t0 = time.perf_counter()
+    for c in range(k):  # the baseline: hmmlearn's per-sequence loop, one cell at a time
+        frame = np.ascontiguousarray(em_np[c])
+        _, fwd = _hmmc.forward_log(start, a_np[c], frame)
+        bwd = _hmmc.backward_log(start, a_np[c], frame)
+        xi_ref[c] = np.exp(_hmmc.compute_log_xi_sum(fwd, a_np[c], bwd, frame))
+    t_ref = time.perf_counter() - t0
+    err = float(np.abs(fb.xi[:k].numpy() - xi_ref).max())
+    ours = n * T / t_torch
+    base = k * T / t_ref
+    return {
+        "cells": n, "T": T, "baseline_cells": k,
+        "torchmap_cell_loops_per_s": ours, "hmmlearn_cell_loops_per_s": base,
+        "speedup": ours / base, "max_abs_xi_difference": err,
+        "native": native.status(), "torch_recursions_cell_loops_per_s": n * T / t_recursions,
+        "native_vs_torch_recursions": t_recursions / t_torch, "time_over_input_copy": t_torch / t_copy,
+        "max_abs_xi_difference_native_vs_torch": float((fb.xi - ref[1]).abs().max()),
+        "scaled_cell_loops_per_s": n * T / t_scaled, "scaled_vs_torch_recursions": t_recursions / t_scaled,
+        "scaled_time_over_input_copy": t_scaled / t_copy, "scaled_time_over_ratio_copy": t_scaled / t_copy_scaled,
+        "scaling_time_over_scaled_pass": t_scale / t_scaled,
+        "max_abs_xi_difference_scaled_vs_torch": float((fb_s.xi - ref[1]).abs().max()),
+    }
+
+
+# --------------------------------------------------------------------------------------
+# 2. Solvers to the same objective
+# --------------------------------------------------------------------------------------
+class _TargetReached(Exception):
+    """Raised from the fit callback to stop a run once it has reached the target objective."""
+
+
+def _timed_fit(log_odds, grid, kw, *, stop_at: float | None = None, **fit_kw) -> dict:
+    """fit_map with a callback that timestamps every iteration's objective.
+
+    With ``stop_at``, the run is cut as soon as its objective is within OBJECTIVE_RTOL of it
+    (then ``map`` is None and ``history`` is the timestamped objectives).
+    """
+    stamps: list[tuple[float, float]] = []
+    t0 = time.perf_counter()
+    thresh = None if stop_at is None else stop_at - OBJECTIVE_RTOL * abs(stop_at)
+
+    def cb(state):
+        hist = state["history"]["history"] if isinstance(state.get("history"), dict) else None
+        if hist:
+            stamps.append((time.perf_counter() - t0, float(hist[-1])))
+            if thresh is not None and stamps[-1][1] >= thresh:
+                raise _TargetReached
+
+    try:
+        m = fit_map(log_odds, grid, callback=cb, **kw, **fit_kw)
+    except _TargetReached:
+        total = time.perf_counter() - t0
+        return {"map": None, "total_s": total, "stamps": stamps, "history": [v for _, v in stamps],
+                "iterations": len(stamps)}
+    total = time.perf_counter() - t0
+    solver = fit_kw.get("solver", "em")
+    history = [float(v) for v in m.history[solver]["history"]]
+    return {"map": m, "total_s": total, "stamps": stamps, "history": history, "iterations": m.meta["iterations"]}
+
+
+def _time_to_reach(run: dict, target: float) -> tuple[float | None, int | None]:
+    """First (time [s], iteration) at which the run's objective is within OBJECTIVE_RTOL of target."""
+    thresh = target - OBJECTIVE_RTOL * abs(target)
+    for i, (t, v) in enumerate(run["stamps"]):
+        if v >= thresh:
+            return t, i + 1
+    if run["history"] and run["history"][-1] >= thresh:  # reached only at the final report
+        return run["total_s"], len(run["history"])
+    return None, None
+
+
+def bench_solvers(H: int, W: int, T: int, *, paper_max_iter: int, seed: int = 0) -> dict:
+    """Time/iterations of em, map (dense) and em, map (FFT) to the paper solver's objective.
+
+    Each run stops once it reaches the paper objective (max_iter caps it otherwise).
+    """
+    grid, log_odds, kw = synthetic_problem(H, W, T, seed=seed)
+    out: dict = {"cells": H * W, "T": T, "observed_cells": int((log_odds != 0).any(0).sum())}
+    paper = _timed_fit(log_odds, grid, kw, solver="paper", prior="dense", max_iter=paper_max_iter,
+                       options={"fake_n": 0})
+    target = paper["history"][-1]
+    out["paper"] = {"time_s": paper["total_s"], "iterations": paper["iterations"], "objective": target}
+    for name, fit_kw in [("em_dense", {"solver": "em", "prior": "dense"}),
+                         ("map_dense", {"solver": "map", "prior": "dense"}),
+                         ("em_fft", {"solver": "em", "prior": "fft"}),
+                         ("map_fft", {"solver": "map", "prior": "fft"})]:  # the CLI's default
+        run = _timed_fit(log_odds, grid, kw, stop_at=target, **fit_kw)
+        t_hit, it_hit = _time_to_reach(run, target)
+        out[name] = {
+            "time_to_paper_objective_s": t_hit, "iterations_to_paper_objective": it_hit,
+            "speedup_vs_paper": (paper["total_s"] / t_hit) if t_hit else None,
+            "time_s": run["total_s"], "iterations": run["iterations"],
+            "last_objective": run["history"][-1],
+            "last_minus_paper_relative": (run["history"][-1] - target) / abs(target),
+        }
+    return out
+
+
+def _fit_only(dynmap) -> float:
+    """Seconds of a fit's prior set-up and optimisation, without its predictive-variance step."""
+    t = dynmap.meta["timings"]
+    return t["setup_s"] + t["solve_s"]
+
+
+def bench_dense_vs_fft(H: int, W: int, T: int, *, n_iter: int, seed: int = 0) -> dict:
+    """Dense against FFT prior, both ``fit_map(solver="em")`` for the same ``n_iter`` EM iterations.
+
+    Same iteration count, so the time ratio is the cost ratio (setup + per-iteration + the
+    predictive variance of the unobserved cells: eq 67 in closed form for dense, local kriging
+    for FFT, whose gap to eq 67 is reported relative to sigma_f^2). The
+    objectives differ before convergence because the FFT start also puts the unobserved cells
+    at ``init_a`` (a larger |w|^2 than their conditional mean); the difference is reported
+    and shrinks to 0 at the joint optimum (tests/test_fft.py checks equality there).
+    """
+    grid, log_odds, kw = synthetic_problem(H, W, T, seed=seed + 1)
+    dense = _timed_fit(log_odds, grid, kw, solver="em", prior="dense", max_iter=n_iter, tol=0.0)
+    fft = _timed_fit(log_odds, grid, kw, solver="em", prior="fft", max_iter=n_iter, tol=0.0)
+    fd, ff = dense["history"][-1], fft["history"][-1]
+    obs = dense["map"].observed
+    # The dense map's variance of the unobserved cells is eq 67 itself (kernel.predict on every
+    # observed cell); the FFT prior's is its local-kriging upper bound (variance.LOCAL_VARIANCE_ATOL).
+    gap = ((fft["map"].logit_variance[0] - dense["map"].logit_variance[0]) / kw["variance"])[~obs]
+    return {
+        "cells": H * W, "observed_cells": int(obs.sum()), "T": T, "iterations": n_iter,
+        # whole fit_map calls, predictive variance included
+        "dense_time_s": dense["total_s"], "fft_time_s": fft["total_s"], "fft_speedup": dense["total_s"] / fft["total_s"],
+        # without the last step (predictive variance: dense eq 67 vs the FFT prior's local
+        # kriging), i.e. the prior set-up plus the optimisation itself
+        "fft_speedup_fit_only": _fit_only(dense["map"]) / _fit_only(fft["map"]),
+        "dense_variance_s": dense["map"].meta["timings"]["assemble_s"],
+        "fft_variance_s": fft["map"].meta["timings"]["assemble_s"],
+        "fft_variance_share_of_fit": fft["map"].meta["timings"]["assemble_s"] / fft["total_s"],
+        "fft_minus_dense_variance_max_over_sigma2": float(gap.max()),
+        "fft_minus_dense_variance_min_over_sigma2": float(gap.min()),
+        "dense_objective": fd, "fft_objective": ff, "objective_relative_difference": (ff - fd) / abs(fd),
+        "max_abs_logit_a11_difference_observed": float((dense["map"].logit_a11 - fft["map"].logit_a11)[obs].abs().max()),
+    }
+
+
+# --------------------------------------------------------------------------------------
+# 3. Scaling in N: one subprocess per size (peak RSS is per process)
+# --------------------------------------------------------------------------------------
+_CHILD = r"""
+import json, resource, sys, time, torch
+torch.set_num_threads({threads})
+sys.path.insert(0, {bench_dir!r})
+from bench import synthetic_problem
+from torchmap.inference.fit import fit_map
+grid, lo, kw = synthetic_problem({H}, {W}, {T}, seed={seed})
+t0 = time.perf_counter()
+m = fit_map(lo, grid, solver="em", prior="fft", max_iter={max_iter}, **kw)
+dt = time.perf_counter() - t0
+# VmHWM is this process's own peak RSS since exec; ru_maxrss would also count the parent's
+# peak, inherited through fork.
+try:
+    hwm = [int(l.split()[1]) for l in open("/proc/self/status") if l.startswith("VmHWM:")][0]
+except (OSError, IndexError):
+    hwm = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+print(json.dumps({{"fit_s": dt, "iterations": m.meta["iterations"], "converged": m.meta["converged"],
+    "timings": m.meta["timings"], "maxrss_kib": hwm}}))
+"""
+
+
+def bench_scaling(sizes: list[int], T: int, *, max_iter: int | None, seed: int = 0, timeout_s: float = 1800) -> dict:
+    """fit_map(em, fft) time and peak RSS per grid size, each in a fresh interpreter."""
+    rows = []
+    for n in sizes:
+        H = int(round(math.sqrt(n)))
+        W = int(round(n / H))
+        code = _CHILD.format(H=H, W=W, T=T, seed=seed, max_iter=repr(max_iter), threads=torch.get_num_threads(),
+                             bench_dir=os.path.dirname(os.path.abspath(__file__)))
+        t0 = time.perf_counter()
+        try:
+            proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            rows.append({"cells": H * W, "error": f"timed out after {timeout_s:.0f} s"})
+            continue
+        wall = time.perf_counter() - t0
+        if proc.returncode != 0:
+            rows.append({"cells": H * W, "error": proc.stderr.strip().splitlines()[-1] if proc.stderr else "failed"})
+            continue
+        r = json.loads(proc.stdout.strip().splitlines()[-1])
+        r.update({"cells": H * W, "T": T, "process_wall_s": wall, "peak_rss_gib": r["maxrss_kib"] / 2**20})
+        rows.append(r)
+    ok = [r for r in rows if "error" not in r]
+    if ok:
+        base = ok[0]
+        for r in ok:
+            r["time_ratio_to_smallest"] = r["fit_s"] / base["fit_s"]
+            r["cells_ratio_to_smallest"] = r["cells"] / base["cells"]
+            r["rss_ratio_to_smallest"] = r["maxrss_kib"] / base["maxrss_kib"]
+    return {"rows": rows}
+
+
+# --------------------------------------------------------------------------------------
+# 4. Share of the fit in a whole pipeline run
+# --------------------------------------------------------------------------------------
+def bench_pipeline(quick: bool) -> dict:
+    """Stage timings of a whole ``python -m torchmap.fit`` run of the paper config (quick: 10
+    loops, no figures) and the fit's share of the total."""
+
+    overrides = ["run.progress=false"] + (["run.loops=10", "run.figures=false"] if quick else [])
+    with tempfile.TemporaryDirectory() as tmp:
+        cfg = load_config(None, overrides + [f"run.out={json.dumps(tmp)}"])
+        report = fit_cli.run(cfg)
+    t = report["timings"]
+    return {
+        "config": "paper" + (" (10 loops, no figures)" if quick else ""),
+        "total [s]": t["total"],
+        "fit [s]": t["fit"],
+        "poses_and_grids [s]": t.get("poses_and_grids"),
+        "fit share of total": t["fit"] / t["total"],
+    }
+
+
+# --------------------------------------------------------------------------------------
+# CLI
+# --------------------------------------------------------------------------------------
+def _fmt(x) -> str:
+    if x is None:
+        return "-"
+    if isinstance(x, float):
+        return f"{x:.4g}"
+    return str(x)
+
+
+def _print_table(title: str, rows: list[tuple[str, object]]) -> None:
+    print(f"\n== {title}")
+    width = max((len(k) for k, _ in rows), default=0)
+    for k, v in rows:
+        print(f"  {k:<{width}}  {_fmt(v)}")
+
+
+def _report(results: dict) -> None:
+    e = results["estep"]
+    if "skipped" in e:
+        _print_table("E-step throughput", [("skipped", e["skipped"])])
+    else:
+        _print_table("E-step throughput (cell-loops/s)", [
+            ("torchmap forward_backward", e["torchmap_cell_loops_per_s"]),
+            (f"hmmlearn per-cell loop ({e['baseline_cells']} cells)", e["hmmlearn_cell_loops_per_s"]),
+            ("speedup (ratio)", e["speedup"]), ("max |xi difference|", e["max_abs_xi_difference"]),
+            ("torch recursions (cell-loops/s)", e.get("torch_recursions_cell_loops_per_s")),
+            ("compiled kernel vs torch recursions (ratio)", e.get("native_vs_torch_recursions")),
+            ("time / copying the input once (ratio)", e.get("time_over_input_copy")),
+            ("scaled emissions, as a fit reads them (cell-loops/s)", e.get("scaled_cell_loops_per_s")),
+            ("scaled vs torch recursions (ratio)", e.get("scaled_vs_torch_recursions")),
+            ("scaled time / copying the log-emission pairs once (ratio)", e.get("scaled_time_over_input_copy")),
+            ("scaled time / copying the ratios once (ratio)", e.get("scaled_time_over_ratio_copy")),
+            ("building the scaled emissions / one scaled pass (ratio)", e.get("scaling_time_over_scaled_pass")),
+            ("max |xi difference| scaled vs torch", e.get("max_abs_xi_difference_scaled_vs_torch")),
+            ("kernel", e.get("native"))])
+    s = results["solvers"]
+    if "skipped" in s:
+        _print_table("solvers", [("skipped", s["skipped"])])
+    else:
+        rows = [("problem", f"{s['cells']} cells ({s['observed_cells']} observed) x {s['T']} loops"),
+                ("paper: time [s] / iterations", f"{s['paper']['time_s']:.4g} / {s['paper']['iterations']}")]
+        for k in ("em_dense", "map_dense", "em_fft", "map_fft"):
+            r = s[k]
+            rows.append((f"{k}: speedup to paper objective", r["speedup_vs_paper"]))
+            rows.append((f"{k}: iterations to paper objective", r["iterations_to_paper_objective"]))
+            rows.append((f"{k}: last - paper objective (rel)", r["last_minus_paper_relative"]))
+        _print_table("solvers to the paper solver's objective (ratios in the same run)", rows)
+    d = results["dense_vs_fft"]
+    if "skipped" in d:
+        _print_table("dense vs FFT prior", [("skipped", d["skipped"])])
+    else:
+        _print_table(f"dense vs FFT prior, EM, {d['cells']} cells ({d['observed_cells']} observed), {d['iterations']} iterations each", [
+            ("FFT speedup, whole fit_map with variance (dense time / FFT time)", d["fft_speedup"]),
+            ("dense / FFT time [s]", f"{d['dense_time_s']:.4g} / {d['fft_time_s']:.4g}"),
+            ("FFT speedup, set-up + optimisation only", d["fft_speedup_fit_only"]),
+            ("predictive variance, dense eq 67 / FFT local [s]", f"{d['dense_variance_s']:.4g} / {d['fft_variance_s']:.4g}"),
+            ("FFT variance share of the FFT fit", d.get("fft_variance_share_of_fit")),
+            ("(FFT - dense variance) / sigma_f^2, max / min over unobserved",
+             f"{d['fft_minus_dense_variance_max_over_sigma2']:.3g} / {d['fft_minus_dense_variance_min_over_sigma2']:.3g}"),
+            ("(FFT - dense objective) / |dense|", d["objective_relative_difference"]),
+            ("max |logit a11 difference| observed", d["max_abs_logit_a11_difference_observed"])])
+    sc = results["scaling"]
+    if "skipped" in sc:
+        _print_table("scaling", [("skipped", sc["skipped"])])
+    else:
+        rows = []
+        for r in sc["rows"]:
+            if "error" in r:
+                rows.append((f"N = {r['cells']}", r["error"]))
+            else:
+                rows.append((f"N = {r['cells']}", f"fit {r['fit_s']:.3g} s ({r['iterations']} it), "
+                             f"peak RSS {r['peak_rss_gib']:.3g} GiB; x{r['time_ratio_to_smallest']:.3g} time, "
+                             f"x{r['rss_ratio_to_smallest']:.3g} memory for x{r['cells_ratio_to_smallest']:.3g} cells"))
+        _print_table("scaling of fit_map(em, fft) at T loops, fresh process per size", rows)
+    _print_table("pipeline", [(k, v) for k, v in results["pipeline"].items()])
+    print(f"\nbenchmark wall time: {results['wall_s']:.1f} s")
+
+
+def main(argv: list[str] | None = None) -> dict:
+    """Run the benchmarks, print the table and optionally write JSON. Returns the results dict."""
+    ap = argparse.ArgumentParser(prog="python benchmarks/bench.py", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true", help="small sizes, about a minute")
+    ap.add_argument("--json", metavar="FILE", help="write the results as JSON")
+    ap.add_argument("--sections", default="estep,solvers,dense_vs_fft,scaling,pipeline",
+                    help="comma-separated subset of estep,solvers,dense_vs_fft,scaling,pipeline")
+    ap.add_argument("--sizes", default=None, help="comma-separated cell counts for the scaling section")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--paper-max-iter", type=int, default=None,
+                    help="iterations of the paper solver (default: quick 100, full 800 as the paper)")
+    ap.add_argument("--threads", type=int, default=None,
+                    help="torch intra-op threads (default: torch's); 1 avoids oversubscription on a shared machine")
+    args = ap.parse_args(argv)
+    if args.threads is not None:
+        if args.threads < 1:
+            ap.error("--threads must be >= 1")
+        torch.set_num_threads(args.threads)
+    sections = {s.strip() for s in args.sections.split(",") if s.strip()}
+    unknown = sections - {"estep", "solvers", "dense_vs_fft", "scaling", "pipeline"}
+    if unknown:
+        ap.error(f"--sections: unknown {sorted(unknown)}")
+    if args.sizes is not None:
+        try:
+            sizes = [int(float(s)) for s in args.sizes.split(",")]
+        except ValueError:
+            ap.error("--sizes must be comma-separated integers, e.g. 1000,10000")
+    else:
+        sizes = [1_000, 4_000] if args.quick else [1_000, 10_000, 100_000, 1_000_000]
+
+    t0 = time.perf_counter()
+
+    skipped = {"skipped": "not requested (--sections)"}
+    results: dict = {
+        "command": "python benchmarks/bench.py " + " ".join(argv if argv is not None else sys.argv[1:]),
+        "machine": {"platform": platform.platform(), "python": platform.python_version(), "torch": torch.__version__,
+                    "threads": torch.get_num_threads(), "cpus": os.cpu_count()},
+        "quick": args.quick,
+    }
+    if "estep" in sections:
+        results["estep"] = bench_estep(5_000 if args.quick else 100_000, 100, 200 if args.quick else 1000,
+                                       seed=args.seed)
+    else:
+        results["estep"] = skipped
+    if "solvers" in sections:
+        if args.quick:
+            results["solvers"] = bench_solvers(16, 20, 100, paper_max_iter=args.paper_max_iter or 100, seed=args.seed)
+        else:
+            results["solvers"] = bench_solvers(70, 100, 100, paper_max_iter=args.paper_max_iter or 800, seed=args.seed)
+    else:
+        results["solvers"] = skipped
+    if "dense_vs_fft" in sections:
+        hw, n_it = ((40, 50), 3) if args.quick else ((100, 100), 5)
+        results["dense_vs_fft"] = bench_dense_vs_fft(*hw, 100, n_iter=n_it, seed=args.seed)
+    else:
+        results["dense_vs_fft"] = skipped
+    # EM iterations per size are capped (quick 3, full 10): the figure is time per iteration x
+    # cap, and the cap is printed with each row.
+    scaling_iter = 3 if args.quick else 10
+    results["scaling"] = (bench_scaling(sizes, 100, max_iter=scaling_iter, seed=args.seed)
+                          if "scaling" in sections else skipped)
+    results["pipeline"] = bench_pipeline(args.quick) if "pipeline" in sections else skipped
+    results["wall_s"] = time.perf_counter() - t0
+    _report(results)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(results, f, indent=2, default=str)
+        print(f"wrote {args.json}")
+    return results
+
+
+if __name__ == "__main__":
+    main()

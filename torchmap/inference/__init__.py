@@ -1,0 +1,36 @@
+"""Inference: the MAP fit of the chains' field under the GRF prior (paper Sections 3-4).
+
+Takes per-step evidence (``Evidence`` or log-odds (T, H, W)) on a grid and the prior's
+settings; gives a ``DynamicMap``. :func:`fit_map` sets the problem up and runs a solver of
+``SOLVERS`` (``em``, ``map``, ``paper``, ``independent``), with the convergence monitor;
+``tiles`` fits a large map tile by tile (here or on Dask); ``forward_sweeps`` alternates the
+forward beam model's mean-field messages with the fit.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+# public name -> module that defines it (imported on first use)
+_EXPORTS = {
+    "fit_map": "torchmap.inference.fit",
+    "SOLVERS": "torchmap.inference.solvers",
+    "map_objective": "torchmap.inference.solvers",
+    "fake_unknown_mask": "torchmap.inference.solvers",
+    "ConvergenceMonitor": "torchmap.inference.monitor",
+    "fit_tiled": "torchmap.inference.tiles",
+    "plan_tiles": "torchmap.inference.tiles",
+    "ForwardSweeps": "torchmap.inference.forward_sweeps",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    if name in _EXPORTS:
+        return getattr(importlib.import_module(_EXPORTS[name]), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_EXPORTS))

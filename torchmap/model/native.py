@@ -1,0 +1,235 @@
+"""A compiled two-state forward-backward pass: four cells per vector (for E-step speed).
+
+The torch recursions in :mod:`torchmap.model.hmm` make about twenty passes over (N,)-sized tensors
+per time step (each ``logaddexp`` is several kernels), so at 10^5-10^6 cells the E-step runs
+at tens of times the cost of reading its input once. Here the chains run in one C loop over
+time, four cells to a vector, with the forward messages in a per-thread buffer:
+
+- the input is :class:`torchmap.model.hmm.ScaledEmission`: one signed likelihood ratio per
+  cell-step (which state is likelier, and by how much), so a step costs no ``exp``;
+- the recursions are in probability space without per-step normalisation: a message is
+  multiplied by 2^300 when it falls below 2^-300 (exact, counted for the log-likelihood), and
+  each step's four xi terms are normalised by their own sum, which is p(y) times that step's
+  scale factors. No ``exp``, ``log``, division or data-dependent branch sits on a chain, and
+  four independent chains share each instruction (AVX2 where the CPU has it, picked at run
+  time; SSE2 otherwise). This is the same quantity as the log-space recursions, to round-off;
+- arithmetic is double precision whatever the input dtype (float32 inputs get float64
+  accumulation and float32 outputs);
+- cells are split over OpenMP threads (``torch.get_num_threads()`` of them).
+
+Log-emission pairs (:func:`forward_backward`) are scaled block by block on the way in.
+Earlier versions normalised every step and branched on the likelier state per step: 4 to 8
+times slower (``python benchmarks/bench.py --sections estep``).
+
+The C source (``forward_backward.c`` beside this module, a package file) is compiled once per
+machine and source version with the system C compiler (``cc``/``gcc``, ``-O3 -fopenmp``, under
+a second) into ``$TORCHMAP_CACHE`` (default ``~/.cache/torchmap``; the library is named by a
+hash of the source) and loaded with ctypes, so there are no torch headers to build against.
+Without a compiler :func:`available` is False and torchmap uses the torch recursions; set
+``TORCHMAP_NATIVE=0`` to force that.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
+import threading
+from importlib import resources
+from pathlib import Path
+
+import torch
+
+__all__ = ["available", "forward_backward", "forward_backward_scaled", "scale_pairs", "status"]
+
+#: The C source of the kernel, a package file beside this module (read when the kernel is built).
+SOURCE_FILE = "forward_backward.c"
+
+_lock = threading.Lock()
+_state: dict = {}
+
+
+def _cache_dir() -> Path:
+    return Path(os.environ.get("TORCHMAP_CACHE", Path.home() / ".cache" / "torchmap"))
+
+
+def _source() -> str:
+    """The kernel's C source (``torchmap/model/forward_backward.c``)."""
+    return resources.files("torchmap.model").joinpath(SOURCE_FILE).read_text(encoding="utf-8")
+
+
+def _library_path(source: str) -> Path:
+    """Where the library built from ``source`` is cached: named by a hash of the source, so a
+    changed source is built anew and an unchanged one is reused."""
+    digest = hashlib.sha256(source.encode()).hexdigest()[:16]
+    return _cache_dir() / f"fb_{digest}.so"
+
+
+def _build() -> ctypes.CDLL | None:
+    """Compile (once per machine and source version) and load the library, or None."""
+    if os.environ.get("TORCHMAP_NATIVE", "1") == "0":
+        _state["why"] = "disabled by TORCHMAP_NATIVE=0"
+        return None
+    cc = shutil.which(os.environ.get("CC", "cc")) or shutil.which("gcc")
+    try:
+        source = _source()
+    except OSError as err:
+        _state["why"] = f"the kernel's source {SOURCE_FILE} cannot be read: {err}"
+        return None
+    target = _library_path(source)
+    if not target.is_file():
+        if cc is None:
+            _state["why"] = "no C compiler (cc/gcc) found"
+            return None
+        try:
+            target.parent.mkdir(parents=True, exist_ok=True)
+            with tempfile.TemporaryDirectory(dir=target.parent) as tmp:
+                src = Path(tmp) / "fb.c"
+                src.write_text(source)
+                out = Path(tmp) / "fb.so"
+                subprocess.run([cc, "-O3", "-fopenmp", "-fPIC", "-shared", "-std=gnu11", str(src), "-o", str(out), "-lm"],
+                               check=True, capture_output=True, timeout=120)
+                os.replace(out, target)  # atomic: a concurrent build loses nothing
+        except (OSError, subprocess.SubprocessError) as err:
+            _state["why"] = f"building the kernel failed: {err}"
+            return None
+    try:
+        lib = ctypes.CDLL(str(target))
+    except OSError as err:
+        _state["why"] = f"loading {target} failed: {err}"
+        return None
+    p, i64, i32 = ctypes.c_void_p, ctypes.c_int64, ctypes.c_int
+    for name in ("torchmap_fbr_r64_s64", "torchmap_fbr_r32_s64", "torchmap_fbr_r64_s32", "torchmap_fbr_r32_s32"):
+        fn = getattr(lib, name)
+        fn.argtypes = [p, p, p, p, p, p, i64, i64, i32, i32]
+        fn.restype = None
+    for name in ("torchmap_scale_f64", "torchmap_scale_f32"):
+        fn = getattr(lib, name)
+        fn.argtypes = [p, p, p, i64, i64, i32]
+        fn.restype = i64
+    _state["why"] = f"loaded {target}"
+    return lib
+
+
+def _library() -> ctypes.CDLL | None:
+    with _lock:
+        if "lib" not in _state:
+            _state["lib"] = _build()
+        return _state["lib"]
+
+
+def available() -> bool:
+    """True when the compiled kernel can be used (built now if needed)."""
+    return _library() is not None
+
+
+def status() -> str:
+    """Why the kernel is or is not in use (for reports and bug reports)."""
+    _library()
+    return _state.get("why", "")
+
+
+#: Cells per block when :func:`forward_backward` scales log-emission pairs for the kernel.
+_PAIR_BLOCK = 1 << 15
+
+
+def forward_backward(log_emission: torch.Tensor, log_transition: torch.Tensor, log_initial: torch.Tensor,
+                     full_gamma: bool) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The compiled E-step on log-emission pairs (CPU float32/float64 tensors, no autograd).
+
+    Blocks of cells are turned into scaled emissions (in C, float64: the ratio of the pair and
+    the sum of its larger member) and run through :func:`forward_backward_scaled`; the extra
+    memory is one block's.
+
+    Args:
+        log_emission: (N, T, 2); log_transition: (N, 2, 2) rows = from-state; log_initial: (N, 2)
+        full_gamma: gamma for every t or for t = 0 only
+    Returns:
+        (gamma_occ (N, T) or (N, 1), xi (N, 2, 2), log_likelihood (N,)) in the input dtype
+    Raises:
+        RuntimeError: the kernel is not available (check :func:`available` first).
+        ValueError: a step where both states have log emission -inf.
+    """
+    lib = _library()
+    if lib is None:
+        raise RuntimeError(f"the compiled forward-backward is not available: {status()}")
+    e = log_emission.contiguous()
+    dtype = e.dtype
+    N, T = int(e.shape[0]), int(e.shape[1])
+    gam = torch.empty((N, T if full_gamma else 1), dtype=dtype)
+    xi = torch.empty((N, 2, 2), dtype=dtype)
+    ll = torch.empty((N,), dtype=dtype)
+    A = log_transition.to(dtype)
+    p = log_initial.to(dtype)
+    scale = lib.torchmap_scale_f64 if dtype == torch.float64 else lib.torchmap_scale_f32
+    threads = max(1, torch.get_num_threads())
+    ratio = torch.empty((min(N, _PAIR_BLOCK), T), dtype=torch.float64)
+    log_scale = torch.empty((min(N, _PAIR_BLOCK),), dtype=torch.float64)
+    for i in range(0, N, _PAIR_BLOCK):
+        j = min(N, i + _PAIR_BLOCK)
+        r, s = ratio[: j - i], log_scale[: j - i]
+        if scale(e[i:j].data_ptr(), r.data_ptr(), s.data_ptr(), j - i, T, threads):
+            raise ValueError("log_emission contains NaN, or a step where both states are impossible (-inf, -inf)")
+        g, x, lb = forward_backward_scaled(r, A[i:j].double(), p[i:j].double(), full_gamma)
+        gam[i:j], xi[i:j], ll[i:j] = g, x, lb + s
+    return gam, xi, ll
+
+
+def forward_backward_scaled(ratio: torch.Tensor, log_transition: torch.Tensor, log_initial: torch.Tensor,
+                            full_gamma: bool) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The compiled E-step on scaled emissions (``hmm.ScaledEmission.ratio``), no autograd.
+
+    Reads one number per cell-step (4 or 8 bytes, against 16 or 32 for the log-emission pairs)
+    and evaluates no ``exp`` or ``log`` per step; arithmetic in float64.
+
+    Args:
+        ratio: (N, T) float32 or float64 signed likelihood ratios (see ``hmm.ScaledEmission``)
+        log_transition: (N, 2, 2) rows = from-state; log_initial: (N, 2); both float32 or
+            float64, which is the outputs' dtype
+        full_gamma: gamma for every t or for t = 0 only
+    Returns:
+        (gamma_occ (N, T) or (N, 1), xi (N, 2, 2), log-likelihood *without* the emissions'
+        log_scale (N,)) in the dtype of ``log_transition``
+    Raises:
+        RuntimeError: the kernel is not available (check :func:`available` first).
+    """
+    lib = _library()
+    if lib is None:
+        raise RuntimeError(f"the compiled forward-backward is not available: {status()}")
+    r = ratio.contiguous()
+    if r.dtype not in (torch.float32, torch.float64):
+        raise TypeError(f"ratio must be float32 or float64, got {r.dtype}")
+    dtype = log_transition.dtype if log_transition.dtype in (torch.float32, torch.float64) else torch.float64
+    A = log_transition.to(dtype).contiguous()
+    p = log_initial.to(dtype).contiguous()
+    N, T = int(r.shape[0]), int(r.shape[1])
+    gam = torch.empty((N, T if full_gamma else 1), dtype=dtype)
+    xi = torch.empty((N, 2, 2), dtype=dtype)
+    ll = torch.empty((N,), dtype=dtype)
+    name = f"torchmap_fbr_r{64 if r.dtype == torch.float64 else 32}_s{64 if dtype == torch.float64 else 32}"
+    getattr(lib, name)(r.data_ptr(), A.data_ptr(), p.data_ptr(), gam.data_ptr(), xi.data_ptr(), ll.data_ptr(), N, T,
+                       int(full_gamma), max(1, torch.get_num_threads()))
+    return gam, xi, ll
+
+
+def scale_pairs(log_emission: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(ratio (N, T), log_scale (N,)) in float64 of (N, T, 2) CPU log-emission pairs (see
+    ``hmm.ScaledEmission``), in one pass of C.
+
+    Raises:
+        RuntimeError: the kernel is not available. ValueError: NaN, or both states -inf.
+    """
+    lib = _library()
+    if lib is None:
+        raise RuntimeError(f"the compiled forward-backward is not available: {status()}")
+    e = log_emission.contiguous()
+    N, T = int(e.shape[0]), int(e.shape[1])
+    ratio = torch.empty((N, T), dtype=torch.float64)
+    log_scale = torch.empty((N,), dtype=torch.float64)
+    fn = lib.torchmap_scale_f64 if e.dtype == torch.float64 else lib.torchmap_scale_f32
+    if fn(e.data_ptr(), ratio.data_ptr(), log_scale.data_ptr(), N, T, max(1, torch.get_num_threads())):
+        raise ValueError("log_emission contains NaN, or a step where both states are impossible (-inf, -inf)")
+    return ratio, log_scale

@@ -1,0 +1,36 @@
+"""The pipeline: one path from any source's ``SourceRun`` to the outputs.
+
+Takes a resolved config; gives the run folder: ``map.npz``, ``report.json`` / ``report.md``,
+``figures/*.png``, the resolved ``config.toml``, checkpoints for ``--resume``, and ROS
+``map_server`` files on request.
+
+- :mod:`.run`: ``run(cfg)`` (``torchmap.pipeline.run.run``), ``run_source``, ``start_run``
+- :mod:`.report`, :mod:`.figures`, :mod:`.export`: the outputs; :mod:`.interrupt`: Ctrl-C
+"""
+
+from __future__ import annotations
+
+import importlib
+
+# public name -> module that defines it (imported on first use)
+_EXPORTS = {
+    "run_source": "torchmap.pipeline.run",
+    "start_run": "torchmap.pipeline.run",
+    "fit_with_checkpoints": "torchmap.pipeline.run",
+    "write_report": "torchmap.pipeline.report",
+    "render_all": "torchmap.pipeline.figures",
+    "export_ros": "torchmap.pipeline.export",
+    "sigint_guard": "torchmap.pipeline.interrupt",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    if name in _EXPORTS:
+        return getattr(importlib.import_module(_EXPORTS[name]), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_EXPORTS))

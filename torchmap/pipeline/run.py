@@ -1,0 +1,470 @@
+"""One path from any source to the outputs: fit, evaluate, write (``python -m torchmap.fit``'s work).
+
+Stages (each timed into report.json "timings")::
+
+    source: SOURCES[input.source].load(ctx) -> SourceRun   torchmap.sources (their own stages)
+    fit (the source's refinement when it has one)         torchmap.inference.fit.fit_map, with checkpoints
+    classify, evaluate (truth, Table 1)                    DynamicMap.classify, torchmap.evaluation.metrics
+    held-out scores (sources that ask for them)            torchmap.evaluation.heldout
+    write                                                  map.npz, figures/*.png, report.json/.md
+    diagnostics (source-specific, e.g. pose consistency)   the source's own
+
+:func:`run` is the whole run for a resolved config; :func:`run_source` is everything after the
+source, the same code for every source. ``OUT/config.toml`` (the resolved config) is written
+first; ``OUT/checkpoint/`` holds what ``--resume`` reuses (the sources' per-step evidence, each
+fit's state every ``run.checkpoint_every`` iterations through ``fit_map``'s callback, the
+alignment rounds), matched against the config's fingerprint: a checkpoint written under a
+different config is refused, not mixed in.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import hashlib
+import io
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from torchmap import interrupt, sources
+from torchmap.config import Config, ConfigError, config_to_dict, config_to_toml
+from torchmap.io import atomic_savez, atomic_write_bytes, atomic_write_text
+from torchmap.sources import SOURCES, RunContext, SourceRun
+
+__all__ = ["run", "run_source", "start_run", "fit_with_checkpoints", "prior_name"]
+
+
+# --------------------------------------------------------------------------------------
+# The run's context: output folder, config.toml, checkpoints, stage clock
+# --------------------------------------------------------------------------------------
+class _StageClock:
+    """Seconds per pipeline stage: ``lap(name)`` closes the stage that ran since the last lap."""
+
+    def __init__(self, timings: dict[str, float]) -> None:
+        self.timings = timings
+        self.clock = time.perf_counter()
+
+    def __call__(self, stage: str) -> None:
+        now = time.perf_counter()
+        self.timings[stage] = now - self.clock
+        self.clock = now
+
+
+def _fingerprint(cfg: Config) -> str:
+    """Hash of everything that changes the per-loop grids or the fit (not output paths or bars)."""
+    d = config_to_dict(cfg)
+    d["run"] = {k: v for k, v in d["run"].items() if k not in ("out", "progress", "figures", "name")}
+    return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def start_run(cfg: Config, resume: bool = False) -> RunContext:
+    """Output folder, checkpoint folder, the resolved config written next to the outputs, the
+    config fingerprint that checkpoints are matched against, and the stage clock.
+
+    Raises:
+        ConfigError: ``run.out`` cannot be written (e.g. /proc/x, a read-only or full disk).
+    """
+    out = Path(cfg.run.out)
+    ckpt = out / "checkpoint"
+    try:
+        ckpt.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(out / "config.toml", config_to_toml(cfg))
+    except OSError as err:  # e.g. --out /proc/x, a read-only or full disk
+        raise ConfigError(f"run.out: cannot write to {cfg.run.out!r}: {err.strerror or err}") from None
+    timings: dict[str, float] = {}
+    return RunContext(cfg=cfg, out=out, ckpt=ckpt, fingerprint=_fingerprint(cfg), resume=resume, timings=timings,
+                      lap=_StageClock(timings))
+
+
+# --------------------------------------------------------------------------------------
+# Fit
+# --------------------------------------------------------------------------------------
+def prior_name(cfg: Config) -> str:
+    """The prior name to pass to fit_map: ``prior.kind`` if ``PRIORS`` holds it.
+
+    Always "dense" for the "paper" solver (dense only) and "independent" (no prior); a kind the
+    registry does not hold is a config error.
+    """
+    from torchmap.prior import PRIORS
+
+    kind = cfg.prior.kind
+    if cfg.fit.solver == "paper" or cfg.fit.solver == "independent":
+        return "dense"
+    if kind in PRIORS:
+        return kind
+    raise ConfigError(f"prior.kind: {kind!r} is not a prior of fit_map (known: {sorted(PRIORS)})")
+
+
+def _prior_without_variance(cfg: Config, L: torch.Tensor, grid):
+    """``fit_map``'s prior for a map that needs no predictive variance (``SourceRun.map_variance``
+    false: lidar): the configured one, but never the pathwise variance.
+
+    With "auto" / "fft" on a lidar-sized map (tens of thousands of observed cells) the FFT
+    prior's pathwise predictive variance (64 posterior samples) costs several times the fit;
+    the map's variance layer is then NaN, which no output of this run uses.
+    """
+    name = prior_name(cfg)
+    if name not in ("auto", "fft"):
+        return name
+    from torchmap.prior.fft import AUTO_DENSE_MAX_CELLS, FFTGRFPrior
+    from torchmap.prior.kernel import OUKernel
+
+    n_obs = int((L != 0).any(dim=0).sum())
+    if name == "auto" and n_obs <= AUTO_DENSE_MAX_CELLS:
+        return "dense"
+    kernel = OUKernel(lengthscale=cfg.prior.lengthscale, variance=cfg.prior.variance)
+    return FFTGRFPrior(grid, kernel, 0.0, variance_samples=0)
+
+
+def _emission_kwargs(cfg: Config, model: str | None = None) -> dict:
+    """fit_map's emission arguments from the [emission] section (``model`` overrides its model:
+    the forward model's sweeps fit their messages with "paper" and their first beliefs with
+    "learned")."""
+    e = cfg.emission
+    model = e.model if model is None else model
+    if model == "forward":
+        raise ConfigError('emission.model: "forward" needs the rays of the readings (torchmap.inference.forward_sweeps), which '
+                          "this input does not provide")
+    if model == "paper":
+        return {"emission": "paper"}
+    return {"emission": model, "emission_options": {"init": (e.init_q_occ, e.init_q_free), "prior_occ": e.prior_occ,
+                                                    "prior_free": e.prior_free}}
+
+
+def fit_with_checkpoints(ctx: RunContext, evidence, *, prior=None, state_name: str = "fit_state.pt", warm=None,
+                         max_iter: int | None = None, label: str = "fit", emission: str | None = None):
+    """``fit_map`` with the config's settings and checkpoints.
+
+    Args:
+        ctx: the run (config, checkpoint folder, fingerprint, resume)
+        evidence: the Evidence (T, H, W) to fit
+        prior: a prior name or LogitPrior object; None = :func:`prior_name` of the config
+        state_name: the fit state's file under ``ctx.ckpt`` (saved every ``run.checkpoint_every``
+            iterations of "em" / "map"; resumed from with ``ctx.resume``)
+        warm: a DynamicMap to start from (ignored when resuming)
+        max_iter: iteration cap; None = the [fit] section's
+        label: names the stage on the progress bar ("fit" -> "fit (MAP)")
+        emission: the emission model to fit with; None = ``emission.model``
+    Returns:
+        (DynamicMap, whether the fit resumed from its checkpoint)
+    """
+    from torchmap.inference.fit import fit_map
+
+    cfg, fingerprint = ctx.cfg, ctx.fingerprint
+    f = cfg.fit
+    options: dict = {}
+    if f.solver == "em":
+        options["mstep_max_iter"] = f.em_mstep_max_iter
+    elif f.solver == "paper":
+        options.update(halt_at=f.paper_halt_at, fake_more_than=f.paper_fake_more_than, fake_n=f.paper_fake_n)
+    elif f.solver == "map":
+        options.update(emission_every=cfg.emission.every, history_size=f.map_history_size or None,
+                       keep_curvature=f.map_keep_curvature)
+    if max_iter is None:
+        max_iter = f.max_iter or (f.map_max_iter if f.solver == "map" else None)  # None: the solver's default
+    tol = f.tol if f.tol >= 0 else (f.map_tol if f.solver == "map" else None)
+    resumable = f.solver in ("em", "map")
+    state_path = ctx.ckpt / state_name
+    state = None
+    if ctx.resume and resumable and state_path.is_file():
+        saved = torch.load(state_path, weights_only=True)
+        if saved.get("fingerprint") == fingerprint:
+            state = saved["state"]
+
+    def callback(st: dict) -> None:
+        if resumable and int(st.get("iteration", 0)) % cfg.run.checkpoint_every == 0:
+            buf = io.BytesIO()
+            torch.save({"fingerprint": fingerprint, "state": st}, buf)
+            atomic_write_bytes(state_path, buf.getvalue())
+        interrupt.check()  # a Ctrl-C that Python swallowed (torchmap.pipeline.interrupt) stops the fit here
+
+    dtype = {"float64": torch.float64, "float32": torch.float32}[cfg.run.dtype]
+    q = cfg.prior
+    dynmap = fit_map(
+        evidence, evidence.grid, solver=f.solver, lengthscale=q.lengthscale, variance=q.variance, mean_a11=q.mean_a11,
+        mean_a22=q.mean_a22, init_a=q.init_a, max_iter=max_iter, tol=tol,
+        device=cfg.run.device, dtype=dtype, progress=label if cfg.run.progress else False,
+        prior=prior_name(cfg) if prior is None else prior, callback=callback,
+        state=state, options=options, **_emission_kwargs(cfg, emission),
+        warm_start=warm if state is None and resumable else None,
+    )
+    return dynmap, state is not None
+
+
+# --------------------------------------------------------------------------------------
+# Evaluation
+# --------------------------------------------------------------------------------------
+def _evaluate(cfg: Config, source: SourceRun, dynmap, evidence) -> dict:
+    """Classes, observation counts, and what the source allows: the truth blocks (Table 3,
+    recall; the evidence block when the truth covers exactly the fitted steps), Table 1."""
+    from torchmap.model.dynmap import FREE, ClassThresholds
+    from torchmap.evaluation.metrics import evaluate_map, free_point_traces, identifiable_cells, observation_counts, table1_free_points
+
+    L = evidence.log_odds
+    thresholds = ClassThresholds(**dataclasses.asdict(cfg.classify))
+    pred = dynmap.classify(thresholds).cpu()
+    counts_free, counts_occ = observation_counts(L)
+    truth = None if source.truth is None else source.truth.labels
+    evaluation, evidence_summary = {}, None
+    if source.truth is not None:
+        occupancy = source.truth.occupancy
+        # the "identifiable" block needs the truth of exactly the loops that were fitted
+        identifiable = identifiable_cells(evidence.seen, occupancy, truth) if occupancy.shape == L.shape else None
+        evaluation = evaluate_map(dynmap, truth, thresholds, identifiable=identifiable)
+        world = source.truth.world
+        if identifiable is not None and world is not None and hasattr(world, "mixed_cells"):
+            from torchmap.evaluation.metrics import confusion
+
+            # the identifiable cells no object face crosses: their centre's label is the whole cell's
+            mixed = world.mixed_cells(source.grid)
+            evaluation["identifiable_unmixed"] = confusion(pred, truth, identifiable & dynmap.observed.cpu() & ~mixed)
+        if identifiable is not None:
+            from torchmap.evaluation.metrics import evidence_block
+            from torchmap.model.posterior import step_log_odds
+
+            evidence_summary = evidence_block(step_log_odds(dynmap, evidence), evidence.seen, occupancy, truth,
+                                              cells=identifiable, hits=evidence.hits)
+            from torchmap.evaluation.metrics import false_dynamic_block
+
+            evidence_summary["false_dynamic"] = false_dynamic_block(pred, truth, identifiable & dynmap.observed.cpu())
+    table1, traces = [], None
+    if source.paper:
+        observed = dynmap.observed.cpu()
+        candidates = observed & (truth == FREE) if truth is not None else observed
+        table1 = table1_free_points(counts_free, counts_occ, cfg.evaluate.table1_targets,
+                                    candidates=candidates if cfg.evaluate.table1_observed_only else None)
+    if table1:
+        flat = torch.tensor([p["flat"] for p in table1])
+        traces = free_point_traces(L.reshape(L.shape[0], -1)[:, flat], init_a=cfg.prior.init_a, iterations=100)
+        a11, a22 = dynmap.a11.reshape(-1).cpu(), dynmap.a22.reshape(-1).cpu()
+        for k, p in enumerate(table1):
+            p.update(a11=float(a11[p["flat"]]), a22=float(a22[p["flat"]]),
+                     a11_independent=float(traces["a11"][-1, k]), a22_independent=float(traces["a22"][-1, k]))
+    return {"pred": pred, "counts_free": counts_free, "counts_occ": counts_occ, "truth": truth,
+            "evaluation": evaluation, "evidence": evidence_summary, "table1": table1, "traces": traces,
+            "identifiable": identifiable if source.truth is not None else None}
+
+
+def _heldout(cfg: Config, source: SourceRun, L: torch.Tensor, grid) -> dict:
+    """Held-out one-step predictions (torchmap.evaluation.heldout): separate fits on the first
+    ``heldout.train_fraction`` of the steps, so no parameter behind a score has seen the step
+    it predicts (the map written is fitted on every step)."""
+    from torchmap.evaluation.heldout import heldout_evaluation
+
+    T = L.shape[0]
+    n_train = min(T - 1, max(1, int(T * cfg.heldout.train_fraction)))
+    f, q = cfg.fit, cfg.prior
+    grf_solver = f.solver if f.solver in ("em", "map") else "map"
+    train_prior = prior_name(cfg) if source.map_variance else _prior_without_variance(cfg, L[:n_train], grid)
+    grf_kwargs = {"max_iter": f.max_iter or (f.map_max_iter if grf_solver == "map" else None),
+                  "tol": f.tol if f.tol >= 0 else (f.map_tol if grf_solver == "map" else None),
+                  "prior": train_prior}
+    heldout = heldout_evaluation(
+        L, grid, n_train=n_train, threshold=cfg.heldout.threshold, eps=cfg.heldout.eps,
+        fit_kwargs={"lengthscale": q.lengthscale, "variance": q.variance, "mean_a11": q.mean_a11,
+                    "mean_a22": q.mean_a22, "init_a": q.init_a},
+        grf_solver=grf_solver, model_kwargs={"grf": grf_kwargs},
+        grf_options={"mstep_max_iter": f.em_mstep_max_iter} if grf_solver == "em" else None,
+        predictor=cfg.heldout.predictor, progress=cfg.run.progress,
+    )
+    heldout.pop("maps")
+    return heldout
+
+
+# --------------------------------------------------------------------------------------
+# Outputs
+# --------------------------------------------------------------------------------------
+def _history(dynmap) -> tuple[dict, list]:
+    """The main convergence history (a ConvergenceMonitor dict) and its values."""
+    for value in dynmap.history.values():
+        if isinstance(value, dict) and isinstance(value.get("history"), list):
+            return value, value["history"]
+    return {}, []
+
+
+def _save_map(path: Path, dynmap, **extra) -> None:
+    """map.npz: the DynamicMap's own file format (DynamicMap.load reads it) plus extra arrays."""
+    with tempfile.TemporaryDirectory(dir=path.parent) as tmp:
+        dm_path = Path(tmp) / "map.npz"
+        dynmap.save(dm_path)
+        with np.load(dm_path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    clash = set(arrays) & set(extra)
+    if clash:
+        raise ValueError(f"extra arrays {sorted(clash)} would overwrite DynamicMap fields")
+    atomic_savez(path, **arrays, **extra)
+
+
+def _map_arrays(source: SourceRun, ev: dict) -> dict:
+    """map.npz's arrays beside the DynamicMap's: counts, classes, truth, loop 0's poses, the source's."""
+    arrays = {"counts_free": ev["counts_free"].numpy(), "counts_occ": ev["counts_occ"].numpy(),
+              "labels": ev["pred"].numpy()}
+    if ev["truth"] is not None:
+        arrays["truth_labels"] = ev["truth"].numpy()
+    if ev.get("identifiable") is not None:
+        arrays["identifiable"] = ev["identifiable"].numpy()
+    if source.poses is not None:
+        (pm, pc), (sm, sc) = source.poses.predicted, source.poses.smoothed
+        arrays.update(pose_predicted_mean=np.asarray(pm), pose_predicted_cov=np.asarray(pc),
+                      pose_smoothed_mean=np.asarray(sm), pose_smoothed_cov=np.asarray(sc))
+        if source.poses.true_xy is not None:
+            arrays["pose_true_xy"] = np.asarray(source.poses.true_xy)
+    arrays.update(source.arrays)
+    return arrays
+
+
+def _figures(out: Path, source: SourceRun, dynmap, ev: dict, heldout: dict | None) -> list[Path]:
+    """figures/*.png: every figure whose inputs the source gives (torchmap.pipeline.figures)."""
+    from matplotlib.figure import Figure
+
+    from torchmap.pipeline.figures import plot_probability_map, render_all, save_figure
+
+    history_dict, values = _history(dynmap)
+    poses, truth = source.poses, source.truth
+    figures = render_all(
+        out / "figures", grid=source.grid, dynmap=dynmap,
+        counts_free=ev["counts_free"], counts_occ=ev["counts_occ"], truth_labels=ev["truth"], labels=ev["pred"],
+        predicted_poses=None if poses is None else poses.predicted, smoothed_poses=None if poses is None else poses.smoothed,
+        true_xy=None if poses is None else poses.true_xy, traces=ev["traces"], table1=ev["table1"],
+        history_values=values, history_name=history_dict.get("name", "objective"),
+        world=None if truth is None else truth.world, mark=None if poses is None else poses.mark,
+    )
+    if not source.paper:
+        # Not in render_all: the paper's experiment's figures follow the paper, which has no stationary map.
+        fig = Figure(figsize=(6.0, 4.5))
+        plot_probability_map(fig.add_subplot(1, 1, 1), dynmap.stationary().cpu(), source.grid,
+                             hide=~dynmap.observed.cpu(), label="P(occupied)",
+                             title="stationary occupancy (eq 6), observed space")
+        figures.append(save_figure(fig, out / "figures" / "stationary_occupancy.png"))
+    if heldout is not None:
+        from torchmap.evaluation.heldout import plot_heldout_logloss
+
+        fig = Figure(figsize=(6.0, 3.5))
+        plot_heldout_logloss(fig.add_subplot(1, 1, 1), heldout["per_window"], title="held-out log-loss per window")
+        figures.append(save_figure(fig, out / "figures" / "heldout_logloss.png"))
+    return figures
+
+
+# --------------------------------------------------------------------------------------
+# The run
+# --------------------------------------------------------------------------------------
+def run_source(ctx: RunContext, source: SourceRun) -> dict:
+    """Fit, evaluate and write one source's run; the same code for every source.
+
+    Args:
+        ctx: the run (from :func:`start_run`; the source's own stages already lapped)
+        source: what the source produced
+    Returns:
+        the content of ``report.json``
+    """
+    from torchmap.pipeline.report import write_report
+
+    cfg, out, lap, timings = ctx.cfg, ctx.out, ctx.lap, ctx.timings
+    grid = source.grid
+
+    # --- fit (+ the source's refinement) ---------------------------------------------------
+    prior = None if source.map_variance else _prior_without_variance(cfg, source.evidence.log_odds, grid)
+    fit = functools.partial(fit_with_checkpoints, ctx, prior=prior)
+    if source.refine is not None:
+        refined = source.refine(ctx, source.evidence, fit)
+        evidence, dynmap, fit_resumed, refine_stats = refined.evidence, refined.dynmap, refined.resumed, refined.stats
+    elif cfg.emission.model == "forward" and source.rays is not None:
+        from torchmap.inference.forward_sweeps import ForwardSweeps
+
+        sweeps = ForwardSweeps.from_config(cfg.emission, grid)
+        dynmap, evidence, fit_resumed = sweeps(fit, source.evidence, source.rays)
+        refine_stats = []
+    else:
+        evidence, refine_stats = source.evidence, []
+        emission_note = None
+        if cfg.emission.model == "forward":
+            emission_note = (f'emission.model = "forward" needs the readings as rays, which input.source = '
+                             f'"{cfg.input.source}" does not give: fitted with "learned" (per-cell hit and pass counts)')
+            print(f"torchmap.fit: {emission_note}", file=sys.stderr)
+        dynmap, fit_resumed = fit(evidence, emission="learned" if emission_note else None)
+        if emission_note:
+            dynmap.meta["emission_note"] = emission_note
+    lap("fit")
+
+    # --- classify + evaluate -----------------------------------------------------------------
+    ev = _evaluate(cfg, source, dynmap, evidence)
+    if source.truth is not None or source.paper:
+        lap("classify_evaluate")
+    heldout, heldout_skipped = None, None
+    if source.heldout:
+        T = evidence.T
+        n_train = min(T - 1, max(1, int(T * cfg.heldout.train_fraction)))
+        if cfg.heldout.enabled and n_train < 2:
+            # An HMM fit needs two training steps: say so instead of failing inside the fit.
+            heldout_skipped = (f"held-out scores skipped: {T} steps give {n_train} training step(s) at "
+                               f"heldout.train_fraction = {cfg.heldout.train_fraction:g}; an HMM needs at least 2 "
+                               "(use shorter steps, e.g. input.window or input.scans_per_step)")
+            print(f"torchmap.fit: {heldout_skipped}", file=sys.stderr)
+        elif cfg.heldout.enabled:
+            # the source's own per-step evidence: a refinement's messages were computed with beliefs
+            # that had seen every step, the held-out ones included
+            heldout = _heldout(cfg, source, source.evidence.log_odds, grid)
+        lap("heldout")
+
+    # --- write -------------------------------------------------------------------------------
+    _save_map(out / "map.npz", dynmap, **_map_arrays(source, ev))
+    figures = _figures(out, source, dynmap, ev, heldout) if cfg.run.figures else []
+    lap("write_outputs")
+    history_dict, _ = _history(dynmap)
+    meta = dynmap.meta
+    iterations = {"total": meta.get("iterations"), "converged": meta.get("converged"),
+                  "n_observed": meta.get("n_observed"), "T": meta.get("T")}
+    extra = {
+        "solver": meta.get("solver"), "prior": meta.get("prior"), "grid": grid.to_dict(), **source.extra,
+        "fit_resumed_from_checkpoint": fit_resumed, "fit_timings": meta.get("timings"),
+        "figures": [str(p.relative_to(out)) for p in figures], "n_faked_cells": meta.get("n_faked_cells"),
+        "emission": meta.get("emission"), "evidence": evidence.meta, "align": refine_stats,
+        "forward_model": meta.get("forward"), "emission_note": meta.get("emission_note"),
+    }
+    extra["solver_history"] = dynmap.history  # every monitor and trace the solver kept
+    for name, diagnostic in source.diagnostics.items():
+        extra[name] = diagnostic()
+        lap(name)
+    if ev["traces"] is not None:
+        extra["table1_traces"] = {k: v.tolist() for k, v in ev["traces"].items()}
+    entries = dict(source.report)
+    if heldout_skipped is not None:
+        extra["heldout_skipped"] = heldout_skipped
+    if heldout is not None:
+        extra["heldout_per_window"] = heldout["per_window"]
+        extra["heldout_protocol"] = heldout["protocol"]
+        extra["heldout_fit_seconds"] = heldout["fit_seconds"]
+        entries["heldout"] = heldout["heldout"]
+    timings["total"] = sum(timings.values())
+    write_report(out, evaluation=ev["evaluation"], timings=timings, config_dict=config_to_dict(cfg),
+                 table1=ev["table1"], iterations=iterations, history=history_dict, entries=entries, extra=extra,
+                 evidence=ev["evidence"])
+    return json.loads((out / "report.json").read_text())
+
+
+def run(cfg: Config, *, resume: bool = False) -> dict:
+    """Run every stage with a resolved config; returns the report dict (also written to disk).
+
+    Args:
+        cfg: a config from :func:`torchmap.config.load_config` (its source keys are checked here,
+            :func:`torchmap.sources.validate`)
+        resume: reuse ``OUT/checkpoint/`` when it was written under the same config
+    Returns:
+        the content of ``report.json``
+    Raises:
+        torchmap.sources.InputError: the input cannot give a map
+        ConfigError: a bad ``input.source`` or source key, or the output folder cannot be written
+    """
+    sources.validate(cfg)
+    if cfg.run.threads > 0:
+        # Many tiny ops (3x3 sigma-point algebra per step): extra threads only add hand-offs.
+        torch.set_num_threads(cfg.run.threads)
+    ctx = start_run(cfg, resume)
+    source = SOURCES[cfg.input.source].load(ctx)
+    return run_source(ctx, source)
