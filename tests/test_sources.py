@@ -1,5 +1,5 @@
-"""The sources' registry and contract: names, config checks, no torch on import, and a new
-source that is one registry entry and goes through the pipeline unchanged."""
+"""The sources' registry and contract: names, config checks, a config read without torch, and
+a new source that is one registry entry and goes through the pipeline unchanged."""
 
 import json
 import subprocess
@@ -33,8 +33,8 @@ def test_registry_holds_the_four_sources_and_validate_checks_against_it():
         run(load_config(None, ['input.source="bogus"', 'run.out="/nonexistent/never/written"']))
 
 
-def test_registry_and_config_import_no_torch():
-    code = ("import sys, torchmap.sources, torchmap.config; torchmap.config.load_config(None); "
+def test_config_imports_no_torch():
+    code = ("import sys, torchmap.config; torchmap.config.load_config(None); "
             "bad = sorted(m for m in ('torch', 'numpy', 'matplotlib') if m in sys.modules); "
             "sys.exit('imported: ' + ', '.join(bad) if bad else 0)")
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
@@ -61,9 +61,9 @@ def _toy_evidence():
 
 
 def test_a_new_source_is_one_registry_entry(tmp_path, monkeypatch):
-    from torchmap.pipeline.run import run
-    from torchmap.model.dynmap import DynamicMap
     from torchmap.evaluation.metrics import observation_counts
+    from torchmap.model.dynmap import DynamicMap
+    from torchmap.pipeline.run import run
 
     evidence = _toy_evidence()
     calls = []

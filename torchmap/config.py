@@ -186,8 +186,8 @@ class EmissionConfig:
     forward_damping: float = 0.5  # weight of a sweep's new messages against the previous ones (ours)
     forward_window: int = 5  # most cells around a reading whose joint states are enumerated (ours)
     forward_reach: float = 3.0  # the window holds the cells within this many sigma of the reading (ours)
-    # Where a stopping cell's surface lies (torchmap.sensing.forward_model.SURFACES): "entry" (ours) where
-    # the ray enters it, the entry hit rule's model; "chord" anywhere along the ray's chord.
+    # Where a stopping cell's surface lies (torchmap.sensing.forward_model.SURFACES): "entry" (ours)
+    # where the ray enters it, the entry hit rule's model; "chord" anywhere along the ray's chord.
     forward_surface: str = "entry"
     forward_sigma: float = 0.5  # starting range noise sd, learned  # [cells] (ours)
     forward_eps: float = 0.01  # starting share of junk readings, learned (ours)

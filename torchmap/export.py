@@ -1,4 +1,5 @@
-"""``python -m torchmap.export``: a finished run's map as ROS map_server files (:mod:`torchmap.cli.export`)."""
+"""``python -m torchmap.export``: a finished run's map as ROS map_server files
+(:mod:`torchmap.cli.export`)."""
 
 from __future__ import annotations
 

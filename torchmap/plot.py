@@ -1,4 +1,5 @@
-"""``python -m torchmap.plot``: re-render a finished run's figures without refitting (:mod:`torchmap.cli.plot`)."""
+"""``python -m torchmap.plot``: re-render a finished run's figures without refitting
+(:mod:`torchmap.cli.plot`)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,5 @@
-"""``python -m torchmap.record``: record robot telemetry from a serial port to a file (:mod:`torchmap.cli.record`)."""
+"""``python -m torchmap.record``: record robot telemetry from a serial port to a file
+(:mod:`torchmap.cli.record`)."""
 
 from __future__ import annotations
 

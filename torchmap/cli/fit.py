@@ -30,16 +30,18 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shlex
+import shutil
 import sys
 from pathlib import Path
 
 import torch
 
-from torchmap.config import Config, ConfigError, load_config
-from torchmap.pipeline.interrupt import sigint_guard
-from torchmap.io import atomic_write_bytes
-from torchmap.pipeline.run import prior_name, run
 from torchmap import sources
+from torchmap.config import Config, ConfigError, load_config
+from torchmap.io import atomic_write_bytes
+from torchmap.pipeline.interrupt import sigint_guard
+from torchmap.pipeline.run import prior_name, run
 from torchmap.sources import InputError
 
 __all__ = ["main"]
@@ -133,8 +135,6 @@ class _OutputGuard:
         self.config = cfg_path.read_bytes() if self.root is None and cfg_path.is_file() else None
 
     def undo(self) -> None:
-        import shutil
-
         if self.root is not None:
             shutil.rmtree(self.root, ignore_errors=True)
             return
@@ -159,8 +159,6 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point of ``python -m torchmap.fit`` and ``torchmap-fit``; returns the exit status
     (0; 2 on a bad config, input or output folder, with one line and nothing left half-written;
     130 on Ctrl-C, with the command that resumes)."""
-    import shlex
-
     argv = sys.argv[1:] if argv is None else list(argv)
     args = _parser().parse_args(argv)
     try:

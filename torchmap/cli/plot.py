@@ -39,6 +39,14 @@ from typing import Sequence
 
 import numpy as np
 
+from torchmap.config import load_config
+from torchmap.model.dynmap import DynamicMap
+from torchmap.pipeline.figures import render_all
+from torchmap.readers.loops import split_loops
+from torchmap.sim import World
+from torchmap.sources.robot import LoopMapper, grid_for
+from torchmap.sources.sim import simulate
+
 __all__ = ["FIGURES", "GROUPS", "select", "load_inputs", "render_run", "main"]
 
 #: Input group -> the figure names (PNG file stems) that render_all draws from it.
@@ -91,7 +99,6 @@ def _recompute_poses(run_dir: Path) -> tuple[dict, str | None]:
     cfg_path = run_dir / "config.toml"
     if not cfg_path.is_file():
         return {}, "no pose arrays in map.npz and no config.toml to recompute them from"
-    from torchmap.config import load_config
 
     cfg = load_config(cfg_path)
     if cfg.input.source != "sim":
@@ -99,9 +106,6 @@ def _recompute_poses(run_dir: Path) -> tuple[dict, str | None]:
     if not Path(cfg.sim.world).is_file():
         return {}, f"no pose arrays in map.npz, and the world file {cfg.sim.world!r} is gone"
     # The simulator source's own stage functions, so the poses are the ones the fit used.
-    from torchmap.readers.loops import split_loops
-    from torchmap.sources.robot import LoopMapper, grid_for
-    from torchmap.sources.sim import simulate
 
     world, sim_run = simulate(cfg)
     loops, _ = split_loops(sim_run.samples)
@@ -129,8 +133,6 @@ def load_inputs(run_dir: str | os.PathLike, needed: Sequence[str] = tuple(GROUPS
     Raises:
         FileNotFoundError: when ``map.npz`` is missing.
     """
-    from torchmap.model.dynmap import DynamicMap
-
     run_dir = Path(run_dir)
     map_path = run_dir / "map.npz"
     if not map_path.is_file():
@@ -179,8 +181,6 @@ def load_inputs(run_dir: str | os.PathLike, needed: Sequence[str] = tuple(GROUPS
         elif not world_path or not Path(world_path).is_file():
             missing["world"] = f"the world file {world_path!r} (config.sim.world) does not exist"
         else:
-            from torchmap.sim import World
-
             kw["world"] = World.from_toml(world_path)
     pose_groups = needed & {"predicted_poses", "smoothed_poses"}
     if pose_groups or "world" in needed:
@@ -217,8 +217,6 @@ def render_run(run_dir: str | os.PathLike, out_dir: str | os.PathLike | None = N
         (written, skipped): the PNG paths written in drawing order, and figure name -> why it
         was skipped.
     """
-    from torchmap.pipeline.figures import render_all
-
     names = select(only)
     groups = [g for g in GROUPS if any(n in names for n in GROUPS[g])]
     kw, missing = load_inputs(run_dir, groups)

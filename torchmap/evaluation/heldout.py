@@ -56,8 +56,12 @@ import time
 
 import torch
 
+from torchmap.inference.fit import fit_map
+from torchmap.model.forecast import hmm_forecasts, persistence_forecasts
 from torchmap.model.grid import Grid
 from torchmap.model.hmm import forward_filter, log_emission_from_log_odds, log_transition_from_logits
+from torchmap.prior.fft import AUTO_DENSE_MAX_CELLS, FFTGRFPrior
+from torchmap.prior.kernel import OUKernel
 
 __all__ = [
     "MODELS",
@@ -298,9 +302,6 @@ def _default_grf_prior(log_odds_train: torch.Tensor, grid: Grid, fit_kwargs: dic
     with ``variance_samples=0``: held-out prediction needs only the MAP logits, and the
     pathwise predictive variance of a 100k-cell lidar map costs far more than the fit itself.
     """
-    from torchmap.prior.fft import AUTO_DENSE_MAX_CELLS, FFTGRFPrior
-    from torchmap.prior.kernel import OUKernel
-
     n_obs = int((log_odds_train != 0).any(dim=0).sum())
     if n_obs <= AUTO_DENSE_MAX_CELLS:
         return "dense"
@@ -384,8 +385,6 @@ def heldout_evaluation(
         if name == "static":
             preds[name] = p_static
         else:
-            from torchmap.inference.fit import fit_map  # imported here: the static model needs no fit
-
             solver = "independent" if name == "independent" else grf_solver
             kwargs = {**fit_kwargs, **model_kwargs.get(name, {}), "progress": f"held-out {name} fit" if progress else False}
             if solver != "independent":
@@ -492,8 +491,6 @@ def hmm_horizon_predictions(L_filter: torch.Tensor, dm, predictor: str, horizons
     Returns:
         {k: (T, H, W)}
     """
-    from torchmap.model.forecast import hmm_forecasts, persistence_forecasts
-
     if predictor not in PREDICTORS:
         raise ValueError(f"predictor must be one of {PREDICTORS}, got {predictor!r}")
     one = predict_hmm(L_filter, dm.logit_a11, dm.logit_a22, dm.rho)

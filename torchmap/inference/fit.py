@@ -12,8 +12,9 @@ with U the GRF quadratic form (eq 40). The optimiser works on whitened parameter
 l = mu + K^(1/2) w, so that U = |w|^2 (DESIGN.md "Whitening").
 
 This module is the set-up: :func:`fit_map` checks its arguments, builds the emission model
-(:mod:`torchmap.model.emission`) and the prior, hands a :class:`~torchmap.inference.solvers.base.Problem` to
-the chosen solver and assembles the map (GP prediction of the cells the prior does not cover).
+(:mod:`torchmap.model.emission`) and the prior, hands a
+:class:`~torchmap.inference.solvers.base.Problem` to the chosen solver and assembles the map
+(GP prediction of the cells the prior does not cover).
 
 Solvers (registry ``SOLVERS``, :mod:`torchmap.inference.solvers`, one module each): ``"em"``,
 ``"map"``, ``"paper"`` (the paper's own procedure, to reproduce its Figures 14-21),

@@ -24,6 +24,7 @@ from typing import Callable
 import torch
 
 from torchmap.model.evidence import Evidence
+from torchmap.model.posterior import step_posteriors
 from torchmap.sensing.forward_model import ForwardParams, Rays, ray_messages, update_parameters
 
 __all__ = ["ForwardSweeps"]
@@ -104,8 +105,6 @@ class ForwardSweeps:
         T, (H, W) = evidence.T, grid.shape
         dm, resumed = warm, False
         if self.occupancy is None:
-            from torchmap.model.posterior import step_posteriors
-
             dm, resumed = fit(evidence, state_name=state_name.replace(".pt", "_counts.pt"), warm=warm,
                               max_iter=max_iter, label=f"{label}, counts", emission="learned")
             em = dm.meta.get("emission") or {}
@@ -115,8 +114,6 @@ class ForwardSweeps:
             self.occupancy = step_posteriors(dm, evidence, "smoothed").reshape(T, H * W)
         soft = evidence
         for k in range(self.sweeps):
-            from torchmap.model.posterior import step_posteriors
-
             t0 = time.perf_counter()
             msg = ray_messages(rays, self.occupancy, self.params, window=self.window, reach=self.reach,
                                surface=self.surface)

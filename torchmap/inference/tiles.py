@@ -61,9 +61,13 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from torchmap.inference.fit import fit_map
+from torchmap.model import hmm
 from torchmap.model.dynmap import DynamicMap
+from torchmap.model.emission import LearnedHitRate
 from torchmap.model.evidence import Evidence
 from torchmap.model.grid import Grid
+from torchmap.prior.kernel import OUKernel
 
 __all__ = ["Tile", "plan_tiles", "fit_tiled", "border_distance", "local_client", "OVERLAP_LENGTHSCALES", "BLENDS", "EMISSION_RATES"]
 
@@ -194,8 +198,6 @@ def _axis_weight(n_padded: int, p0: int, c0: int, c1: int, n: int, width: int, b
 
 
 def _fit_map_defaults() -> dict:
-    from torchmap.inference.fit import fit_map
-
     return {k: p.default for k, p in inspect.signature(fit_map).parameters.items() if p.default is not inspect.Parameter.empty}
 
 
@@ -209,9 +211,6 @@ def _rate_statistics(dm: DynamicMap, ev: Evidence, classes: np.ndarray | None, n
     passes) per class k and state s (0 occupied, 1 free), gamma from one forward-backward pass
     of the tile's fitted chains and rates.
     """
-    from torchmap.model import hmm
-    from torchmap.model.emission import LearnedHitRate
-
     h, w = ev.grid.shape
     T = ev.T
     mask = torch.zeros(h, w, dtype=torch.bool)
@@ -256,7 +255,6 @@ def _fit_tile(payload: dict, warm: dict | None = None, rates: dict | None = None
     t0 = time.perf_counter()
     if payload.get("threads") is not None and torch.get_num_threads() != payload["threads"]:
         torch.set_num_threads(int(payload["threads"]))
-    from torchmap.inference.fit import fit_map
 
     grid = Grid.from_dict(payload["grid"])
     tens = lambda x: None if x is None else torch.from_numpy(np.ascontiguousarray(x))  # noqa: E731
@@ -292,8 +290,6 @@ def _fit_tile(payload: dict, warm: dict | None = None, rates: dict | None = None
                                           torch.from_numpy(warm["observed"]), {}, warm["meta"])
         prior = kw.get("prior")
         if callable(prior) and not isinstance(prior, str):  # a PRIORS-style builder: this tile's prior
-            from torchmap.prior.kernel import OUKernel
-
             d = {**_fit_map_defaults(), **kw}
             dev = torch.device("cpu") if d.get("device") is None else torch.device(d["device"])
             kernel = OUKernel(lengthscale=float(d["lengthscale"]), variance=float(d["variance"]))

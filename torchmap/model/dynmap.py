@@ -18,7 +18,10 @@ import numpy as np
 import torch
 from torch.nn.functional import logsigmoid
 
+from torchmap.io import atomic_savez
+from torchmap.model.forecast import forecast_map
 from torchmap.model.grid import Grid
+from torchmap.prior.kernel import OUKernel, predict
 
 __all__ = [
     "DynamicMap",
@@ -380,8 +383,6 @@ class DynamicMap:
 
     def forecast(self, p_now: torch.Tensor, k: int) -> torch.Tensor:
         """(H, W) P(occupied k steps after a filtered state p_now), see :func:`torchmap.model.forecast.forecast_map`."""
-        from torchmap.model.forecast import forecast_map
-
         return forecast_map(self, p_now, k)
 
     def expected_duration(self) -> torch.Tensor:
@@ -438,8 +439,6 @@ class DynamicMap:
             mean logits, and "logit_variance" (m,) predictive variance of either logit (the two
             fields share the kernel and training points, so their variances are equal, eq 67).
         """
-        from torchmap.prior.kernel import OUKernel, predict
-
         xy = torch.as_tensor(xy, dtype=self.logit_a11.dtype, device=self.logit_a11.device)
         if xy.ndim != 2 or xy.shape[-1] != 2 or not torch.isfinite(xy).all():
             raise ValueError(f"xy must be a finite (m, 2) tensor of points, got shape {tuple(xy.shape)}")
@@ -502,7 +501,6 @@ class DynamicMap:
             "meta": np.array(meta_json),
             "history": np.array(history_json),
         }
-        from torchmap.io import atomic_savez
 
         atomic_savez(path, **arrays)  # temp file + os.replace; the mode honours the umask
 

@@ -8,6 +8,7 @@ Units are whatever the run's config states (cm for the paper's experiment, m for
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -117,8 +118,6 @@ class Grid:
     @classmethod
     def covering(cls, x_min: float, y_min: float, x_max: float, y_max: float, resolution: float) -> "Grid":
         """The smallest grid of the given resolution that covers the box, anchored at (x_min, y_min)."""
-        import math
-
         W = max(1, math.ceil((x_max - x_min) / resolution - 1e-9))
         H = max(1, math.ceil((y_max - y_min) / resolution - 1e-9))
         return cls(origin=(x_min, y_min), resolution=resolution, shape=(H, W))

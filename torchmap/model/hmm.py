@@ -26,6 +26,8 @@ from typing import NamedTuple
 import torch
 import torch.nn.functional as F
 
+from torchmap.model import native
+
 __all__ = [
     "FBResult",
     "ScaledEmission",
@@ -161,8 +163,6 @@ def scale_emission(log_emission: torch.Tensor, *, dtype: torch.dtype | None = No
     if le.ndim < 2 or le.shape[-1] != 2:
         raise ValueError(f"log_emission must have shape (..., T, 2), got {tuple(le.shape)}")
     if _use_native(le) and le.numel() > 0:  # one pass of C; the same numbers as below
-        from torchmap.model import native
-
         try:
             ratio, scale = native.scale_pairs(le.reshape(-1, le.shape[-2], 2))
         except ValueError:
@@ -290,7 +290,6 @@ def _use_native(*tensors) -> bool:
         return False
     if any(t.device.type != "cpu" or t.dtype not in (torch.float32, torch.float64) for t in tensors):
         return False
-    from torchmap.model import native
 
     return native.available()
 
@@ -299,7 +298,6 @@ def _fb(log_emission, log_transition, log_initial, full_gamma: bool):
     """(gamma, xi, loglik) of broadcast inputs: the compiled kernel where it applies, else torch."""
     if not _use_native(log_emission, log_transition, log_initial):
         return _forward_backward(log_emission, log_transition, log_initial, full_gamma)
-    from torchmap.model import native
 
     batch = log_emission.shape[:-2]
     T = log_emission.shape[-2]
@@ -337,8 +335,6 @@ def _fb_scaled(ratio, scale, log_transition, log_initial, full_gamma: bool):
     batch, T = ratio.shape[:-1], ratio.shape[-1]
     dtype = log_transition.dtype
     if _use_native(ratio, log_transition, log_initial):
-        from torchmap.model import native
-
         occ, xi, ll = native.forward_backward_scaled(ratio.reshape(-1, T), log_transition.reshape(-1, 2, 2),
                                                      log_initial.to(dtype).reshape(-1, 2), full_gamma)
         occ, xi, ll = occ.reshape(*batch, occ.shape[-1]), xi.reshape(*batch, 2, 2), ll.reshape(batch)

@@ -34,7 +34,26 @@ import torch
 
 from torchmap import interrupt, sources
 from torchmap.config import Config, ConfigError, config_to_dict, config_to_toml
+from torchmap.evaluation.heldout import heldout_evaluation, plot_heldout_logloss
+from torchmap.evaluation.metrics import (
+    confusion,
+    evaluate_map,
+    evidence_block,
+    false_dynamic_block,
+    free_point_traces,
+    identifiable_cells,
+    observation_counts,
+    table1_free_points,
+)
+from torchmap.inference.fit import fit_map
+from torchmap.inference.forward_sweeps import ForwardSweeps
 from torchmap.io import atomic_savez, atomic_write_bytes, atomic_write_text
+from torchmap.model.dynmap import FREE, ClassThresholds
+from torchmap.model.posterior import step_log_odds
+from torchmap.pipeline.report import write_report
+from torchmap.prior import PRIORS
+from torchmap.prior.fft import AUTO_DENSE_MAX_CELLS, FFTGRFPrior
+from torchmap.prior.kernel import OUKernel
 from torchmap.sources import SOURCES, RunContext, SourceRun
 
 __all__ = ["run", "run_source", "start_run", "fit_with_checkpoints", "prior_name"]
@@ -91,8 +110,6 @@ def prior_name(cfg: Config) -> str:
     Always "dense" for the "paper" solver (dense only) and "independent" (no prior); a kind the
     registry does not hold is a config error.
     """
-    from torchmap.prior import PRIORS
-
     kind = cfg.prior.kind
     if cfg.fit.solver == "paper" or cfg.fit.solver == "independent":
         return "dense"
@@ -112,8 +129,6 @@ def _prior_without_variance(cfg: Config, L: torch.Tensor, grid):
     name = prior_name(cfg)
     if name not in ("auto", "fft"):
         return name
-    from torchmap.prior.fft import AUTO_DENSE_MAX_CELLS, FFTGRFPrior
-    from torchmap.prior.kernel import OUKernel
 
     n_obs = int((L != 0).any(dim=0).sum())
     if name == "auto" and n_obs <= AUTO_DENSE_MAX_CELLS:
@@ -154,8 +169,6 @@ def fit_with_checkpoints(ctx: RunContext, evidence, *, prior=None, state_name: s
     Returns:
         (DynamicMap, whether the fit resumed from its checkpoint)
     """
-    from torchmap.inference.fit import fit_map
-
     cfg, fingerprint = ctx.cfg, ctx.fingerprint
     f = cfg.fit
     options: dict = {}
@@ -203,9 +216,6 @@ def fit_with_checkpoints(ctx: RunContext, evidence, *, prior=None, state_name: s
 def _evaluate(cfg: Config, source: SourceRun, dynmap, evidence) -> dict:
     """Classes, observation counts, and what the source allows: the truth blocks (Table 3,
     recall; the evidence block when the truth covers exactly the fitted steps), Table 1."""
-    from torchmap.model.dynmap import FREE, ClassThresholds
-    from torchmap.evaluation.metrics import evaluate_map, free_point_traces, identifiable_cells, observation_counts, table1_free_points
-
     L = evidence.log_odds
     thresholds = ClassThresholds(**dataclasses.asdict(cfg.classify))
     pred = dynmap.classify(thresholds).cpu()
@@ -219,18 +229,12 @@ def _evaluate(cfg: Config, source: SourceRun, dynmap, evidence) -> dict:
         evaluation = evaluate_map(dynmap, truth, thresholds, identifiable=identifiable)
         world = source.truth.world
         if identifiable is not None and world is not None and hasattr(world, "mixed_cells"):
-            from torchmap.evaluation.metrics import confusion
-
             # the identifiable cells no object face crosses: their centre's label is the whole cell's
             mixed = world.mixed_cells(source.grid)
             evaluation["identifiable_unmixed"] = confusion(pred, truth, identifiable & dynmap.observed.cpu() & ~mixed)
         if identifiable is not None:
-            from torchmap.evaluation.metrics import evidence_block
-            from torchmap.model.posterior import step_log_odds
-
             evidence_summary = evidence_block(step_log_odds(dynmap, evidence), evidence.seen, occupancy, truth,
                                               cells=identifiable, hits=evidence.hits)
-            from torchmap.evaluation.metrics import false_dynamic_block
 
             evidence_summary["false_dynamic"] = false_dynamic_block(pred, truth, identifiable & dynmap.observed.cpu())
     table1, traces = [], None
@@ -255,8 +259,6 @@ def _heldout(cfg: Config, source: SourceRun, L: torch.Tensor, grid) -> dict:
     """Held-out one-step predictions (torchmap.evaluation.heldout): separate fits on the first
     ``heldout.train_fraction`` of the steps, so no parameter behind a score has seen the step
     it predicts (the map written is fitted on every step)."""
-    from torchmap.evaluation.heldout import heldout_evaluation
-
     T = L.shape[0]
     n_train = min(T - 1, max(1, int(T * cfg.heldout.train_fraction)))
     f, q = cfg.fit, cfg.prior
@@ -343,8 +345,6 @@ def _figures(out: Path, source: SourceRun, dynmap, ev: dict, heldout: dict | Non
                              title="stationary occupancy (eq 6), observed space")
         figures.append(save_figure(fig, out / "figures" / "stationary_occupancy.png"))
     if heldout is not None:
-        from torchmap.evaluation.heldout import plot_heldout_logloss
-
         fig = Figure(figsize=(6.0, 3.5))
         plot_heldout_logloss(fig.add_subplot(1, 1, 1), heldout["per_window"], title="held-out log-loss per window")
         figures.append(save_figure(fig, out / "figures" / "heldout_logloss.png"))
@@ -363,8 +363,6 @@ def run_source(ctx: RunContext, source: SourceRun) -> dict:
     Returns:
         the content of ``report.json``
     """
-    from torchmap.pipeline.report import write_report
-
     cfg, out, lap, timings = ctx.cfg, ctx.out, ctx.lap, ctx.timings
     grid = source.grid
 
@@ -375,8 +373,6 @@ def run_source(ctx: RunContext, source: SourceRun) -> dict:
         refined = source.refine(ctx, source.evidence, fit)
         evidence, dynmap, fit_resumed, refine_stats = refined.evidence, refined.dynmap, refined.resumed, refined.stats
     elif cfg.emission.model == "forward" and source.rays is not None:
-        from torchmap.inference.forward_sweeps import ForwardSweeps
-
         sweeps = ForwardSweeps.from_config(cfg.emission, grid)
         dynmap, evidence, fit_resumed = sweeps(fit, source.evidence, source.rays)
         refine_stats = []

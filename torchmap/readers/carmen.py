@@ -34,8 +34,9 @@ from dataclasses import dataclass, field
 
 import torch
 
-from torchmap.sensing.beam import BeamModel, ScanLayout
 from torchmap.model.grid import Grid
+from torchmap.sensing.beam import BeamModel, ScanLayout
+from torchmap.sensing.step_evidence import loop_evidence
 
 __all__ = [
     "LaserScans",
@@ -760,8 +761,8 @@ def build_window_grids(
 ) -> tuple[torch.Tensor, dict]:
     """One log-odds grid (and hit / pass counts) per time window, corrected poses taken as exact.
 
-    Every scan of window k is traced through ``model`` by :func:`torchmap.sensing.step_evidence.loop_log_odds`
-    with no pose covariance (``pose_points="mean"``) and the laser at the pose itself (mount
+    Every scan of window k is traced through ``model`` by
+    :func:`torchmap.sensing.step_evidence.loop_log_odds` with no pose covariance (``pose_points="mean"``) and the laser at the pose itself (mount
     (0, 0, 0)); the window's grid is the sum of its scans' log-odds (independent beams, eq 1).
     Scans of a window are passed ``scan_chunk`` at a time (loop_log_odds bounds its own memory
     further); log-odds add, so the result does not depend on the chunking.
@@ -785,8 +786,6 @@ def build_window_grids(
     Raises:
         ValueError: on a bad ``beam_step`` / ``scan_chunk`` or an index outside the scans.
     """
-    from torchmap.sensing.step_evidence import loop_evidence
-
     if int(beam_step) != beam_step or beam_step < 1:
         raise ValueError(f"beam_step must be a positive integer, got {beam_step!r}")
     if int(scan_chunk) != scan_chunk or scan_chunk < 1:

@@ -205,7 +205,8 @@ def traverse_entries(grid: Grid, start: torch.Tensor, end: torch.Tensor) -> tupl
     grid-line crossing (0 for the start cell), so ``entry * length`` is the distance from the
     start at which the segment enters that cell. A forward sensor model compares a range
     reading with these distances: the reading of an obstacle is the distance to the *entry*
-    of the first occupied cell, not a point inside it (see ``HIT_RULES`` in torchmap.sensing.step_evidence).
+    of the first occupied cell, not a point inside it (see ``HIT_RULES`` in
+    torchmap.sensing.step_evidence).
 
     Args:
         grid: the grid

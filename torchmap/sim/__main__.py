@@ -35,6 +35,15 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+import serial
+
+from torchmap.config import ConfigError, load_config
+from torchmap.io import atomic_savez, atomic_write_json
+from torchmap.readers.telemetry import stream_samples
+from torchmap.sim import SimParams, World, simulate
+from torchmap.sim.faults import FaultLog, FaultSpec, miss_marks
+
 __all__ = ["FAULT_KEYS", "parse_faults", "sim_params_from_config", "simulate_config", "main"]
 
 _PROG = "torchmap.sim"
@@ -91,8 +100,6 @@ def sim_params_from_config(cfg):
     Returns:
         SimParams
     """
-    from torchmap.sim import SimParams
-
     angle = math.radians(cfg.robot.ir_angle_deg)  # [rad]
     fx, fy = cfg.robot.ir_offset  # [cm] forward, left
     s = cfg.sim
@@ -112,8 +119,6 @@ def simulate_config(cfg):
     Returns:
         :class:`~torchmap.sim.SimRun`
     """
-    from torchmap.sim import World, simulate
-
     return simulate(World.from_toml(cfg.sim.world), sim_params_from_config(cfg))
 
 
@@ -214,8 +219,6 @@ def main(argv: list[str] | None = None) -> int:
     if args.write is not None and os.path.exists(args.write) and not args.overwrite:
         return _error(f"{args.write} exists; refusing to overwrite it (use --overwrite)")
 
-    from torchmap.config import ConfigError, load_config
-
     overrides = list(args.overrides)
     if args.loops is not None:  # shorthands go last, so they win over --set
         overrides.append(f"run.loops={args.loops}")
@@ -229,12 +232,6 @@ def main(argv: list[str] | None = None) -> int:
         return _error(f'input.source is {cfg.input.source!r}; python -m {_PROG} simulates ("sim") runs only')
     if not Path(cfg.sim.world).is_file():
         return _error(f"sim.world: world file {cfg.sim.world!r} does not exist")
-
-    import numpy as np
-    import serial
-
-    from torchmap.sim.faults import FaultLog, FaultSpec, miss_marks
-    from torchmap.readers.telemetry import stream_samples
 
     try:
         run = simulate_config(cfg)
@@ -288,8 +285,6 @@ def main(argv: list[str] | None = None) -> int:
     sent = counter["port"].bytes
 
     if args.fault_log is not None:
-        from torchmap.io import atomic_write_json
-
         injected = byte_log.to_dict()
         atomic_write_json(args.fault_log, {
             "target": target, "config": args.config, "loops": cfg.run.loops, "seed": cfg.run.seed,
@@ -302,8 +297,6 @@ def main(argv: list[str] | None = None) -> int:
             "injected": injected,
         })
     if args.out_samples is not None:
-        from torchmap.io import atomic_savez
-
         atomic_savez(args.out_samples, seq=samples.seq, t=samples.t, wheel_speed=samples.wheel_speed,
                      ir_adc=samples.ir_adc, mark=samples.mark)
     injected_text = ", ".join(f"{k}={len(v)}" for k, v in byte_log.to_dict().items() if len(v)) or "none"

@@ -15,6 +15,7 @@ Units: metres, seconds, radians. The poses are the simulator's truth (no odometr
 
 from __future__ import annotations
 
+import json
 import math
 import os
 from dataclasses import dataclass, field
@@ -23,7 +24,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from torchmap.io import atomic_savez
 from torchmap.model.grid import Grid
+from torchmap.sensing.beam import traverse
 
 __all__ = ["Scene", "box", "static_room", "ellipse_path", "raycast", "LidarRun", "simulate_lidar", "truth_mask",
            "write_ros1_bag", "write_carmen_log", "write_truth"]
@@ -246,8 +249,6 @@ def truth_mask(segments: np.ndarray, grid: Grid) -> np.ndarray:
     Returns:
         (H, W) bool
     """
-    from torchmap.sensing.beam import traverse
-
     seg = torch.as_tensor(np.asarray(segments, dtype=np.float64))
     cells, _ = traverse(grid, seg[:, 0], seg[:, 1])
     mask = torch.zeros(grid.n_cells, dtype=torch.bool)
@@ -266,10 +267,6 @@ def write_truth(run: LidarRun, path: str | os.PathLike, *, resolution: float = 0
     Returns:
         the path written
     """
-    import json
-
-    from torchmap.io import atomic_savez
-
     seg = run.scene.segments
     lo, hi = seg.reshape(-1, 2).min(axis=0) - margin, seg.reshape(-1, 2).max(axis=0) + margin
     grid = Grid.covering(float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]), resolution)

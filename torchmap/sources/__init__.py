@@ -14,8 +14,6 @@ A new source is one module defining ``SOURCE = Source(name, load=..., validate=.
 check=...)`` plus one entry below. :func:`validate` checks ``input.source`` against this
 registry and lets the source check its own keys; :func:`check` adds the source's checks of the
 file system. The CLI calls :func:`check` before any work, the pipeline :func:`validate`.
-The registry and the source modules import no torch at import time (the machinery is imported
-when a source loads).
 """
 
 from __future__ import annotations

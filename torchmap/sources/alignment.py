@@ -14,7 +14,11 @@ from typing import Callable
 import numpy as np
 import torch
 
+from torchmap.inference.forward_sweeps import ForwardSweeps
 from torchmap.io import atomic_write_bytes
+from torchmap.model.evidence import Evidence
+from torchmap.model.posterior import step_posteriors
+from torchmap.poses.align import align_loops, remove_mean_correction
 from torchmap.sources.base import Refined, RunContext
 
 __all__ = ["AlignRounds"]
@@ -56,11 +60,6 @@ class AlignRounds:
             Refined(evidence at the last round's poses, the final map, whether the final fit
             resumed, one stats dict per round)
         """
-        from torchmap.poses.align import align_loops, remove_mean_correction
-        from torchmap.model.evidence import Evidence
-        from torchmap.inference.forward_sweeps import ForwardSweeps
-        from torchmap.model.posterior import step_posteriors
-
         cfg, ckpt, fingerprint, lap = ctx.cfg, ctx.ckpt, ctx.fingerprint, ctx.lap
         mapper, loops, truth_poses = self.mapper, self.loops, self.truth_poses
         grid = evidence.grid

@@ -7,8 +7,6 @@ resume, the stage clock) and returns one :class:`SourceRun`: the per-step :class
 on its grid, the source's own report entries, and what only some sources have (the truth of
 a simulated run, one loop's poses for Figures 10-11, a refinement of the fit). Everything
 after that is :mod:`torchmap.pipeline.run`'s, the same for every source.
-
-This module imports no torch (the registry is read by ``torchmap.sources.validate``).
 """
 
 from __future__ import annotations
@@ -16,6 +14,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable, Protocol
+
+from tqdm.auto import tqdm
 
 from torchmap.config import ConfigError
 
@@ -208,6 +208,5 @@ def progress(iterable, total: int, desc: str, enabled: bool):
     """``iterable`` with a tqdm bar named ``desc`` when ``enabled`` (run.progress)."""
     if not enabled:
         return iterable
-    from tqdm.auto import tqdm
 
     return tqdm(iterable, total=total, desc=desc, leave=False)

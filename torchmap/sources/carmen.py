@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 from torchmap.config import Config, require
+from torchmap.readers.carmen import read_carmen
 from torchmap.sources.base import RunContext, Source, SourceRun, check_input_file
+from torchmap.sources.lidar import scans_run
 
 __all__ = ["SOURCE"]
 
@@ -18,9 +20,6 @@ def _check(cfg: Config) -> None:
 
 
 def _load(ctx: RunContext) -> SourceRun:
-    from torchmap.readers.carmen import read_carmen
-    from torchmap.sources.lidar import scans_run
-
     return scans_run(ctx, lambda: read_carmen(ctx.cfg.input.path))
 
 

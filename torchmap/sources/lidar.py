@@ -22,6 +22,18 @@ from typing import Callable
 import torch
 
 from torchmap.config import Config
+from torchmap.model.evidence import Evidence
+from torchmap.readers.carmen import (
+    RANGE_MAX_ATOL,
+    RANGE_MAX_RTOL,
+    build_window_grids,
+    detect_range_max,
+    grid_for_scans,
+    lidar_beam_model,
+    min_steps_for,
+    range_max_tolerance,
+    step_indices,
+)
 from torchmap.sources.base import InputError, RunContext, SourceRun, progress
 
 __all__ = ["scans_run", "window_evidence", "laser_range", "apply_laser_range", "input_summary"]
@@ -51,8 +63,6 @@ def laser_range(cfg: Config, scans) -> dict:
     Raises:
         InputError: a range_max at or below ``sensor.min_range`` (nothing left to map).
     """
-    from torchmap.readers.carmen import detect_range_max, range_max_tolerance
-
     e = cfg.sensor
     value, source, detection = None, None, None
     meta_range = scans.meta.get("range_max")
@@ -100,8 +110,6 @@ def apply_laser_range(scans, info: dict, beam_step: int = 1):
         or beyond the threshold, "hits_removed": those of them below sensor.max_range, which
         the beam model would have taken as hits})
     """
-    from torchmap.readers.carmen import RANGE_MAX_ATOL, RANGE_MAX_RTOL
-
     if info["threshold"] is None:
         return scans, {"no_return": 0, "hits_removed": 0}
     r = scans.ranges
@@ -136,8 +144,6 @@ def window_evidence(cfg: Config, scans, grid, *, max_range: float | None = None)
     Raises:
         InputError: timestamps unusable for ``input.step = "time"``, or fewer than 2 steps.
     """
-    from torchmap.readers.carmen import build_window_grids, lidar_beam_model, min_steps_for, step_indices
-
     e = cfg.sensor
     model = lidar_beam_model(p_occ_hit=e.p_occ_hit, p_free_hit=e.p_free_hit, p_occ_pass=e.p_occ_pass,
                              p_free_pass=e.p_free_pass, min_range=e.min_range,
@@ -171,7 +177,6 @@ def window_evidence(cfg: Config, scans, grid, *, max_range: float | None = None)
             readings[key] = readings.get(key, 0) + v
         n_scans += st["n_scans"]
         n_beams = st["n_beams"]
-    from torchmap.model.evidence import Evidence
 
     meta = {"source": "carmen", "unit": cfg.input.unit, "step": step_info["description"],
             "step_kind": step_info["kind"], "step_message": step_info["message"],
@@ -307,8 +312,6 @@ def scans_run(ctx: RunContext, read: Callable[[], tuple]) -> SourceRun:
     Raises:
         InputError: unreadable input, no usable scan, unusable steps.
     """
-    from torchmap.readers.carmen import grid_for_scans
-
     cfg = ctx.cfg
     try:
         scans, reader_counts = read()

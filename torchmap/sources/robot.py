@@ -2,8 +2,8 @@
 
 The robot (simulated or recorded) sends samples (torchmap.readers.samples); :func:`split_loops` cuts
 them at the marks into loops, and :class:`LoopMapper` turns each loop into poses (the unscented
-loop-closure smoother, torchmap.poses.smoother, with the mark observations of torchmap.poses.markmodel) and
-those into one step of evidence (torchmap.sensing.step_evidence). :func:`loops_run` assembles the
+loop-closure smoother, torchmap.poses.smoother, with the mark observations of
+torchmap.poses.markmodel) and those into one step of evidence (torchmap.sensing.step_evidence). :func:`loops_run` assembles the
 :class:`~torchmap.sources.base.SourceRun`: the per-loop evidence (checkpointed every few loops
 for ``--resume``), loop 0's poses for Figures 10-11, the map-based pose alignment as the fit's
 refinement (torchmap.sources.alignment) and the pose-consistency diagnostic.
@@ -19,6 +19,28 @@ import torch
 
 from torchmap.config import Config, ConfigError
 from torchmap.io import atomic_savez
+from torchmap.model.evidence import Evidence
+from torchmap.model.grid import Grid
+from torchmap.poses.align import LoopTrack
+from torchmap.poses.consistency import closure_nis, closure_summary, loop_consistency, pooled_consistency
+from torchmap.poses.follower import (
+    fit_follower,
+    follower_windows,
+    mark_check,
+    mark_population,
+    quantisation_variance,
+    track_step_noise,
+    window_steps,
+)
+from torchmap.poses.markmodel import loop_mark_observations
+from torchmap.poses.motion import wrap_angle
+from torchmap.poses.smoother import predict_loop, smooth_loop_full
+from torchmap.readers.loops import split_loops as split_at_marks
+from torchmap.sensing.beam import BeamModel, ScanLayout
+from torchmap.sensing.forward_model import loop_rays
+from torchmap.sensing.irsensor import SharpIR, adc_u16_to_volts
+from torchmap.sensing.step_evidence import loop_evidence
+from torchmap.sources.alignment import AlignRounds
 from torchmap.sources.base import LoopPoses, RunContext, SourceRun, Truth, progress
 
 __all__ = ["LoopMapper", "mark_geometry", "grid_for", "split_loops", "per_loop_grids", "loops_run"]
@@ -64,15 +86,11 @@ def mark_geometry(cfg: Config, world=None) -> tuple[tuple[float, float, float], 
     return mark, offset
 
 
-
 def grid_for(cfg: Config, world=None):
     """The run's Grid: the world's own (``grid.from_world``, a simulated run) or the [grid] section's."""
-    from torchmap.model.grid import Grid
-
     if cfg.grid.from_world and world is not None and world.grid is not None:
         return world.grid
     return Grid(origin=cfg.grid.origin, resolution=cfg.grid.resolution, shape=cfg.grid.shape)
-
 
 
 class LoopMapper:
@@ -81,9 +99,6 @@ class LoopMapper:
     truth_poses = None  # (N, 3) the simulator's true poses when mapping with pose.oracle_poses
 
     def __init__(self, cfg: Config, grid, world=None):
-        from torchmap.sensing.beam import BeamModel, ScanLayout
-        from torchmap.sensing.irsensor import SharpIR
-
         e, p = cfg.sensor, cfg.pose
         self.cfg, self.grid = cfg, grid
         self.model = BeamModel(p_occ_hit=e.p_occ_hit, p_free_hit=e.p_free_hit, p_occ_pass=e.p_occ_pass,
@@ -101,8 +116,6 @@ class LoopMapper:
 
     def ranges(self, loop) -> torch.Tensor:
         """(K+1, S) distances [cm] from the loop's raw read_u16 values through the calibration."""
-        from torchmap.sensing.irsensor import adc_u16_to_volts
-
         volts = adc_u16_to_volts(loop.readings, vref=self.cfg.sensor.adc_vref, bits=self.cfg.sensor.adc_bits)
         with np.errstate(divide="ignore"):
             return torch.as_tensor(self.sharp.distance(volts), dtype=torch.float64)
@@ -118,9 +131,6 @@ class LoopMapper:
         cannot be made (fewer than 10 loops, loops shorter than three steps, degenerate
         commands) leaves the fixed values, and says why in :attr:`follower_report`.
         """
-        from torchmap.poses.follower import (fit_follower, follower_windows, mark_population, quantisation_variance,
-                                       track_step_noise, window_steps)
-
         p = self.cfg.pose
         self.mark_states = {}  # detection seq -> (mean (2,), cov (2, 2)) of (cross-track, heading)
         self.follower = None
@@ -185,8 +195,6 @@ class LoopMapper:
 
     def observations(self, loop):
         """The loop's two mark observations under ``pose.mark_model`` (torchmap.poses.markmodel)."""
-        from torchmap.poses.markmodel import loop_mark_observations
-
         p = self.cfg.pose
         return loop_mark_observations(self.mark, loop.controls, loop.dt, model=p.mark_model,
                                       mark_noise=self.kw["mark_noise"], cross_sd=p.mark_cross_sd,
@@ -197,8 +205,6 @@ class LoopMapper:
 
     def poses(self, loop, smooth: bool = True, full: bool = False):
         """(mean (K+1, 3), cov (K+1, 3, 3)) of the loop; ``full``: the SmoothedLoop and the end observation."""
-        from torchmap.poses.smoother import predict_loop, smooth_loop_full
-
         u = torch.as_tensor(loop.controls, dtype=torch.float64)
         dt = torch.as_tensor(loop.dt, dtype=torch.float64)
         obs = self.observations(loop)
@@ -228,9 +234,6 @@ class LoopMapper:
             was not) plus, with the truth, ``"pooled"`` (NEES, ellipse coverage, median
             position error over every step) and ``"per_loop"`` lists.
         """
-        from torchmap.poses.consistency import closure_nis, closure_summary, loop_consistency, pooled_consistency
-        from torchmap.poses.motion import wrap_angle
-
         if "mark_states" not in self.__dict__:
             self.prepare(loops)
         per_loop, nis, innovations, covs = [], [], [], []
@@ -259,8 +262,6 @@ class LoopMapper:
             NEES at the end detections the follower was fitted to, with the truth replaced by
             the commands' posterior}``; without a fit only ``"follower"`` with the reason.
         """
-        from torchmap.poses.follower import mark_check
-
         report = dict(self.__dict__.get("follower_report") or {"note": "LoopMapper.prepare was not run"})
         states = self.__dict__.get("follower_states")
         if self.__dict__.get("follower") is None or not states:
@@ -283,8 +284,6 @@ class LoopMapper:
     def track(self, loop, init: torch.Tensor):
         """The loop as torchmap.poses.align needs it, starting from the trajectory ``init`` (K+1, 3),
         anchored (over all loops) at its smoothed trajectory."""
-        from torchmap.poses.align import LoopTrack
-
         obs = self.observations(loop)
         ranges = self.ranges(loop)
         if not self.cfg.sensor.use_closing_sample:
@@ -317,8 +316,6 @@ class LoopMapper:
     def evidence(self, loop, seed: int, poses: torch.Tensor | None = None):
         """The loop's LoopEvidence (hits, passes, the paper's log-odds) at its smoothed poses,
         or at ``poses`` (K+1, 3) taken as exact (map-aligned poses, ``align.pose_points``)."""
-        from torchmap.sensing.step_evidence import loop_evidence
-
         mean, cov, pose_points, ranges = self._beam_poses(loop, poses)
         gen = torch.Generator().manual_seed(seed)  # only used by a sampled pose point set
         return loop_evidence(self.grid, mean, cov, ranges, self.layout.beam_angles, self.layout.mounts, self.model,
@@ -334,8 +331,6 @@ class LoopMapper:
         Returns:
             torchmap.sensing.forward_model.Rays
         """
-        from torchmap.sensing.forward_model import loop_rays
-
         means, covs, ranges, steps = [], [], [], []
         for t, loop in enumerate(loops):
             mean, _, _, rng = self._beam_poses(loop, None if poses is None else poses[t])
@@ -350,12 +345,9 @@ class LoopMapper:
                          self.model, torch.cat(steps), pose_cov=torch.cat(covs))
 
 
-
 def split_loops(cfg: Config, samples):
     """(loops, report) of ``loops.split_loops``, at most ``run.loops`` loops kept."""
-    from torchmap.readers.loops import split_loops as split
-
-    loops, loop_report = split(samples)
+    loops, loop_report = split_at_marks(samples)
     if len(loops) > cfg.run.loops:
         loops = loops[: cfg.run.loops]
     return loops, loop_report
@@ -375,8 +367,6 @@ def per_loop_grids(ctx: RunContext, grid, loops, mapper: LoopMapper, truth_poses
         (Evidence (T, H, W), reading counts {readings, valid, hits, no_return, ...}, number of
         loops taken from the checkpoint)
     """
-    from torchmap.model.evidence import Evidence
-
     cfg = ctx.cfg
     path = ctx.ckpt / "grids.npz"
     T = len(loops)
@@ -423,8 +413,6 @@ def loops_run(ctx: RunContext, grid, loops, loop_report, *, world=None, truth=No
         (unless ``align.range_sd`` is empty or ``pose.oracle_poses``), the pose consistency as
         a diagnostic, and the truth of a simulated run.
     """
-    from torchmap.sources.alignment import AlignRounds
-
     cfg = ctx.cfg
     truth_poses = None if truth is None else truth.poses
     mapper = LoopMapper(cfg, grid, world)  # one mapper: every stage reads its smoothed loops

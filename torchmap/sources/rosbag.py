@@ -7,7 +7,9 @@ LaserScans a CARMEN log gives, then windowed and mapped as one (torchmap.sources
 from __future__ import annotations
 
 from torchmap.config import Config, ConfigError, require
+from torchmap.readers.rosbag import bag_topics, check_topics, read_rosbag
 from torchmap.sources.base import RunContext, Source, SourceRun
+from torchmap.sources.lidar import scans_run
 
 __all__ = ["SOURCE"]
 
@@ -20,8 +22,6 @@ def _validate(cfg: Config) -> None:
 
 def _check(cfg: Config) -> None:
     """The bag opens and holds the topics, before any work."""
-    from torchmap.readers.rosbag import bag_topics, check_topics
-
     try:
         topics = bag_topics(cfg.input.path)
     except ImportError as err:
@@ -35,9 +35,6 @@ def _check(cfg: Config) -> None:
 
 
 def _load(ctx: RunContext) -> SourceRun:
-    from torchmap.readers.rosbag import read_rosbag
-    from torchmap.sources.lidar import scans_run
-
     i = ctx.cfg.input
     return scans_run(ctx, lambda: read_rosbag(i.path, scan_topic=i.scan_topic, pose_source=i.pose_source,
                                               map_frame=i.map_frame, base_frame=i.base_frame,

@@ -11,16 +11,17 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
+import torchmap.sim as sim
 from torchmap.config import Config, ConfigError
+from torchmap.sources import robot
 from torchmap.sources.base import InputError, RunContext, Source, SourceRun
+from torchmap.sources.robot import mark_geometry
 
 __all__ = ["SOURCE", "simulate"]
 
 
 def simulate(cfg: Config):
     """(World, SimRun) of the config's [sim] section (torchmap.sim.simulate), as the fit maps it."""
-    import torchmap.sim as sim
-
     world = sim.World.from_toml(cfg.sim.world)
     angle = math.radians(cfg.robot.ir_angle_deg)
     fx, fy = cfg.robot.ir_offset
@@ -41,8 +42,6 @@ def _check(cfg: Config) -> None:
     follower window (``pose.mark_spread = "estimate"``) fits on the straight before it."""
     if not Path(cfg.sim.world).is_file():
         raise ConfigError(f"sim.world: world file {cfg.sim.world!r} does not exist")
-    import torchmap.sim as sim
-    from torchmap.sources.robot import mark_geometry
 
     try:
         world = sim.World.from_toml(cfg.sim.world)
@@ -57,8 +56,6 @@ def _check(cfg: Config) -> None:
 
 
 def _load(ctx: RunContext) -> SourceRun:
-    from torchmap.sources import robot
-
     cfg = ctx.cfg
     world, sim_run = simulate(cfg)
     ctx.lap("simulate")

@@ -1,4 +1,4 @@
-"""A telemetry recording as a source: a robot's TM1 byte stream (torchmap.readers.telemetry), loop by loop.
+"""A telemetry recording as a source: a robot's TM1 byte stream (readers.telemetry), loop by loop.
 
 The recorded samples go through the robot sources' half (torchmap.sources.robot); there is no
 truth, so the report has no Table 3 and the pose consistency is the loop-closure NIS alone.
@@ -11,6 +11,8 @@ from __future__ import annotations
 import os
 
 from torchmap.config import Config, require
+from torchmap.readers.telemetry import read_recording
+from torchmap.sources import robot
 from torchmap.sources.base import InputError, RunContext, Source, SourceRun, check_input_file
 
 __all__ = ["SOURCE"]
@@ -42,9 +44,6 @@ def _check_loops(cfg: Config, samples, loops, counts: dict | None) -> None:
 
 
 def _load(ctx: RunContext) -> SourceRun:
-    from torchmap.sources import robot
-    from torchmap.readers.telemetry import read_recording
-
     cfg = ctx.cfg
     samples, counts = read_recording(cfg.input.path)
     ctx.lap("read_telemetry")

@@ -13,11 +13,14 @@ solvers ("em", "map", "paper") maximise the log posterior of eq 62's parameters,
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 from dataclasses import dataclass, field
 from typing import Callable
 
 import torch
 from torch.nn.functional import logsigmoid
+from tqdm.auto import tqdm
 
 from torchmap.inference.monitor import ConvergenceMonitor
 from torchmap.model import hmm
@@ -96,7 +99,6 @@ def progress_bar(problem: Problem, total: int, desc: str):
     """A tqdm bar named by the solver, after the caller's stage label when ``progress`` is one."""
     if not problem.progress:
         return None
-    from tqdm.auto import tqdm
 
     label = problem.progress if isinstance(problem.progress, str) else None
     return tqdm(total=total, desc=f"{label} ({desc})" if label else desc, leave=False)
@@ -124,9 +126,6 @@ def release_freed_memory() -> None:
     81 s); serving them by mmap instead (``MALLOC_MMAP_THRESHOLD_``) took 150 s.
     """
     if not _TRIM:
-        import ctypes
-        import ctypes.util
-
         fn = None
         try:
             libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
