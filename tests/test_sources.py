@@ -1,5 +1,5 @@
-"""The sources' registry and contract: names, config checks, no torch on import, and a new
-source that is one registry entry and goes through the pipeline unchanged."""
+"""The sources' registry and contract: names, config checks, a config read without torch, and
+a new source that is one registry entry and goes through the pipeline unchanged."""
 
 import json
 import subprocess
@@ -10,23 +10,31 @@ import pytest
 import torch
 
 from torchmap.config import ConfigError, load_config
-from torchmap.sources import SOURCES, Source, SourceRun
+from torchmap.sources import SOURCES, Source, SourceRun, validate
 
 
-def test_registry_holds_the_four_sources_and_config_checks_against_it():
+def test_registry_holds_the_four_sources_and_validate_checks_against_it():
     assert list(SOURCES) == ["sim", "telemetry", "carmen", "rosbag"]
     assert all(isinstance(s, Source) and s.name == name for name, s in SOURCES.items())
     with pytest.raises(ConfigError, match=r'input\.source must be "sim", "telemetry", "carmen" or "rosbag"'):
-        load_config(None, ['input.source="bogus"'])
-    # each source checks its own keys at load_config time
+        validate(load_config(None, ['input.source="bogus"']))
+    # each source checks its own keys
     with pytest.raises(ConfigError, match=r"input\.path must be a CARMEN log"):
-        load_config(None, ['input.source="carmen"'])
+        validate(load_config(None, ['input.source="carmen"']))
+    with pytest.raises(ConfigError, match=r"input\.path must be a recording file"):
+        validate(load_config(None, ["input.source=telemetry"]))
     with pytest.raises(ConfigError, match=r"input\.unit must be \"m\""):
-        load_config(None, ['input.source="rosbag"', 'input.path="x.bag"'])
+        validate(load_config(None, ['input.source="rosbag"', 'input.path="x.bag"']))
+    validate(load_config(None))  # the default, "sim", needs no input.path
+    # the pipeline validates before any work
+    from torchmap.pipeline.run import run
+
+    with pytest.raises(ConfigError, match=r"input\.source must be"):
+        run(load_config(None, ['input.source="bogus"', 'run.out="/nonexistent/never/written"']))
 
 
-def test_registry_and_config_import_no_torch():
-    code = ("import sys, torchmap.sources, torchmap.config; torchmap.config.load_config(None); "
+def test_config_imports_no_torch():
+    code = ("import sys, torchmap.config; torchmap.config.load_config(None); "
             "bad = sorted(m for m in ('torch', 'numpy', 'matplotlib') if m in sys.modules); "
             "sys.exit('imported: ' + ', '.join(bad) if bad else 0)")
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
@@ -36,8 +44,8 @@ def test_registry_and_config_import_no_torch():
 def _toy_evidence():
     """6 steps on a 4 x 5 grid: a cell hit in every step, one passed in every step, one hit in
     every other step, one seen once; the rest never observed."""
-    from torchmap.evidence import Evidence
-    from torchmap.grid import Grid
+    from torchmap.model.evidence import Evidence
+    from torchmap.model.grid import Grid
 
     grid = Grid(origin=(0.0, 0.0), resolution=1.0, shape=(4, 5))
     T = 6
@@ -53,9 +61,9 @@ def _toy_evidence():
 
 
 def test_a_new_source_is_one_registry_entry(tmp_path, monkeypatch):
-    from torchmap import pipeline
-    from torchmap.dynmap import DynamicMap
-    from torchmap.evaluate import observation_counts
+    from torchmap.evaluation.metrics import observation_counts
+    from torchmap.model.dynmap import DynamicMap
+    from torchmap.pipeline.run import run
 
     evidence = _toy_evidence()
     calls = []
@@ -69,7 +77,7 @@ def test_a_new_source_is_one_registry_entry(tmp_path, monkeypatch):
     out = tmp_path / "toy"
     cfg = load_config(None, ['input.source="toy"', f"run.out={json.dumps(str(out))}", "run.progress=false",
                              "fit.map_max_iter=20"])
-    report = pipeline.run(cfg)
+    report = run(cfg)
     assert calls == ["toy"]
     assert report == json.loads((out / "report.json").read_text())
     assert report["toy_counts"] == {"steps": 6} and report["extra"]["reading_counts"] == {"hits": 1}

@@ -1,9 +1,11 @@
-"""A CARMEN log as a source: FLASER lines with corrected poses (torchmap.carmen), windowed in time."""
+"""A CARMEN log as a source: FLASER lines with corrected poses (torchmap.readers.carmen), windowed in time."""
 
 from __future__ import annotations
 
 from torchmap.config import Config, require
+from torchmap.readers.carmen import read_carmen
 from torchmap.sources.base import RunContext, Source, SourceRun, check_input_file
+from torchmap.sources.lidar import scans_run
 
 __all__ = ["SOURCE"]
 
@@ -18,11 +20,8 @@ def _check(cfg: Config) -> None:
 
 
 def _load(ctx: RunContext) -> SourceRun:
-    from torchmap.carmen import read_carmen
-    from torchmap.sources.lidar import scans_run
-
     return scans_run(ctx, lambda: read_carmen(ctx.cfg.input.path))
 
 
 SOURCE = Source("carmen", load=_load, validate=_validate, check=_check,
-                description="a CARMEN 2-D lidar log (torchmap.carmen)")
+                description="a CARMEN 2-D lidar log (torchmap.readers.carmen)")
