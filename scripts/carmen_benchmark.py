@@ -4,9 +4,16 @@ One command, one Markdown table over every log: AUC, log-loss and Brier score wi
 spatial-block bootstrap intervals per model, the fit time, the k-step forecast decay, and one
 log's maps per model as figures::
 
-    python scripts/carmen_benchmark.py [--out runs/carmen_benchmark] [--logs LOG ...] [--figure-log fhw]
+    python scripts/carmen_benchmark.py [--out runs/carmen_benchmark] [--logs LOG ...] [--data DIR ...] [--figure-log fhw]
 
-Per log (``../shared/data/carmen/`` by default): read -> steps (120 s windows where the
+Which logs: ``--logs`` takes log names (aces, fhw, acapulco, edmonton, freiburg-101, csail,
+belgioioso, orebro: the eight Radish logs, the default), files, or folders (every ``*.log`` /
+``*.log.gz`` in them). A name is looked up as ``<name>-corrected.log.gz`` in the ``--data``
+folders, the repository's ``data/carmen/`` by default, which holds fhw only; pass the folder that
+holds the other logs with ``--data DIR``. Every log found is run; a requested log that is not
+found is named at the end with the paths looked at, and the exit status is then 1.
+
+Per log: read -> steps (120 s windows where the
 timestamps are usable, else 40 scans per step; :func:`torchmap.readers.carmen.step_indices`) ->
 per-step evidence -> baselines and HMMs -> scores of the second half of the steps, each step
 predicted from the steps before it only (:mod:`torchmap.evaluation.heldout`).
@@ -29,6 +36,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 import time
 from pathlib import Path
 
@@ -51,7 +59,7 @@ from torchmap.evaluation.heldout import (
     score_predictions,
 )
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "carmen"
+DATA = Path(__file__).resolve().parents[1] / "data" / "carmen"  # the shipped log(s)
 LOGS = ("aces", "fhw", "acapulco", "edmonton", "freiburg-101", "csail", "belgioioso", "orebro")
 LABELS = {"static": "static grid", "octomap": "OctoMap (clamped)", "forgetting": "forgetting grid",
           "imac": "IMAC", "fremen": "FreMEn", "independent": "per-cell HMM", "grf": "GRF-HMM (torchmap)"}
@@ -326,9 +334,48 @@ def figure(path: Path, fig_data, log: str, models) -> None:
     plt.close(fig)
 
 
-def main(argv=None) -> None:
+def resolve_logs(entries: list[str], data_dirs: list[Path]) -> tuple[list[Path], list[str]]:
+    """The log files that ``--logs`` entries name, and one line per entry that names none.
+
+    Args:
+        entries: log names (looked up as ``<name>-corrected.log.gz``, then ``<name>``, in each of
+            ``data_dirs``), files, or folders (every ``*.log`` / ``*.log.gz`` in them, sorted)
+        data_dirs: the folders a name is looked up in, in order
+    Returns:
+        (the files found, in the order asked, without repeats; for each entry not found, a line
+        naming it and the paths looked at)
+    """
+    found: list[Path] = []
+    missing: list[str] = []
+    for entry in entries:
+        path = Path(entry)
+        if path.is_dir():
+            hits = sorted(q for q in path.iterdir() if q.is_file() and q.name.endswith((".log", ".log.gz")))
+            if not hits:
+                missing.append(f"{entry}: a folder holding no *.log or *.log.gz file")
+        elif path.is_file():
+            hits = [path]
+        elif path.suffix in (".gz", ".log") or len(path.parts) > 1:  # a path, not a name
+            hits = []
+            missing.append(f"{entry}: no such file")
+        else:
+            tried = [d / f"{entry}-corrected.log.gz" for d in data_dirs] + [d / entry for d in data_dirs]
+            hits = [q for q in tried if q.is_file()][:1]
+            if not hits:
+                missing.append(f"{entry}: looked for {', '.join(str(q) for q in tried)}")
+        found += [q for q in hits if q not in found]
+    return found, missing
+
+
+def main(argv=None) -> int:
+    """Run the benchmark; returns the exit status: 0, or 1 when a requested log was not found
+    (the found ones are still run and tabled)."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--logs", nargs="*", default=[str(DATA / f"{name}-corrected.log.gz") for name in LOGS])
+    p.add_argument("--logs", nargs="*", default=list(LOGS), metavar="LOG",
+                   help="log names (looked up in --data), files or folders of logs (default: the eight Radish logs)")
+    p.add_argument("--data", nargs="*", type=Path, default=[DATA], metavar="DIR",
+                   help="folders a log name is looked up in as NAME-corrected.log.gz (default: the repository's "
+                        "data/carmen/, which holds fhw)")
     p.add_argument("--out", default="runs/carmen_benchmark")
     p.add_argument("--models", nargs="*", default=list(ALL_MODELS), choices=ALL_MODELS)
     p.add_argument("--step", default="auto", choices=("auto", "time", "scans", "passes"))
@@ -358,12 +405,12 @@ def main(argv=None) -> None:
         torch.set_num_threads(args.threads)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    paths, missing = resolve_logs(args.logs, args.data)
+    if missing:  # said again at the end; here so that a long run does not hide it
+        print(f"carmen_benchmark: not found, not run: {', '.join(m.split(':')[0] for m in missing)} "
+              f"(the list and where it looked come at the end)", file=sys.stderr, flush=True)
     results = []
-    for log in args.logs:
-        path = Path(log)
-        if not path.is_file():
-            print(f"{log}: not found, skipped")
-            continue
+    for path in paths:
         r = run_log(path, args)
         fig_data = r.pop("_figure", None)
         if fig_data is not None:
@@ -371,9 +418,19 @@ def main(argv=None) -> None:
         results.append(r)
         (out / "benchmark.json").write_text(json.dumps(results, indent=1, default=str))
     md = markdown(results, args)
+    if missing:
+        md += "\nRequested but not found, not run:\n\n" + "".join(f"- {line}\n" for line in missing)
     (out / "benchmark.md").write_text(md)
     print(md)
+    if missing:
+        print(f"carmen_benchmark: {len(missing)} of the requested logs not found (ran {len(paths)}):", file=sys.stderr)
+        for line in missing:
+            print(f"  {line}", file=sys.stderr)
+        print("  pass the folder that holds them with --data DIR, or the files or their folder with --logs",
+              file=sys.stderr)
+        return 1
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

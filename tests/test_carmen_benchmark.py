@@ -1,0 +1,65 @@
+"""scripts/carmen_benchmark.py's choice of logs and exit status (no benchmark is run here)."""
+
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "scripts"))
+import carmen_benchmark as cb  # noqa: E402
+
+
+def test_default_finds_the_shipped_log_in_the_repository():
+    found, missing = cb.resolve_logs(list(cb.LOGS), [cb.DATA])
+    assert ROOT / "data" / "carmen" / "fhw-corrected.log.gz" in found
+    assert len(found) + len(missing) == len(cb.LOGS)
+    names = {line.split(":")[0] for line in missing}
+    assert names == {name for name in cb.LOGS if not (cb.DATA / f"{name}-corrected.log.gz").is_file()}
+    for line in missing:  # each names the paths it looked at
+        assert str(cb.DATA / (line.split(":")[0] + "-corrected.log.gz")) in line
+
+
+def test_names_files_and_folders(tmp_path):
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    (logs / "aces-corrected.log.gz").write_bytes(b"")
+    (logs / "mine.log").write_text("")
+    (logs / "notes.txt").write_text("")
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "csail-corrected.log.gz").write_bytes(b"")
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    found, missing = cb.resolve_logs(["aces", "csail", "orebro", str(logs / "mine.log"), str(tmp_path / "nope.log"),
+                                      str(logs), str(empty)], [logs, other])
+    # in the order asked, each file once (the folder repeats aces and mine.log)
+    assert found == [logs / "aces-corrected.log.gz", other / "csail-corrected.log.gz", logs / "mine.log"]
+    assert len(missing) == 3
+    assert missing[0].startswith("orebro: looked for ") and str(logs / "orebro-corrected.log.gz") in missing[0]
+    assert str(other / "orebro-corrected.log.gz") in missing[0]
+    assert missing[1] == f"{tmp_path / 'nope.log'}: no such file"
+    assert missing[2].startswith(f"{empty}: a folder holding no")
+
+
+def test_missing_logs_give_exit_status_1_and_name_them(tmp_path, capsys):
+    status = cb.main(["--logs", "aces", "orebro", "--data", str(tmp_path), "--out", str(tmp_path / "out")])
+    assert status == 1
+    err = capsys.readouterr().err
+    assert "2 of the requested logs not found (ran 0)" in err
+    assert str(tmp_path / "aces-corrected.log.gz") in err and str(tmp_path / "orebro-corrected.log.gz") in err
+    assert "--data DIR" in err
+    md = (tmp_path / "out" / "benchmark.md").read_text()
+    assert "Requested but not found" in md and "- orebro: looked for" in md
+
+
+def test_only_present_logs_exit_0(tmp_path, monkeypatch):
+    # run_log and the table are stubbed: this test is about which logs run and the exit status.
+    ran = []
+    monkeypatch.setattr(cb, "run_log", lambda path, args: ran.append(path) or {"log": path.name})
+    monkeypatch.setattr(cb, "markdown", lambda results, args: f"{len(results)} logs\n")
+    assert cb.main(["--logs", "fhw", "--out", str(tmp_path / "out")]) == 0
+    assert ran == [cb.DATA / "fhw-corrected.log.gz"]
+    assert (tmp_path / "out" / "benchmark.md").read_text() == "1 logs\n"
+    assert cb.main(["--out", str(tmp_path / "default")]) == (1 if len(ran) - 1 < len(cb.LOGS) else 0)
+    assert ran[1:] == cb.resolve_logs(list(cb.LOGS), [cb.DATA])[0]  # the default runs every log found
