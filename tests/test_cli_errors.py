@@ -336,3 +336,96 @@ def test_export_of_a_broken_map(tmp_path, capsys):
     (d / "map.npz").write_bytes(b"not a zip file")
     assert export.main([str(d), "--ros", str(tmp_path / "map")]) == 2
     _one_line(capsys, "is not a readable torchmap map")
+
+
+# --------------------------------------------------------------------------------------
+# torchmap.fit: inputs cut short or partly unreadable are a warning, not silence
+# --------------------------------------------------------------------------------------
+def _tiny_carmen_lines(n_windows: int = 6, n_beams: int = 31) -> list[str]:
+    """A laser at the origin in a round room (2 m), a ring at 1 m in odd 10 s windows."""
+    lines = ["# hand-made CARMEN log"]
+    for k in range(n_windows):
+        r = 1.0 if k % 2 else 2.0
+        for j in range(4):
+            t = 10.0 * k + 2.0 * j
+            lines.append(f"FLASER {n_beams} " + " ".join(f"{r:.3f}" for _ in range(n_beams))
+                         + f" 0.0 0.0 0.0 0.0 0.0 0.0 {t:.3f} host {t:.3f}")
+    return lines
+
+
+def _carmen_args(log: Path, out: Path) -> list[str]:
+    return ["--config", str(Path(torchmap.__file__).parent / "configs" / "carmen.toml"), "--quiet",
+            "--set", f"input.path={json.dumps(str(log))}", "--out", str(out), "--set", "input.window=10.0",
+            "--set", "sensor.max_range=3.0", "--set", "grid.margin=2.5", "--set", "heldout.enabled=false",
+            "--set", "fit.map_max_iter=5"]
+
+
+def _warning_lines(err: str) -> list[str]:
+    return [line for line in err.splitlines() if line.startswith("torchmap.fit: warning:")]
+
+
+def test_truncated_gzip_log_is_a_warning_on_stderr_and_in_the_report(tmp_path, capfd):
+    import gzip
+
+    data = gzip.compress(("\n".join(_tiny_carmen_lines()) + "\n").encode())
+    log = tmp_path / "cut.log.gz"
+    log.write_bytes(data[: len(data) - 40])  # the gzip trailer and the last scans' bytes gone
+    out = tmp_path / "out"
+    assert fit.main(_carmen_args(log, out)) == 0
+    warned = _warning_lines(capfd.readouterr().err)
+    assert len(warned) == 1, warned
+    assert str(log) in warned[0] and "gzip stream cut short" in warned[0]
+    report = json.loads((out / "report.json").read_text())
+    assert report["carmen_counts"]["truncated_gzip"] == 1
+    assert report["input_warnings"] == [warned[0].removeprefix("torchmap.fit: warning: ")]
+    md = (out / "report.md").read_text()
+    assert "## Input warnings" in md and f"- **Warning:** {report['input_warnings'][0]}" in md
+
+
+def test_malformed_lines_are_one_warning_with_their_count(tmp_path, capfd):
+    lines = _tiny_carmen_lines()
+    lines[3] = "FLASER 31 1.0 1.0"  # cut short
+    lines[5] = lines[5].replace(" 0.0 0.0 0.0 0.0", " nan 0.0 0.0 0.0", 1)  # a NaN pose
+    lines[1] = lines[1].replace("2.000", "two", 1)  # not a number
+    lines.append("FLASER 7 " + "1.0 " * 7 + "0 0 0 0 0 0 1.0 host 1.0")  # another beam count
+    log = tmp_path / "bad.log"
+    log.write_text("\n".join(lines) + "\n")
+    out = tmp_path / "out"
+    assert fit.main(_carmen_args(log, out)) == 0
+    warned = _warning_lines(capfd.readouterr().err)
+    assert warned == [f"torchmap.fit: warning: {log}: 4 FLASER lines skipped (1 FLASER line with a wrong token "
+                      "count, 1 FLASER field not a number, 1 FLASER field NaN or inf, 1 another beam count than the "
+                      "log's most common)"]
+    md = (out / "report.md").read_text()
+    assert "## Input warnings" in md and "4 FLASER lines skipped" in md
+
+
+def test_clean_log_gives_no_warning(tmp_path, capfd):
+    log = tmp_path / "clean.log"
+    log.write_text("\n".join(_tiny_carmen_lines()) + "\n")
+    out = tmp_path / "out"
+    assert fit.main(_carmen_args(log, out)) == 0
+    assert _warning_lines(capfd.readouterr().err) == []
+    assert json.loads((out / "report.json").read_text())["input_warnings"] == []
+    assert "Input warnings" not in (out / "report.md").read_text()
+
+
+def test_recording_with_corrupt_lines_is_a_warning(tmp_path, capfd):
+    from torchmap.sim import World, simulate
+    from torchmap.readers.telemetry import encode_samples
+
+    lines = encode_samples(simulate(World.paper(), loops=3, seed=1).samples).splitlines(keepends=True)
+    lines[10] = lines[10][:-9] + b"\n"  # cut short before its checksum
+    lines[20] = lines[20].replace(b",", b";", 1)  # the checksum no longer matches
+    lines[30] = b"\xff\xfe garbage\n"
+    path = tmp_path / "corrupt.tm1"
+    path.write_bytes(b"".join(lines))
+    out = tmp_path / "out"
+    assert fit.main([*QUICK, "--telemetry", str(path), "--out", str(out)]) == 0
+    warned = _warning_lines(capfd.readouterr().err)
+    assert len(warned) == 1 and str(path) in warned[0], warned
+    assert "3 lines skipped" in warned[0] and "(truncated)" in warned[0] and "(bad_checksum)" in warned[0]
+    assert "(non_ascii)" in warned[0]
+    assert "3 samples missing in 3 gaps" in warned[0]
+    md = (out / "report.md").read_text()
+    assert "## Input warnings" in md and "3 lines skipped" in md

@@ -294,6 +294,26 @@ def test_changing_layout_keeps_the_most_common_and_warns(tmp_path):
     torch.testing.assert_close(scans.t - T0 / S, torch.tensor([0.0, 2.0, 4.0], dtype=torch.float64), rtol=0, atol=1e-6)
 
 
+def test_skipped_scans_and_bad_transforms_are_one_warning_line(tmp_path, capsys):
+    from torchmap.sources.lidar import reader_warnings
+
+    m = Msgs("ros1")
+    bad = m.transform(T0, "map", "laser", 0.0, 0.0, 0.0, q=(0.0, 0.0, 0.0, 0.0))  # skipped and counted
+    msgs = [("/tf_static", TF, T0, m.tf(m.transform(0, "map", "laser", 0.0, 0.0, 0.0))), ("/tf", TF, T0, m.tf(bad))]
+    msgs += [("/scan", SCAN, T0 + k * S, m.scan(T0 + k * S, "laser", [1.0] * 4)) for k in range(3)]
+    msgs.append(("/scan", SCAN, T0 + 5 * S, m.scan(T0 + 5 * S, "laser", [])))  # no beams
+    path = write_bag(tmp_path / "skips", "ros1", m, msgs)
+    scans, counts = read_rosbag(path)
+    assert counts["scans"] == 3 and counts["bad_layout"] == 1 and counts["bad_transforms"] == 1
+    capsys.readouterr()
+    lines = reader_warnings(str(path), counts)
+    assert lines == [f"{path}: 1 tf transforms or pose messages with a zero or non-finite quaternion or position "
+                     "skipped; 1 scan messages skipped (1 LaserScan with no beams or a non-finite angle field)"]
+    assert capsys.readouterr().err == f"torchmap.fit: warning: {lines[0]}\n"
+    _, clean = read_rosbag(write_bag(tmp_path / "clean", "ros1", m, msgs[:1] + msgs[2:-1]))
+    assert reader_warnings(str(path), clean) == [] and capsys.readouterr().err == ""
+
+
 def test_upside_down_laser_beam_end_points(tmp_path):
     """A laser mounted with roll = pi scans clockwise: end points against 3-D rotation matrices."""
     m = Msgs("ros1")

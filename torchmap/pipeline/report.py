@@ -146,6 +146,15 @@ def _lidar_input_lines(block: dict | None) -> list[str]:
     return lines + _table(["quantity", "value"], block.get("table") or []) + [""]
 
 
+def _input_warning_lines(warnings: list[str] | None) -> list[str]:
+    """The "Input warnings" section from report.json "input_warnings": one line per input file
+    that was cut short or partly unreadable (what was wrong, how much was skipped)."""
+    if not warnings:
+        return []
+    return ["## Input warnings", "", "The input was not read whole; the map is fitted to what could be read.", "",
+            *[f"- **Warning:** {w}" for w in warnings], ""]
+
+
 def _classification_lines(report: dict, blocks: list[str]) -> list[str]:
     """Table 3 (each evaluated block beside the paper's row) and the recall per true class."""
     lines = ["## Classification (the paper's Table 3)", ""]
@@ -208,6 +217,7 @@ def render_markdown(report: dict) -> str:
     solver = cfg.get("fit", {}).get("solver", "?")
     lines = [f"# torchmap report: {name}", ""]
     lines += [f"Solver `{solver}`; {report.get('iterations', {}).get('total', '?')} iterations.", ""]
+    lines += _input_warning_lines(report.get("input_warnings"))
     lines += _lidar_input_lines(report.get("lidar_input"))
 
     # Tables 3 and the recall need the truth (simulated runs): a recording or a lidar log has
@@ -311,7 +321,8 @@ def write_report(
         extra: anything else JSON-able worth keeping (e.g. invalid-reading counts)
         entries: further top-level entries, after ``loop_report``: a source's own (its reader's
             "telemetry_counts" / "carmen_counts", "loop_report", a lidar source's "lidar_input",
-            rendered as report.md's "Lidar input" section) and the held-out scores
+            rendered as report.md's "Lidar input" section), "input_warnings" (one line per input
+            file cut short or partly unreadable: report.md's "Input warnings") and the held-out scores
             ("heldout", with ``extra["heldout_protocol"]``: report.md ends with their table)
     Returns:
         (path of report.json, path of report.md)

@@ -431,6 +431,7 @@ def run_source(ctx: RunContext, source: SourceRun) -> dict:
     if ev["traces"] is not None:
         extra["table1_traces"] = {k: v.tolist() for k, v in ev["traces"].items()}
     entries = dict(source.report)
+    entries["input_warnings"] = list(source.warnings)  # inputs cut short or partly unreadable, one line each
     if heldout_skipped is not None:
         extra["heldout_skipped"] = heldout_skipped
     if heldout is not None:

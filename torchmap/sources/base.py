@@ -11,6 +11,7 @@ after that is :mod:`torchmap.pipeline.run`'s, the same for every source.
 
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable, Protocol
@@ -29,7 +30,7 @@ if TYPE_CHECKING:
     from torchmap.model.grid import Grid
 
 __all__ = ["InputError", "RunContext", "Truth", "LoopPoses", "Refined", "Refinement", "SourceRun", "Source",
-           "check_input_file", "progress"]
+           "check_input_file", "progress", "input_warning"]
 
 
 class InputError(RuntimeError):
@@ -148,6 +149,8 @@ class SourceRun:
             layer of covered unobserved cells is then NaN)
         rays: the readings as rays (torchmap.sensing.forward_model.Rays) for ``emission.model =
             "forward"`` when the single fit runs (a refinement builds its own), or None
+        warnings: one line per input file that was cut short or partly unreadable
+            (:func:`input_warning`): report.json "input_warnings", report.md "Input warnings"
     """
 
     evidence: Evidence
@@ -162,6 +165,7 @@ class SourceRun:
     heldout: bool = False
     map_variance: bool = True
     rays: Any = None
+    warnings: list[str] = field(default_factory=list)
 
     @property
     def grid(self) -> Grid:
@@ -202,6 +206,33 @@ def check_input_file(path: str, what: str) -> None:
         raise ConfigError(f"input.path: {what} {path!r} is a directory, not a file")
     if not p.is_file():
         raise ConfigError(f"input.path: {what} {path!r} does not exist")
+
+
+def input_warning(path: str, problems: list[str], skipped: dict[str, int], what: str,
+                  labels: dict[str, str] | None = None) -> list[str]:
+    """One warning line for an input file that was cut short or partly unreadable, printed on
+    stderr at once (``torchmap.fit: warning: ...``) and returned for ``SourceRun.warnings``.
+
+    Args:
+        path: the input file
+        problems: what was wrong beyond skipped units (e.g. "gzip stream cut short: read up to the cut")
+        skipped: kind -> number of ``what`` skipped for it (zeros are left out)
+        what: the unit skipped, plural ("FLASER lines", "lines", "scan messages")
+        labels: kind -> a few words saying what the kind means (default: the kind itself)
+    Returns:
+        [the line], or [] when nothing was wrong
+    """
+    labels = labels or {}
+    kinds = {k: int(n) for k, n in skipped.items() if n}
+    parts = list(problems)
+    if kinds:
+        parts.append(f"{sum(kinds.values())} {what} skipped (" + ", ".join(
+            f"{n} {labels.get(k, k)}" for k, n in kinds.items()) + ")")
+    if not parts:
+        return []
+    line = f"{path}: " + "; ".join(parts)
+    print(f"torchmap.fit: warning: {line}", file=sys.stderr, flush=True)
+    return [line]
 
 
 def progress(iterable, total: int, desc: str, enabled: bool):

@@ -34,9 +34,9 @@ from torchmap.readers.carmen import (
     range_max_tolerance,
     step_indices,
 )
-from torchmap.sources.base import InputError, RunContext, SourceRun, progress
+from torchmap.sources.base import InputError, RunContext, SourceRun, input_warning, progress
 
-__all__ = ["scans_run", "window_evidence", "laser_range", "apply_laser_range", "input_summary"]
+__all__ = ["scans_run", "window_evidence", "laser_range", "apply_laser_range", "input_summary", "reader_warnings"]
 
 
 def laser_range(cfg: Config, scans) -> dict:
@@ -200,6 +200,21 @@ _DROPPED = {
 }
 
 
+def reader_warnings(path: str, reader_counts: dict) -> list[str]:
+    """The warning line (:func:`torchmap.sources.base.input_warning`, printed on stderr) of a
+    lidar input the reader could not read whole: a gzip file cut short, scans it skipped (the
+    kinds of ``_DROPPED``), unusable tf transforms or pose messages of a bag; [] when none."""
+    problems = []
+    if reader_counts.get("truncated_gzip"):
+        problems.append("gzip stream cut short (a truncated file): read up to the cut")
+    if reader_counts.get("bad_transforms"):
+        problems.append(f"{reader_counts['bad_transforms']} tf transforms or pose messages with a zero or non-finite "
+                        "quaternion or position skipped")
+    what = "FLASER lines" if "flaser" in reader_counts else "scan messages"
+    skipped = {k: reader_counts.get(k, 0) for k in _DROPPED}
+    return input_warning(path, problems, skipped, what, labels=_DROPPED)
+
+
 def input_summary(cfg: Config, scans_read: int | None, reader_counts: dict, range_info: dict,
                   range_counts: dict, stats: dict, n_beams_raw: int) -> dict:
     """report.json "lidar_input": scans read / used / left out by rule, beams, readings, range_max, steps.
@@ -319,6 +334,7 @@ def scans_run(ctx: RunContext, read: Callable[[], tuple]) -> SourceRun:
         raise InputError(str(err)) from None
     if scans.n_scans == 0:
         raise InputError(f"no usable scan in {cfg.input.path!r} (reader counts: {reader_counts})")
+    warnings = reader_warnings(cfg.input.path, reader_counts)
     grid = grid_for_scans(scans, resolution=cfg.grid.resolution, margin=cfg.grid.margin)
     range_info = laser_range(cfg, scans)
     if range_info["message"]:
@@ -339,4 +355,5 @@ def scans_run(ctx: RunContext, read: Callable[[], tuple]) -> SourceRun:
                 "pass_counts": stats["passes"].numpy()},
         heldout=True,
         map_variance=False,
+        warnings=warnings,
     )
