@@ -69,7 +69,7 @@ truth = run.truth.labels(grid)
 print(f"{len(loops)} loops, {len(run.samples.t)} samples, grid {grid.shape} of {grid.resolution} cm")
 
 fig, ax = plt.subplots(figsize=(7, 5.5))
-figures.plot_world(ax, world, grid=grid, truth_labels=truth.numpy());'''),
+figures.plot_world(ax, world, grid=grid, truth_labels=truth.numpy(), unit="cm");'''),
     ("md", """\
 ## Poses of loop 0: prediction, then loop closure
 
@@ -98,9 +98,9 @@ pred_mean, pred_cov = loop_poses(loops[0], smooth=False)
 smooth_mean, smooth_cov = loop_poses(loops[0])
 true_xy = run.truth.poses[loops[0].samples.seq.astype(np.int64), :2]
 fig, axes = plt.subplots(1, 2, figsize=(13, 5))
-figures.plot_pose_prediction(axes[0], pred_mean, pred_cov, mark=p.mark[:2], true_xy=true_xy)
+figures.plot_pose_prediction(axes[0], pred_mean, pred_cov, mark=p.mark[:2], true_xy=true_xy, unit="cm")
 figures.plot_corrected_poses(axes[1], smooth_mean, smooth_cov, mark=p.mark[:2], true_xy=true_xy,
-                           predicted_xy=pred_mean[:, :2])
+                           predicted_xy=pred_mean[:, :2], unit="cm")
 err_pred = np.linalg.norm(pred_mean[:, :2].numpy() - true_xy, axis=1).max()
 err_smooth = np.linalg.norm(smooth_mean[:, :2].numpy() - true_xy, axis=1).max()
 print(f"largest position error: predicted {err_pred:.2f} cm, smoothed {err_smooth:.2f} cm")'''),
@@ -189,15 +189,15 @@ so do not expect the paper's numbers here."""),
     ("code", '''\
 observed = dm.observed.numpy()
 fig, axes = plt.subplots(1, 2, figsize=(13, 4.5))
-figures.plot_probability_map(axes[0], dm.a11.numpy(), grid, hide=~observed, title="a11 (observed space)", label="a11")
-figures.plot_probability_map(axes[1], dm.a22.numpy(), grid, hide=~observed, title="a22 (observed space)", label="a22")
+figures.plot_probability_map(axes[0], dm.a11.numpy(), grid, hide=~observed, title="a11 (observed space)", label="a11", unit="cm")
+figures.plot_probability_map(axes[1], dm.a22.numpy(), grid, hide=~observed, title="a22 (observed space)", label="a22", unit="cm")
 fig, axes = plt.subplots(1, 2, figsize=(13, 4.5))
-figures.plot_class_map(axes[0], dm.classify().numpy(), grid, title="classification", legend=False)
-figures.plot_class_map(axes[1], truth.numpy(), grid, title="truth")
+figures.plot_class_map(axes[0], dm.classify().numpy(), grid, title="classification", legend=False, unit="cm")
+figures.plot_class_map(axes[1], truth.numpy(), grid, title="truth", unit="cm")
 scores = evaluate_map(dm, truth)
 print({block: round(scores[block]["accuracy"], 3) for block in ("observed", "unobserved", "all") if block in scores})
 fig, ax = plt.subplots(figsize=(7, 4.5))
-figures.plot_expected_duration(ax, dm.expected_duration().numpy(), grid, log=True);'''),
+figures.plot_expected_duration(ax, dm.expected_duration().numpy(), grid, log=True, unit="cm");'''),
 ]
 
 PRIOR = [
@@ -252,9 +252,9 @@ independent = fit_map(L, grid, solver="independent")
 with_prior = fit_map(L, grid, solver="em", lengthscale=3.0, variance=25.0, max_iter=40)
 
 fig, axes = plt.subplots(1, 3, figsize=(16, 4))
-figures.plot_probability_map(axes[0], a11, grid, title="true a11", label="a11")
-figures.plot_probability_map(axes[1], independent.a11.numpy(), grid, title="per-cell EM a11", label="a11")
-figures.plot_probability_map(axes[2], with_prior.a11.numpy(), grid, title="GRF EM a11", label="a11")
+figures.plot_probability_map(axes[0], a11, grid, title="true a11", label="a11", unit="cells")
+figures.plot_probability_map(axes[1], independent.a11.numpy(), grid, title="per-cell EM a11", label="a11", unit="cells")
+figures.plot_probability_map(axes[2], with_prior.a11.numpy(), grid, title="GRF EM a11", label="a11", unit="cells")
 
 groups = [(40, "40 loops"), (12, "12 loops"), (4, "4 loops"), (2, "2 loops")]
 rows = []
@@ -288,7 +288,7 @@ for ax, (lengthscale, variance) in zip(axes, settings):
     dm = fit_map(L, grid, solver="em", lengthscale=lengthscale, variance=variance, max_iter=25)
     err = np.abs(dm.a11.numpy() - a11)[:, n_seen > 0].mean()
     figures.plot_probability_map(ax, dm.a11.numpy(), grid, label="a11",
-                               title=f"l = {lengthscale:g}, var = {variance:g}: err {err:.3f}")'''),
+                               title=f"l = {lengthscale:g}, var = {variance:g}: err {err:.3f}", unit="cells")'''),
     ("md", """\
 ## Prediction variance against distance to observed space
 
@@ -365,9 +365,9 @@ paper's 0.9 / 0.99)."""),
 dm = fit_map(L, grid, solver="map", lengthscale=1.0, variance=25.0, mean_a11=0.5, mean_a22=0.5, max_iter=40)
 observed = dm.observed.numpy()
 fig, axes = plt.subplots(1, 3, figsize=(13, 5))
-figures.plot_probability_map(axes[0], dm.stationary().numpy(), grid, hide=~observed, title="stationary occupancy", label="P(occupied)")
-figures.plot_class_map(axes[1], dm.classify().numpy(), grid, title="classes")
-figures.plot_expected_duration(axes[2], dm.expected_duration().numpy(), grid, log=True)
+figures.plot_probability_map(axes[0], dm.stationary().numpy(), grid, hide=~observed, title="stationary occupancy", label="P(occupied)", unit="m")
+figures.plot_class_map(axes[1], dm.classify().numpy(), grid, title="classes", unit="m")
+figures.plot_expected_duration(axes[2], dm.expected_duration().numpy(), grid, log=True, unit="m")
 print(f"{dm.meta['iterations']} LBFGS iterations; {int(observed.sum())} observed cells")'''),
     ("md", """\
 ## Held-out prediction

@@ -400,14 +400,28 @@ def test_malformed_lines_are_one_warning_with_their_count(tmp_path, capfd):
     assert "## Input warnings" in md and "4 FLASER lines skipped" in md
 
 
-def test_clean_log_gives_no_warning(tmp_path, capfd):
+def test_clean_log_gives_no_warning_and_metres_on_every_axis(tmp_path, capfd, monkeypatch):
+    from torchmap.pipeline import figures
+
+    labels, save = {}, figures.save_figure
+
+    def keep_labels(fig, path, **kw):
+        labels[path.stem] = [(a.get_xlabel(), a.get_ylabel()) for a in fig.axes]
+        return save(fig, path, **kw)
+
+    monkeypatch.setattr(figures, "save_figure", keep_labels)
     log = tmp_path / "clean.log"
     log.write_text("\n".join(_tiny_carmen_lines()) + "\n")
     out = tmp_path / "out"
     assert fit.main(_carmen_args(log, out)) == 0
     assert _warning_lines(capfd.readouterr().err) == []
     assert json.loads((out / "report.json").read_text())["input_warnings"] == []
-    assert "Input warnings" not in (out / "report.md").read_text()
+    md = (out / "report.md").read_text()
+    assert "Input warnings" not in md and " cells of 0.25 m, lower-left corner at " in md and "lengths in m" in md
+    maps = [k for k in labels if k.startswith(("fig1", "fig2", "stationary"))]
+    assert len(maps) == 10, labels
+    for name in maps:  # every map of a lidar run is in metres
+        assert labels[name][0] == ("x [m]", "y [m]"), (name, labels[name])
 
 
 def test_recording_with_corrupt_lines_is_a_warning(tmp_path, capfd):

@@ -123,3 +123,41 @@ def test_convergence_legend_does_not_cover_the_curves():
     assert box.y1 < ax.get_window_extent(renderer).y0  # below the plot
     saved = fig.get_tightbbox(renderer).transformed(fig.dpi_scale_trans)  # what save_figure writes (bbox "tight")
     assert saved.x0 <= box.x0 and box.x1 <= saved.x1 and saved.y0 <= box.y0 + 1e-6
+
+
+WORLD_AXES = {
+    "pose_prediction": lambda ax, u: figures.plot_pose_prediction(ax, *_poses(), unit=u),
+    "corrected_poses": lambda ax, u: figures.plot_corrected_poses(ax, *_poses(), unit=u),
+    "counts": lambda ax, u: figures.plot_counts(ax, np.arange(48).reshape(6, 8), GRID, unit=u),
+    "probability_map": lambda ax, u: figures.plot_probability_map(ax, np.linspace(0, 1, 48).reshape(6, 8), GRID, unit=u),
+    "class_map": lambda ax, u: figures.plot_class_map(ax, np.arange(48).reshape(6, 8) % 5, GRID, unit=u),
+    "expected_duration": lambda ax, u: figures.plot_expected_duration(ax, np.ones((6, 8)), GRID, unit=u),
+    "world": lambda ax, u: figures.plot_world(ax, World.paper(), unit=u),
+}
+
+
+@pytest.mark.parametrize("name", sorted(WORLD_AXES))
+@pytest.mark.parametrize("unit", ["cm", "m"])
+def test_world_axes_name_the_unit(name, unit):
+    ax = Figure().add_subplot()
+    WORLD_AXES[name](ax, unit)
+    assert (ax.get_xlabel(), ax.get_ylabel()) == (f"x [{unit}]", f"y [{unit}]")
+    ax = Figure().add_subplot()
+    WORLD_AXES[name](ax, None)  # no unit given: plain "x", "y"
+    assert (ax.get_xlabel(), ax.get_ylabel()) == ("x", "y")
+
+
+def test_render_all_puts_the_unit_on_every_map_and_pose_axis(tmp_path, monkeypatch):
+    labels = {}
+    save = figures.save_figure
+
+    def keep_labels(fig, path, **kw):
+        labels[path.stem] = [(a.get_xlabel(), a.get_ylabel()) for a in fig.axes if a.get_xlabel() in ("x", "x [m]")]
+        return save(fig, path, **kw)
+
+    monkeypatch.setattr(figures, "save_figure", keep_labels)
+    figures.render_all(tmp_path, grid=GRID, dynmap=_dynmap(), counts_free=np.ones((6, 8)), counts_occ=np.ones((6, 8)),
+                       predicted_poses=_poses(), smoothed_poses=_poses(seed=2), dpi=40, unit="m")
+    spatial = {k: v for k, v in labels.items() if v}
+    assert len(spatial) == 11 and "fig10_pose_prediction" in spatial and "fig24_classes" in spatial
+    assert all(pair == ("x [m]", "y [m]") for v in spatial.values() for pair in v), spatial

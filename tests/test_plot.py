@@ -42,6 +42,12 @@ def test_rerender_equals_the_fits_figures(fitted_run, tmp_path, capsys):
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(f"{n}.png" for n in plot.FIGURES)  # no scratch left
 
 
+def test_the_runs_unit_reaches_the_figures_and_the_report(fitted_run):
+    kw, _ = plot.load_inputs(fitted_run)
+    assert kw["unit"] == "cm"  # the simulated 3pi world is in cm (input.unit)
+    assert "lengths in cm (input.unit)" in (fitted_run / "report.md").read_text()
+
+
 def test_only_renders_the_selected_figures(fitted_run, tmp_path):
     assert plot.main([str(fitted_run), "--only", "fig24", "convergence", "--out", str(tmp_path)]) == 0
     assert sorted(p.name for p in tmp_path.iterdir()) == ["convergence.png", "fig24_classes.png"]

@@ -173,3 +173,39 @@ def test_atomic_writes_honour_the_umask(tmp_path, umask):
         os.umask(old)
     for p in paths:
         assert p.stat().st_mode & 0o777 == 0o666 & ~umask, (p, oct(p.stat().st_mode))
+
+
+@pytest.mark.parametrize("unit", ["cm", "m"])
+def test_report_lines_give_the_runs_length_unit(tmp_path, unit):
+    """Every length in report.md carries input.unit: the grid line, the pose consistency, the mark model."""
+    cfg = config_to_dict(load_config(overrides=[f'input.unit="{unit}"']))
+    pc = {"mark_model": "detection",
+          "pooled": {"n": 10, "mean_nees3": 3.0, "mean_nees2": 2.0, "coverage95_2d": 0.95, "coverage95_3d": 0.95,
+                     "coverage99_2d": 0.99, "coverage99_3d": 0.99, "median_position_error": 0.5},
+          "closure": {"loops": 4, "mean_nis": 3.0, "fraction_above_chi2_95": 0.05, "innovation_sd": [1.0, 2.0, 0.1]},
+          "follower": {"mark_spread": "estimate", "window": 8.0,
+                       "fit": {"gains": [1.1, 5.0], "steps": 13},
+                       "estimate": {"cross_sd": 0.03, "heading_sd": 0.01, "correlation": 0.1},
+                       "population": {"mean": [0.0, 0.0], "offset_sd": [0.01, 0.001], "identified": [True, True]}}}
+    extra = {"grid": {"origin": [0.0, -2.5], "resolution": 0.25, "shape": [24, 30]}, "pose_consistency": pc}
+    md = write_report(tmp_path / unit, timings={"fit": 1.0}, config_dict=cfg, iterations={"total": 3}, history={},
+                      evaluation={}, table1=[], extra=extra)[1].read_text()
+    assert f"Grid: 24 x 30 cells of 0.25 {unit}, lower-left corner at (0, -2.5) {unit}; lengths in {unit}" in md
+    for line in (f"| median position error [{unit}] | 0.500 |", f"| innovation sd (x, y [{unit}], phi [rad]) |",
+                 f"[rad/s per {unit}, 1/s]", f"| window before the mark [{unit}] / steps | 8.000 / 13 |",
+                 f"offset at the mark (cross-track [{unit}], heading [rad])", f"spread estimated (cross_sd [{unit}]"):
+        assert line in md, line
+    assert "[unit]" not in md and "per unit" not in md
+
+
+def test_input_warnings_section(tmp_path):
+    kw = dict(timings={"fit": 1.0}, config_dict=config_to_dict(load_config()), iterations={"total": 3},
+              history={}, evaluation={}, table1=[])
+    warnings = ["log.gz: gzip stream cut short (a truncated file): read up to the cut"]
+    json_path, md_path = write_report(tmp_path / "cut", entries={"input_warnings": warnings}, **kw)
+    assert json.loads(json_path.read_text())["input_warnings"] == warnings
+    md = md_path.read_text()
+    assert md.index("Solver `") < md.index("## Input warnings") < md.index("## Iterations")
+    assert f"- **Warning:** {warnings[0]}" in md
+    for clean in ({"input_warnings": []}, None):
+        assert "Input warnings" not in write_report(tmp_path / "clean", entries=clean, **kw)[1].read_text()

@@ -143,7 +143,8 @@ def load_inputs(run_dir: str | os.PathLike, needed: Sequence[str] = tuple(GROUPS
     report_path = run_dir / "report.json"
     report = json.loads(report_path.read_text()) if report_path.is_file() else {}
     config = report.get("config", {})
-    kw: dict = {"grid": dynmap.grid}
+    # the grid's length unit on every map and pose axis (an older report without it: unlabelled)
+    kw: dict = {"grid": dynmap.grid, "unit": (config.get("input") or {}).get("unit")}
     missing: dict[str, str] = {}
     needed = set(needed)
     truth = arrays.get("truth_labels")

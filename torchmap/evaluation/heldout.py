@@ -420,13 +420,14 @@ def heldout_evaluation(
     }
 
 
-def plot_heldout_logloss(ax, per_window: dict, *, title: str | None = None):
+def plot_heldout_logloss(ax, per_window: dict, *, title: str | None = None, step: str | None = None):
     """Per-window held-out log-loss of each model (pure: draws on ``ax`` only).
 
     Args:
         ax: a matplotlib Axes
         per_window: the ``"per_window"`` entry of :func:`heldout_evaluation`
         title: optional axes title
+        step: what one window is (e.g. "window of 120 s", "40 scans"), for the x label; None: "window t"
     Returns:
         ax
     """
@@ -434,7 +435,7 @@ def plot_heldout_logloss(ax, per_window: dict, *, title: str | None = None):
     for name, marker in zip(MODELS, ("s", "o", "^")):
         if name in per_window:
             ax.plot(t, per_window[name], marker=marker, label=name)
-    ax.set_xlabel("window t")
+    ax.set_xlabel(f"window t ({step})" if step else "window t")
     ax.set_ylabel("held-out log-loss [nats]")
     ax.grid(True, alpha=0.3)
     ax.legend()

@@ -51,6 +51,13 @@ CLASS_CMAP = ListedColormap(CLASS_COLORS, name="torchmap_classes")
 CLASS_NORM = BoundaryNorm(np.arange(-0.5, 5.5, 1.0), CLASS_CMAP.N)
 
 
+def _xy_labels(ax, unit: str | None) -> None:
+    """World axes: "x [unit]" / "y [unit]" (the grid's unit: cm for the paper's experiment, m for lidar)."""
+    suffix = f" [{unit}]" if unit else ""
+    ax.set_xlabel(f"x{suffix}")
+    ax.set_ylabel(f"y{suffix}")
+
+
 def _np(x) -> np.ndarray:
     if hasattr(x, "detach"):
         x = x.detach().cpu().numpy()
@@ -91,7 +98,7 @@ def _draw_track(ax, track_xy, mark) -> None:
 
 
 def plot_pose_prediction(ax, mean, cov, *, n_sigma: float = 3.0, every: int | None = None,
-                         track_xy=None, mark=None, true_xy=None):
+                         track_xy=None, mark=None, true_xy=None, unit: str | None = None):
     """Figure 10: forward-predicted positions with their ``n_sigma`` ellipses.
 
     Args:
@@ -103,6 +110,7 @@ def plot_pose_prediction(ax, mean, cov, *, n_sigma: float = 3.0, every: int | No
         track_xy: (M, 2) closed track polyline to draw, or None
         mark: (x, y) of the mark, or None
         true_xy: (K+1, 2) true positions (simulation), or None
+        unit: the world's length unit for the axis labels ("cm", "m"; None: unlabelled "x", "y")
     Returns:
         list of the ellipse patches
     """
@@ -119,15 +127,14 @@ def plot_pose_prediction(ax, mean, cov, *, n_sigma: float = 3.0, every: int | No
         ax.add_patch(e)
         patches.append(e)
     ax.set_aspect("equal")
-    ax.set_xlabel("x")
-    ax.set_ylabel("y")
+    _xy_labels(ax, unit)
     ax.set_title(f"Pose prediction with {n_sigma:g}-sigma ellipses")
     ax.legend(loc="best", fontsize="small")
     return patches
 
 
 def plot_corrected_poses(ax, mean, cov, *, n_sigma: float = 3.0, every: int | None = None,
-                         track_xy=None, mark=None, true_xy=None, predicted_xy=None):
+                         track_xy=None, mark=None, true_xy=None, predicted_xy=None, unit: str | None = None):
     """Figure 11: smoothed (loop-closed) positions with their ``n_sigma`` ellipses.
 
     Args:
@@ -141,19 +148,20 @@ def plot_corrected_poses(ax, mean, cov, *, n_sigma: float = 3.0, every: int | No
         p = _np(predicted_xy)
         ax.plot(p[:, 0], p[:, 1], color="0.5", lw=0.8, ls=":", label="predicted")
     patches = plot_pose_prediction(ax, mean, cov, n_sigma=n_sigma, every=every, track_xy=track_xy,
-                                   mark=mark, true_xy=true_xy)
+                                   mark=mark, true_xy=true_xy, unit=unit)
     ax.lines[-1].set_label("corrected")
     ax.set_title(f"Corrected poses with {n_sigma:g}-sigma ellipses")
     ax.legend(loc="best", fontsize="small")
     return patches
 
 
-def plot_counts(ax, counts, grid, *, title: str = "observations", cmap: str = "viridis"):
+def plot_counts(ax, counts, grid, *, title: str = "observations", cmap: str = "viridis", unit: str | None = None):
     """Figures 12-13: number of loops that observed each cell free (or occupied).
 
     Args:
         counts: (H, W) int counts
         grid: the :class:`torchmap.model.grid.Grid`
+        unit: the grid's length unit for the axis labels ("cm", "m"; None: unlabelled)
     Returns:
         the AxesImage
     """
@@ -161,13 +169,12 @@ def plot_counts(ax, counts, grid, *, title: str = "observations", cmap: str = "v
     im = ax.imshow(c, origin="lower", extent=grid.extent, cmap=cmap, interpolation="nearest")
     ax.figure.colorbar(im, ax=ax, label="loops")
     ax.set_title(title)
-    ax.set_xlabel("x")
-    ax.set_ylabel("y")
+    _xy_labels(ax, unit)
     return im
 
 
 def plot_probability_map(ax, values, grid, *, hide=None, title: str = "", label: str = "probability",
-                         cmap: str = "gray_r"):
+                         cmap: str = "gray_r", unit: str | None = None):
     """Figures 14/15, 20/21 (observed space) and 22/23 (unobserved space) of a11 or a22.
 
     Args:
@@ -176,6 +183,7 @@ def plot_probability_map(ax, values, grid, *, hide=None, title: str = "", label:
         hide: (H, W) bool cells to cover (hatched, as the paper's asterisks), or None
         title, label: title and colour-bar label
         cmap: colour map; ``gray_r`` draws 1 dark as the paper does
+        unit: the grid's length unit for the axis labels ("cm", "m"; None: unlabelled)
     Returns:
         the AxesImage
     """
@@ -187,8 +195,7 @@ def plot_probability_map(ax, values, grid, *, hide=None, title: str = "", label:
         _hatch(ax, shown.mask, grid, "xx")
     ax.figure.colorbar(im, ax=ax, label=label)
     ax.set_title(title)
-    ax.set_xlabel("x")
-    ax.set_ylabel("y")
+    _xy_labels(ax, unit)
     return im
 
 
@@ -229,7 +236,7 @@ def _hatch(ax, mask: np.ndarray, grid, hatch: str) -> None:
 
 
 def plot_class_map(ax, labels, grid, *, title: str = "classes", legend: bool = True, observed=None,
-                   legend_predicted: bool = False):
+                   legend_predicted: bool = False, unit: str | None = None):
     """Figure 24: class map (prediction or truth) in the five class colours.
 
     Args:
@@ -239,6 +246,7 @@ def plot_class_map(ax, labels, grid, *, title: str = "classes", legend: bool = T
             legend says so.
         legend_predicted: add the "never observed" entry to the legend even when this axes
             has none (a truth panel whose legend serves the classification beside it)
+        unit: the grid's length unit for the axis labels ("cm", "m"; None: unlabelled)
     Returns:
         the AxesImage
     """
@@ -259,17 +267,18 @@ def plot_class_map(ax, labels, grid, *, title: str = "classes", legend: bool = T
             handles.append(Patch(facecolor="white", edgecolor="k", hatch="//", label="never observed:\nprior prediction"))
         ax.legend(handles=handles, loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize="small")
     ax.set_title(title)
-    ax.set_xlabel("x")
-    ax.set_ylabel("y")
+    _xy_labels(ax, unit)
     return im
 
 
-def plot_expected_duration(ax, duration, grid, *, log: bool = False, title: str | None = None):
+def plot_expected_duration(ax, duration, grid, *, log: bool = False, title: str | None = None,
+                           unit: str | None = None):
     """Figures 25 (linear) and 26 (log10) of the overall expected duration E(d), eq 4.
 
     Args:
         duration: (H, W) expected duration  # [loops]
         log: draw log10(E(d)) instead of E(d)
+        unit: the grid's length unit for the axis labels ("cm", "m"; None: unlabelled)
     Returns:
         the AxesImage
     """
@@ -278,8 +287,7 @@ def plot_expected_duration(ax, duration, grid, *, log: bool = False, title: str 
     im = ax.imshow(shown, origin="lower", extent=grid.extent, cmap="magma", interpolation="nearest")
     ax.figure.colorbar(im, ax=ax, label="log10 E(d) [loops]" if log else "E(d) [loops]")
     ax.set_title(title or ("Expected duration (log scale)" if log else "Expected duration"))
-    ax.set_xlabel("x")
-    ax.set_ylabel("y")
+    _xy_labels(ax, unit)
     return im
 
 
@@ -308,7 +316,7 @@ def plot_convergence(ax, values, *, name: str = "objective"):
     return lines
 
 
-def plot_world(ax, world, *, grid=None, truth_labels=None, track_xy=None, poses_xy=None):
+def plot_world(ax, world, *, grid=None, truth_labels=None, track_xy=None, poses_xy=None, unit: str | None = None):
     """The world's layout: objects (numbered, coloured by truth class), the track and the mark.
 
     Args:
@@ -317,13 +325,14 @@ def plot_world(ax, world, *, grid=None, truth_labels=None, track_xy=None, poses_
         truth_labels: (H, W) int truth codes, or None
         track_xy: (M, 2) track polyline (default: the world's track points when it has them)
         poses_xy: (N, 2) true robot positions to draw, or None
+        unit: the world's length unit for the axis labels ("cm", "m"; None: unlabelled)
     Returns:
         list of the object patches
     """
     if truth_labels is not None:
         if grid is None:
             raise ValueError("grid is required with truth_labels")
-        plot_class_map(ax, truth_labels, grid, title="", legend=False)
+        plot_class_map(ax, truth_labels, grid, title="", legend=False, unit=unit)
     hd = getattr(world, "high_dynamic_max_period", 10)
     patches = []
     for obj in world.objects:  # nine objects, not cells
@@ -354,6 +363,7 @@ def plot_world(ax, world, *, grid=None, truth_labels=None, track_xy=None, poses_
     else:
         ax.autoscale_view()
     ax.set_aspect("equal")
+    _xy_labels(ax, unit)
     ax.set_title(f"World {getattr(world, 'name', '')}".strip())
     ax.legend(loc="best", fontsize="small")
     return patches
@@ -384,6 +394,7 @@ def render_all(
     world=None,
     mark=None,
     dpi: int = 110,
+    unit: str | None = None,
 ) -> list[Path]:
     """Draw every figure whose inputs are given and save each as ``out_dir/<name>.png``.
 
@@ -403,6 +414,9 @@ def render_all(
         history_values: (K,) convergence history of the solver
         world: the simulated world, for its layout figure
         mark: (x, y) of the mark for the pose figures
+        dpi: PNG resolution [dots per inch]
+        unit: the grid's length unit (``input.unit``: "cm" for the paper's experiment, "m" for
+            lidar), on every map and pose figure's axes; None leaves them "x" / "y"
     Returns:
         the paths written, in drawing order.
     """
@@ -415,21 +429,21 @@ def render_all(
     track_xy = getattr(getattr(world, "track", None), "points", None) if world is not None else None
     if predicted_poses is not None:
         fig, (ax,) = _figure(height=5.0)
-        plot_pose_prediction(ax, *predicted_poses, track_xy=track_xy, mark=mark, true_xy=true_xy)
+        plot_pose_prediction(ax, *predicted_poses, track_xy=track_xy, mark=mark, true_xy=true_xy, unit=unit)
         save(fig, "fig10_pose_prediction")
     if smoothed_poses is not None:
         fig, (ax,) = _figure(height=5.0)
         pred_xy = None if predicted_poses is None else _np(predicted_poses[0])[:, :2]
         plot_corrected_poses(ax, *smoothed_poses, track_xy=track_xy, mark=mark, true_xy=true_xy,
-                             predicted_xy=pred_xy)
+                             predicted_xy=pred_xy, unit=unit)
         save(fig, "fig11_pose_correction")
     if counts_free is not None:
         fig, (ax,) = _figure()
-        plot_counts(ax, counts_free, grid, title="Free observations (Fig. 12)")
+        plot_counts(ax, counts_free, grid, title="Free observations (Fig. 12)", unit=unit)
         save(fig, "fig12_free_observations")
     if counts_occ is not None:
         fig, (ax,) = _figure()
-        plot_counts(ax, counts_occ, grid, title="Occupied observations (Fig. 13)", cmap="inferno")
+        plot_counts(ax, counts_occ, grid, title="Occupied observations (Fig. 13)", cmap="inferno", unit=unit)
         save(fig, "fig13_occupied_observations")
     if dynmap is not None:
         observed = _np(dynmap.observed).astype(bool)
@@ -437,25 +451,26 @@ def render_all(
         for fig_no, name, values in (("14_20", "a11", a11), ("15_21", "a22", a22)):
             fig, (ax,) = _figure()
             plot_probability_map(ax, values, grid, hide=~observed, label=name,
-                                 title=f"{name}, observed space (unobserved hatched)")
+                                 title=f"{name}, observed space (unobserved hatched)", unit=unit)
             save(fig, f"fig{fig_no}_{name}_observed")
         for fig_no, name, values in (("22", "a11", a11), ("23", "a22", a22)):
             fig, (ax,) = _figure()
             plot_probability_map(ax, values, grid, hide=observed, label=name,
-                                 title=f"{name}, unobserved (predicted) space; observed hatched")
+                                 title=f"{name}, unobserved (predicted) space; observed hatched", unit=unit)
             save(fig, f"fig{fig_no}_{name}_unobserved")
         # the run's classes (its own Table 2 thresholds) when given, else the default thresholds
         pred = _np(labels) if labels is not None else _np(dynmap.classify())
         fig, axes = _figure(ncols=2 if truth_labels is not None else 1, width=5.5)
-        plot_class_map(axes[0], pred, grid, title="Classification", legend=truth_labels is None, observed=observed)
+        plot_class_map(axes[0], pred, grid, title="Classification", legend=truth_labels is None, observed=observed,
+                       unit=unit)
         if truth_labels is not None:
             plot_class_map(axes[1], truth_labels, grid, title="Truth", legend=True,
-                           legend_predicted=bool((~observed).any()))
+                           legend_predicted=bool((~observed).any()), unit=unit)
         save(fig, "fig24_classes")
         duration = _np(dynmap.expected_duration())
         for log, name in ((False, "fig25_expected_duration"), (True, "fig26_expected_duration_log")):
             fig, (ax,) = _figure()
-            plot_expected_duration(ax, duration, grid, log=log)
+            plot_expected_duration(ax, duration, grid, log=log, unit=unit)
             save(fig, name)
     if traces is not None:
         labels = None
@@ -472,6 +487,6 @@ def render_all(
         save(fig, "convergence")
     if world is not None:
         fig, (ax,) = _figure(height=5.0)
-        plot_world(ax, world, grid=grid, truth_labels=truth_labels, poses_xy=true_xy)
+        plot_world(ax, world, grid=grid, truth_labels=truth_labels, poses_xy=true_xy, unit=unit)
         save(fig, "world")
     return written

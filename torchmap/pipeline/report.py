@@ -41,8 +41,23 @@ def _table(header: list[str], rows: list[list[str]]) -> list[str]:
     return out
 
 
-def _pose_consistency_lines(pc: dict | None) -> list[str]:
-    """The "Pose consistency" section from ``extra.pose_consistency`` (torchmap.poses.consistency)."""
+def _unit(report: dict) -> str:
+    """The run's length unit (``input.unit`` of the resolved config: cm for the paper's experiment, m for lidar)."""
+    return ((report.get("config") or {}).get("input") or {}).get("unit") or "unit"
+
+
+def _grid_lines(grid: dict | None, unit: str) -> list[str]:
+    """One line on the map's grid and the unit every length of the report is in."""
+    if not grid:
+        return [f"Lengths in {unit} (input.unit).", ""]
+    (x0, y0), r, (H, W) = grid["origin"], grid["resolution"], grid["shape"]
+    return [f"Grid: {H} x {W} cells of {r:g} {unit}, lower-left corner at ({x0:g}, {y0:g}) {unit}; "
+            f"lengths in {unit} (input.unit).", ""]
+
+
+def _pose_consistency_lines(pc: dict | None, unit: str = "unit") -> list[str]:
+    """The "Pose consistency" section from ``extra.pose_consistency`` (torchmap.poses.consistency);
+    ``unit``: the run's length unit."""
     if not pc:
         return []
     lines = ["## Pose consistency", "",
@@ -57,7 +72,7 @@ def _pose_consistency_lines(pc: dict | None) -> list[str]:
                 ["mean NEES, position (2-D)", _fmt(pooled["mean_nees2"])],
                 ["inside the 95 % ellipse, position / pose", f"{_pct(pooled['coverage95_2d'])} / {_pct(pooled['coverage95_3d'])}"],
                 ["inside the 99 % ellipse, position / pose", f"{_pct(pooled['coverage99_2d'])} / {_pct(pooled['coverage99_3d'])}"],
-                ["median position error [unit]", _fmt(pooled["median_position_error"])]]
+                [f"median position error [{unit}]", _fmt(pooled["median_position_error"])]]
         if mean3:
             rows.append(["per-loop mean NEES (3-D): min / median / max",
                          f"{_fmt(min(mean3))} / {_fmt(sorted(mean3)[len(mean3) // 2])} / {_fmt(max(mean3))}"])
@@ -66,17 +81,19 @@ def _pose_consistency_lines(pc: dict | None) -> list[str]:
     if closure:
         rows = [["loops", str(closure["loops"])], ["mean NIS (3 when consistent)", _fmt(closure["mean_nis"])],
                 ["fraction above the chi2(3) 95 % quantile", _pct(closure["fraction_above_chi2_95"])]]
-        for key, label in (("innovation_mean", "innovation mean (x, y, phi)"), ("innovation_sd", "innovation sd"),
-                           ("innovation_sd_predicted", "predicted innovation sd")):
+        xyphi = f"(x, y [{unit}], phi [rad])"
+        for key, label in (("innovation_mean", f"innovation mean {xyphi}"), ("innovation_sd", f"innovation sd {xyphi}"),
+                           ("innovation_sd_predicted", f"predicted innovation sd {xyphi}")):
             if key in closure:
                 rows.append([label, ", ".join(f"{v:.4g}" for v in closure[key])])
         lines += ["Loop closure (no truth needed):", ""] + _table(["quantity", "value"], rows) + [""]
-    lines += _mark_lines(pc.get("follower"), pc.get("mark_check"))
+    lines += _mark_lines(pc.get("follower"), pc.get("mark_check"), unit)
     return lines
 
 
-def _mark_lines(follower: dict | None, check: dict | None) -> list[str]:
-    """The follower's state at the mark (torchmap.poses.follower) and the mark check beside the NIS."""
+def _mark_lines(follower: dict | None, check: dict | None, unit: str = "unit") -> list[str]:
+    """The follower's state at the mark (torchmap.poses.follower) and the mark check beside the NIS;
+    ``unit``: the run's length unit."""
     if not follower:
         return []
     rows = [["pose.mark_spread", str(follower.get("mark_spread", "?"))]]
@@ -87,11 +104,11 @@ def _mark_lines(follower: dict | None, check: dict | None) -> list[str]:
             ", not used: the mark model has pose.mark_cross_sd / pose.mark_heading_sd")
     if est and pop:
         fit = follower.get("fit", {})
-        rows += [["follower gains (cross-track, heading) [rad/s per unit, 1/s]", ", ".join(f"{v:.4g}" for v in fit.get("gains", []))],
-                 ["window before the mark [unit] / steps", f"{_fmt(follower.get('window'))} / {fit.get('steps', '-')}"],
-                 ["offset at the mark (cross-track [unit], heading [rad]) +- sd",
+        rows += [[f"follower gains (cross-track, heading) [rad/s per {unit}, 1/s]", ", ".join(f"{v:.4g}" for v in fit.get("gains", []))],
+                 [f"window before the mark [{unit}] / steps", f"{_fmt(follower.get('window'))} / {fit.get('steps', '-')}"],
+                 [f"offset at the mark (cross-track [{unit}], heading [rad]) +- sd",
                   ", ".join(f"{m:.4g} +- {s:.2g}" for m, s in zip(pop["mean"], pop["offset_sd"]))],
-                 [f"spread estimated (cross_sd [unit], heading_sd [rad], correlation){used}",
+                 [f"spread estimated (cross_sd [{unit}], heading_sd [rad], correlation){used}",
                   f"{est['cross_sd']:.4g}, {est['heading_sd']:.4g}, {est['correlation']:.2f}"],
                  ["identified by the commands (cross-track, heading)", ", ".join(str(v) for v in pop["identified"])]]
     if check and "mean_nees" in check:
@@ -216,7 +233,9 @@ def render_markdown(report: dict) -> str:
     name = cfg.get("run", {}).get("name", "run")
     solver = cfg.get("fit", {}).get("solver", "?")
     lines = [f"# torchmap report: {name}", ""]
+    unit = _unit(report)
     lines += [f"Solver `{solver}`; {report.get('iterations', {}).get('total', '?')} iterations.", ""]
+    lines += _grid_lines((report.get("extra") or {}).get("grid"), unit)
     lines += _input_warning_lines(report.get("input_warnings"))
     lines += _lidar_input_lines(report.get("lidar_input"))
 
@@ -273,7 +292,7 @@ def render_markdown(report: dict) -> str:
             lines += [f"## {title}", ""]
             lines += _table(["quantity", "value"], [[k, _fmt(v)] for k, v in report[key].items() if not isinstance(v, (list, dict))])
             lines += [""]
-    lines += _pose_consistency_lines((report.get("extra") or {}).get("pose_consistency"))
+    lines += _pose_consistency_lines((report.get("extra") or {}).get("pose_consistency"), unit)
     if report.get("extra"):
         lines += ["## Other", ""]
         lines += _table(["quantity", "value"], [[k, _fmt(v)] for k, v in report["extra"].items() if not isinstance(v, (list, dict))])

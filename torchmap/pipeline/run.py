@@ -322,8 +322,9 @@ def _map_arrays(source: SourceRun, ev: dict) -> dict:
     return arrays
 
 
-def _figures(out: Path, source: SourceRun, dynmap, ev: dict, heldout: dict | None) -> list[Path]:
-    """figures/*.png: every figure whose inputs the source gives (torchmap.pipeline.figures)."""
+def _figures(out: Path, source: SourceRun, dynmap, ev: dict, heldout: dict | None, unit: str) -> list[Path]:
+    """figures/*.png: every figure whose inputs the source gives (torchmap.pipeline.figures);
+    ``unit``: the grid's length unit (input.unit) on the map and pose axes."""
     from matplotlib.figure import Figure
 
     from torchmap.pipeline.figures import plot_probability_map, render_all, save_figure
@@ -336,18 +337,19 @@ def _figures(out: Path, source: SourceRun, dynmap, ev: dict, heldout: dict | Non
         predicted_poses=None if poses is None else poses.predicted, smoothed_poses=None if poses is None else poses.smoothed,
         true_xy=None if poses is None else poses.true_xy, traces=ev["traces"], table1=ev["table1"],
         history_values=values, history_name=history_dict.get("name", "objective"),
-        world=None if truth is None else truth.world, mark=None if poses is None else poses.mark,
+        world=None if truth is None else truth.world, mark=None if poses is None else poses.mark, unit=unit,
     )
     if not source.paper:
         # Not in render_all: the paper's experiment's figures follow the paper, which has no stationary map.
         fig = Figure(figsize=(6.0, 4.5))
         plot_probability_map(fig.add_subplot(1, 1, 1), dynmap.stationary().cpu(), source.grid,
                              hide=~dynmap.observed.cpu(), label="P(occupied)",
-                             title="stationary occupancy (eq 6), observed space")
+                             title="stationary occupancy (eq 6), observed space", unit=unit)
         figures.append(save_figure(fig, out / "figures" / "stationary_occupancy.png"))
     if heldout is not None:
         fig = Figure(figsize=(6.0, 3.5))
-        plot_heldout_logloss(fig.add_subplot(1, 1, 1), heldout["per_window"], title="held-out log-loss per window")
+        plot_heldout_logloss(fig.add_subplot(1, 1, 1), heldout["per_window"], title="held-out log-loss per window",
+                             step=source.evidence.meta.get("step"))
         figures.append(save_figure(fig, out / "figures" / "heldout_logloss.png"))
     return figures
 
@@ -411,7 +413,7 @@ def run_source(ctx: RunContext, source: SourceRun) -> dict:
 
     # --- write -------------------------------------------------------------------------------
     _save_map(out / "map.npz", dynmap, **_map_arrays(source, ev))
-    figures = _figures(out, source, dynmap, ev, heldout) if cfg.run.figures else []
+    figures = _figures(out, source, dynmap, ev, heldout, cfg.input.unit) if cfg.run.figures else []
     lap("write_outputs")
     history_dict, _ = _history(dynmap)
     meta = dynmap.meta
