@@ -104,7 +104,7 @@ def test_recording_with_other_sensor_count_is_one_line(recordings, tmp_path, cap
 
 
 def test_empty_samples_construct():
-    # The reader's empty result (it raised "cannot reshape array of size 0" before).
+    # The reader's empty result: zero samples, with the sensor count of the default header.
     from torchmap.readers.samples import RobotSamples
     from torchmap.readers.telemetry import decode_bytes
 

@@ -1,5 +1,7 @@
 """The whole CLI on the reduced config: outputs, counts adding up, resume, and config errors."""
 
+import contextlib
+import io
 import json
 from pathlib import Path
 
@@ -18,8 +20,26 @@ SMALL = str(Path(__file__).resolve().parent.parent / "torchmap" / "configs" / "s
 @pytest.fixture(scope="module")
 def small_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("fit") / "small"
-    assert main(["--config", SMALL, "--out", str(out), "--quiet"]) == 0
+    stdout = io.StringIO()
+    with contextlib.redirect_stdout(stdout):
+        assert main(["--config", SMALL, "--out", str(out), "--quiet"]) == 0
+    (out.parent / "stdout.txt").write_text(stdout.getvalue())
     return out
+
+
+def test_console_ends_with_precision_and_recall_per_class(small_run):
+    lines = (small_run.parent / "stdout.txt").read_text().splitlines()
+    report = json.loads((small_run / "report.json").read_text())
+    ident = report["identifiable"]
+    assert lines[0] == f"outputs in {small_run}"
+    assert lines[1].startswith(f"observed accuracy {100 * report['observed']['accuracy']:.1f} % over ")
+    last = lines[-1]
+    assert last.startswith("identifiable cells, precision / recall: free ") and len(lines) == 3
+    for cls, label in (("free", "free"), ("occupied", "occupied"), ("low_dynamic", "low dyn."),
+                       ("high_dynamic", "high dyn.")):
+        p, r = ident["precision"].get(cls), ident["recall"].get(cls)
+        want = f"{label} {'-' if p is None else f'{p:.3f}'} / {'-' if r is None else f'{r:.3f}'}"
+        assert want in last, (want, last)
 
 
 def test_outputs_exist(small_run):
@@ -111,8 +131,8 @@ def _world_with_mark(tmp_path, mark, min_straight=10.0):
 
 def test_mark_comes_from_the_world(tmp_path):
     # A world whose mark is not the config's (45, 25): the smoother must use the world's mark,
-    # and a world-frame mark offset must follow the heading there (issue: a moved mark used to
-    # shift every pose silently).
+    # and a world-frame mark offset must follow the heading there (a mark taken from the config
+    # instead would shift every pose without a word).
     import math
 
     import torchmap.sim as sim

@@ -602,7 +602,9 @@ def test_loop_evidence_end_rule_sensor_outside_the_grid_equals_reference():
     torch.testing.assert_close(ev.passes, passes, rtol=0, atol=0, msg=f"seed {seed}")
 
 
-# (was an xfail found by review: the clamped start cell's entry; fixed in beam.traverse_entries)
+# A sensor more than a cell outside the grid: the traversal clamps its start cell to the border cell just
+# outside, and the "entry" rule must take that cell's entry where the beam crosses its outer line
+# (beam.traverse_entries), not at distance 0.
 def test_loop_evidence_entry_rule_sensor_outside_the_grid():
     grid = Grid(origin=(0.0, 0.0), resolution=1.0, shape=(5, 5))
     model = BeamModel(min_range=0.1, max_range=10.0)

@@ -185,25 +185,33 @@ def main(argv: list[str] | None = None) -> int:
         print(f"torchmap.fit: interrupted; checkpoints are in {str(Path(cfg.run.out) / 'checkpoint')!r}; continue "
               f"with the same --out and config: {shlex.join(['python', '-m', 'torchmap.fit', *again])}", file=sys.stderr)
         return 130
-    block = report.get("observed")
+    print(_summary(report, cfg.run.out))
+    return 0
+
+
+def _summary(report: dict, out: str) -> str:
+    """The lines a finished run prints on stdout: the output folder and the accuracy first, and
+    last what a dynamic map promises, precision / recall per class (the identifiable cells where
+    the run has them, else the observed ones); a run scored on held-out steps ends with those scores."""
     if report.get("heldout"):
         h = report["heldout"]
-        print("held-out log-loss: " + ", ".join(f"{m} {v['logloss']:.4f}" for m, v in h.items())
-              + f"; outputs in {cfg.run.out}")
-    elif block:
-        ident = report.get("identifiable")
-        if ident and ident.get("precision"):
-            # what a dynamic map promises: precision / recall per class where the data can tell
-            names = (("free", "free"), ("occupied", "occupied"), ("low_dynamic", "low dyn."), ("high_dynamic", "high dyn."))
-            fmt = lambda v: "-" if v is None else f"{v:.3f}"  # noqa: E731
-            print("identifiable cells, precision / recall: " + ", ".join(
-                f"{label} {fmt(ident['precision'].get(c))} / {fmt(ident['recall'].get(c))}" for c, label in names)
-                + f"; called dynamic {100 * ident['dynamic_share']:.1f} %")
-        print(f"observed accuracy {100 * block['accuracy']:.1f} % over {block['cells']} cells; "
-              f"all cells {100 * report['all']['accuracy']:.1f} %; outputs in {cfg.run.out}")
-    else:
-        print(f"outputs in {cfg.run.out}")
-    return 0
+        return (f"outputs in {out}\nheld-out log-loss: " + ", ".join(f"{m} {v['logloss']:.4f}" for m, v in h.items()))
+    block = report.get("observed")
+    if not block:
+        return f"outputs in {out}"
+    lines = [f"outputs in {out}",
+             f"observed accuracy {100 * block['accuracy']:.1f} % over {block['cells']} cells; "
+             f"all cells {100 * report['all']['accuracy']:.1f} %"]
+    ident = report.get("identifiable")
+    name, per_class = ("identifiable", ident) if ident and ident.get("precision") else ("observed", block)
+    if per_class.get("precision"):
+        names = (("free", "free"), ("occupied", "occupied"), ("low_dynamic", "low dyn."), ("high_dynamic", "high dyn."))
+        fmt = lambda v: "-" if v is None else f"{v:.3f}"  # noqa: E731
+        lines.append(f"{name} cells, precision / recall: " + ", ".join(
+            f"{label} {fmt(per_class['precision'].get(c))} / {fmt(per_class['recall'].get(c))}" for c, label in names)
+            + (f"; called dynamic {100 * per_class['dynamic_share']:.1f} %" if per_class.get("dynamic_share") is not None
+               else ""))
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":
