@@ -323,7 +323,8 @@ def scans_run(ctx: RunContext, read: Callable[[], tuple]) -> SourceRun:
         the SourceRun: per-window evidence, the reader's counts as report.json "carmen_counts",
         :func:`input_summary` as "lidar_input", reading counts / scans per window / beams per
         scan in "extra", map.npz "observations" (beams that touched each cell), "hit_counts" and
-        "pass_counts" (summed over the steps), held-out scoring on, no pathwise map variance.
+        "pass_counts" (summed over the steps), held-out scoring on, no pathwise map variance,
+        and :func:`reader_warnings` (printed on stderr) when the input was read only in part.
     Raises:
         InputError: unreadable input, no usable scan, unusable steps.
     """
