@@ -294,6 +294,30 @@ def test_changing_layout_keeps_the_most_common_and_warns(tmp_path):
     torch.testing.assert_close(scans.t - T0 / S, torch.tensor([0.0, 2.0, 4.0], dtype=torch.float64), rtol=0, atol=1e-6)
 
 
+@pytest.mark.parametrize("kind", ["ros1", "ros2-mcap"])
+def test_a_damaged_message_is_skipped_and_counted(tmp_path, kind):
+    """One scan whose bytes no longer deserialize (its ranges' length field overwritten): the
+    other scans are read, the damaged one is counted as unreadable and named in the warning."""
+    from torchmap.sources.lidar import reader_warnings
+
+    m = Msgs(kind)
+    msgs = [("/tf_static", TF, T0, m.tf(m.transform(0, "map", "laser", 0.0, 0.0, 0.0)))]
+    msgs += [("/scan", SCAN, T0 + k * S, m.scan(T0 + k * S, "laser", [1.0 + k] * 50)) for k in range(6)]
+    path = Path(write_bag(tmp_path / "whole", kind, m, msgs))
+    f = path if path.is_file() else next(q for q in path.iterdir() if q.suffix == ".mcap")
+    data = bytearray(f.read_bytes())
+    at = data.find(np.float32(4.0).tobytes() * 50)  # scan k = 3's ranges
+    assert at > 0 and data.find(np.float32(4.0).tobytes() * 50, at + 1) < 0
+    data[at - 4 : at] = b"\xff\xff\xff\x7f"  # their length field: 2**31 - 1 floats
+    f.write_bytes(bytes(data))
+    scans, counts = read_rosbag(path)
+    assert counts["unreadable"] == 1 and counts["scan_messages"] == 5 and counts["scans"] == 5
+    torch.testing.assert_close(scans.ranges[:, 0], torch.tensor([1.0, 2.0, 3.0, 5.0, 6.0], dtype=torch.float64),
+                               rtol=0, atol=0)
+    (line,) = reader_warnings(str(path), counts)
+    assert line == f"{path}: 1 messages unreadable (damaged bytes) skipped"
+
+
 def test_skipped_scans_and_bad_transforms_are_one_warning_line(tmp_path, capsys):
     from torchmap.sources.lidar import reader_warnings
 

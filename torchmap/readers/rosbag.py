@@ -231,7 +231,11 @@ def _read_messages(reader, errors, path, scan_topic: str, pose_topic: str | None
     counts = Counter()
     try:
         for conn, bag_ns, raw in reader.messages(connections=conns):
-            msg = reader.deserialize(raw, conn.msgtype)
+            try:
+                msg = reader.deserialize(raw, conn.msgtype)
+            except errors:  # one damaged message: skipped and counted, the rest of the bag is read
+                counts["unreadable"] += 1
+                continue
             if conn.topic == scan_topic:
                 ns, zero = _stamp_ns(msg.header, bag_ns)
                 counts["zero_stamp"] += zero
@@ -310,6 +314,7 @@ def read_rosbag(
             ``zero_stamp`` (kept scans and others stamped 0), ``tf_messages``,
             ``tf_static_messages``, ``pose_messages``, ``bad_transforms`` (tf transforms and pose
             messages with a zero or non-finite quaternion or a non-finite position, skipped),
+            ``unreadable`` (scan, tf and pose messages whose bytes do not deserialize, skipped),
             and reading counts over the kept scans:
             ``readings_nan``, ``readings_pos_inf``, ``readings_neg_inf``,
             ``readings_below_range_min``, ``readings_above_range_max``, ``readings_at_range_max``
@@ -342,7 +347,8 @@ def read_rosbag(
     counts = {"scan_messages": len(records), "scans": 0, **{k: 0 for k in SKIP_KINDS}, "thinned": 0,
               "zero_stamp": c["zero_stamp"],
               "tf_messages": c["tf_messages"], "tf_static_messages": c["tf_static_messages"],
-              "pose_messages": c["pose_messages"], "bad_transforms": c["bad_transforms"] + tree.bad}
+              "pose_messages": c["pose_messages"], "bad_transforms": c["bad_transforms"] + tree.bad,
+              "unreadable": c["unreadable"]}
     good = [r for r in records if r[6].shape[0] >= 1 and math.isfinite(r[2]) and math.isfinite(r[3])]
     counts["bad_layout"] = len(records) - len(good)
     by_layout = Counter(_layout_key(r) for r in good)  # insertion order: the first seen wins a tie

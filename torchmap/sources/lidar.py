@@ -203,10 +203,13 @@ _DROPPED = {
 def reader_warnings(path: str, reader_counts: dict) -> list[str]:
     """The warning line (:func:`torchmap.sources.base.input_warning`, printed on stderr) of a
     lidar input the reader could not read whole: a gzip file cut short, scans it skipped (the
-    kinds of ``_DROPPED``), unusable tf transforms or pose messages of a bag; [] when none."""
+    kinds of ``_DROPPED``), a bag's messages that do not deserialize and its unusable tf
+    transforms or pose messages; [] when none."""
     problems = []
     if reader_counts.get("truncated_gzip"):
         problems.append("gzip stream cut short (a truncated file): read up to the cut")
+    if reader_counts.get("unreadable"):
+        problems.append(f"{reader_counts['unreadable']} messages unreadable (damaged bytes) skipped")
     if reader_counts.get("bad_transforms"):
         problems.append(f"{reader_counts['bad_transforms']} tf transforms or pose messages with a zero or non-finite "
                         "quaternion or position skipped")
