@@ -3,8 +3,8 @@
 Runs ``torchmap.pipeline.run.run`` (the default command's pipeline) once per (world, variant) and prints
 precision and recall per class on the "identifiable" cells (free / occupied / low / high
 dynamic), the share of them called dynamic (on the static world: the false alarm rate), the
-identifiable and observed-space accuracy, and the wall time, as a Markdown table (the README's
-ablation table is this script's output). A variant is a list of config overrides on top of
+identifiable and observed-space accuracy, and the wall time, as a Markdown table (the tables of
+docs/results.md are this script's output). A variant is a list of config overrides on top of
 the default config; ``--variants`` picks some by name, ``--set`` adds overrides to all.
 
 Usage:
@@ -31,8 +31,8 @@ from torchmap.pipeline.run import run
 WORLDS_DIR = Path(__file__).resolve().parent.parent / "torchmap" / "configs" / "worlds"
 
 #: name -> (description, overrides on top of the default config). The default config is the
-#: first row; every other row changes one piece back to what the paper (or the project
-#: before this work) did, or adds one.
+#: first row; every other row changes one piece back to what the paper did (or to an
+#: alternative docs/design.md describes), or adds one.
 VARIANTS: dict[str, tuple[str, list[str]]] = {
     "default": ("the default command", []),
     "paper_emission": ("paper's fixed emission (summed log-odds)", ['emission.model="paper"']),

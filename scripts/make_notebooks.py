@@ -359,7 +359,7 @@ for ax, t in zip(axes, (0, L.shape[0] // 2)):
     ("md", """\
 ## The map of dynamics
 
-The GRF prior has a 1 m length-scale; prior means 0.5 / 0.5 (see the README on why not the
+The GRF prior has a 1 m length-scale; prior means 0.5 / 0.5 (docs/design.md "Prior means" says why not the
 paper's 0.9 / 0.99)."""),
     ("code", '''\
 dm = fit_map(L, grid, solver="map", lengthscale=1.0, variance=25.0, mean_a11=0.5, mean_a22=0.5, max_iter=40)

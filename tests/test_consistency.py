@@ -149,7 +149,7 @@ def test_smoother_is_honest_on_simulated_loops_with_the_detection_model():
     assert fixed["pooled"]["coverage95_2d"] < 0.95 - tol
     assert fixed["pooled"]["mean_nees3"] > 30.0
     # The loop-closure NIS (no truth needed) agrees: both models see the same innovation,
-    # so it cannot tell them apart at this dead-reckoning spread (see the README paragraph).
+    # so it cannot tell them apart at this dead-reckoning spread (docs/design.md "The mark model on a robot").
     assert 1.0 < det["closure"]["mean_nis"] < 6.0
 
 
@@ -169,7 +169,7 @@ def test_mark_check_sees_an_unsettled_follower_that_the_closure_misses(name, ove
     mark 11.7 cm after a 100 degree corner) the follower arrives about 0.2 cm off the line and
     0.046 rad off its direction, loop after loop: the settled follower's fixed spreads
     (0.034 cm, 0.0113 rad) are overconfident there and the check says so, while the
-    loop-closure NIS reads about 3 on both worlds (README). On the paper world the same values
+    loop-closure NIS reads about 3 on both worlds (docs/results.md "The mark model"). On the paper world the same values
     pass. The estimate passes on both; where the commands identify a component, its offset
     agrees with the truth's (within 4 standard errors, or half the spread the mark model
     uses) and that spread covers the truth's."""

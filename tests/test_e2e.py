@@ -13,8 +13,8 @@ floors were set, simulated run: recall free 0.966, occupied 0.657, high dynamic 
 identifiable accuracy 0.945. Wiring mistakes measured against them: the two IR sensors' sides
 swapped -> occupied 0.00, high dynamic 0.07, accuracy 0.80; forward-predicted poses instead of
 the loop-closed ones -> occupied 0.34, accuracy 0.90. With 12 loops the objects switching every
-20 and 50 loops do not switch, so low-dynamic recall is not floored here (the full runs in the
-README's ablation table cover it).
+20 and 50 loops do not switch, so low-dynamic recall is not floored here (the full runs in
+docs/results.md "Every world, every piece on and off" cover it).
 With the forward beam model and the record classes (the defaults): recall free 0.979,
 occupied 0.844, high dynamic 0.727, precision high dynamic 0.397, identifiable accuracy 0.961;
 the static world (every object static, 12 loops) calls 1.8 % of its identifiable cells dynamic.

@@ -1,8 +1,8 @@
 """torchmap: HMM-based dynamic mapping with Gaussian random fields, in PyTorch.
 
-State index 0 = occupied, 1 = free everywhere. See README.md and docs/ for the data flow. The
-modules are in folders by stage, in the order the data meets them: readers/, sim/, sensing/,
-poses/, sources/, model/, prior/, inference/, evaluation/, pipeline/, cli/.
+State index 0 = occupied, 1 = free everywhere. See README.md, and docs/design.md "Data flow" for
+the data flow. The modules are in folders by stage, in the order the data meets them: readers/,
+sim/, sensing/, poses/, sources/, model/, prior/, inference/, evaluation/, pipeline/, cli/.
 
 The public names below are imported lazily, so that light command-line tools
 (``python -m torchmap.record``) do not pay for importing torch.

@@ -232,13 +232,14 @@ class PoseConfig:
     # false: pose.mark is used and must match the world's mark (a mismatch is a config error).
     mark_from_world: bool = True  # (ours)
     # Diagnostic (simulated runs only): map with the simulator's true poses and zero covariance,
-    # to measure how much of the map's error the poses cause (README ablation "oracle poses").
+    # to measure how much of the map's error the poses cause (variant forward_oracle in
+    # docs/results.md "Every world, every piece on and off").
     oracle_poses: bool = False  # (ours)
     mark_offset: tuple[float, float, float] = (-4.75, 0.0, 0.0)  # observation offset of eq 89  # [cm, cm, rad] (paper)
     offset_frame: str = "world"  # mark_offset in the world frame (paper, constant) or "body" (rotated by the heading)
     # Point set of the beam mixture of eq 74/97: "merwe1" (positive-weight sigma points, see
-    # DESIGN.md), "mean" (the mean pose alone) or a sample count. Ours: "mean" - the mixture
-    # spreads every hit over the pose spread and lowered free recall on every world (README ablation).
+    # docs/design.md "Pose mixture"), "mean" (the mean pose alone) or a sample count. Ours: "mean" -
+    # the mixture spreads every hit over the pose spread and lowered free recall on every world.
     pose_points: str = "mean"
     # The mark observation (torchmap.poses.markmodel). "fixed" is the paper: z = pose.mark and
     # Q = pose.mark_noise at both loop ends. "detection" (ours) models how the mark is seen:
@@ -288,7 +289,7 @@ class PriorConfig:
     # paper's 0.9 every free cell ends up "low dynamic" (a11 > 0.85 and a22 > 0.85) and every
     # static face "low dynamic" through a22 = 0.99. The paper's own figures come from stopping
     # its optimiser near the initial 0.5. With 0.5, an uninformed parameter sits at Table 2's
-    # "unknown" value, which is what Table 2 means by unknown. README "Prior means" has the numbers.
+    # "unknown" value, which is what Table 2 means by unknown. docs/design.md "Prior means" has the reasons.
     mean_a11: float = 0.5  # prior mean of a11 (ours; paper 0.9)
     mean_a22: float = 0.5  # prior mean of a22 (ours; paper 0.99)
     init_a: float = 0.5  # initial a11 and a22 of the optimisation (paper)
@@ -309,7 +310,7 @@ class FitConfig:
     map_max_iter: int = 150  # "map" with max_iter = 0: LBFGS iterations (ours; the classes settle well before)
     map_tol: float = 1e-8  # "map" with tol < 0: relative change of the log posterior to stop (ours)
     map_history_size: int = 0  # "map": LBFGS curvature pairs; 0 = the solver's (30 within 512 MiB) (ours)
-    map_keep_curvature: bool = False  # "map": keep LBFGS's pairs across emission updates (ours; README "Speed")
+    map_keep_curvature: bool = False  # "map": keep LBFGS's pairs across emission updates (ours; docs/speed.md)
     paper_halt_at: float = 0.995  # "paper": a cell stops being searched when its a reaches this (paper)
     paper_fake_more_than: int = 95  # "paper": cells with more free observations than this ... (paper)
     paper_fake_n: int = 45  # ... get this many of them replaced by 'unknown' (paper)

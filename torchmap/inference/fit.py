@@ -9,7 +9,7 @@ eq 62):
     F(l11, l22, rho) = sum_c log p(O_c | a_c, rho_c) - U(l11) / 2 - U(l22) / 2      (+ const)
 
 with U the GRF quadratic form (eq 40). The optimiser works on whitened parameters w with
-l = mu + K^(1/2) w, so that U = |w|^2 (DESIGN.md "Whitening").
+l = mu + K^(1/2) w, so that U = |w|^2 (docs/design.md "Whitening").
 
 This module is the set-up: :func:`fit_map` checks its arguments, builds the emission model
 (:mod:`torchmap.model.emission`) and the prior, hands a
@@ -24,7 +24,7 @@ Priors (registry ``PRIORS``, :mod:`torchmap.prior`): ``"dense"`` covers the obse
 (Cholesky of K_II); unobserved cells are then predicted by ``kernel.predict`` (eqs 66-67, 71).
 ``"fft"`` and ``"auto"`` (:mod:`torchmap.prior.fft`) are a matrix-free prior over the whole
 grid: with a prior covering every cell the unobserved cells come out of the same optimisation
-(the joint MAP equals the paper's two-step answer, DESIGN.md "GP prediction") and no predict
+(the joint MAP equals the paper's two-step answer, docs/design.md "GP prediction") and no predict
 step is needed.
 
 Imports go one way: ``inference.fit -> inference.solvers -> prior``.
@@ -144,7 +144,7 @@ def fit_map(
             their logit. Default 0.5 / 0.5 (logit 0, as the CLI): an uninformed parameter then
             sits at Table 2's "unknown" value. The paper's (0.9, 0.99) turn never-occupied free
             cells into "low dynamic" at a converged optimum, because such cells carry no
-            information on a11 (README "Where we depart from the paper").
+            information on a11 (docs/design.md "Prior means").
         init_a: initial a11 = a22 in (0, 1) (the paper: 0.5).
         max_iter: iteration cap; None = the solver's default (map 150 LBFGS iterations, as the
             CLI; em 200 SQUAREM cycles of up to 3 EM steps each, paper 800, independent 200).

@@ -9,7 +9,7 @@ experiment), or a time window of a lidar log. Per step and cell the evidence kee
 - ``log_odds``: the paper's summed log-odds of its fixed inverse sensor model (eq 1, with the
   pose mixture of eqs 74/97), L = 0 meaning "not observed in that step".
 
-Keeping hits and passes apart is the point (README "Finding the objects"): the paper's L sums
+Keeping hits and passes apart is the point (docs/design.md "Finding the objects: what we measured and what we built"): the paper's L sums
 many over-confident beams into one number, and a loop in which a present object's face was hit
 once and passed three times (pose and range noise) then reads "free" about as often as
 "occupied". An observation model with learned hit rates (:mod:`torchmap.model.emission`) needs the

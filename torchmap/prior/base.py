@@ -1,4 +1,4 @@
-"""What a GRF prior is to the solvers, and the ``PRIORS`` registry (DESIGN.md "Whitening").
+"""What a GRF prior is to the solvers, and the ``PRIORS`` registry (docs/design.md "Whitening").
 
 A prior is one zero-mean Gaussian random field over a set of cells that both transition
 fields share (the solver adds each field's mean logit). The solvers see it only through the

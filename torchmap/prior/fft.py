@@ -1,4 +1,4 @@
-"""Matrix-free GRF prior on a regular grid by circulant embedding (DESIGN.md, "Scale").
+"""Matrix-free GRF prior on a regular grid by circulant embedding (docs/design.md "Scale").
 
 The cell centres of a ``Grid`` form a regular lattice and the OU kernel is stationary, so the
 covariance K of the field over all H x W cells is block-Toeplitz. Wrapping the lattice onto a
@@ -69,7 +69,7 @@ AUTO_DENSE_MAX_CELLS = 2000
 #: How ``FFTGRFPrior.predictive_variance`` computes eq 67 (``variance_method``).
 VARIANCE_METHODS = ("local", "pathwise")
 
-#: Default padding beyond the grid, in kernel length-scales (DESIGN.md: about 10 keeps every
+#: Default padding beyond the grid, in kernel length-scales (docs/design.md "Scale": about 10 keeps every
 #: eigenvalue of the OU embedding positive for l = 3, 10, 30 cells).
 DEFAULT_PAD_LENGTHSCALES = 10.0
 

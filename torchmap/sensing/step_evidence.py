@@ -111,7 +111,8 @@ def pose_point_set(
 #: reading measures the distance to the surface of the first occupied cell. The two differ by
 #: half a cell on average: a surface at the boundary of two cells ends half the noisy readings
 #: inside the free cell in front of it, which the "end" rule then calls hit and the "entry"
-#: rule correctly calls passed (measured on the paper's replica, README "Finding the objects").
+#: rule correctly calls passed (measured on the paper's replica, docs/design.md
+#: "Finding the objects: what we measured and what we built").
 HIT_RULES = ("end", "entry")
 
 

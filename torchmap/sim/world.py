@@ -7,7 +7,7 @@ An object is a polygon or a circle with an integer id, a switching period ``p`` 
     present(t) = start_present                                  (p = 0)
 
 so an object with p = 1 changes at every loop, p = 2 every second loop, and so on (paper
-Section 6.2). Its truth class follows the paper's assignment (DESIGN.md): static -> occupied,
+Section 6.2). Its truth class follows the paper's assignment (docs/design.md "Truth classes"): static -> occupied,
 switching every p <= ``high_dynamic_max_period`` loops (10 in the paper: 1, 2, 5, 10) -> high
 dynamic, slower (20, 50) -> low dynamic. Label codes are those of ``evaluation.metrics``: 0 free,
 1 occupied, 2 low dynamic, 3 high dynamic.

@@ -25,7 +25,7 @@ __all__ = ["solve_map"]
 #: The "map" solver's defaults, shared with the CLI (config.FitConfig.map_max_iter / map_tol;
 #: tests/test_config.py checks that they agree). 150 iterations do not converge on the paper
 #: run or on 10^4 synthetic cells (582 iterations there); the default run's recall moves by at
-#: most 0.011 per class with 1000 (README "Speed": when the map solver stops).
+#: most 0.011 per class with 1000 (docs/speed.md "When the map solver stops").
 DEFAULT_MAX_ITER = 150
 DEFAULT_TOL = 1e-8
 #: Convergence also needs the RMS gradient of F over (w, logit rho) at most this. In the
@@ -57,7 +57,7 @@ def auto_history(n_params: int, itemsize: int = 8) -> int:
 #: at a higher F, against not converged after 1000 with restarts) and the worse map: at 150
 #: iterations the default command's mean object recall fell on all four worlds (paper 0.790 ->
 #: 0.770, hall 0.693 -> 0.674, ell 0.706 -> 0.651, slant 0.677 -> 0.640), as it does when
-#: the fit is run to convergence. The early stop is a regulariser here (README "Speed").
+#: the fit is run to convergence. The early stop is a regulariser here (docs/speed.md "When the map solver stops").
 DEFAULT_KEEP_CURVATURE = False
 #: LBFGS iterations between returns of freed heap pages to the OS (``release_freed_memory``):
 #: every iteration re-faults the ~0.6 GB of temporaries an iteration allocates at 10^6 cells
@@ -212,7 +212,7 @@ def solve_map(p: Problem) -> Solution:
         opt.step(closure)  # one LBFGS iteration (direction + strong-Wolfe line search)
         since_update += 1
         if monitor.iter % TRIM_EVERY == 0:
-            release_freed_memory()  # the line searches' temporaries (README "Speed": peak memory)
+            release_freed_memory()  # the line searches' temporaries (docs/speed.md "Peak memory: 10^6 cells x 100 loops")
         f, g = current()
         converged = monitor.report(f, grad_norm=g)
         if converged and em.learned and since_update > 1:
