@@ -7,7 +7,7 @@ log's maps per model as figures::
     python scripts/carmen_benchmark.py [--out runs/carmen_benchmark] [--logs LOG ...] [--figure-log fhw]
 
 Per log (``../shared/data/carmen/`` by default): read -> steps (120 s windows where the
-timestamps are usable, else 40 scans per step; :func:`torchmap.readers.carmen.step_indices`) ->
+timestamps are usable, else 40 scans per step; :func:`torchmap.readers.steps.step_indices`) ->
 per-step evidence -> baselines and HMMs -> scores of the second half of the steps, each step
 predicted from the steps before it only (:mod:`torchmap.evaluation.heldout`).
 
@@ -36,20 +36,15 @@ import torch
 
 from torchmap.evaluation.baselines import octomap_states, predict_forgetting, predict_fremen, predict_from_states, predict_imac
 from torchmap.config import SensorConfig
-from torchmap.readers.carmen import build_window_grids, grid_for_scans, lidar_beam_model, read_carmen, step_indices
+from torchmap.readers.carmen import read_carmen
+from torchmap.readers.steps import step_indices
+from torchmap.sensing.scan_evidence import build_window_grids, grid_for_scans, lidar_beam_model
 from torchmap.model.evidence import Evidence
 from torchmap.model.forecast import chain_forecast, persistence_forecasts
-from torchmap.evaluation.heldout import (
-    ALL_MODELS,
-    METRICS,
-    block_groups,
-    bootstrap_scores,
-    bootstrap_winner,
-    emission_log_odds,
-    hmm_horizon_predictions,
-    predict_static,
-    score_predictions,
-)
+from torchmap.evaluation.heldout import ALL_MODELS
+from torchmap.evaluation.scores import METRICS, score_predictions
+from torchmap.evaluation.bootstrap import block_groups, bootstrap_scores, bootstrap_winner
+from torchmap.evaluation.predictors import emission_log_odds, hmm_horizon_predictions, predict_static
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "carmen"
 LOGS = ("aces", "fhw", "acapulco", "edmonton", "freiburg-101", "csail", "belgioioso", "orebro")

@@ -22,8 +22,11 @@ from pathlib import Path
 
 import torch
 
-from torchmap.readers.carmen import build_window_grids, grid_for_scans, lidar_beam_model, read_carmen, step_indices
-from torchmap.evaluation.heldout import MODELS, heldout_evaluation, plot_heldout_logloss
+from torchmap.readers.carmen import read_carmen
+from torchmap.readers.steps import step_indices
+from torchmap.sensing.scan_evidence import build_window_grids, grid_for_scans, lidar_beam_model
+from torchmap.evaluation.heldout import MODELS, heldout_evaluation
+from torchmap.pipeline.figures import plot_heldout_logloss
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "carmen"
 LOGS = ("aces-corrected.log.gz", "fhw-corrected.log.gz")

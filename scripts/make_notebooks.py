@@ -328,10 +328,13 @@ keep it under a minute; `python -m torchmap.fit --config configs/carmen.toml` ru
     ("code", SETUP + '''
 from pathlib import Path
 
-from torchmap.evaluation.heldout import heldout_evaluation, plot_heldout_logloss
+from torchmap.evaluation.heldout import heldout_evaluation
+from torchmap.pipeline.figures import plot_heldout_logloss
 from torchmap.inference.fit import fit_map
 from torchmap.pipeline import figures
-from torchmap.readers.carmen import build_window_grids, grid_for_scans, lidar_beam_model, read_carmen, window_indices
+from torchmap.readers.carmen import read_carmen
+from torchmap.readers.steps import window_indices
+from torchmap.sensing.scan_evidence import build_window_grids, grid_for_scans, lidar_beam_model
 
 log = Path("..") / "data" / "carmen" / "fhw-corrected.log.gz"
 scans, counts = read_carmen(log)

@@ -22,7 +22,9 @@ from torchmap.evaluation.baselines import (
     predict_imac,
     ray_events,
 )
-from torchmap.readers.carmen import LaserScans, build_window_grids, carmen_beam_angles, lidar_beam_model, window_indices
+from torchmap.readers.carmen import LaserScans, carmen_beam_angles
+from torchmap.readers.steps import window_indices
+from torchmap.sensing.scan_evidence import build_window_grids, lidar_beam_model
 from torchmap.model.grid import Grid
 
 L_HIT, L_MISS = math.log(0.7 / 0.3), math.log(0.4 / 0.6)

@@ -8,14 +8,9 @@ from pathlib import Path
 import pytest
 import torch
 
-from torchmap.readers.carmen import (
-    build_window_grids,
-    carmen_beam_angles,
-    grid_for_scans,
-    lidar_beam_model,
-    read_carmen,
-    window_indices,
-)
+from torchmap.readers.carmen import carmen_beam_angles, read_carmen
+from torchmap.readers.steps import window_indices
+from torchmap.sensing.scan_evidence import build_window_grids, grid_for_scans, lidar_beam_model
 from torchmap.model.grid import Grid
 
 DATA = Path(__file__).parent / "data"
@@ -272,7 +267,7 @@ def _write_log(path, times, poses, n_beams=5):
 
 
 def test_timestamp_report_kinds():
-    from torchmap.readers.carmen import timestamp_report
+    from torchmap.readers.steps import timestamp_report
 
     ok = timestamp_report(torch.arange(100, dtype=torch.float64) * 3.0, 120.0)
     assert ok["usable"] and ok["orderable"] and ok["reason"] is None and ok["resolution"] == 3.0
@@ -291,7 +286,7 @@ def test_timestamp_report_kinds():
 
 
 def test_scan_count_steps_by_hand():
-    from torchmap.readers.carmen import scan_count_indices
+    from torchmap.readers.steps import scan_count_indices
 
     # 7 scans of 3: a last step of 1 (< 3 / 2) is merged into the one before.
     assert [x.tolist() for x in scan_count_indices(7, 3)] == [[0, 1, 2], [3, 4, 5, 6]]
@@ -310,7 +305,7 @@ def test_pass_steps_by_hand():
     (x = 2) is 1 m from scan 17 after 5 m (no); scan 23 (x = 3) is on scan 17 after 6 m:
     scan 23 opens step 3.
     """
-    from torchmap.readers.carmen import pass_indices
+    from torchmap.readers.steps import pass_indices
 
     xs = list(range(0, 11)) + list(range(9, -1, -1)) + list(range(1, 11))  # 31 poses
     pose = torch.tensor([[float(x), 0.0, 0.0] for x in xs])
@@ -328,7 +323,7 @@ def test_pass_steps_by_hand():
 
 @pytest.mark.parametrize("kind", ["zero", "low_precision"])
 def test_unusable_timestamps_say_so_and_offer_working_steps(tmp_path, kind):
-    from torchmap.readers.carmen import step_indices
+    from torchmap.readers.steps import step_indices
 
     n = 60
     xs = [float(x % 20) if (x // 20) % 2 == 0 else float(19 - x % 20) for x in range(n)]  # back and forth
@@ -352,7 +347,7 @@ def test_unusable_timestamps_say_so_and_offer_working_steps(tmp_path, kind):
 
 
 def test_too_few_steps_is_a_clear_error(tmp_path):
-    from torchmap.readers.carmen import step_indices
+    from torchmap.readers.steps import step_indices
 
     path = _write_log(tmp_path / "one.log", [1.0, 2.0, 3.0], [(0.0, 0.0, 0.0)] * 3)
     scans, _ = read_carmen(path)
@@ -364,7 +359,7 @@ def test_too_few_steps_is_a_clear_error(tmp_path):
 
 @pytest.mark.skipif(not SHARED.is_dir(), reason="../shared/data/carmen (the eight Radish logs) is not present")
 def test_shared_logs_timestamps_as_documented():
-    from torchmap.readers.carmen import timestamp_report
+    from torchmap.readers.steps import timestamp_report
 
     want_unusable = {"csail": "low-precision", "belgioioso": "equal", "orebro": "are 0"}
     for name in ("aces", "fhw", "acapulco", "edmonton", "freiburg-101", "csail", "belgioioso", "orebro"):
@@ -412,7 +407,7 @@ def test_fit_cli_on_a_log_without_timestamps_cuts_scan_steps(tmp_path, capsys):
 # input.window = "auto"
 # --------------------------------------------------------------------------------------
 def test_min_steps_for_leaves_training_and_test_steps():
-    from torchmap.readers.carmen import min_steps_for
+    from torchmap.readers.steps import min_steps_for
 
     assert min_steps_for(0.5) == 10
     for f in (0.05, 0.1, 0.15, 0.2, 0.5, 0.9, 0.95, 0.99):
@@ -427,7 +422,7 @@ def test_min_steps_for_leaves_training_and_test_steps():
 
 
 def test_auto_window_by_hand():
-    from torchmap.readers.carmen import auto_window
+    from torchmap.readers.steps import auto_window
 
     # One scan every 3 s for 600 s (201 scans): 120 s gives 6 steps, 90 s 7, 60 s 11 >= 10.
     t = torch.arange(201, dtype=torch.float64) * 3.0
@@ -448,7 +443,7 @@ def test_auto_window_by_hand():
 
 
 def test_auto_scans_per_step_by_hand():
-    from torchmap.readers.carmen import auto_scans_per_step, scan_count_indices
+    from torchmap.readers.steps import auto_scans_per_step, scan_count_indices
 
     # 237 scans (orebro): 40 per step give 6 steps; 24 give 9 full steps + 21 (>= 12, kept) = 10.
     per, info = auto_scans_per_step(237, min_steps=10, max_per_step=40)
@@ -461,7 +456,7 @@ def test_auto_scans_per_step_by_hand():
 
 
 def test_step_indices_auto_window_and_explicit_keys(tmp_path):
-    from torchmap.readers.carmen import step_indices
+    from torchmap.readers.steps import step_indices
 
     times = [3.0 * k for k in range(201)]
     scans, _ = read_carmen(_write_log(tmp_path / "t.log", times, [(0.1 * k, 0.0, 0.0) for k in range(201)]))
@@ -493,7 +488,7 @@ def _room_log(tmp_path, *, no_return_value=8.19, range_max=8.0, seed=0):
 
 
 def test_pile_up_at_the_maximum_is_detected(tmp_path):
-    from torchmap.readers.carmen import detect_range_max, range_max_tolerance
+    from torchmap.readers.range_max import detect_range_max, range_max_tolerance
 
     run, path = _room_log(tmp_path)
     scans, _ = read_carmen(path)
@@ -509,7 +504,7 @@ def test_pile_up_at_the_maximum_is_detected(tmp_path):
 
 
 def test_what_is_not_a_pile_up():
-    from torchmap.readers.carmen import detect_range_max
+    from torchmap.readers.range_max import detect_range_max
 
     g = torch.Generator().manual_seed(0)
     # A corridor: the laser moves along a wall 1.16 m away; the most common values are common
@@ -574,7 +569,8 @@ def test_fit_on_a_log_whose_maximum_is_below_max_range(tmp_path, capsys):
 @pytest.mark.skipif(not SHARED.is_dir(), reason="../shared/data/carmen (the eight Radish logs) is not present")
 def test_shared_logs_range_max_and_auto_steps():
     """Each log's no-return value is found, and "auto" keeps 120 s where a log has 10 steps of it."""
-    from torchmap.readers.carmen import detect_range_max, step_indices
+    from torchmap.readers.range_max import detect_range_max
+    from torchmap.readers.steps import step_indices
 
     want = {"aces": (50.0, "window of 120 s"), "fhw": (51.05, "window of 120 s"),
             "acapulco": (51.15, "window of 120 s"), "edmonton": (51.15, "window of 60 s"),

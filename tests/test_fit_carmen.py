@@ -118,7 +118,7 @@ def test_missing_log_is_a_config_error(tmp_path, capsys):
 
 def test_predict_bma_against_a_hand_computed_model_average():
     # (torchmap.evaluation.heldout.predict_bma; kept here with the CLI that uses it.) One cell, three windows.
-    from torchmap.evaluation.heldout import predict_bma, predict_static
+    from torchmap.evaluation.predictors import predict_bma, predict_static
 
     L = torch.tensor([2.0, -1.0, 0.5], dtype=torch.float64).reshape(3, 1, 1)
     p_model = torch.tensor([0.5, 0.8, 0.3], dtype=torch.float64).reshape(3, 1, 1)

@@ -6,7 +6,7 @@ import torch
 from torchmap.model.dynmap import DynamicMap
 from torchmap.model.forecast import chain_forecast, forecast_map, hmm_forecasts, persistence_forecasts
 from torchmap.model.grid import Grid
-from torchmap.evaluation.heldout import predict_hmm
+from torchmap.evaluation.predictors import predict_hmm
 
 
 def test_chain_forecast_equals_matrix_power(seed):

@@ -7,16 +7,10 @@ import numpy as np
 import pytest
 import torch
 
-from torchmap.evaluation.heldout import (
-    brier_score,
-    heldout_evaluation,
-    log_loss,
-    plot_heldout_logloss,
-    predict_hmm,
-    predict_static,
-    roc_auc,
-    score_predictions,
-)
+from torchmap.evaluation.scores import brier_score, log_loss, roc_auc, score_predictions
+from torchmap.evaluation.heldout import heldout_evaluation
+from torchmap.pipeline.figures import plot_heldout_logloss
+from torchmap.evaluation.predictors import predict_hmm, predict_static
 
 
 # --------------------------------------------------------------------------------------
@@ -172,7 +166,9 @@ def _door_world_log_odds():
     wall at x = 8. Three scans per 10 s window, 10 windows.
     """
     from torchmap.sensing.beam import BeamModel
-    from torchmap.readers.carmen import LaserScans, build_window_grids, window_indices
+    from torchmap.readers.carmen import LaserScans
+    from torchmap.readers.steps import window_indices
+    from torchmap.sensing.scan_evidence import build_window_grids
     from torchmap.model.grid import Grid
 
     angles = torch.linspace(-0.2, 0.2, 9, dtype=torch.float64)
@@ -238,7 +234,7 @@ def test_heldout_bad_arguments():
 def test_bootstrap_matches_the_known_sampling_distribution(seed):
     """Constant predictions q: Brier and log-loss are linear in the label mean, whose
     bootstrap distribution (one group per pair) is Binomial(n, ybar) / n: known SE."""
-    from torchmap.evaluation.heldout import bootstrap_scores
+    from torchmap.evaluation.bootstrap import bootstrap_scores
 
     g = torch.Generator().manual_seed(seed)
     n = 400
@@ -270,7 +266,7 @@ def test_bootstrap_matches_the_known_sampling_distribution(seed):
 
 def test_bootstrap_weighted_auc_equals_plain_auc_without_resampling(seed):
     """With every weight 1 the weighted Mann-Whitney of the bootstrap is roc_auc (ties included)."""
-    from torchmap.evaluation.heldout import _weighted_scores
+    from torchmap.evaluation.bootstrap import _weighted_scores
 
     g = torch.Generator().manual_seed(seed)
     n = 300
@@ -292,7 +288,7 @@ def test_bootstrap_weighted_auc_equals_plain_auc_without_resampling(seed):
 
 
 def test_bootstrap_winner_needs_the_interval_to_exclude_zero(seed):
-    from torchmap.evaluation.heldout import bootstrap_scores, bootstrap_winner
+    from torchmap.evaluation.bootstrap import bootstrap_scores, bootstrap_winner
 
     g = torch.Generator().manual_seed(seed)
     n = 2000
@@ -311,7 +307,7 @@ def test_bootstrap_winner_needs_the_interval_to_exclude_zero(seed):
 def test_hmm_horizon_predictions_bma_weights_lag_with_k(seed):
     from torchmap.model.dynmap import DynamicMap
     from torchmap.model.grid import Grid
-    from torchmap.evaluation.heldout import hmm_horizon_predictions, predict_bma
+    from torchmap.evaluation.predictors import hmm_horizon_predictions, predict_bma
 
     g = torch.Generator().manual_seed(seed)
     T, H, W = 6, 2, 2
@@ -330,7 +326,7 @@ def test_hmm_horizon_predictions_bma_weights_lag_with_k(seed):
 def test_emission_log_odds_of_learned_hit_rates_by_hand():
     from torchmap.model.evidence import Evidence
     from torchmap.model.grid import Grid
-    from torchmap.evaluation.heldout import emission_log_odds
+    from torchmap.evaluation.predictors import emission_log_odds
 
     grid = Grid(origin=(0.0, 0.0), resolution=1.0, shape=(1, 2))
     hits = torch.tensor([[[2.0, 0.0]], [[0.0, 1.0]]], dtype=torch.float64)

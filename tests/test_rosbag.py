@@ -24,7 +24,9 @@ from rosbags.rosbag2 import StoragePlugin, Writer as Writer2  # noqa: E402
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore  # noqa: E402
 
 from torchmap.sensing.beam import BeamModel  # noqa: E402
-from torchmap.readers.carmen import build_window_grids, grid_for_scans, lidar_beam_model, read_carmen, window_indices  # noqa: E402
+from torchmap.readers.carmen import read_carmen  # noqa: E402
+from torchmap.readers.steps import window_indices  # noqa: E402
+from torchmap.sensing.scan_evidence import build_window_grids, grid_for_scans, lidar_beam_model
 from torchmap.cli.fit import main  # noqa: E402
 from torchmap.readers.rosbag import RosbagWarning, bag_topics, read_rosbag  # noqa: E402
 

@@ -88,16 +88,16 @@ class InputConfig:
     unit: str = "cm"  # length unit of poses, ranges and the grid; cm for the paper's experiment (paper)
     # The keys below apply to the lidar sources, "carmen" and "rosbag" (torchmap.readers.carmen).
     # Length of one time window = one step of every cell's chain [s], or "auto": the longest of
-    # 120, 90, 60, ... s giving at least 10 steps and a held-out split (torchmap.readers.carmen.auto_window);
+    # 120, 90, 60, ... s giving at least 10 steps and a held-out split (torchmap.readers.steps.auto_window);
     # without usable timestamps, "auto" also shortens the scan-count steps (input.step = "auto").
     window: float | str = 120.0  # (ours)
-    keep_empty_windows: bool = True  # an empty window stays a step with no observation (ours; see carmen.window_indices)
+    keep_empty_windows: bool = True  # an empty window stays a step with no observation (ours; see steps.window_indices)
     beam_step: int = 1  # use every beam_step-th beam of a scan (ours: all)
-    # The laser's own range_max [m]: readings at it (within carmen.range_max_tolerance) are
+    # The laser's own range_max [m]: readings at it (within range_max.range_max_tolerance) are
     # no-returns, and no-returns are free only out to it. 0 = from the data: a ROS bag's
-    # LaserScan range_max, a CARMEN log's pile-up of readings at one top value (carmen.detect_range_max).
+    # LaserScan range_max, a CARMEN log's pile-up of readings at one top value (range_max.detect_range_max).
     laser_range_max: float = 0.0  # (ours)
-    # How a CARMEN log is cut into steps (torchmap.readers.carmen.step_indices): "time" (windows of
+    # How a CARMEN log is cut into steps (torchmap.readers.steps.step_indices): "time" (windows of
     # input.window s), "scans" (input.scans_per_step scans each), "passes" (a new step when the
     # robot comes back within input.pass_radius m of a place of the current step after more
     # than input.pass_min_travel m of travel) or "auto" (time when the timestamps are usable,

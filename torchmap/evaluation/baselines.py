@@ -6,7 +6,7 @@ steps < t)`` as a (T, H, W) tensor, so that :func:`torchmap.evaluation.heldout.h
 them by exactly the same protocol as the static grid and the HMMs. Only steps before t ever
 enter ``p[t]``; hyper-parameters are fixed by the caller (the benchmark chooses them on a
 validation split inside the training steps). ``L_t`` below is the step's summed log-odds of
-the lidar inverse sensor model (hit 0.7 / 0.3, pass 0.4 / 0.6, :func:`torchmap.readers.carmen.lidar_beam_model`),
+the lidar inverse sensor model (hit 0.7 / 0.3, pass 0.4 / 0.6, :func:`torchmap.sensing.scan_evidence.lidar_beam_model`),
 0 where the step did not observe the cell.
 
 * **OctoMap** (Hornung et al., Autonomous Robots 2013): a log-odds occupancy grid updated beam by

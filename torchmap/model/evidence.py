@@ -17,7 +17,7 @@ counts; the paper's emission needs only ``log_odds``, which stays derivable from
 traversal. Counts are stored, never probabilities.
 
 Sources: :func:`torchmap.sensing.step_evidence.loop_evidence` per loop (simulator, telemetry),
-:func:`torchmap.readers.carmen.build_window_grids` per window (lidar logs).
+:func:`torchmap.sensing.scan_evidence.build_window_grids` per window (lidar logs).
 """
 
 from __future__ import annotations

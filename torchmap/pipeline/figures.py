@@ -28,6 +28,7 @@ from matplotlib.patches import Circle, Ellipse, Patch, Polygon
 from torchmap.io import save_figure
 
 __all__ = [
+    "plot_heldout_logloss",
     "CLASS_NAMES",
     "CLASS_COLORS",
     "CLASS_CMAP",
@@ -357,6 +358,29 @@ def plot_world(ax, world, *, grid=None, truth_labels=None, track_xy=None, poses_
     ax.set_title(f"World {getattr(world, 'name', '')}".strip())
     ax.legend(loc="best", fontsize="small")
     return patches
+
+
+def plot_heldout_logloss(ax, per_window: dict, *, title: str | None = None):
+    """Per-window held-out log-loss of each model (pure: draws on ``ax`` only).
+
+    Args:
+        ax: a matplotlib Axes
+        per_window: the ``"per_window"`` entry of :func:`torchmap.evaluation.heldout.heldout_evaluation`
+        title: optional axes title
+    Returns:
+        ax
+    """
+    t = per_window["t"]
+    names = [k for k in per_window if k not in ("t", "n")]  # the models, in the evaluation's order
+    for name, marker in zip(names, ("s", "o", "^", "v", "D", "P", "X")):
+        ax.plot(t, per_window[name], marker=marker, label=name)
+    ax.set_xlabel("window t")
+    ax.set_ylabel("held-out log-loss [nats]")
+    ax.grid(True, alpha=0.3)
+    ax.legend()
+    if title:
+        ax.set_title(title)
+    return ax
 
 
 def _figure(ncols: int = 1, width: float = 6.0, height: float = 4.5):

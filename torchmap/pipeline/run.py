@@ -35,7 +35,8 @@ import torch
 from torchmap import sources
 from torchmap.pipeline import interrupt
 from torchmap.config import Config, ConfigError, config_to_dict, config_to_toml
-from torchmap.evaluation.heldout import heldout_evaluation, plot_heldout_logloss
+from torchmap.evaluation.heldout import heldout_evaluation
+from torchmap.pipeline.figures import plot_heldout_logloss
 from torchmap.evaluation.metrics import (
     confusion,
     evaluate_map,

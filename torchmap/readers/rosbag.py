@@ -34,7 +34,7 @@ Readings follow REP 117 and are mapped onto the raw-reading rules of
 message's ``range_min`` becomes NaN (invalid); ``-inf`` ("too close") stays ``-inf`` (invalid,
 counted as negative); ``+inf`` and a finite reading above the message's ``range_max`` become
 ``+inf``, a no-return (a free ray, no hit). A reading at ``range_max`` itself (within
-:func:`torchmap.readers.carmen.range_max_tolerance`; many drivers report a no-return so) is counted
+:func:`torchmap.readers.range_max.range_max_tolerance`; many drivers report a no-return so) is counted
 (``readings_at_range_max``) and kept; a run (torchmap.sources.lidar) makes it a no-return from
 each scan's ``meta["scan_range_max"]``, traces no-returns only out to the laser's range_max,
 and warns when ``sensor.max_range`` exceeds it (``meta["range_max"]``).
@@ -61,7 +61,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from torchmap.readers.carmen import RANGE_MAX_ATOL, RANGE_MAX_RTOL, LaserScans, timestamp_report
+from torchmap.readers.carmen import LaserScans
+from torchmap.readers.range_max import RANGE_MAX_ATOL, RANGE_MAX_RTOL
+from torchmap.readers.steps import timestamp_report
 from torchmap.readers.tf import Series, TransformTree, compose, frame_id, planar_pose, usable
 
 __all__ = [
@@ -408,7 +410,7 @@ def read_rosbag(
     finite = np.isfinite(raw)
     below = finite & (raw < rmin)
     above = finite & (raw > rmax)
-    # Readings at the message's range_max (within carmen.range_max_tolerance of it) are counted
+    # Readings at the message's range_max (within range_max.range_max_tolerance of it) are counted
     # and kept: torchmap.sources.lidar makes them no-returns with meta["scan_range_max"].
     tol = np.maximum(RANGE_MAX_ATOL, RANGE_MAX_RTOL * rmax)
     at_max = finite & ~above & (raw >= rmax - tol)

@@ -4,8 +4,8 @@ A lidar source (CARMEN logs, ROS bags) reads its input into ``torchmap.readers.c
 (poses, ranges, beam angles) and reader counts; :func:`scans_run` puts a grid around the
 scans (``grid.resolution``, ``grid.margin``), applies the laser's own range_max
 (:func:`laser_range`), cuts the scans into steps (``input.step``, ``input.window``: time
-windows, scan counts or passes, torchmap.readers.carmen.step_indices) and builds one step of evidence
-per window (torchmap.readers.carmen.build_window_grids). What was read, used and left out, by which
+windows, scan counts or passes, torchmap.readers.steps.step_indices) and builds one step of evidence
+per window (torchmap.sensing.scan_evidence.build_window_grids). What was read, used and left out, by which
 rule, goes to report.json "lidar_input" (:func:`input_summary`; report.md "Lidar input").
 A lidar run has no truth: the pipeline scores held-out one-step predictions instead
 (``SourceRun.heldout``), and draws the stationary map. Stages: "read_carmen" (reading and the
@@ -23,17 +23,9 @@ import torch
 
 from torchmap.config import Config
 from torchmap.model.evidence import Evidence
-from torchmap.readers.carmen import (
-    RANGE_MAX_ATOL,
-    RANGE_MAX_RTOL,
-    build_window_grids,
-    detect_range_max,
-    grid_for_scans,
-    lidar_beam_model,
-    min_steps_for,
-    range_max_tolerance,
-    step_indices,
-)
+from torchmap.readers.range_max import RANGE_MAX_ATOL, RANGE_MAX_RTOL, detect_range_max, range_max_tolerance
+from torchmap.readers.steps import min_steps_for, step_indices
+from torchmap.sensing.scan_evidence import build_window_grids, grid_for_scans, lidar_beam_model
 from torchmap.sources.base import InputError, RunContext, SourceRun, progress
 
 __all__ = ["scans_run", "window_evidence", "laser_range", "apply_laser_range", "input_summary"]
@@ -44,8 +36,8 @@ def laser_range(cfg: Config, scans) -> dict:
 
     From ``input.laser_range_max`` when > 0, else a ROS bag's LaserScan ``range_max`` (each
     scan's own, ``scans.meta["scan_range_max"]``; the smallest is reported), else the readings'
-    pile-up (:func:`torchmap.readers.carmen.detect_range_max`, CARMEN logs). Readings at or beyond
-    ``threshold`` = range_max - :func:`torchmap.readers.carmen.range_max_tolerance` are no-returns
+    pile-up (:func:`torchmap.readers.range_max.detect_range_max`, CARMEN logs). Readings at or beyond
+    ``threshold`` = range_max - :func:`torchmap.readers.range_max.range_max_tolerance` are no-returns
     (:func:`apply_laser_range`). The modelling range is ``sensor.max_range``, cut to
     ``threshold`` where it reaches beyond: the laser says nothing about space past its
     range_max, so a no-return is free only up to there.
@@ -140,7 +132,7 @@ def window_evidence(cfg: Config, scans, grid, *, max_range: float | None = None)
     Returns:
         (Evidence, {"n_scans": scans per window, "n_beams": beams per scan, "readings": reading
         counts by kind, "observations": (H, W) int64 beams that saw each cell, "hits", "passes":
-        (H, W) float64 summed over the steps, "step_info": carmen.step_indices's info})
+        (H, W) float64 summed over the steps, "step_info": steps.step_indices's info})
     Raises:
         InputError: timestamps unusable for ``input.step = "time"``, or fewer than 2 steps.
     """
