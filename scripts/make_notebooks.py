@@ -328,10 +328,13 @@ keep it under a minute; `python -m torchmap.fit --config configs/carmen.toml` ru
     ("code", SETUP + '''
 from pathlib import Path
 
-from torchmap.evaluation.heldout import heldout_evaluation, plot_heldout_logloss
+from torchmap.evaluation.heldout import heldout_evaluation
+from torchmap.pipeline.figures import plot_heldout_logloss
 from torchmap.inference.fit import fit_map
 from torchmap.pipeline import figures
-from torchmap.readers.carmen import build_window_grids, grid_for_scans, lidar_beam_model, read_carmen, window_indices
+from torchmap.readers.carmen import read_carmen
+from torchmap.readers.steps import window_indices
+from torchmap.sensing.scan_evidence import build_window_grids, grid_for_scans, lidar_beam_model
 
 log = Path("..") / "data" / "carmen" / "fhw-corrected.log.gz"
 scans, counts = read_carmen(log)
@@ -359,7 +362,7 @@ for ax, t in zip(axes, (0, L.shape[0] // 2)):
     ("md", """\
 ## The map of dynamics
 
-The GRF prior has a 1 m length-scale; prior means 0.5 / 0.5 (see the README on why not the
+The GRF prior has a 1 m length-scale; prior means 0.5 / 0.5 (docs/design.md "Prior means" says why not the
 paper's 0.9 / 0.99)."""),
     ("code", '''\
 dm = fit_map(L, grid, solver="map", lengthscale=1.0, variance=25.0, mean_a11=0.5, mean_a22=0.5, max_iter=40)

@@ -9,7 +9,7 @@ experiment), or a time window of a lidar log. Per step and cell the evidence kee
 - ``log_odds``: the paper's summed log-odds of its fixed inverse sensor model (eq 1, with the
   pose mixture of eqs 74/97), L = 0 meaning "not observed in that step".
 
-Keeping hits and passes apart is the point (README "Finding the objects"): the paper's L sums
+Keeping hits and passes apart is the point (docs/design.md "Finding the objects: what we measured and what we built"): the paper's L sums
 many over-confident beams into one number, and a loop in which a present object's face was hit
 once and passed three times (pose and range noise) then reads "free" about as often as
 "occupied". An observation model with learned hit rates (:mod:`torchmap.model.emission`) needs the
@@ -17,7 +17,7 @@ counts; the paper's emission needs only ``log_odds``, which stays derivable from
 traversal. Counts are stored, never probabilities.
 
 Sources: :func:`torchmap.sensing.step_evidence.loop_evidence` per loop (simulator, telemetry),
-:func:`torchmap.readers.carmen.build_window_grids` per window (lidar logs).
+:func:`torchmap.sensing.scan_evidence.build_window_grids` per window (lidar logs).
 """
 
 from __future__ import annotations
