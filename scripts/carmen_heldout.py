@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -28,8 +29,10 @@ from torchmap.sensing.scan_evidence import build_window_grids, grid_for_scans, l
 from torchmap.evaluation.heldout import MODELS, heldout_evaluation
 from torchmap.pipeline.figures import plot_heldout_logloss
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "carmen"
-LOGS = ("aces-corrected.log.gz", "fhw-corrected.log.gz")
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from carmen_benchmark import DATA, resolve_logs  # noqa: E402  (the benchmark's log lookup: names, files, folders)
+
+LOGS = ("aces", "fhw")
 
 
 def run_log(path: Path, args) -> dict:
@@ -74,9 +77,14 @@ def run_log(path: Path, args) -> dict:
     return res
 
 
-def main(argv=None) -> None:
+def main(argv=None) -> int:
+    """Run the logs found; returns 1 when a requested log was not found (the found ones still run)."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--logs", nargs="*", default=[str(DATA / f) for f in LOGS])
+    p.add_argument("--logs", nargs="*", default=list(LOGS), metavar="LOG",
+                   help="log names (looked up in --data), files or folders of logs (default: aces and fhw)")
+    p.add_argument("--data", nargs="*", type=Path, default=[DATA], metavar="DIR",
+                   help="folders a log name is looked up in as NAME-corrected.log.gz (default: the repository's "
+                        "data/carmen/, which holds fhw)")
     p.add_argument("--out", default="runs/carmen_heldout")
     p.add_argument("--window", type=float, default=120.0, help="window length [s]")
     p.add_argument("--step", default="auto", choices=("auto", "time", "scans", "passes"), help="how steps are cut")
@@ -115,8 +123,12 @@ def main(argv=None) -> None:
         torch.set_num_threads(args.threads)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    paths, missing = resolve_logs(args.logs, args.data)
+    if missing:
+        print(f"carmen_heldout: not found, not run: {', '.join(m.split(':')[0] for m in missing)}", file=sys.stderr,
+              flush=True)
     rows = []
-    for log in args.logs:
+    for log in paths:
         res = run_log(Path(log), args)
         stem = Path(log).name.split(".")[0]
         (out / f"heldout_{stem}.json").write_text(json.dumps(res, indent=2))
@@ -140,7 +152,12 @@ def main(argv=None) -> None:
         print(f"{stem}: {pr['n_windows']} windows, fitted on {pr['n_train']}, grid {tuple(res['grid']['shape'])}; "
               f"times [s]: read {ts['read']:.1f}, grids {ts['grids']:.1f}, independent {ts['fit_independent']:.1f}, "
               f"grf {ts['fit_grf']:.1f}, total {ts['total']:.1f}")
+    if missing:
+        print("carmen_heldout: requested but not found, not run:\n" + "".join(f"  {line}\n" for line in missing)
+              + "  (give a folder with --data DIR, or files with --logs)", file=sys.stderr)
+        return 1
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())
