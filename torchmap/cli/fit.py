@@ -41,7 +41,8 @@ from torchmap import sources
 from torchmap.config import Config, ConfigError, load_config
 from torchmap.io import atomic_write_bytes
 from torchmap.pipeline.interrupt import sigint_guard
-from torchmap.pipeline.run import prior_name, run
+from torchmap.pipeline.components import fit_components
+from torchmap.pipeline.run import run
 from torchmap.sources import InputError
 
 __all__ = ["main"]
@@ -110,9 +111,7 @@ def _check_runnable(cfg: Config) -> None:
     sources.check(cfg)  # input.source, its keys, and the input exists and opens (the source's own checks)
     if cfg.run.device.startswith("cuda") and not torch.cuda.is_available():
         raise ConfigError(f"run.device: {cfg.run.device!r} requested but CUDA is not available")
-    if cfg.fit.solver == "paper" and cfg.prior.kind != "dense" and cfg.prior.kind != "auto":
-        raise ConfigError('prior.kind: the "paper" solver needs the dense prior ("dense" or "auto")')
-    prior_name(cfg)
+    fit_components(cfg)  # the fit's emission, prior and solver (e.g. the "paper" solver takes only the dense prior)
     pp = cfg.pose.pose_points
     if not (pp in ("merwe1", "mean") or (pp.isdigit() and int(pp) >= 1)):
         raise ConfigError(f'pose.pose_points must be "merwe1", "mean" or a positive sample count such as "16", got {pp!r}')

@@ -57,6 +57,8 @@ import time
 import torch
 
 from torchmap.inference.fit import fit_map
+from torchmap.inference.solvers import Solver
+from torchmap.prior.base import GRFPrior
 from torchmap.model.forecast import hmm_forecasts, persistence_forecasts
 from torchmap.model.grid import Grid
 from torchmap.model.hmm import forward_filter, log_emission_from_log_odds, log_transition_from_logits
@@ -319,7 +321,7 @@ def heldout_evaluation(
     models: tuple[str, ...] = MODELS,
     fit_kwargs: dict | None = None,
     grf_options: dict | None = None,
-    grf_solver: str = "em",
+    grf_solver: str | Solver = "em",
     model_kwargs: dict | None = None,
     predictor: str = "hmm",
     progress: bool = False,
@@ -335,7 +337,8 @@ def heldout_evaluation(
         eps: predictions are clipped to [eps, 1 - eps] before scoring
         models: which of :data:`MODELS` to run
         grf_options: ``options`` for the GRF fit only, e.g. ``{"mstep_max_iter": 20}``
-        grf_solver: ``fit_map`` solver of the GRF model, "em" or "map" (same optimum)
+        grf_solver: ``fit_map`` solver of the GRF model, "em" or "map" (same optimum), as a
+            name or a Solver object (e.g. ``torchmap.pipeline.components.fit_components``'s)
         model_kwargs: ``{"independent": {...}, "grf": {...}}`` keyword arguments for one
             model's ``fit_map`` only, applied over ``fit_kwargs`` (e.g. a different max_iter)
         predictor: "hmm" (one-step filter) or "bma" (average with the static grid, see
@@ -343,8 +346,9 @@ def heldout_evaluation(
         progress: tqdm bars of the fits, each named by its model ("held-out grf fit (MAP)")
         fit_kwargs: extra keyword arguments for ``fit_map`` (lengthscale [m],
             variance, mean_a11, mean_a22, max_iter, tol, prior, ...), shared by both HMM models
-            (``prior`` is given to the GRF model only; by default dense up to
-            ``prior.fft.AUTO_DENSE_MAX_CELLS`` observed cells, FFT above)
+            (a ``prior`` name or LogitPrior is given to the GRF model only, a GRFPrior's kernel
+            and means to both; by default dense up to ``prior.fft.AUTO_DENSE_MAX_CELLS``
+            observed cells, FFT above)
     Returns:
         dict: ``{"heldout": {model: {"auc", "logloss", "brier", "n"}}, "per_window": {"t": [...],
         "n": [...], model: [log-loss per window]}, "fit_seconds": {model: s}, "protocol": {...}}``
@@ -367,7 +371,8 @@ def heldout_evaluation(
     unknown = [m for m in models if m not in MODELS]
     if unknown or not models:
         raise ValueError(f"models must be a non-empty subset of {MODELS}, got {models!r}")
-    if grf_solver not in ("em", "map"):
+    grf_name = grf_solver.name if isinstance(grf_solver, Solver) else grf_solver
+    if grf_name not in ("em", "map"):
         raise ValueError(f'grf_solver must be "em" or "map", got {grf_solver!r}')
     if predictor not in PREDICTORS:
         raise ValueError(f"predictor must be one of {PREDICTORS}, got {predictor!r}")
@@ -392,8 +397,8 @@ def heldout_evaluation(
                     kwargs["prior"] = _default_grf_prior(L[:n_train], grid, kwargs)
                 if grf_options:
                     kwargs["options"] = dict(grf_options)
-            else:
-                kwargs.pop("prior", None)  # the independent solver has no prior
+            elif not isinstance(kwargs.get("prior"), GRFPrior):
+                kwargs.pop("prior", None)  # the independent solver has no prior (a GRFPrior's kernel and means apply)
             dm = fit_map(L[:n_train], grid, solver=solver, **kwargs)
             maps[name] = dm
             preds[name] = predict_hmm(L, dm.logit_a11, dm.logit_a22, dm.rho)
@@ -415,7 +420,7 @@ def heldout_evaluation(
         "per_window": per_window,
         "fit_seconds": fit_seconds,
         "protocol": {"n_windows": T, "n_train": int(n_train), "threshold": float(threshold), "eps": float(eps),
-                     "predictor": predictor, "grf_solver": grf_solver},
+                     "predictor": predictor, "grf_solver": grf_name},
         "maps": maps,
     }
 

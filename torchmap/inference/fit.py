@@ -32,6 +32,7 @@ Imports go one way: ``inference.fit -> inference.solvers -> prior``.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from typing import Callable
@@ -40,58 +41,42 @@ import torch
 
 from torchmap.model import hmm
 from torchmap.model.dynmap import STATE_COUNT_LAYERS, DynamicMap
-from torchmap.model.emission import EMISSIONS, FixedLogOdds, LearnedHitRate
+from torchmap.model.emission import LearnedRates, PaperLogOdds, emission_spec
 from torchmap.model.evidence import Evidence
 from torchmap.model.grid import Grid
-from torchmap.inference.solvers import SOLVERS, Problem, fake_unknown_mask
+from torchmap.inference.solvers import (
+    SOLVERS, EMSolver, IndependentSolver, MapSolver, PaperSolver, Problem, Solver, make_solver,
+)
 from torchmap.prior import PRIORS, LogitPrior
+from torchmap.prior.base import GRFPrior
 from torchmap.prior.kernel import OUKernel, predict
 
-__all__ = ["fit_map"]
+__all__ = ["fit_map", "make_prior_spec", "GRFPrior", "LearnedRates", "PaperLogOdds", "Solver", "MapSolver", "EMSolver",
+           "PaperSolver", "IndependentSolver"]
 
 
 # --------------------------------------------------------------------------------------
-# The public entry point
+# The three components: emission, prior, solver
 # --------------------------------------------------------------------------------------
-def _build_emission(name: str, opts: dict, log_odds: torch.Tensor, counts, obs_cells: torch.Tensor, grid: Grid,
-                    shared: bool = False):
-    """The emission model over the observed cells (rows in ``obs_cells`` order).
+def make_prior_spec(prior="dense", *, lengthscale: float | None = None, variance: float | None = None,
+                    mean_a11: float | None = None, mean_a22: float | None = None) -> GRFPrior:
+    """The :class:`~torchmap.prior.base.GRFPrior` of ``fit_map(prior=..., lengthscale=..., ...)``.
 
-    ``shared``: ``log_odds`` is the caller's tensor (not a converted copy), which the model
-    may then reference instead of copying its observed cells.
+    Args:
+        prior: a GRFPrior, a name in ``PRIORS`` or a built ``LogitPrior`` (then with the default
+            kernel and means unless the keywords say otherwise)
+        lengthscale [grid unit], variance [logit^2]: replace the spec's OU kernel's when not None
+        mean_a11, mean_a22: replace the spec's prior means when not None
+    Raises:
+        ValueError: an unknown prior, a non-positive length-scale / variance, a mean outside (0, 1).
     """
-    T = log_odds.shape[0]
-    if name == "paper":
-        if opts:
-            raise ValueError(f'emission_options: the "paper" emission takes none, got {sorted(opts)}')
-        if shared:  # the caller's own tensor: read its columns block by block, no (n, T) copy
-            return FixedLogOdds(log_odds.reshape(T, -1), cells=obs_cells)
-        return FixedLogOdds(log_odds.reshape(T, -1)[:, obs_cells].T)  # a converted copy: keep only these cells
-    known = {"classes", "init", "prior_occ", "prior_free"}
-    unknown = set(opts) - known
-    if unknown:
-        raise ValueError(f"emission_options: unknown key(s) {sorted(unknown)}; known: {sorted(known)}")
-    classes = opts.get("classes")
-    n_classes = None
-    if classes is not None:
-        classes = torch.as_tensor(classes).to(device=log_odds.device, dtype=torch.int64)
-        if tuple(classes.shape) != tuple(grid.shape):
-            raise ValueError(f"emission_options['classes'] must be an (H, W) = {grid.shape} int map, got {tuple(classes.shape)}")
-        n_classes = int(classes.max()) + 1
-        classes = classes.reshape(-1)[obs_cells]
-    hits, passes = (c.reshape(T, -1)[:, obs_cells].T for c in counts)
-    kw = {k: tuple(float(v) for v in opts[k]) for k in ("init", "prior_occ", "prior_free") if k in opts}
-    return LearnedHitRate(hits, passes, classes, n_classes=n_classes, fixed=(name == "counts_fixed"), **kw)
-
-
-def _probability(name: str, value) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a probability in (0, 1), got {value!r}") from None
-    if not (0.0 < v < 1.0):
-        raise ValueError(f"{name} must be a probability in (0, 1), got {value!r}")
-    return v
+    spec = prior if isinstance(prior, GRFPrior) else GRFPrior(kind=prior)
+    changes = {k: v for k, v in (("mean_a11", mean_a11), ("mean_a22", mean_a22)) if v is not None}
+    if lengthscale is not None or variance is not None:
+        k = spec.kernel
+        changes["kernel"] = OUKernel(lengthscale=k.lengthscale if lengthscale is None else _positive("lengthscale", lengthscale),
+                                     variance=k.variance if variance is None else _positive("variance", variance))
+    return dataclasses.replace(spec, **changes) if changes else spec
 
 
 def _positive(name: str, value) -> float:
@@ -104,112 +89,114 @@ def _positive(name: str, value) -> float:
     return v
 
 
+# --------------------------------------------------------------------------------------
+# The public entry point
+# --------------------------------------------------------------------------------------
 def fit_map(
     evidence,
     grid: Grid,
     *,
-    solver: str = "map",
-    lengthscale: float = 3.0,
-    variance: float = 25.0,
-    mean_a11: float = 0.5,
-    mean_a22: float = 0.5,
-    init_a: float = 0.5,
-    max_iter: int | None = None,
-    tol: float | None = None,
+    emission="auto",
+    prior="dense",
+    solver="map",
     device=None,
     dtype: torch.dtype = torch.float64,
     progress: bool | str = False,
-    prior="dense",
     callback: Callable[[dict], None] | None = None,
     state: dict | None = None,
-    options: dict | None = None,
-    emission: str = "auto",
-    emission_options: dict | None = None,
     warm_start: DynamicMap | None = None,
+    lengthscale: float | None = None,
+    variance: float | None = None,
+    mean_a11: float | None = None,
+    mean_a22: float | None = None,
+    init_a: float | None = None,
+    max_iter: int | None = None,
+    tol: float | None = None,
+    options: dict | None = None,
+    emission_options: dict | None = None,
 ) -> DynamicMap:
     """Estimate the Markov-chain field from per-step evidence (or per-loop log-odds grids).
 
-    Observed cells (at least one loop with L != 0) are estimated by the chosen solver; with the
-    dense prior the others are then predicted by GP regression on the observed cells' logits
-    (eqs 66-67, 71) and get their predictive variance.
+    Three components, as a likelihood, a prior and an optimiser: ``emission`` (how a step's
+    evidence depends on a cell's state), ``prior`` (the GRF on the two logit fields) and
+    ``solver`` (what maximises the posterior). Each is an object or a string shortcut for one
+    with its defaults; the keywords after ``warm_start`` are shortcuts that replace one setting
+    of a component. Observed cells (at least one step with evidence) are estimated by the
+    solver; with the dense prior the others are then predicted by GP regression on the observed
+    cells' logits (eqs 66-67, 71) and get their predictive variance.
 
     Args:
         evidence: a :class:`~torchmap.model.evidence.Evidence` (per-step hits, passes and log-odds),
             or a (T, H, W) tensor of per-loop log-odds (0 = not observed in that loop), T >= 2, finite.
         grid: the Grid, ``grid.shape == (H, W)``; its resolution and the length-scale share a unit.
-        solver: a key of ``SOLVERS``: "map" (default), "em", "paper", "independent".
-        lengthscale: OU kernel length-scale l [grid unit], > 0 (the paper: 3 cells).
-        variance: OU kernel signal variance sigma_f^2 [logit^2], > 0 (the paper: 25).
-        mean_a11, mean_a22: prior mean of a11, a22 as probabilities in (0, 1); the GRF mean is
-            their logit. Default 0.5 / 0.5 (logit 0, as the CLI): an uninformed parameter then
-            sits at Table 2's "unknown" value. The paper's (0.9, 0.99) turn never-occupied free
-            cells into "low dynamic" at a converged optimum, because such cells carry no
-            information on a11 (README "Where we depart from the paper").
-        init_a: initial a11 = a22 in (0, 1) (the paper: 0.5).
-        max_iter: iteration cap; None = the solver's default (map 150 LBFGS iterations, as the
-            CLI; em 200 SQUAREM cycles of up to 3 EM steps each, paper 800, independent 200).
-        tol: relative change of the objective that counts as converged; None = the solver's
-            default (map 1e-8, as the CLI; em 1e-10, paper 0 = run to max_iter, independent 1e-9).
+        emission: the observation model (:mod:`torchmap.model.emission`): a spec,
+            :class:`~torchmap.model.emission.PaperLogOdds` (the fixed log-odds of the evidence,
+            eqs 26-31) or :class:`~torchmap.model.emission.LearnedRates` (hit rates per state
+            learned in the same objective, ``fixed=True`` held at ``init``; needs evidence with
+            hits and passes), or a name: "auto" (default: "learned" when the evidence carries
+            hits and passes, as the CLI, else "paper"), "paper", "learned", "counts_fixed".
+        prior: the GRF prior: a :class:`~torchmap.prior.base.GRFPrior` (kind, OU kernel, prior
+            means), a name in ``PRIORS`` ("dense" default, "fft", "auto") or a built
+            ``LogitPrior`` (zero-mean field; its ``cells`` must contain every observed cell); a
+            name or object gets the GRFPrior defaults (l = 3, sigma_f^2 = 25, means 0.5 / 0.5).
+        solver: a :class:`~torchmap.inference.solvers.base.Solver` (``MapSolver(max_iter=...,
+            tol=..., emission_every=..., history_size=..., keep_curvature=...)``, ``EMSolver``,
+            ``PaperSolver(fake_more_than=..., fake_n=..., halt_at=..., trace_cells=...)``,
+            ``IndependentSolver``) or a key of ``SOLVERS`` ("map" default, "em", "paper",
+            "independent") for one with its defaults.
         device, dtype: where and in what precision to compute (float64 CPU by default; float32
             on GPU works). The returned map's tensors live there too.
         progress: show a tqdm bar over iterations with the objective in the postfix; a string
             names the stage on the bar ("fit" -> "fit (MAP)").
-        prior: "dense", another key of ``PRIORS`` ("fft", "auto"), or a ``LogitPrior`` object (zero-mean field; its ``cells`` must contain
-            every observed cell).
         callback: called as ``callback(state)`` after each iteration; "em" and "map" states are
             dicts {"solver", "iteration", "w" (2, n), "rho" (n_obs,), "log_rho" (n_obs, 2), "history"} of plain
             tensors and lists that can be passed back as ``state=`` to resume ("em" adds "accel",
             its SQUAREM step control and counters).
-        state: a state from ``callback`` to resume from ("em", "map").
-        options: solver-specific settings (see each solver's docstring), e.g. for "paper":
-            {"trace_cells": [c1, c2, c3, c4], "halt_at": 0.995}; for "em": {"mstep_max_iter": 50,
-            "accelerate": "squarem"} ("none": plain EM).
-        emission: the observation model (:mod:`torchmap.model.emission`): "auto" (default: "learned"
-            when the evidence carries hits and passes, as the CLI, else "paper"), "paper" (the
-            fixed log-odds of the evidence, eqs 26-31), "learned" (hit rates per state learned
-            in the same objective; needs evidence with hits and passes) or "counts_fixed" (the
-            same model with the rates held at ``emission_options["init"]``).
-        emission_options: for "learned" / "counts_fixed": ``classes`` ((H, W) int64 emission
-            class of every cell, default one class), ``init`` ((q_occ, q_free), default
-            (0.5, 0.01)), ``prior_occ`` / ``prior_free`` (Beta (a, b), default flat).
+        state: a state from ``callback`` to resume from (solvers with ``resumable``: "em", "map").
         warm_start: a DynamicMap on the same grid (e.g. the fit of slightly different evidence)
             whose logits, rho and learned emission rates are the starting point of "em" / "map"
             (a fresh convergence monitor; unlike ``state``, which resumes an interrupted run).
+        lengthscale, variance: replace the prior's OU kernel length-scale l [grid unit] / signal
+            variance sigma_f^2 [logit^2], > 0.
+        mean_a11, mean_a22: replace the prior means of a11, a22 (probabilities in (0, 1)).
+        init_a, max_iter, tol: replace the solver's starting a11 = a22 in (0, 1), iteration cap
+            (>= 1) and relative tolerance (>= 0); None keeps the solver's (map 150 LBFGS
+            iterations and 1e-8, as the CLI; em 200 SQUAREM cycles and 1e-10; paper 800 and 0 =
+            run to max_iter; independent 200 and 1e-9).
+        options: replace the solver's own settings (its class's fields, e.g. for "paper":
+            {"trace_cells": [c1, c2, c3, c4], "halt_at": 0.995}; for "em": {"mstep_max_iter": 50,
+            "accelerate": "squarem"} ("none": plain EM)).
+        emission_options: with an emission name "learned" / "counts_fixed": the LearnedRates
+            fields ``classes`` ((H, W) int64 emission class of every cell, default one class),
+            ``init`` ((q_occ, q_free), default (0.5, 0.01)), ``prior_occ`` / ``prior_free``
+            (Beta (a, b), default flat).
     Returns:
         DynamicMap with ``meta`` = {solver, prior, kernel, mean_a11, mean_a22, mean_logit_a11,
-        mean_logit_a22, init_a, iterations, converged, n_observed, T, timings [s], ...} and
+        mean_logit_a22, init_a, iterations, converged, n_observed, T, dtype, device, options
+        (the solver's own settings), timings [s], emission, the solver's extras} and
         ``history`` holding the solver's monitor (``to_dict``) and any traces.
     Raises:
         ValueError: on a bad argument (wrong shape, NaN/inf, a probability outside (0, 1), a
             non-positive length-scale/variance, no observed cell, unknown solver/prior/option).
     """
     t_start = time.perf_counter()
-    # --- checks --------------------------------------------------------------------------
+    # --- the components --------------------------------------------------------------------
     if not isinstance(grid, Grid):
         raise ValueError(f"grid must be a torchmap.model.grid.Grid, got {type(grid).__name__}")
-    if solver not in SOLVERS:
-        raise ValueError(f"solver must be one of {sorted(SOLVERS)}, got {solver!r}")
+    solver = make_solver(solver, max_iter=max_iter, tol=tol, init_a=init_a, options=options)
+    spec = make_prior_spec(prior, lengthscale=lengthscale, variance=variance, mean_a11=mean_a11, mean_a22=mean_a22)
+    if solver.requires_prior and isinstance(spec.kind, str):
+        spec = dataclasses.replace(spec, kind=solver.prior_kind(spec.kind))
     if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
         raise ValueError(f"dtype must be a floating torch.dtype (torch.float64 or torch.float32), got {dtype!r}")
-    lengthscale = _positive("lengthscale", lengthscale)
-    variance = _positive("variance", variance)
-    mean_a11 = _probability("mean_a11", mean_a11)
-    mean_a22 = _probability("mean_a22", mean_a22)
-    init_a = _probability("init_a", init_a)
-    if max_iter is not None and not (isinstance(max_iter, int) and max_iter >= 1):
-        raise ValueError(f"max_iter must be None or an integer >= 1, got {max_iter!r}")
-    if tol is not None and not (isinstance(tol, (int, float)) and tol >= 0 and math.isfinite(tol)):
-        raise ValueError(f"tol must be None or a finite number >= 0, got {tol!r}")
-    if options is not None and not isinstance(options, dict):
-        raise ValueError(f"options must be None or a dict, got {type(options).__name__}")
     if callback is not None and not callable(callback):
         raise ValueError("callback must be callable (state) -> None")
     device = torch.device("cpu") if device is None else torch.device(device)
     H, W = grid.shape
-    if emission not in EMISSIONS + ("auto",):
-        raise ValueError(f"emission must be one of {EMISSIONS + ('auto',)}, got {emission!r}")
-    if emission_options is not None and not isinstance(emission_options, dict):
-        raise ValueError(f"emission_options must be None or a dict, got {type(emission_options).__name__}")
+    has_counts = isinstance(evidence, Evidence) and evidence.has_counts
+    emission = emission_spec(emission, emission_options, has_counts=has_counts)
+
+    # --- the evidence ----------------------------------------------------------------------
     if isinstance(evidence, Evidence):
         if evidence.grid.shape != (H, W):
             raise ValueError(f"evidence is on a {evidence.grid.shape} grid, grid is {(H, W)}")
@@ -227,23 +214,11 @@ def fit_map(
     # loop by loop: isfinite makes a full-size temporary (0.8 GB at 10^6 cells x 100 loops)
     if not all(bool(torch.isfinite(lo).all()) for lo in log_odds):
         raise ValueError("log_odds must be finite (no NaN or inf); use 0 for 'not observed'")
-    if emission == "auto":
-        emission = "learned" if counts is not None else "paper"
-    if emission != "paper" and counts is None:
-        raise ValueError(f'emission "{emission}" needs evidence with hits and passes (a torchmap.model.evidence.Evidence '
+    if emission.needs_counts and counts is None:
+        raise ValueError(f'emission "{emission.name}" needs evidence with hits and passes (a torchmap.model.evidence.Evidence '
                          "built with counts), not log-odds alone")
     T = log_odds.shape[0]
-    opts = dict(options or {})
-
-    # --- the paper's fake unknown observations (Section 6.4) -----------------------------
-    n_faked_cells = 0
-    if solver == "paper":
-        more_than = int(opts.get("fake_more_than", 95))
-        n_fake = int(opts.get("fake_n", 45))
-        if n_fake > 0:
-            fake = fake_unknown_mask(log_odds, more_than=more_than, n_fake=n_fake)
-            n_faked_cells = int(fake.any(dim=0).sum())
-            log_odds = torch.where(fake, torch.zeros_like(log_odds), log_odds)
+    log_odds, prepared = solver.prepare(log_odds)  # the solver's own changes to the evidence (e.g. the paper's)
 
     seen = log_odds != 0
     if counts is not None:
@@ -254,26 +229,15 @@ def fit_map(
     n_obs = int(obs_cells.numel())
     if n_obs == 0:
         raise ValueError("log_odds has no observed cell (every entry is 0); at least one L != 0 is needed")
-    emission_model = _build_emission(emission, dict(emission_options or {}), log_odds, counts, obs_cells, grid,
-                                     shared=log_odds is given)
-    kernel = OUKernel(lengthscale=lengthscale, variance=variance)
-    mean_logit = torch.tensor(
-        [math.log(mean_a11) - math.log1p(-mean_a11), math.log(mean_a22) - math.log1p(-mean_a22)], dtype=dtype, device=device
-    )
+    emission_model = emission.build(log_odds, counts, obs_cells, grid, shared=log_odds is given)
+    kernel = spec.kernel
+    mean_logit = spec.mean_logit(dtype, device)
 
     # --- prior -----------------------------------------------------------------------------
     prior_obj, obs_pos, prior_name = None, None, None
-    if solver != "independent":
-        if isinstance(prior, str):
-            if prior not in PRIORS:
-                raise ValueError(f"prior must be one of {sorted(PRIORS)} or a LogitPrior object, got {prior!r}")
-            prior_name = prior
-            prior_obj = PRIORS[prior](grid, obs_cells, kernel, dtype, device)
-        elif isinstance(prior, LogitPrior):
-            prior_name = type(prior).__name__
-            prior_obj = prior
-        else:
-            raise ValueError(f"prior must be a name in {sorted(PRIORS)} or an object with n, cells, to_logit; got {prior!r}")
+    if solver.requires_prior:
+        prior_name = spec.name
+        prior_obj = spec.build(grid, obs_cells, dtype, device)
         cells = torch.as_tensor(prior_obj.cells, device=device).to(torch.int64)
         pos_of = torch.full((grid.n_cells,), -1, dtype=torch.int64, device=device)
         pos_of[cells] = torch.arange(cells.numel(), device=device)
@@ -284,24 +248,28 @@ def fit_map(
         if tuple(zero.shape) != (2, cells.numel()) or bool(zero.abs().max() > 0):
             raise ValueError("prior.to_logit must map w (2, n) to a zero-mean field (2, n_points) (to_logit(0) = 0)")
 
+    if warm_start is not None or state is not None:
+        if not solver.resumable:
+            what = "warm_start" if warm_start is not None else "state"
+            resumable = sorted(n for n, c in SOLVERS.items() if c.resumable)
+            raise ValueError(f"{what} applies to the solvers {resumable}, not {solver.name!r}")
     if warm_start is not None:
         if not isinstance(warm_start, DynamicMap) or warm_start.shape != (H, W):
             raise ValueError(f"warm_start must be a DynamicMap on the ({H}, {W}) grid")
-        if solver not in ("em", "map"):
-            raise ValueError(f'warm_start applies to the "em" and "map" solvers, not {solver!r}')
         if state is not None:
             raise ValueError("give warm_start or state (resume), not both")
         ws = warm_start.meta.get("emission") or {}
         if emission_model.learned and ws.get("name") == emission_model.state()["name"]:
             emission_model.load_state({"q_occ": ws["q_occ"], "q_free": ws["q_free"]})  # rates only
+    opts = solver.options()
     problem = Problem(
         grid=grid, emission=emission_model, obs_cells=obs_cells, mean_logit=mean_logit,
-        init_logit=math.log(init_a) - math.log1p(-init_a), kernel=kernel, prior=prior_obj, obs_pos=obs_pos,
-        max_iter=max_iter, tol=tol, progress=progress, callback=callback, state=state, options=opts,
-        dtype=dtype, device=device, warm=warm_start,
+        init_logit=math.log(solver.init_a) - math.log1p(-solver.init_a), kernel=kernel, prior=prior_obj,
+        obs_pos=obs_pos, max_iter=solver.max_iter, tol=float(solver.tol), progress=progress, callback=callback,
+        state=state, options=opts, dtype=dtype, device=device, warm=warm_start,
     )
     t_setup = time.perf_counter()
-    sol = SOLVERS[solver](problem)
+    sol = solver.solve(problem)
     t_solve = time.perf_counter()
 
     # --- assemble the map ----------------------------------------------------------------
@@ -320,7 +288,7 @@ def fit_map(
         logit[:, rest] = mean + mean_logit[:, None]
         var[rest] = v
     elif bool(rest.any()):
-        var[rest] = variance  # no GP step: the prior variance
+        var[rest] = kernel.variance  # no GP step: the prior variance
     covered_unobs = covered & ~flat_obs
     if bool(covered_unobs.any()):
         pv = getattr(prior_obj, "predictive_variance", None)
@@ -340,26 +308,25 @@ def fit_map(
     t_end = time.perf_counter()
 
     meta = {
-        "solver": solver,
+        "solver": solver.name,
         "prior": prior_name,
-        "kernel": {"name": "ou", "lengthscale": lengthscale, "variance": variance},
-        "mean_a11": mean_a11,
-        "mean_a22": mean_a22,
+        "kernel": {"name": "ou", "lengthscale": kernel.lengthscale, "variance": kernel.variance},
+        "mean_a11": spec.mean_a11,
+        "mean_a22": spec.mean_a22,
         "mean_logit_a11": float(mean_logit[0]),
         "mean_logit_a22": float(mean_logit[1]),
-        "init_a": init_a,
+        "init_a": solver.init_a,
         "iterations": sol.iterations,
         "converged": bool(sol.converged),
         "n_observed": n_obs,
         "T": T,
         "dtype": str(dtype).replace("torch.", ""),
         "device": str(device),
-        "options": {k: v for k, v in opts.items()},
+        "options": opts,
         "timings": {"setup_s": t_setup - t_start, "solve_s": t_solve - t_setup, "assemble_s": t_end - t_solve,
                     "total_s": t_end - t_start},
     }
-    if solver == "paper":
-        meta["n_faked_cells"] = n_faked_cells
+    meta.update(prepared)
     meta["emission"] = emission_model.state()
     meta.update({k: v for k, v in sol.extra.items() if k != "w"})
     return DynamicMap(

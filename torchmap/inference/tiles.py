@@ -64,9 +64,10 @@ import torch
 from torchmap.inference.fit import fit_map
 from torchmap.model import hmm
 from torchmap.model.dynmap import DynamicMap
-from torchmap.model.emission import LearnedHitRate
+from torchmap.model.emission import DEFAULT_INIT_RATES, FLAT_BETA, LearnedHitRate
 from torchmap.model.evidence import Evidence
 from torchmap.model.grid import Grid
+from torchmap.prior.base import GRFPrior
 from torchmap.prior.kernel import OUKernel
 
 __all__ = ["Tile", "plan_tiles", "fit_tiled", "border_distance", "local_client", "OVERLAP_LENGTHSCALES", "BLENDS", "EMISSION_RATES"]
@@ -198,7 +199,12 @@ def _axis_weight(n_padded: int, p0: int, c0: int, c1: int, n: int, width: int, b
 
 
 def _fit_map_defaults() -> dict:
-    return {k: p.default for k, p in inspect.signature(fit_map).parameters.items() if p.default is not inspect.Parameter.empty}
+    """fit_map's keyword defaults, its prior shortcuts (None there) read from the GRFPrior defaults."""
+    d = {k: p.default for k, p in inspect.signature(fit_map).parameters.items() if p.default is not inspect.Parameter.empty}
+    spec = GRFPrior()
+    prior = {"lengthscale": spec.kernel.lengthscale, "variance": spec.kernel.variance, "mean_a11": spec.mean_a11,
+             "mean_a22": spec.mean_a22}
+    return {**d, **{k: v for k, v in prior.items() if d.get(k) is None}}
 
 
 # --------------------------------------------------------------------------------------
@@ -438,6 +444,7 @@ def fit_tiled(
     if emission == "auto":  # fit_map's "auto": learned rates when the evidence has counts
         emission = "learned" if evidence.has_counts else "paper"
     solver = fit_kwargs.get("solver", defaults.get("solver", "em"))
+    solver = getattr(solver, "name", solver)  # a Solver object or its name
     eo = dict(fit_kwargs.get("emission_options") or {})
     classes = eo.pop("classes", None)
     if classes is not None:
@@ -474,8 +481,8 @@ def fit_tiled(
     out1 = _run(_fit_tile, payloads, client)
     res1 = out1 if client is None else client.gather(out1)
     t_pass1 = time.perf_counter()
-    prior_occ = tuple(float(v) for v in eo.get("prior_occ", (1.0, 1.0)))
-    prior_free = tuple(float(v) for v in eo.get("prior_free", (1.0, 1.0)))
+    prior_occ = tuple(float(v) for v in eo.get("prior_occ", FLAT_BETA))
+    prior_free = tuple(float(v) for v in eo.get("prior_free", FLAT_BETA))
     pooled_q = None
     if emission == "learned":
         num = sum(np.asarray(r["stats"]["num"]) for r in res1 if r["stats"] is not None)
@@ -483,7 +490,7 @@ def fit_tiled(
         if isinstance(num, np.ndarray):
             a = np.array([prior_occ[0], prior_free[0]])
             b = np.array([prior_occ[1], prior_free[1]])
-            init = np.array(eo.get("init", (0.5, 0.01)), dtype=np.float64)  # fit_map's documented default
+            init = np.array(eo.get("init", DEFAULT_INIT_RATES), dtype=np.float64)  # fit_map's default
             nn, dd = num + (a - 1.0), den + (a + b - 2.0)
             q = np.where(dd > 0, nn / np.maximum(dd, 1e-300), init[None, :])
             pooled_q = np.clip(q, 1e-9, 1.0 - 1e-9)

@@ -37,13 +37,20 @@ A learned model also exposes its parameters as one tensor, ``get_rates()`` / ``s
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
 import torch
 
 from torchmap.model import hmm
 
-__all__ = ["Emission", "FixedLogOdds", "LearnedHitRate", "paper_hit_rates", "EMISSIONS"]
+__all__ = ["Emission", "FixedLogOdds", "LearnedHitRate", "paper_hit_rates", "EMISSIONS", "PaperLogOdds",
+           "LearnedRates", "emission_spec"]
+
+#: Starting hit rates (q_occ, q_free) of the learned models (ours).
+DEFAULT_INIT_RATES = (0.5, 0.01)
+#: The flat Beta (a, b) prior of a hit rate.
+FLAT_BETA = (1.0, 1.0)
 
 
 @runtime_checkable
@@ -193,9 +200,9 @@ class LearnedHitRate:
         classes: torch.Tensor | None = None,
         *,
         n_classes: int | None = None,
-        init: tuple[float, float] = (0.5, 0.01),
-        prior_occ: tuple[float, float] = (1.0, 1.0),
-        prior_free: tuple[float, float] = (1.0, 1.0),
+        init: tuple[float, float] = DEFAULT_INIT_RATES,
+        prior_occ: tuple[float, float] = FLAT_BETA,
+        prior_free: tuple[float, float] = FLAT_BETA,
         fixed: bool = False,
     ) -> None:
         h = torch.as_tensor(hits)
@@ -309,3 +316,102 @@ class LearnedHitRate:
 
 #: Names accepted by ``fit_map(..., emission=...)``.
 EMISSIONS = ("paper", "learned", "counts_fixed")
+
+
+# --------------------------------------------------------------------------------------
+# Emission specs: what ``fit_map(emission=...)`` takes, built into a model over the observed cells
+# --------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class PaperLogOdds:
+    """The paper's emission (``"paper"``): the evidence's fixed log-odds (eqs 26-31), nothing learned."""
+
+    name = "paper"
+    needs_counts = False
+
+    def build(self, log_odds: torch.Tensor, counts, obs_cells: torch.Tensor, grid, shared: bool = False) -> FixedLogOdds:
+        """The model over the observed cells (rows in ``obs_cells`` order).
+
+        Args:
+            log_odds: (T, H, W) per-step log-odds; counts: unused (the fixed model reads L only)
+            obs_cells: (n_obs,) int64 flat indices; grid: unused
+            shared: ``log_odds`` is the caller's tensor (not a converted copy): the model then
+                reads its columns block by block instead of copying the observed cells
+        """
+        T = log_odds.shape[0]
+        if shared:
+            return FixedLogOdds(log_odds.reshape(T, -1), cells=obs_cells)
+        return FixedLogOdds(log_odds.reshape(T, -1)[:, obs_cells].T)  # a converted copy: keep only these cells
+
+
+@dataclass(frozen=True)
+class LearnedRates:
+    """Hit/pass counts with hit rates per (emission class, state) (``"learned"``; ``fixed=True``:
+    ``"counts_fixed"``, the rates held at ``init``). Needs evidence with hits and passes.
+
+    Args:
+        init: (q_occ, q_free) starting rates, 0 < q_free < q_occ < 1
+        prior_occ, prior_free: Beta (a, b) priors of q_occ, q_free, a, b >= 1 ((1, 1) is flat)
+        classes: (H, W) int64 emission class of every cell, or None (one class)
+        fixed: hold the rates at ``init`` instead of learning them
+    """
+
+    init: tuple[float, float] = DEFAULT_INIT_RATES
+    prior_occ: tuple[float, float] = FLAT_BETA
+    prior_free: tuple[float, float] = FLAT_BETA
+    classes: object = field(default=None, compare=False)  # a tensor: not compared
+    fixed: bool = False
+    needs_counts = True
+
+    @property
+    def name(self) -> str:
+        return "counts_fixed" if self.fixed else "learned"
+
+    def build(self, log_odds: torch.Tensor, counts, obs_cells: torch.Tensor, grid, shared: bool = False) -> LearnedHitRate:
+        """The model over the observed cells (rows in ``obs_cells`` order); ``counts`` = (hits, passes), each (T, H, W)."""
+        T = log_odds.shape[0]
+        classes, n_classes = self.classes, None
+        if classes is not None:
+            classes = torch.as_tensor(classes).to(device=log_odds.device, dtype=torch.int64)
+            if tuple(classes.shape) != tuple(grid.shape):
+                raise ValueError(f"emission_options['classes'] must be an (H, W) = {grid.shape} int map, "
+                                 f"got {tuple(classes.shape)}")
+            n_classes = int(classes.max()) + 1
+            classes = classes.reshape(-1)[obs_cells]
+        hits, passes = (c.reshape(T, -1)[:, obs_cells].T for c in counts)
+        rates = {k: tuple(float(v) for v in getattr(self, k)) for k in ("init", "prior_occ", "prior_free")}
+        return LearnedHitRate(hits, passes, classes, n_classes=n_classes, fixed=self.fixed, **rates)
+
+
+def emission_spec(emission="auto", options: dict | None = None, *, has_counts: bool = True):
+    """The emission spec of ``fit_map(emission=..., emission_options=...)``.
+
+    Args:
+        emission: a spec (:class:`PaperLogOdds`, :class:`LearnedRates`) or a name: "paper",
+            "learned", "counts_fixed", or "auto" ("learned" when ``has_counts``, else "paper")
+        options: for a "learned" / "counts_fixed" name: the :class:`LearnedRates` fields
+            ``classes``, ``init``, ``prior_occ``, ``prior_free``
+        has_counts: whether the evidence carries hits and passes (resolves "auto")
+    Raises:
+        ValueError: an unknown name or option key, options for "paper" or given with a spec.
+    """
+    if options is not None and not isinstance(options, dict):
+        raise ValueError(f"emission_options must be None or a dict, got {type(options).__name__}")
+    opts = dict(options or {})
+    if isinstance(emission, (PaperLogOdds, LearnedRates)):
+        if opts:
+            raise ValueError(f"emission_options: give the settings in the {type(emission).__name__} spec, got {sorted(opts)}")
+        return emission
+    if not isinstance(emission, str) or emission not in EMISSIONS + ("auto",):
+        raise ValueError(f"emission must be one of {EMISSIONS + ('auto',)} or an emission spec "
+                         f"(PaperLogOdds, LearnedRates), got {emission!r}")
+    if emission == "auto":
+        emission = "learned" if has_counts else "paper"
+    if emission == "paper":
+        if opts:
+            raise ValueError(f'emission_options: the "paper" emission takes none, got {sorted(opts)}')
+        return PaperLogOdds()
+    known = {"classes", "init", "prior_occ", "prior_free"}
+    unknown = set(opts) - known
+    if unknown:
+        raise ValueError(f"emission_options: unknown key(s) {sorted(unknown)}; known: {sorted(known)}")
+    return LearnedRates(fixed=(emission == "counts_fixed"), **opts)

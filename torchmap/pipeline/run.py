@@ -51,13 +51,11 @@ from torchmap.inference.forward_sweeps import ForwardSweeps
 from torchmap.io import atomic_savez, atomic_write_bytes, atomic_write_text
 from torchmap.model.dynmap import FREE, ClassThresholds
 from torchmap.model.posterior import step_log_odds
+from torchmap.pipeline.components import emission_from_config, fit_components, lean_prior, solver_from_config
 from torchmap.pipeline.report import write_report
-from torchmap.prior import PRIORS
-from torchmap.prior.fft import AUTO_DENSE_MAX_CELLS, FFTGRFPrior
-from torchmap.prior.kernel import OUKernel
 from torchmap.sources import SOURCES, RunContext, SourceRun
 
-__all__ = ["run", "run_source", "start_run", "fit_with_checkpoints", "prior_name"]
+__all__ = ["run", "run_source", "start_run", "fit_with_checkpoints"]
 
 
 # --------------------------------------------------------------------------------------
@@ -105,62 +103,15 @@ def start_run(cfg: Config, resume: bool = False) -> RunContext:
 # --------------------------------------------------------------------------------------
 # Fit
 # --------------------------------------------------------------------------------------
-def prior_name(cfg: Config) -> str:
-    """The prior name to pass to fit_map: ``prior.kind`` if ``PRIORS`` holds it.
-
-    Always "dense" for the "paper" solver (dense only) and "independent" (no prior); a kind the
-    registry does not hold is a config error.
-    """
-    kind = cfg.prior.kind
-    if cfg.fit.solver == "paper" or cfg.fit.solver == "independent":
-        return "dense"
-    if kind in PRIORS:
-        return kind
-    raise ConfigError(f"prior.kind: {kind!r} is not a prior of fit_map (known: {sorted(PRIORS)})")
-
-
-def _prior_without_variance(cfg: Config, L: torch.Tensor, grid):
-    """``fit_map``'s prior for a map that needs no predictive variance (``SourceRun.map_variance``
-    false: lidar): the configured one, but never the pathwise variance.
-
-    With "auto" / "fft" on a lidar-sized map (tens of thousands of observed cells) the FFT
-    prior's pathwise predictive variance (64 posterior samples) costs several times the fit;
-    the map's variance layer is then NaN, which no output of this run uses.
-    """
-    name = prior_name(cfg)
-    if name not in ("auto", "fft"):
-        return name
-
-    n_obs = int((L != 0).any(dim=0).sum())
-    if name == "auto" and n_obs <= AUTO_DENSE_MAX_CELLS:
-        return "dense"
-    kernel = OUKernel(lengthscale=cfg.prior.lengthscale, variance=cfg.prior.variance)
-    return FFTGRFPrior(grid, kernel, 0.0, variance_samples=0)
-
-
-def _emission_kwargs(cfg: Config, model: str | None = None) -> dict:
-    """fit_map's emission arguments from the [emission] section (``model`` overrides its model:
-    the forward model's sweeps fit their messages with "paper" and their first beliefs with
-    "learned")."""
-    e = cfg.emission
-    model = e.model if model is None else model
-    if model == "forward":
-        raise ConfigError('emission.model: "forward" needs the rays of the readings (torchmap.inference.forward_sweeps), which '
-                          "this input does not provide")
-    if model == "paper":
-        return {"emission": "paper"}
-    return {"emission": model, "emission_options": {"init": (e.init_q_occ, e.init_q_free), "prior_occ": e.prior_occ,
-                                                    "prior_free": e.prior_free}}
-
-
 def fit_with_checkpoints(ctx: RunContext, evidence, *, prior=None, state_name: str = "fit_state.pt", warm=None,
                          max_iter: int | None = None, label: str = "fit", emission: str | None = None):
-    """``fit_map`` with the config's settings and checkpoints.
+    """``fit_map`` with the config's components (:func:`~torchmap.pipeline.components.fit_components`)
+    and checkpoints.
 
     Args:
         ctx: the run (config, checkpoint folder, fingerprint, resume)
         evidence: the Evidence (T, H, W) to fit
-        prior: a prior name or LogitPrior object; None = :func:`prior_name` of the config
+        prior: a GRFPrior (e.g. :func:`~torchmap.pipeline.components.lean_prior`'s); None = the config's
         state_name: the fit state's file under ``ctx.ckpt`` (saved every ``run.checkpoint_every``
             iterations of "em" / "map"; resumed from with ``ctx.resume``)
         warm: a DynamicMap to start from (ignored when resuming)
@@ -171,19 +122,12 @@ def fit_with_checkpoints(ctx: RunContext, evidence, *, prior=None, state_name: s
         (DynamicMap, whether the fit resumed from its checkpoint)
     """
     cfg, fingerprint = ctx.cfg, ctx.fingerprint
-    f = cfg.fit
-    options: dict = {}
-    if f.solver == "em":
-        options["mstep_max_iter"] = f.em_mstep_max_iter
-    elif f.solver == "paper":
-        options.update(halt_at=f.paper_halt_at, fake_more_than=f.paper_fake_more_than, fake_n=f.paper_fake_n)
-    elif f.solver == "map":
-        options.update(emission_every=cfg.emission.every, history_size=f.map_history_size or None,
-                       keep_curvature=f.map_keep_curvature)
-    if max_iter is None:
-        max_iter = f.max_iter or (f.map_max_iter if f.solver == "map" else None)  # None: the solver's default
-    tol = f.tol if f.tol >= 0 else (f.map_tol if f.solver == "map" else None)
-    resumable = f.solver in ("em", "map")
+    emission_spec, config_prior, solver = fit_components(cfg, emission=emission)
+    if emission_spec is None:
+        emission_from_config(cfg)  # "forward" without rays: the config error that says so
+    if max_iter is not None:
+        solver = solver.replace(max_iter=max_iter)
+    resumable = solver.resumable
     state_path = ctx.ckpt / state_name
     state = None
     if ctx.resume and resumable and state_path.is_file():
@@ -199,14 +143,10 @@ def fit_with_checkpoints(ctx: RunContext, evidence, *, prior=None, state_name: s
         interrupt.check()  # a Ctrl-C that Python swallowed (torchmap.pipeline.interrupt) stops the fit here
 
     dtype = {"float64": torch.float64, "float32": torch.float32}[cfg.run.dtype]
-    q = cfg.prior
     dynmap = fit_map(
-        evidence, evidence.grid, solver=f.solver, lengthscale=q.lengthscale, variance=q.variance, mean_a11=q.mean_a11,
-        mean_a22=q.mean_a22, init_a=q.init_a, max_iter=max_iter, tol=tol,
-        device=cfg.run.device, dtype=dtype, progress=label if cfg.run.progress else False,
-        prior=prior_name(cfg) if prior is None else prior, callback=callback,
-        state=state, options=options, **_emission_kwargs(cfg, emission),
-        warm_start=warm if state is None and resumable else None,
+        evidence, evidence.grid, emission=emission_spec, prior=config_prior if prior is None else prior, solver=solver,
+        device=cfg.run.device, dtype=dtype, progress=label if cfg.run.progress else False, callback=callback,
+        state=state, warm_start=warm if state is None and resumable else None,
     )
     return dynmap, state is not None
 
@@ -262,18 +202,13 @@ def _heldout(cfg: Config, source: SourceRun, L: torch.Tensor, grid) -> dict:
     it predicts (the map written is fitted on every step)."""
     T = L.shape[0]
     n_train = min(T - 1, max(1, int(T * cfg.heldout.train_fraction)))
-    f, q = cfg.fit, cfg.prior
-    grf_solver = f.solver if f.solver in ("em", "map") else "map"
-    train_prior = prior_name(cfg) if source.map_variance else _prior_without_variance(cfg, L[:n_train], grid)
-    grf_kwargs = {"max_iter": f.max_iter or (f.map_max_iter if grf_solver == "map" else None),
-                  "tol": f.tol if f.tol >= 0 else (f.map_tol if grf_solver == "map" else None),
-                  "prior": train_prior}
+    _, prior, solver = fit_components(cfg)
+    if not solver.resumable:  # the held-out GRF model is "em" or "map" (the same optimum)
+        solver = solver_from_config(cfg, "map")
+    train_prior = prior if source.map_variance else lean_prior(prior, L[:n_train], grid)
     heldout = heldout_evaluation(
         L, grid, n_train=n_train, threshold=cfg.heldout.threshold, eps=cfg.heldout.eps,
-        fit_kwargs={"lengthscale": q.lengthscale, "variance": q.variance, "mean_a11": q.mean_a11,
-                    "mean_a22": q.mean_a22, "init_a": q.init_a},
-        grf_solver=grf_solver, model_kwargs={"grf": grf_kwargs},
-        grf_options={"mstep_max_iter": f.em_mstep_max_iter} if grf_solver == "em" else None,
+        fit_kwargs={"prior": train_prior, "init_a": cfg.prior.init_a}, grf_solver=solver,
         predictor=cfg.heldout.predictor, progress=cfg.run.progress,
     )
     heldout.pop("maps")
@@ -368,7 +303,7 @@ def run_source(ctx: RunContext, source: SourceRun) -> dict:
     grid = source.grid
 
     # --- fit (+ the source's refinement) ---------------------------------------------------
-    prior = None if source.map_variance else _prior_without_variance(cfg, source.evidence.log_odds, grid)
+    prior = None if source.map_variance else lean_prior(fit_components(cfg)[1], source.evidence.log_odds, grid)
     fit = functools.partial(fit_with_checkpoints, ctx, prior=prior)
     if source.refine is not None:
         refined = source.refine(ctx, source.evidence, fit)

@@ -1,33 +1,65 @@
 """The solvers of the Markov-chain field and their registry ``SOLVERS`` (paper Sections 3-4).
 
-Each solver is a function ``solver(problem: Problem) -> Solution`` in a module of its own;
-``torchmap.inference.fit.fit_map`` builds the :class:`~torchmap.inference.solvers.base.Problem`
-and calls ``SOLVERS[name]``. A new solver is one module plus one entry below.
+Each solver is a :class:`~torchmap.inference.solvers.base.Solver` subclass (its settings, each
+default written once, and its hooks into the set-up) with its ``solve(problem) -> Solution``
+function, in a module of its own; ``torchmap.inference.fit.fit_map`` builds the
+:class:`~torchmap.inference.solvers.base.Problem` and calls ``solver.solve``. A new solver is one
+module plus one entry below.
 
-- ``"em"`` (:mod:`.em`): EM, E-step forward-backward, M-step LBFGS on whitened w (eqs 55-62).
-- ``"map"`` (:mod:`.map`): the same log posterior maximised directly by LBFGS.
-- ``"paper"`` (:mod:`.paper`): the paper's projected gradient line search (Sections 4.1, 6.4).
-- ``"independent"`` (:mod:`.independent`): per-cell Baum-Welch without prior (eqs 18-19).
+- ``"em"`` (:mod:`.em`, :class:`EMSolver`): EM, E-step forward-backward, M-step LBFGS on whitened w (eqs 55-62).
+- ``"map"`` (:mod:`.map`, :class:`MapSolver`): the same log posterior maximised directly by LBFGS.
+- ``"paper"`` (:mod:`.paper`, :class:`PaperSolver`): the paper's projected gradient line search
+  (Sections 4.1, 6.4), with its fake unknown observations and its dense prior.
+- ``"independent"`` (:mod:`.independent`, :class:`IndependentSolver`): per-cell Baum-Welch
+  without prior (eqs 18-19).
 
 Imports go one way: ``inference.fit -> inference.solvers -> prior``.
 """
 
 from __future__ import annotations
 
-from typing import Callable
+from torchmap.inference.solvers.base import MAX_LOGIT, Problem, Solution, Solver, map_objective
+from torchmap.inference.solvers.em import EMSolver
+from torchmap.inference.solvers.independent import IndependentSolver
+from torchmap.inference.solvers.map import MapSolver
+from torchmap.inference.solvers.paper import PaperSolver, fake_unknown_mask
 
-from torchmap.inference.solvers.base import MAX_LOGIT, Problem, Solution, map_objective
-from torchmap.inference.solvers.em import solve_em
-from torchmap.inference.solvers.independent import solve_independent
-from torchmap.inference.solvers.map import solve_map
-from torchmap.inference.solvers.paper import fake_unknown_mask, solve_paper
+__all__ = ["SOLVERS", "Solver", "EMSolver", "MapSolver", "PaperSolver", "IndependentSolver", "Problem", "Solution",
+           "MAX_LOGIT", "map_objective", "fake_unknown_mask", "make_solver"]
 
-__all__ = ["SOLVERS", "Problem", "Solution", "MAX_LOGIT", "map_objective", "fake_unknown_mask"]
-
-#: name -> solver(problem) -> solution. Choose with ``fit_map(..., solver=name)``.
-SOLVERS: dict[str, Callable[[Problem], Solution]] = {
-    "em": solve_em,
-    "map": solve_map,
-    "paper": solve_paper,
-    "independent": solve_independent,
+#: name -> Solver class. ``fit_map(..., solver=name)`` is ``solver=SOLVERS[name]()``.
+SOLVERS: dict[str, type[Solver]] = {
+    "em": EMSolver,
+    "map": MapSolver,
+    "paper": PaperSolver,
+    "independent": IndependentSolver,
 }
+
+
+def make_solver(solver="map", *, max_iter: int | None = None, tol: float | None = None, init_a: float | None = None,
+                options: dict | None = None) -> Solver:
+    """A Solver object from a name of ``SOLVERS`` or a Solver, with the keyword shortcuts applied.
+
+    Args:
+        solver: a :class:`Solver` object or a key of ``SOLVERS`` (its defaults)
+        max_iter, tol, init_a: replace the solver's setting when not None
+        options: replace the solver's own settings (keys of ``type(solver).option_names()``)
+    Raises:
+        ValueError: an unknown name or option key, or a bad value (naming it).
+    """
+    if isinstance(solver, str):
+        if solver not in SOLVERS:
+            raise ValueError(f"solver must be one of {sorted(SOLVERS)} or a Solver object, got {solver!r}")
+        cls = SOLVERS[solver]
+        if options is not None and not isinstance(options, dict):
+            raise ValueError(f"options must be None or a dict, got {type(options).__name__}")
+        opts = dict(options or {})
+        unknown = set(opts) - set(cls.option_names())
+        if unknown:
+            raise ValueError(f"options: unknown key(s) {sorted(unknown)} for solver {solver!r}; "
+                             f"known: {sorted(cls.option_names())}")
+        settings = {k: v for k, v in (("max_iter", max_iter), ("tol", tol), ("init_a", init_a)) if v is not None}
+        return cls(**settings, **opts)
+    if not isinstance(solver, Solver):
+        raise ValueError(f"solver must be one of {sorted(SOLVERS)} or a Solver object, got {solver!r}")
+    return solver.replace(max_iter=max_iter, tol=tol, init_a=init_a, options=options)

@@ -1,8 +1,11 @@
 """What every solver receives and returns, and the pieces the solvers share.
 
-``fit_map`` (torchmap.inference.fit) turns its arguments into a :class:`Problem` (the emission model
-over the observed cells, the prior, the mean logits, iteration limits, the callback and a state
-to resume from) and calls ``SOLVERS[name](problem)``, which returns a :class:`Solution` (the
+A solver is a :class:`Solver` object: its settings (iteration cap, tolerance, starting a and
+its own options, each with its default written once, in its class) and its hooks into the
+set-up (``prepare`` the evidence, ``prior_kind``, ``requires_prior``). ``fit_map``
+(torchmap.inference.fit) turns its arguments into a :class:`Problem` (the emission model over
+the observed cells, the prior, the mean logits, the solver's settings, the callback and a state
+to resume from) and calls ``solver.solve(problem)``, which returns a :class:`Solution` (the
 logits at the cells the solver estimated, rho of the observed cells, the history). The GRF
 solvers ("em", "map", "paper") maximise the log posterior of eq 62's parameters,
 
@@ -15,8 +18,10 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import dataclasses
+import math
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Callable, ClassVar
 
 import torch
 from torch.nn.functional import logsigmoid
@@ -28,7 +33,7 @@ from torchmap.model.dynmap import DynamicMap
 from torchmap.model.grid import Grid
 from torchmap.prior.kernel import OUKernel
 
-__all__ = ["Problem", "Solution", "MAX_LOGIT", "map_objective"]
+__all__ = ["Solver", "Problem", "Solution", "MAX_LOGIT", "map_objective"]
 
 # Logits are kept within +-MAX_LOGIT where a closed form would give +-inf (a count that is
 # exactly zero): |l| = 40 means a within 4e-18 of 0 or 1, below float64 resolution near 1.
@@ -50,12 +55,12 @@ class Problem:
     kernel: OUKernel
     prior: object | None  # LogitPrior, None for "independent"
     obs_pos: torch.Tensor | None  # (n_obs,) positions of the observed cells in prior.cells
-    max_iter: int | None
-    tol: float | None
+    max_iter: int  # the solver's iteration cap (Solver.max_iter)
+    tol: float  # the solver's relative tolerance (Solver.tol)
     progress: bool | str
     callback: Callable | None
     state: dict | None
-    options: dict
+    options: dict  # the solver's own settings (Solver.options(), every key present)
     dtype: torch.dtype
     device: torch.device
     warm: DynamicMap | None = None  # a previous map to start from (fresh monitor)
@@ -76,12 +81,95 @@ class Solution:
     extra: dict = field(default_factory=dict)
 
 
-def pop_options(options: dict, defaults: dict, solver: str) -> dict:
-    """The solver's options over its defaults; ValueError naming any unknown key."""
-    unknown = set(options) - set(defaults)
-    if unknown:
-        raise ValueError(f"options: unknown key(s) {sorted(unknown)} for solver {solver!r}; known: {sorted(defaults)}")
-    return {**defaults, **options}
+# --------------------------------------------------------------------------------------
+# The solver object: settings and hooks; one subclass per solver module
+# --------------------------------------------------------------------------------------
+_GENERIC = ("max_iter", "tol", "init_a")
+
+
+@dataclass(frozen=True)
+class Solver:
+    """A solver of the Markov-chain field: its settings and its hooks into ``fit_map``'s set-up.
+
+    Subclasses (one per module of :mod:`torchmap.inference.solvers`) set ``name``, their own
+    defaults of ``max_iter`` / ``tol``, their option fields and :meth:`solve`; what is special
+    to one solver (the paper's fake observations, its dense prior, no prior at all) is a hook
+    here that the subclass overrides, never a case in the generic set-up.
+
+    Args:
+        max_iter: iteration cap, an integer >= 1 (each solver's own default)
+        tol: relative change of the objective that counts as converged, finite >= 0
+        init_a: starting a11 = a22, a probability in (0, 1) (the paper: 0.5)
+    Raises:
+        ValueError: a setting out of range, naming it.
+    """
+
+    name: ClassVar[str] = ""
+    #: False: the solver fits no spatial prior (``fit_map`` builds none; ``meta["prior"]`` None).
+    requires_prior: ClassVar[bool] = True
+    #: True: it takes ``state=`` (resume from a callback state) and ``warm_start=``.
+    resumable: ClassVar[bool] = False
+
+    max_iter: int = 100
+    tol: float = 0.0
+    init_a: float = 0.5
+
+    def __post_init__(self) -> None:
+        if isinstance(self.max_iter, bool) or not isinstance(self.max_iter, int) or self.max_iter < 1:
+            raise ValueError(f"max_iter must be an integer >= 1, got {self.max_iter!r}")
+        if isinstance(self.tol, bool) or not isinstance(self.tol, (int, float)) or not (self.tol >= 0 and math.isfinite(self.tol)):
+            raise ValueError(f"tol must be a finite number >= 0, got {self.tol!r}")
+        try:
+            init_a = float(self.init_a)
+        except (TypeError, ValueError):
+            init_a = math.nan
+        if not (0.0 < init_a < 1.0):
+            raise ValueError(f"init_a must be a probability in (0, 1), got {self.init_a!r}")
+        object.__setattr__(self, "init_a", init_a)
+
+    @classmethod
+    def option_names(cls) -> tuple[str, ...]:
+        """The solver's own settings (``options`` keys), beyond max_iter, tol and init_a."""
+        return tuple(f.name for f in dataclasses.fields(cls) if f.name not in _GENERIC)
+
+    def options(self) -> dict:
+        """The solver's own settings as a dict (``meta["options"]``, ``Problem.options``)."""
+        return {k: getattr(self, k) for k in self.option_names()}
+
+    def replace(self, *, options: dict | None = None, **settings) -> "Solver":
+        """A copy with ``settings`` (max_iter, tol, init_a; None = keep) and ``options`` changed.
+
+        Raises:
+            ValueError: an unknown option key (naming the solver and the known keys), a bad value.
+        """
+        if options is not None and not isinstance(options, dict):
+            raise ValueError(f"options must be None or a dict, got {type(options).__name__}")
+        opts = dict(options or {})
+        unknown = set(opts) - set(self.option_names())
+        if unknown:
+            raise ValueError(f"options: unknown key(s) {sorted(unknown)} for solver {self.name!r}; "
+                             f"known: {sorted(self.option_names())}")
+        changes = {k: v for k, v in settings.items() if v is not None}
+        bad = set(changes) - set(_GENERIC)
+        if bad:
+            raise ValueError(f"unknown solver setting(s) {sorted(bad)}; known: {list(_GENERIC)}")
+        return dataclasses.replace(self, **changes, **opts) if changes or opts else self
+
+    # --- hooks into fit_map's set-up ------------------------------------------------------
+    def prior_kind(self, kind: str) -> str:
+        """The prior this solver fits for the registry name ``kind`` (default: ``kind`` itself).
+
+        Raises:
+            ValueError: a prior the solver cannot work with.
+        """
+        return kind
+
+    def prepare(self, log_odds: torch.Tensor) -> tuple[torch.Tensor, dict]:
+        """The (T, H, W) log-odds this solver fits, and entries for ``meta`` (default: as given, none)."""
+        return log_odds, {}
+
+    def solve(self, problem: "Problem") -> "Solution":
+        raise NotImplementedError(f"{type(self).__name__}.solve")
 
 
 def log_rho_from_gamma(gamma: torch.Tensor) -> torch.Tensor:

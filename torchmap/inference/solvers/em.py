@@ -48,7 +48,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, ClassVar
 
 import torch
 from torch.nn.functional import logsigmoid
@@ -57,10 +57,10 @@ from torchmap.model import hmm
 from torchmap.inference.monitor import ConvergenceMonitor
 from torchmap.inference.solvers.base import (
     MAX_LOGIT, Problem, Solution, check_state, checkpoint_state, field_logits, initial_w, log_rho_from_gamma,
-    pop_options, progress_bar, roundoff, scaled_emission, warm_log_rho,
+    Solver, progress_bar, roundoff, scaled_emission, warm_log_rho,
 )
 
-__all__ = ["solve_em", "ACCELERATIONS"]
+__all__ = ["EMSolver", "solve_em", "ACCELERATIONS"]
 
 #: Values of ``options["accelerate"]``.
 ACCELERATIONS = ("squarem", "none")
@@ -126,6 +126,36 @@ def _logit(q: torch.Tensor) -> torch.Tensor:
     return torch.log(q) - torch.log1p(-q)
 
 
+@dataclass(frozen=True)
+class EMSolver(Solver):
+    """``"em"``: generalised EM with SQUAREM acceleration (:func:`solve_em`, eqs 55-62).
+
+    Args:
+        max_iter: cycles (200); tol: relative change of F (1e-10); init_a: the starting a
+        mstep_max_iter: LBFGS iterations per M-step, >= 1 (50)
+        accelerate: one of ``ACCELERATIONS``: "squarem" (default) or "none" (plain EM)
+    """
+
+    name: ClassVar[str] = "em"
+    resumable: ClassVar[bool] = True
+
+    max_iter: int = 200
+    tol: float = 1e-10
+    mstep_max_iter: int = 50
+    accelerate: str = "squarem"
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.accelerate not in ACCELERATIONS:
+            raise ValueError(f"options['accelerate'] must be one of {ACCELERATIONS}, got {self.accelerate!r}")
+        m = self.mstep_max_iter
+        if isinstance(m, bool) or not isinstance(m, int) or m < 1:
+            raise ValueError(f"options['mstep_max_iter'] must be an integer >= 1, got {m!r}")
+
+    def solve(self, problem: Problem) -> Solution:
+        return solve_em(problem)
+
+
 def solve_em(p: Problem) -> Solution:
     """EM with the GRF prior: E-step forward-backward, M-step LBFGS on whitened w (eqs 55-62).
 
@@ -163,13 +193,9 @@ def solve_em(p: Problem) -> Solution:
         mstep_max_iter (int, 50): LBFGS iterations per M-step.
         accelerate (str, "squarem"): "squarem" or "none".
     """
-    opts = pop_options(p.options, {"mstep_max_iter": 50, "accelerate": "squarem"}, "em")
-    accelerate = opts["accelerate"]
-    if accelerate not in ACCELERATIONS:
-        raise ValueError(f"options['accelerate'] must be one of {ACCELERATIONS}, got {accelerate!r}")
-    mstep_max_iter = int(opts["mstep_max_iter"])
-    max_iter = 200 if p.max_iter is None else p.max_iter
-    tol = 1e-10 if p.tol is None else p.tol
+    opts = p.options  # EMSolver.options(): checked there
+    accelerate, mstep_max_iter = opts["accelerate"], int(opts["mstep_max_iter"])
+    max_iter, tol = p.max_iter, p.tol
     n_obs = p.obs_cells.numel()
     n_w = p.prior.n
     em = p.emission

@@ -3,16 +3,18 @@
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
+from typing import ClassVar
 
 import torch
 
 from torchmap.model import hmm
 from torchmap.inference.monitor import ConvergenceMonitor
 from torchmap.inference.solvers.base import (
-    MAX_LOGIT, Problem, Solution, log_rho_from_gamma, pop_options, progress_bar, roundoff, scaled_emission,
+    MAX_LOGIT, Problem, Solution, Solver, log_rho_from_gamma, progress_bar, roundoff, scaled_emission,
 )
 
-__all__ = ["solve_independent"]
+__all__ = ["IndependentSolver", "solve_independent"]
 
 
 def _logit_from_counts(num: torch.Tensor, other: torch.Tensor) -> torch.Tensor:
@@ -22,15 +24,32 @@ def _logit_from_counts(num: torch.Tensor, other: torch.Tensor) -> torch.Tensor:
     return l.clamp(-MAX_LOGIT, MAX_LOGIT)
 
 
+@dataclass(frozen=True)
+class IndependentSolver(Solver):
+    """``"independent"``: per-cell Baum-Welch, no spatial prior (:func:`solve_independent`), the baseline.
+
+    Args:
+        max_iter: EM iterations (200); tol: relative change of the log-likelihood (1e-9);
+            init_a: the starting a
+    """
+
+    name: ClassVar[str] = "independent"
+    requires_prior: ClassVar[bool] = False
+
+    max_iter: int = 200
+    tol: float = 1e-9
+
+    def solve(self, problem: Problem) -> Solution:
+        return solve_independent(problem)
+
+
 def solve_independent(p: Problem) -> Solution:
     """Per-cell Baum-Welch EM (eqs 18-19, 62) on the observed cells; no spatial prior.
 
     Cells never observed get the prior mean logits (0.9 / 0.99 by default) with the prior
     variance sigma_f^2 as their logit variance: without a prior there is nothing better to say.
     """
-    pop_options(p.options, {}, "independent")
-    max_iter = 200 if p.max_iter is None else p.max_iter
-    tol = 1e-9 if p.tol is None else p.tol
+    max_iter, tol = p.max_iter, p.tol
     n = p.obs_cells.numel()
     em = p.emission
     l11 = torch.full((n,), p.init_logit, dtype=p.dtype, device=p.device)

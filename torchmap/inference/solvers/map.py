@@ -7,6 +7,8 @@ The forward algorithm (``hmm.log_likelihood``) is differentiated by autograd; sa
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
+from typing import ClassVar
 
 import torch
 from torch.nn.functional import logsigmoid
@@ -15,11 +17,11 @@ from torchmap.model import hmm
 from torchmap.inference.monitor import ConvergenceMonitor
 from torchmap.inference.solvers.base import (
     MAX_LOGIT, Problem, Solution, check_state, checkpoint_state, field_logits, initial_w, log_initial,
-    log_rho_from_gamma, map_objective, pop_options, progress_bar, release_freed_memory, roundoff, scaled_emission,
+    Solver, log_rho_from_gamma, map_objective, progress_bar, release_freed_memory, roundoff, scaled_emission,
     warm_log_rho,
 )
 
-__all__ = ["solve_map"]
+__all__ = ["MapSolver", "solve_map"]
 
 
 #: The "map" solver's defaults, shared with the CLI (config.FitConfig.map_max_iter / map_tol;
@@ -52,6 +54,8 @@ def auto_history(n_params: int, itemsize: int = 8) -> int:
     """LBFGS pairs for ``n_params`` parameters: ``DEFAULT_HISTORY`` within ``HISTORY_BUDGET_BYTES``."""
     pair_bytes = 2 * max(int(n_params), 1) * int(itemsize)
     return int(min(DEFAULT_HISTORY, max(MIN_HISTORY, HISTORY_BUDGET_BYTES // pair_bytes)))
+#: LBFGS iterations between emission updates (a learned emission's closed-form block steps).
+DEFAULT_EMISSION_EVERY = 10
 #: Restart LBFGS after each emission update (False) or keep its curvature pairs (True). Keeping
 #: them is the better optimiser (on the paper run's evidence: converged in 642-692 iterations
 #: at a higher F, against not converged after 1000 with restarts) and the worse map: at 150
@@ -63,6 +67,46 @@ DEFAULT_KEEP_CURVATURE = False
 #: every iteration re-faults the ~0.6 GB of temporaries an iteration allocates at 10^6 cells
 #: (measured +61 s of system time over 150 iterations), never lets glibc's fragments grow.
 TRIM_EVERY = 10
+
+
+@dataclass(frozen=True)
+class MapSolver(Solver):
+    """``"map"``: LBFGS on the log posterior F over (w, logit rho), by autograd (:func:`solve_map`).
+
+    Args:
+        max_iter: LBFGS iterations (``DEFAULT_MAX_ITER``); tol: relative change of F
+            (``DEFAULT_TOL``); init_a: the starting a
+        emission_every: LBFGS iterations between emission updates, >= 1
+        gtol: RMS gradient bound of convergence (``DEFAULT_GTOL``); None = the relative change alone
+        history_size: LBFGS curvature pairs, an int >= 1; None = :func:`auto_history`
+        keep_curvature: keep LBFGS's pairs across emission updates (``DEFAULT_KEEP_CURVATURE``)
+    """
+
+    name: ClassVar[str] = "map"
+    resumable: ClassVar[bool] = True
+
+    max_iter: int = DEFAULT_MAX_ITER
+    tol: float = DEFAULT_TOL
+    emission_every: int = DEFAULT_EMISSION_EVERY
+    gtol: float | None = DEFAULT_GTOL
+    history_size: int | None = None
+    keep_curvature: bool = DEFAULT_KEEP_CURVATURE
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        every = self.emission_every
+        if isinstance(every, bool) or not isinstance(every, int) or every < 1:
+            raise ValueError(f"options['emission_every'] must be an integer >= 1, got {every!r}")
+        h = self.history_size
+        if h is not None and (isinstance(h, bool) or not isinstance(h, int) or h < 1):
+            raise ValueError(f"options['history_size'] must be None or an int >= 1, got {h!r}")
+        g = self.gtol
+        if g is not None and not (isinstance(g, (int, float)) and g >= 0 and math.isfinite(g)):
+            raise ValueError(f"options['gtol'] must be None or a finite number >= 0, got {g!r}")
+        object.__setattr__(self, "keep_curvature", bool(self.keep_curvature))
+
+    def solve(self, problem: Problem) -> Solution:
+        return solve_map(problem)
 
 
 def solve_map(p: Problem) -> Solution:
@@ -98,20 +142,10 @@ def solve_map(p: Problem) -> Solution:
         keep_curvature (bool, ``DEFAULT_KEEP_CURVATURE``): keep LBFGS's pairs across
             emission updates instead of restarting it.
     """
-    opts = pop_options(p.options, {"emission_every": 10, "gtol": DEFAULT_GTOL, "history_size": None,
-                                        "keep_curvature": DEFAULT_KEEP_CURVATURE}, "map")
-    every = int(opts["emission_every"])
-    if every < 1:
-        raise ValueError(f"options['emission_every'] must be >= 1, got {every}")
-    keep_curvature = bool(opts["keep_curvature"])
-    history = opts["history_size"]
-    if history is not None and (isinstance(history, bool) or not isinstance(history, int) or history < 1):
-        raise ValueError(f"options['history_size'] must be None or an int >= 1, got {history!r}")
-    gtol = opts["gtol"]
-    if gtol is not None and not (isinstance(gtol, (int, float)) and gtol >= 0 and math.isfinite(gtol)):
-        raise ValueError(f"options['gtol'] must be None or a finite number >= 0, got {gtol!r}")
-    max_iter = DEFAULT_MAX_ITER if p.max_iter is None else p.max_iter
-    tol = DEFAULT_TOL if p.tol is None else p.tol
+    opts = p.options  # MapSolver.options(): checked there
+    every, keep_curvature, history, gtol = (opts["emission_every"], bool(opts["keep_curvature"]), opts["history_size"],
+                                            opts["gtol"])
+    max_iter, tol = p.max_iter, p.tol
     n_obs = p.obs_cells.numel()
     n_w = p.prior.n
     em = p.emission

@@ -1,22 +1,24 @@
 """``"paper"``: the paper's own procedure (Sections 4.1 and 6.4), to reproduce its Figures 14-21.
 
 Projected gradient line search in a-space on the dense prior, with the paper's halt at 0.995 and
-its fake unknown observations (:func:`fake_unknown_mask`, applied by ``fit_map`` before the
-emissions are built).
+its fake unknown observations (:func:`fake_unknown_mask`, applied by :meth:`PaperSolver.prepare`
+before the emissions are built).
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
+from typing import ClassVar
 
 import torch
 
 from torchmap.model import hmm
 from torchmap.inference.monitor import ConvergenceMonitor
 from torchmap.prior.dense import DenseGRFPrior
-from torchmap.inference.solvers.base import Problem, Solution, log_rho_from_gamma, pop_options, progress_bar, roundoff
+from torchmap.inference.solvers.base import Problem, Solution, Solver, log_rho_from_gamma, progress_bar, roundoff
 
-__all__ = ["solve_paper", "fake_unknown_mask"]
+__all__ = ["PaperSolver", "solve_paper", "fake_unknown_mask"]
 
 
 def fake_unknown_mask(log_odds: torch.Tensor, more_than: int = 95, n_fake: int = 45) -> torch.Tensor:
@@ -42,6 +44,67 @@ def fake_unknown_mask(log_odds: torch.Tensor, more_than: int = 95, n_fake: int =
     return free & pick & (k > more_than)
 
 
+@dataclass(frozen=True)
+class PaperSolver(Solver):
+    """``"paper"``: the paper's projected gradient line search (:func:`solve_paper`, Sections 4.1, 6.4).
+
+    Its special cases live here: the fake unknown observations (:meth:`prepare`), the dense
+    prior only (:meth:`prior_kind`), the paper's fixed emission (checked by :func:`solve_paper`).
+
+    Args:
+        max_iter: iterations (800; 1500 in the paper's second experiment); tol: 0 = run to
+            max_iter; init_a: the starting a (the paper: 0.5)
+        halt_at: a cell stops being searched when its a reaches this (0.995)
+        trace_cells: up to four observed cells' flat indices whose a and dQ/da are traced
+        initial_step: the first line search's step length (1e-3)
+        a_min: a is kept inside [a_min, 1 - a_min] (1e-6)
+        fake_more_than, fake_n: cells with more than ``fake_more_than`` free observations get
+            ``fake_n`` of them replaced by 'unknown' (95, 45; ``fake_n = 0``: none)
+    """
+
+    name: ClassVar[str] = "paper"
+
+    max_iter: int = 800
+    tol: float = 0.0
+    halt_at: float = 0.995
+    trace_cells: tuple = ()
+    initial_step: float = 1e-3
+    a_min: float = 1e-6
+    fake_more_than: int = 95
+    fake_n: int = 45
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        cells = tuple(int(c) for c in self.trace_cells)
+        if len(cells) > 4:
+            raise ValueError(f"options['trace_cells'] must list at most four cells, got {len(cells)}")
+        object.__setattr__(self, "trace_cells", cells)
+        for key in ("fake_more_than", "fake_n"):
+            v = getattr(self, key)
+            if int(v) != v or v < 0:
+                raise ValueError(f"options[{key!r}] must be a count >= 0, got {v!r}")
+            object.__setattr__(self, key, int(v))
+
+    def prior_kind(self, kind: str) -> str:
+        """The dense prior: "dense", or "auto" read as "dense"."""
+        if kind not in ("dense", "auto"):
+            raise ValueError(f'the "paper" solver needs the dense prior ("dense" or "auto"), got {kind!r}')
+        return "dense"
+
+    def prepare(self, log_odds: torch.Tensor) -> tuple[torch.Tensor, dict]:
+        """The paper's fake unknown observations (Section 6.4): :func:`fake_unknown_mask`'s
+        entries set to L = 0; ``meta["n_faked_cells"]`` counts the cells that had any."""
+        n_faked = 0
+        if self.fake_n > 0:
+            fake = fake_unknown_mask(log_odds, more_than=self.fake_more_than, n_fake=self.fake_n)
+            n_faked = int(fake.any(dim=0).sum())
+            log_odds = torch.where(fake, torch.zeros_like(log_odds), log_odds)
+        return log_odds, {"n_faked_cells": n_faked}
+
+    def solve(self, problem: Problem) -> Solution:
+        return solve_paper(problem)
+
+
 def solve_paper(p: Problem) -> Solution:
     """The paper's procedure: projected gradient line search in a-space (Sections 4.1, 6.4).
 
@@ -49,31 +112,24 @@ def solve_paper(p: Problem) -> Solution:
     step of each field along its a-space gradient (eqs 60-61), a single step length per field
     found by backtracking (Armijo) on that field's Q (eqs 57-58), with a kept inside
     [a_min, 1 - a_min]. Cells whose estimate reaches ``halt_at`` stop being searched (the
-    paper's halt at 0.995). The fake unknown observations are applied by ``fit_map`` before the
-    emissions are built. Runs to ``max_iter`` (800; 1500 in the paper's second experiment)
+    paper's halt at 0.995). The fake unknown observations are applied by
+    :meth:`PaperSolver.prepare` before the emissions are built. Runs to ``max_iter`` (800; 1500 in the paper's second experiment)
     unless ``tol`` > 0 is given. Dense prior only.
 
     Options:
         halt_at (0.995), trace_cells (list of up to four flat cell indices, [] by default),
         initial_step (1e-3), a_min (1e-6), fake_more_than (95), fake_n (45).
     """
-    opts = pop_options(
-        p.options,
-        {"halt_at": 0.995, "trace_cells": [], "initial_step": 1e-3, "a_min": 1e-6, "fake_more_than": 95, "fake_n": 45},
-        "paper",
-    )
+    opts = p.options  # PaperSolver.options()
     if not isinstance(p.prior, DenseGRFPrior):
         raise ValueError('prior: the "paper" solver needs the dense prior (prior="dense")')
-    max_iter = 800 if p.max_iter is None else p.max_iter
-    tol = 0.0 if p.tol is None else p.tol
+    max_iter, tol = p.max_iter, p.tol
     if p.emission.learned:
         raise ValueError('emission: the "paper" solver uses the paper\'s fixed emission (emission="paper")')
     n_obs = p.obs_cells.numel()
     log_emission = p.emission.log_emission()
     halt_at, a_min = float(opts["halt_at"]), float(opts["a_min"])
     trace_cells = [int(c) for c in opts["trace_cells"]]
-    if len(trace_cells) > 4:
-        raise ValueError(f"options['trace_cells'] must list at most four cells, got {len(trace_cells)}")
     pos_of = torch.full((p.grid.n_cells,), -1, dtype=torch.int64)
     pos_of[p.obs_cells.cpu()] = torch.arange(n_obs)
     trace_pos = []
@@ -162,5 +218,3 @@ def solve_paper(p: Problem) -> Solution:
         extra={"n_halted_a11": int(halted[0].sum()), "n_halted_a22": int(halted[1].sum())},
     )
 
-
-#: name -> solver(problem) -> solution. Choose with ``fit_map(..., solver=name)``.
