@@ -169,26 +169,81 @@ def test_resolved_config_round_trips(tmp_path):
 
 
 def test_library_and_cli_share_their_defaults():
-    # One set of defaults: what python -m torchmap.fit runs is what fit_map does
-    # when called without arguments.
+    # One set of defaults: what python -m torchmap.fit runs is what fit_map does when called
+    # without arguments, component by component (torchmap.pipeline.components maps the config).
     import inspect
 
     from torchmap.config import Config
     from torchmap.inference.fit import fit_map
+    from torchmap.inference.solvers import SOLVERS, EMSolver, MapSolver, PaperSolver
     from torchmap.inference.solvers import map as map_solver
+    from torchmap.model.emission import LearnedRates
+    from torchmap.prior.base import GRFPrior
 
     cfg = Config()
     sig = inspect.signature(fit_map).parameters
     assert sig["solver"].default == cfg.fit.solver == "map"
-    assert sig["mean_a11"].default == cfg.prior.mean_a11 and sig["mean_a22"].default == cfg.prior.mean_a22
-    assert sig["lengthscale"].default == cfg.prior.lengthscale and sig["variance"].default == cfg.prior.variance
-    assert sig["init_a"].default == cfg.prior.init_a
+    spec = GRFPrior()
+    assert spec.mean_a11 == cfg.prior.mean_a11 and spec.mean_a22 == cfg.prior.mean_a22
+    assert spec.kernel.lengthscale == cfg.prior.lengthscale and spec.kernel.variance == cfg.prior.variance
+    assert all(cls().init_a == cfg.prior.init_a for cls in SOLVERS.values())
     assert map_solver.DEFAULT_MAX_ITER == cfg.fit.map_max_iter and map_solver.DEFAULT_TOL == cfg.fit.map_tol
-    assert cfg.fit.map_history_size == 0 and map_solver.auto_history(10**4) == map_solver.DEFAULT_HISTORY and map_solver.DEFAULT_KEEP_CURVATURE == cfg.fit.map_keep_curvature is False
+    assert MapSolver().max_iter == cfg.fit.map_max_iter and MapSolver().tol == cfg.fit.map_tol
+    assert MapSolver().emission_every == cfg.emission.every
+    assert cfg.fit.map_history_size == 0 and MapSolver().history_size is None
+    assert map_solver.auto_history(10**4) == map_solver.DEFAULT_HISTORY
+    assert MapSolver().keep_curvature == cfg.fit.map_keep_curvature is False
+    assert EMSolver().mstep_max_iter == cfg.fit.em_mstep_max_iter
+    paper = PaperSolver()
+    assert (paper.halt_at, paper.fake_more_than, paper.fake_n) == (cfg.fit.paper_halt_at, cfg.fit.paper_fake_more_than,
+                                                                   cfg.fit.paper_fake_n)
+    rates = LearnedRates()
+    assert rates.init == (cfg.emission.init_q_occ, cfg.emission.init_q_free)
+    assert rates.prior_occ == cfg.emission.prior_occ and rates.prior_free == cfg.emission.prior_free
     # The CLI's "forward" is the forward beam model's sweeps (torchmap.inference.forward_sweeps) over fit_map:
     # its first beliefs are fit_map's "learned", the per-cell counts, which is what fit_map's
     # "auto" gives evidence with counts (and what a source without rays is fitted with)
     assert sig["emission"].default == "auto" and cfg.emission.model == "forward"
+
+
+def test_config_fields_that_mirror_a_domain_dataclass_share_its_default():
+    # Every config field that a domain dataclass also has: the same default (torchmap.config
+    # reads them from the torch-free modules; the domain classes are those same classes).
+    import math
+
+    from torchmap.model.dynmap import ClassThresholds
+    from torchmap.sensing.beam import BeamModel
+    from torchmap.sim.run import SimParams
+
+    cfg = Config()
+    thresholds, beam, sim = ClassThresholds(), BeamModel(), SimParams()
+    pairs = []  # (dotted config key, config default, domain default)
+    for fl in dataclasses.fields(ClassThresholds):  # [classify] mirrors ClassThresholds field for field
+        pairs.append((f"classify.{fl.name}", getattr(cfg.classify, fl.name), getattr(thresholds, fl.name)))
+    assert {fl.name for fl in dataclasses.fields(cfg.classify)} == {fl.name for fl in dataclasses.fields(ClassThresholds)}
+    for fl in dataclasses.fields(BeamModel):  # the beam model's six numbers are [sensor]'s
+        pairs.append((f"sensor.{fl.name}", getattr(cfg.sensor, fl.name), getattr(beam, fl.name)))
+    sim_names = {fl.name for fl in dataclasses.fields(SimParams)}
+    same_name = sorted(sim_names & {fl.name for fl in dataclasses.fields(cfg.sim)})
+    assert len(same_name) == 10, same_name
+    for name in same_name:
+        pairs.append((f"sim.{name}", getattr(cfg.sim, name), getattr(sim, name)))
+    renamed = {"run.loops": "loops", "run.seed": "seed", "robot.wheel_base": "wheel_base",
+               "sensor.sharp_coef": "ir_coef", "sensor.sharp_power": "ir_power", "sensor.adc_vref": "adc_vref"}
+    for key, name in renamed.items():
+        section, field = key.split(".")
+        pairs.append((key, getattr(getattr(cfg, section), field), getattr(sim, name)))
+    # the two IR mounts at (ir_offset, +-ir_angle_deg)
+    fx, fy = cfg.robot.ir_offset
+    mounts = ((fx, fy, math.radians(cfg.robot.ir_angle_deg)), (fx, fy, -math.radians(cfg.robot.ir_angle_deg)))
+    pairs.append(("robot.ir_angle_deg, robot.ir_offset", mounts, sim.ir_mounts))
+    assert len(pairs) == 11 + 6 + 10 + 6 + 1
+    wrong = [(key, c, d) for key, c, d in pairs if c != d or type(c) is not type(d)]
+    assert not wrong, wrong
+    # and the sim source's mapping of a default config gives the default SimParams
+    from torchmap.sim.__main__ import sim_params_from_config
+
+    assert sim_params_from_config(cfg) == sim
 
 
 def test_follower_window_must_fit_on_the_straight_before_the_mark():

@@ -12,7 +12,13 @@ raises :class:`ConfigError` naming the dotted key and the closest valid one, a v
 wrong type raises naming the key and the expected type, and :func:`validate` checks the values
 (probabilities in (0, 1), positive lengths, ...). The name ``input.source`` and the keys only
 one source reads (``input.path``, ...) are the sources' to check (``torchmap.sources.validate``,
-called by the CLI and by the pipeline): this module imports no other torchmap module.
+called by the CLI and by the pipeline): this module imports no source, no torch and no numpy.
+
+A default that a domain dataclass also has is written once, there, and read here: ``[classify]``
+from :class:`torchmap.model.thresholds.ClassThresholds`, ``[sensor]``'s beam model from
+:class:`torchmap.sensing.beam_params.BeamParams`, ``[sim]``, ``[robot]``, the Sharp calibration
+and ``run.loops`` / ``run.seed`` from :class:`torchmap.sim.params.SimSettings` (torch-free
+modules; tests/test_config.py checks every such pair).
 
 Example:
     >>> cfg = load_config(None, ["run.loops=5", "fit.solver=map"])
@@ -32,6 +38,11 @@ from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 from typing import Any, Iterable
+
+from torchmap.model.thresholds import ClassThresholds as _Thresholds
+from torchmap.sensing.beam_params import BeamParams as _Beam
+from torchmap.sim.params import IR_ANGLE_DEG as _IR_ANGLE_DEG
+from torchmap.sim.params import SimSettings as _Sim
 
 __all__ = [
     "ConfigError",
@@ -70,8 +81,8 @@ class ConfigError(ValueError):
 @dataclass
 class RunConfig:
     name: str = "paper"  # run name, used in the report title (ours)
-    seed: int = 0  # seed of the simulator and of every random choice (ours)
-    loops: int = 100  # number of loops = time instants T (paper: 100)
+    seed: int = _Sim.seed  # seed of the simulator and of every random choice (ours)
+    loops: int = _Sim.loops  # number of loops = time instants T (paper: 100)
     device: str = "cpu"  # "cpu" or "cuda" for the map estimator (ours)
     dtype: str = "float64"  # "float64" or "float32" for the map estimator; poses are always float64 (ours)
     out: str = "runs/paper"  # output directory, relative to the working directory (ours)
@@ -120,37 +131,37 @@ class InputConfig:
 class SimConfig:
     # Mapped onto torchmap.sim.SimParams; robot.* and sensor.* supply its geometry and calibration.
     world: str = "worlds/paper.toml"  # world file (objects, track, mark), relative to the config file (ours: a replica of Fig. 4/5)
-    dt: float = 0.05  # sample and control period  # [s] (ours; the paper does not give it)
-    speed: float = 12.0  # forward speed of the line follower  # [cm/s] (ours)
-    lookahead: float = 5.0  # pure-pursuit look-ahead  # [cm] (ours)
-    max_wheel_speed: float = 30.0  # commanded wheel speed limit  # [cm/s] (ours)
-    head_offset: float = 4.75  # centre to reflectance sensors, where the mark is detected  # [cm] (paper: the 4.75 of eq 89)
-    motion_noise: tuple[float, float, float] = (1e-5, 1e-5, 5e-5)  # diagonal of the TRUE process noise per step  # [cm^2, cm^2, rad^2] (paper's R)
-    ir_noise_volts: float = 0.01  # electrical noise std of the IR voltage  # [V] (ours)
-    ir_noise_rel: float = 0.02  # optical noise std as a fraction of the distance (ours)
-    ir_far_distance: float = 40.0  # what a ray with no object closer reads as  # [cm] (ours)
-    max_loop_factor: float = 3.0  # abort when a loop takes this many times the track length (ours)
+    dt: float = _Sim.dt  # sample and control period  # [s] (ours; the paper does not give it)
+    speed: float = _Sim.speed  # forward speed of the line follower  # [cm/s] (ours)
+    lookahead: float = _Sim.lookahead  # pure-pursuit look-ahead  # [cm] (ours)
+    max_wheel_speed: float = _Sim.max_wheel_speed  # commanded wheel speed limit  # [cm/s] (ours)
+    head_offset: float = _Sim.head_offset  # centre to reflectance sensors, where the mark is detected  # [cm] (paper: the 4.75 of eq 89)
+    motion_noise: tuple[float, float, float] = _Sim.motion_noise  # diagonal of the TRUE process noise per step  # [cm^2, cm^2, rad^2] (paper's R)
+    ir_noise_volts: float = _Sim.ir_noise_volts  # electrical noise std of the IR voltage  # [V] (ours)
+    ir_noise_rel: float = _Sim.ir_noise_rel  # optical noise std as a fraction of the distance (ours)
+    ir_far_distance: float = _Sim.ir_far_distance  # what a ray with no object closer reads as  # [cm] (ours)
+    max_loop_factor: float = _Sim.max_loop_factor  # abort when a loop takes this many times the track length (ours)
 
 
 @dataclass
 class RobotConfig:
-    wheel_base: float = 8.2  # distance W between the wheels  # [cm] (paper)
+    wheel_base: float = _Sim.wheel_base  # distance W between the wheels  # [cm] (paper)
     diameter: float = 9.5  # robot diameter  # [cm] (paper)
-    ir_angle_deg: float = 30.0  # the two IR sensors look at +-this angle off the heading  # [deg] (paper)
+    ir_angle_deg: float = _IR_ANGLE_DEG  # the two IR sensors look at +-this angle off the heading  # [deg] (paper)
     ir_offset: tuple[float, float] = (0.0, 0.0)  # (forward, left) position of both IR sensors on the robot  # [cm] (ours: the centre)
 
 
 @dataclass
 class SensorConfig:
-    p_occ_hit: float = 0.998  # p(z | occupied) for the hit cell (paper)
-    p_free_hit: float = 0.002  # p(z | free) for the hit cell (paper)
-    p_occ_pass: float = 0.008  # p(z | occupied) for a cell the beam passes (paper)
-    p_free_pass: float = 0.992  # p(z | free) for a cell the beam passes (paper)
-    min_range: float = 4.0  # smallest valid IR reading  # [cm] (GP2Y0A41SK0F datasheet)
-    max_range: float = 20.0  # readings beyond are free beams of this length  # [cm] (paper)
-    sharp_coef: float = 12.08  # distance at 1 V of d = coef * V**power  # [cm] (public datasheet fit)
-    sharp_power: float = -1.058  # exponent of the power law (public datasheet fit)
-    adc_vref: float = 3.3  # mbed LPC1768 ADC reference  # [V] (hardware)
+    p_occ_hit: float = _Beam.p_occ_hit  # p(z | occupied) for the hit cell (paper)
+    p_free_hit: float = _Beam.p_free_hit  # p(z | free) for the hit cell (paper)
+    p_occ_pass: float = _Beam.p_occ_pass  # p(z | occupied) for a cell the beam passes (paper)
+    p_free_pass: float = _Beam.p_free_pass  # p(z | free) for a cell the beam passes (paper)
+    min_range: float = _Beam.min_range  # smallest valid IR reading  # [cm] (GP2Y0A41SK0F datasheet)
+    max_range: float = _Beam.max_range  # readings beyond are free beams of this length  # [cm] (paper)
+    sharp_coef: float = _Sim.ir_coef  # distance at 1 V of d = coef * V**power  # [cm] (public datasheet fit)
+    sharp_power: float = _Sim.ir_power  # exponent of the power law (public datasheet fit)
+    adc_vref: float = _Sim.adc_vref  # mbed LPC1768 ADC reference  # [V] (hardware)
     adc_bits: int = 12  # mbed LPC1768 ADC resolution  # [bit] (hardware)
     # Which cell a hit reading is attributed to: "end" (paper: the cell holding the end point)
     # or "entry" (ours: the cell whose entry along the ray is nearest the reading, the first
@@ -318,21 +329,21 @@ class FitConfig:
 @dataclass
 class ClassifyConfig:
     # Field names are those of torchmap.model.dynmap.ClassThresholds; all inequalities are strict.
-    free_a11_below: float = 0.6  # free: a11 < this and a22 > free_a22_above (paper, Table 2)
-    free_a22_above: float = 0.85  # (paper, Table 2)
-    occ_a11_above: float = 0.85  # occupied: a11 > this and a22 < occ_a22_below (paper, Table 2)
-    occ_a22_below: float = 0.6  # (paper, Table 2)
-    ld_above: float = 0.85  # low dynamic: a11 > this and a22 > this (paper, Table 2)
-    unknown_low: float = 0.47  # unknown: both in (unknown_low, unknown_high) (paper, Table 2)
-    unknown_high: float = 0.53  # (paper, Table 2)
+    free_a11_below: float = _Thresholds.free_a11_below  # free: a11 < this and a22 > free_a22_above (paper, Table 2)
+    free_a22_above: float = _Thresholds.free_a22_above  # (paper, Table 2)
+    occ_a11_above: float = _Thresholds.occ_a11_above  # occupied: a11 > this and a22 < occ_a22_below (paper, Table 2)
+    occ_a22_below: float = _Thresholds.occ_a22_below  # (paper, Table 2)
+    ld_above: float = _Thresholds.ld_above  # low dynamic: a11 > this and a22 > this (paper, Table 2)
+    unknown_low: float = _Thresholds.unknown_low  # unknown: both in (unknown_low, unknown_high) (paper, Table 2)
+    unknown_high: float = _Thresholds.unknown_high  # (paper, Table 2)
     # What the boxes are applied to (torchmap.model.dynmap.classify_record): "record" (ours) the
     # posterior of each cell's own record (a wall never seen free is occupied whatever its
     # a22; a class needs posterior probability >= decide, else unknown), "table2" the point
     # estimates a11, a22 (the paper).
-    rule: str = "record"
-    static_steps: float = 1.0  # record rule: < this many expected observed steps in a state = never in it (ours)
-    decide: float = 0.5  # record rule: least posterior probability of the class given (ours)
-    min_steps: float = 5.0  # record rule: observed steps a cell needs for a dynamic class (ours)
+    rule: str = _Thresholds.rule
+    static_steps: float = _Thresholds.static_steps  # record rule: < this many expected observed steps in a state = never in it (ours)
+    decide: float = _Thresholds.decide  # record rule: least posterior probability of the class given (ours)
+    min_steps: float = _Thresholds.min_steps  # record rule: observed steps a cell needs for a dynamic class (ours)
 
 
 @dataclass

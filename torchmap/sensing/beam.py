@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import torch
 
 from torchmap.model.grid import Grid
+from torchmap.sensing.beam_params import BeamParams
 
 __all__ = [
     "traverse",
@@ -266,7 +267,7 @@ class BeamReadings:
 
 
 @dataclass(frozen=True)
-class BeamModel:
+class BeamModel(BeamParams):
     """The paper's inverse sensor model (Section 6.4) and its range rules.
 
     Along one beam: the cells it passes before the hit cell get
@@ -288,12 +289,7 @@ class BeamModel:
             ``0 <= min_range < max_range < inf``.
     """
 
-    p_occ_hit: float = 0.998
-    p_free_hit: float = 0.002
-    p_occ_pass: float = 0.008
-    p_free_pass: float = 0.992
-    min_range: float = 4.0
-    max_range: float = 20.0
+    # the six fields and their defaults: BeamParams (torchmap.sensing.beam_params)
 
     def __post_init__(self) -> None:
         for name in ("p_occ_hit", "p_free_hit", "p_occ_pass", "p_free_pass"):

@@ -6,21 +6,29 @@ two IR sensors and objects that appear and disappear between loops.
 poses, per-loop presence, truth labels and occupancy on a grid) is kept apart from them.
 """
 
-from torchmap.sim.robot import PurePursuit, ir_adc, ir_voltage_std
-from torchmap.sim.run import SimParams, SimRun, SimTruth, simulate
-from torchmap.sim.track import Track
-from torchmap.sim.world import (
-    FREE,
-    HIGH_DYNAMIC,
-    LOW_DYNAMIC,
-    OCCUPIED,
-    PAPER_WORLD,
-    World,
-    WorldObject,
-)
+from __future__ import annotations
 
-__all__ = [
-    "World", "WorldObject", "Track", "PurePursuit", "ir_adc", "ir_voltage_std",
-    "SimParams", "SimRun", "SimTruth", "simulate",
-    "FREE", "OCCUPIED", "LOW_DYNAMIC", "HIGH_DYNAMIC", "PAPER_WORLD",
-]
+import importlib
+
+# public name -> module that defines it (imported on first use, so that torchmap.sim.params,
+# which torchmap.config reads its defaults from, imports without torch)
+_EXPORTS = {
+    "World": "torchmap.sim.world", "WorldObject": "torchmap.sim.world", "Track": "torchmap.sim.track",
+    "PurePursuit": "torchmap.sim.robot", "ir_adc": "torchmap.sim.robot", "ir_voltage_std": "torchmap.sim.robot",
+    "SimParams": "torchmap.sim.run", "SimRun": "torchmap.sim.run", "SimTruth": "torchmap.sim.run",
+    "simulate": "torchmap.sim.run", "SimSettings": "torchmap.sim.params",
+    "FREE": "torchmap.sim.world", "OCCUPIED": "torchmap.sim.world", "LOW_DYNAMIC": "torchmap.sim.world",
+    "HIGH_DYNAMIC": "torchmap.sim.world", "PAPER_WORLD": "torchmap.sim.world",
+}
+
+__all__ = list(_EXPORTS)
+
+
+def __getattr__(name: str):
+    if name in _EXPORTS:
+        return getattr(importlib.import_module(_EXPORTS[name]), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_EXPORTS))

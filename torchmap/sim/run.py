@@ -41,6 +41,7 @@ import torch
 from torchmap.model.grid import Grid
 from torchmap.sensing.irsensor import SharpIR
 from torchmap.readers.samples import RobotSamples
+from torchmap.sim.params import SimSettings
 from torchmap.sim.robot import PurePursuit, ir_adc
 from torchmap.sim.world import World
 
@@ -48,7 +49,7 @@ __all__ = ["SimParams", "SimTruth", "SimRun", "simulate"]
 
 
 @dataclass(frozen=True)
-class SimParams:
+class SimParams(SimSettings):
     """Every parameter of a simulated run, with its default (paper value or ours).
 
     Attributes:
@@ -76,24 +77,7 @@ class SimParams:
             the TM1 wire's integers per unit/s, 10 = whole mm/s for a cm run
     """
 
-    loops: int = 100
-    seed: int = 0
-    dt: float = 0.05
-    speed: float = 12.0
-    lookahead: float = 5.0
-    max_wheel_speed: float = 30.0
-    wheel_base: float = 8.2
-    head_offset: float = 4.75
-    motion_noise: tuple[float, float, float] = (1e-5, 1e-5, 5e-5)
-    ir_mounts: tuple[tuple[float, float, float], ...] = ((0.0, 0.0, math.pi / 6), (0.0, 0.0, -math.pi / 6))
-    ir_noise_volts: float = 0.01
-    ir_noise_rel: float = 0.02
-    ir_far_distance: float = 40.0
-    ir_coef: float = 12.08
-    ir_power: float = -1.058
-    adc_vref: float = 3.3
-    max_loop_factor: float = 3.0
-    vscale: int = 10
+    # the fields and their defaults: SimSettings (torchmap.sim.params)
 
     def __post_init__(self) -> None:
         if isinstance(self.loops, bool) or not isinstance(self.loops, int) or self.loops < 1:
