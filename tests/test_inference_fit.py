@@ -383,3 +383,61 @@ def test_warm_start_from_the_optimum_stays_there():
     torch.testing.assert_close(again.logit_a22, first.logit_a22, rtol=0.0, atol=1e-4)
     with pytest.raises(ValueError, match="warm_start"):
         fit_map(pr.log_odds, pr.grid, solver="independent", warm_start=first, **pr.fit_kwargs())
+
+
+# --------------------------------------------------------------------------------------
+# The composed front door: emission, prior, solver objects
+# --------------------------------------------------------------------------------------
+def test_composed_components_equal_the_string_and_keyword_call():
+    from torchmap.inference.solvers import EMSolver, MapSolver, PaperSolver
+    from torchmap.model.emission import PaperLogOdds
+    from torchmap.prior.base import GRFPrior
+    from torchmap.prior.kernel import OUKernel
+
+    pr = make_reference_problem(6, 7, T=12, seed=4)
+    kw = pr.fit_kwargs()
+    prior = GRFPrior(kind="dense", kernel=OUKernel(lengthscale=kw["lengthscale"], variance=kw["variance"]),
+                     mean_a11=kw["mean_a11"], mean_a22=kw["mean_a22"])
+    cases = [("map", MapSolver(max_iter=20, tol=1e-9, emission_every=5), {"max_iter": 20, "tol": 1e-9,
+                                                                          "options": {"emission_every": 5}}),
+             ("em", EMSolver(max_iter=4, mstep_max_iter=10), {"max_iter": 4, "options": {"mstep_max_iter": 10}}),
+             ("paper", PaperSolver(max_iter=5, fake_more_than=3, fake_n=2), {"max_iter": 5,
+                                                                             "options": {"fake_more_than": 3, "fake_n": 2}})]
+    for name, solver, shortcuts in cases:
+        composed = fit_map(pr.log_odds, pr.grid, emission=PaperLogOdds(), prior=prior, solver=solver)
+        old = fit_map(pr.log_odds, pr.grid, solver=name, emission="paper", **kw, **shortcuts)
+        torch.testing.assert_close(composed.logit_a11, old.logit_a11, rtol=0.0, atol=0.0)
+        torch.testing.assert_close(composed.logit_a22, old.logit_a22, rtol=0.0, atol=0.0)
+        torch.testing.assert_close(composed.rho, old.rho, rtol=0.0, atol=0.0)
+        keep = lambda m: {k: v for k, v in m.meta.items() if k != "timings"}  # noqa: E731
+        assert keep(composed) == keep(old), name
+        assert composed.meta["solver"] == name and composed.meta["options"] == solver.options()
+    # the paper's fake observations come from its solver's hook: the same count as the mask gives
+    faked = fake_unknown_mask(pr.log_odds.to(torch.float64), more_than=3, n_fake=2).any(dim=0).sum()
+    assert old.meta["n_faked_cells"] == int(faked) > 0
+    # the keyword shortcut replaces one setting of a given component
+    short = fit_map(pr.log_odds, pr.grid, prior=prior, solver=MapSolver(max_iter=50), max_iter=3)
+    assert short.meta["iterations"] <= 3
+
+
+def test_solver_objects_check_their_settings_and_hooks():
+    from torchmap.inference.solvers import IndependentSolver, MapSolver, PaperSolver, make_solver
+
+    with pytest.raises(ValueError, match="max_iter must be an integer >= 1"):
+        MapSolver(max_iter=0)
+    with pytest.raises(ValueError, match=r"options: unknown key\(s\) \['bogus'\] for solver 'map'"):
+        make_solver(MapSolver(), options={"bogus": 1})
+    with pytest.raises(ValueError, match="trace_cells"):
+        PaperSolver(trace_cells=(1, 2, 3, 4, 5))
+    assert PaperSolver().prior_kind("auto") == "dense"
+    with pytest.raises(ValueError, match='the "paper" solver needs the dense prior'):
+        PaperSolver().prior_kind("fft")
+    assert not IndependentSolver.requires_prior and MapSolver.requires_prior
+    L = torch.zeros(3, 2, 2)
+    assert IndependentSolver().prepare(L)[0] is L and IndependentSolver().prepare(L)[1] == {}
+    L[:, 0, 0] = -1.0  # three free observations in one cell: more than 2, one of them faked
+    out, meta = PaperSolver(fake_more_than=2, fake_n=1).prepare(L)
+    assert meta == {"n_faked_cells": 1} and int((out[:, 0, 0] == 0).sum()) == 1
+    pr = make_reference_problem(4, 4, T=6, seed=1)
+    m = fit_map(pr.log_odds, pr.grid, solver=IndependentSolver(max_iter=3), prior="fft")
+    assert m.meta["prior"] is None and m.meta["solver"] == "independent"
