@@ -1,8 +1,9 @@
 """Inference: the MAP fit of the chains' field under the GRF prior (paper Sections 3-4).
 
 Takes per-step evidence (``Evidence`` or log-odds (T, H, W)) on a grid and the prior's
-settings; gives a ``DynamicMap``. :func:`fit_map` sets the problem up and runs a solver of
-``SOLVERS`` (``em``, ``map``, ``paper``, ``independent``), with the convergence monitor;
+settings; gives a ``DynamicMap``. :func:`fit_map` composes an emission, a prior and a solver
+(``MapSolver``, ``EMSolver``, ``PaperSolver``, ``IndependentSolver``; by name in ``SOLVERS``),
+with the convergence monitor;
 ``tiles`` fits a large map tile by tile (here or on Dask); ``forward_sweeps`` alternates the
 forward beam model's mean-field messages with the fit.
 """
@@ -15,6 +16,11 @@ import importlib
 _EXPORTS = {
     "fit_map": "torchmap.inference.fit",
     "SOLVERS": "torchmap.inference.solvers",
+    "Solver": "torchmap.inference.solvers",
+    "MapSolver": "torchmap.inference.solvers",
+    "EMSolver": "torchmap.inference.solvers",
+    "PaperSolver": "torchmap.inference.solvers",
+    "IndependentSolver": "torchmap.inference.solvers",
     "map_objective": "torchmap.inference.solvers",
     "fake_unknown_mask": "torchmap.inference.solvers",
     "ConvergenceMonitor": "torchmap.inference.monitor",

@@ -11,21 +11,28 @@ eq 62):
 with U the GRF quadratic form (eq 40). The optimiser works on whitened parameters w with
 l = mu + K^(1/2) w, so that U = |w|^2 (DESIGN.md "Whitening").
 
-This module is the set-up: :func:`fit_map` checks its arguments, builds the emission model
-(:mod:`torchmap.model.emission`) and the prior, hands a
-:class:`~torchmap.inference.solvers.base.Problem` to the chosen solver and assembles the map
-(GP prediction of the cells the prior does not cover).
+This module is the set-up. :func:`fit_map` composes three components, the way a likelihood, a
+prior and an optimiser are composed:
 
-Solvers (registry ``SOLVERS``, :mod:`torchmap.inference.solvers`, one module each): ``"em"``,
-``"map"``, ``"paper"`` (the paper's own procedure, to reproduce its Figures 14-21),
-``"independent"`` (per-cell Baum-Welch, the baseline).
+- the emission (:mod:`torchmap.model.emission`): a spec, ``PaperLogOdds()`` (the paper's fixed
+  log-odds) or ``LearnedRates(...)`` (hit rates learned in the same objective), or its name;
+- the prior (:class:`torchmap.prior.base.GRFPrior`: a ``PRIORS`` kind, the OU kernel, the prior
+  means), a kind name or a built ``LogitPrior``. ``"dense"`` covers the observed cells only
+  (Cholesky of K_II); unobserved cells are then predicted by ``kernel.predict`` (eqs 66-67,
+  71). ``"fft"`` and ``"auto"`` (:mod:`torchmap.prior.fft`) are a matrix-free prior over the
+  whole grid: with a prior covering every cell the unobserved cells come out of the same
+  optimisation (the joint MAP equals the paper's two-step answer, DESIGN.md "GP prediction")
+  and no predict step is needed;
+- the solver (:class:`torchmap.inference.solvers.base.Solver`, registry ``SOLVERS``, one module
+  each): ``MapSolver`` ("map"), ``EMSolver`` ("em"), ``PaperSolver`` ("paper", the paper's own
+  procedure, to reproduce its Figures 14-21) and ``IndependentSolver`` ("independent",
+  per-cell Baum-Welch, the baseline), or its name.
 
-Priors (registry ``PRIORS``, :mod:`torchmap.prior`): ``"dense"`` covers the observed cells only
-(Cholesky of K_II); unobserved cells are then predicted by ``kernel.predict`` (eqs 66-67, 71).
-``"fft"`` and ``"auto"`` (:mod:`torchmap.prior.fft`) are a matrix-free prior over the whole
-grid: with a prior covering every cell the unobserved cells come out of the same optimisation
-(the joint MAP equals the paper's two-step answer, DESIGN.md "GP prediction") and no predict
-step is needed.
+It checks the evidence, lets the solver prepare it (``Solver.prepare``: the paper's fake
+unknown observations), builds the emission model over the observed cells and the prior (none
+where ``Solver.requires_prior`` is false), hands a
+:class:`~torchmap.inference.solvers.base.Problem` to ``solver.solve`` and assembles the map
+(GP prediction of the cells the prior does not cover). Nothing in it names a solver.
 
 Imports go one way: ``inference.fit -> inference.solvers -> prior``.
 """
@@ -47,7 +54,6 @@ from torchmap.model.grid import Grid
 from torchmap.inference.solvers import (
     SOLVERS, EMSolver, IndependentSolver, MapSolver, PaperSolver, Problem, Solver, make_solver,
 )
-from torchmap.prior import PRIORS, LogitPrior
 from torchmap.prior.base import GRFPrior
 from torchmap.prior.kernel import OUKernel, predict
 
