@@ -118,3 +118,42 @@ def test_docs_speak_of_the_project_only(md):
     assert not HISTORY.findall(text), HISTORY.findall(text)
     assert "../" not in text.replace("](../", "")  # no path above the repository
     assert "/work/" not in text and "shared/" not in text
+
+
+def test_the_readmes_python_imports_and_calls_exist():
+    """Every ``python`` block of the README compiles, its imports resolve, and every keyword it
+    passes to ``fit_map`` or a component's constructor is one of that callable's parameters
+    (running the blocks would take a fit of minutes)."""
+    import ast
+    import importlib
+    import inspect
+
+    text = (ROOT / "README.md").read_text()
+    blocks = re.findall(r"```python\n(.*?)```", text, re.S)
+    assert blocks, "the README has no python block"
+    checked = 0
+    for block in blocks:
+        tree = ast.parse(block)
+        names = {}
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ImportFrom):
+                mod = importlib.import_module(node.module)
+                for a in node.names:
+                    assert hasattr(mod, a.name), f"README: {node.module} has no {a.name}"
+                    names[a.asname or a.name] = getattr(mod, a.name)
+            elif isinstance(node, ast.Import):
+                for a in node.names:
+                    importlib.import_module(a.name)
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and node.func.id in names:
+                target = names[node.func.id]
+                try:
+                    params = inspect.signature(target).parameters
+                except (TypeError, ValueError):
+                    continue
+                if any(p.kind is p.VAR_KEYWORD for p in params.values()):
+                    continue
+                for kw in node.keywords:
+                    assert kw.arg in params, f"README: {node.func.id}(..., {kw.arg}=...) is not a parameter"
+                    checked += 1
+    assert checked >= 5
