@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from torchmap import interrupt, sources
+from torchmap import sources
 from torchmap.config import Config, ConfigError, config_to_dict, config_to_toml
 from torchmap.evaluation.heldout import heldout_evaluation, plot_heldout_logloss
 from torchmap.evaluation.metrics import (
@@ -50,6 +50,7 @@ from torchmap.inference.forward_sweeps import ForwardSweeps
 from torchmap.io import atomic_savez, atomic_write_bytes, atomic_write_text
 from torchmap.model.dynmap import FREE, ClassThresholds
 from torchmap.model.posterior import step_log_odds
+from torchmap.pipeline import interrupt
 from torchmap.pipeline.report import write_report
 from torchmap.prior import PRIORS
 from torchmap.prior.fft import AUTO_DENSE_MAX_CELLS, FFTGRFPrior
