@@ -158,3 +158,47 @@ def test_remove_mean_correction_takes_out_the_common_shift_and_keeps_each_loop_s
     with pytest.raises(ValueError, match="same loops"):
         remove_mean_correction(aligned[:2], reference[:1])
 
+
+
+def _stepwise_integrate(pose0, chord, half, dphi, noise):
+    """Per-step reference of the rollout: one step of eq 78 at a time, under autograd."""
+    poses = [pose0]
+    for k in range(chord.shape[-1]):
+        p = poses[-1]
+        mid = p[..., 2] + half[..., k]
+        poses.append(torch.stack([p[..., 0] + chord[..., k] * torch.cos(mid), p[..., 1] + chord[..., k] * torch.sin(mid),
+                                  p[..., 2] + dphi[..., k]], dim=-1) + noise[..., k, :])
+    return torch.stack(poses, dim=-2)
+
+
+@pytest.mark.parametrize("anchor_sd", [None, 0.05])
+def test_the_vectorised_rollout_aligns_as_a_step_by_step_rollout(monkeypatch, anchor_sd):
+    # Three loops of different lengths (padding), curved controls, two beams: the alignment
+    # with the rollout as running sums equals the one with a Python loop over steps.
+    import torchmap.poses.align as align_mod
+    gen = torch.Generator().manual_seed(7)
+    tracks = []
+    for K in (60, 75, 48):
+        controls = torch.full((K, 2), 10.0, dtype=F64) + torch.rand(K, 2, generator=gen, dtype=F64)
+        dt = torch.full((K,), 0.05, dtype=F64)
+        start = torch.tensor([5.0, 20.0, 0.0], dtype=F64)
+        init = align_mod.integrate_steps(start, *align_mod.step_increments(controls, dt, 8.2))
+        init = init + 0.3 * torch.randn(K + 1, 3, generator=gen, dtype=F64) * torch.tensor([1.0, 1.0, 0.01], dtype=F64)
+        ranges = (WALL_Y - init[:, 1:2]).expand(K + 1, 2).clone() + 0.1 * torch.randn(K + 1, 2, generator=gen, dtype=F64)
+        tracks.append(LoopTrack(controls=controls, dt=dt, init=init, z_start=init[0], z_end=init[-1], start_cov=Q,
+                                end_cov=Q, ranges=ranges, hit=torch.ones(K + 1, 2, dtype=torch.bool)))
+    angles = torch.tensor([math.pi / 2, math.pi / 2 - 0.2], dtype=F64)
+    mounts = torch.zeros(2, 3, dtype=F64)
+
+    def run():
+        occ = _wall_map().expand(len(tracks), *GRID.shape)
+        return align_loops(tracks, occ, torch.ones(GRID.shape, dtype=F64), GRID, angles, mounts, motion_noise=R,
+                           wheel_base=8.2, mark_offset=OFFSET, range_sd=0.3, max_iter=30, anchor_sd=anchor_sd)
+
+    poses, stats = run()
+    monkeypatch.setattr(align_mod, "integrate_steps", _stepwise_integrate)
+    ref_poses, ref_stats = run()
+    assert stats["iterations"] == ref_stats["iterations"] > 0
+    torch.testing.assert_close(stats["objective_after"], ref_stats["objective_after"], rtol=1e-12, atol=0.0)
+    for p, q in zip(poses, ref_poses):
+        torch.testing.assert_close(p, q, rtol=0.0, atol=1e-10)

@@ -6,7 +6,14 @@ import mpmath
 import pytest
 import torch
 
-from torchmap.poses.motion import diff_drive_step, diff_drive_step_delta, rollout, wrap_angle
+from torchmap.poses.motion import (
+    diff_drive_step,
+    diff_drive_step_delta,
+    integrate_steps,
+    rollout,
+    step_increments,
+    wrap_angle,
+)
 
 W = 8.2  # paper's wheel base [cm]
 
@@ -175,6 +182,39 @@ def test_rollout_adds_process_noise_after_each_step(seed):
     expected_x = torch.cumsum(torch.full((3,), 1.0) + noise[:, 0], 0)
     torch.testing.assert_close(traj[1:, 0], expected_x, rtol=0.0, atol=1e-14)
     torch.testing.assert_close(traj[1:, 1], torch.cumsum(noise[:, 1], 0), rtol=0.0, atol=1e-14)
+
+
+def _stepwise_rollout(pose0, controls, dt, noise):
+    """Per-step reference: one diff_drive_step per step, then the step's noise."""
+    poses = [pose0]
+    for k in range(controls.shape[-2]):
+        poses.append(diff_drive_step(poses[-1], controls[..., k, :], dt[..., k], W) + noise[..., k, :])
+    return torch.stack(poses, dim=-2)
+
+
+def test_integrate_steps_equals_the_step_by_step_rollout_in_value_and_gradient(seed):
+    # Three loops of 150 curved steps with per-loop step lengths (the alignment's batch).
+    L, K = 3, 150
+    controls = torch.rand(L, K, 2) * 12.0 + 4.0
+    dt = torch.rand(L, K) * 0.04 + 0.03
+    pose0 = (torch.randn(L, 3) + torch.tensor([45.0, 25.0, -math.pi])).requires_grad_(True)
+    noise = (torch.randn(L, K, 3) * 1e-3).requires_grad_(True)
+    ref = _stepwise_rollout(pose0, controls, dt, noise)
+    new = integrate_steps(pose0, *step_increments(controls, dt, W), noise)
+    torch.testing.assert_close(new, ref, rtol=0.0, atol=1e-12)
+    weights = torch.randn(L, K + 1, 3)
+    g_ref = torch.autograd.grad((ref * weights).sum(), (pose0, noise))
+    g_new = torch.autograd.grad((new * weights).sum(), (pose0, noise))
+    for a, b in zip(g_new, g_ref):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-10)
+
+
+def test_rollout_broadcasts_one_control_sequence_over_start_poses(seed):
+    pose0 = torch.randn(4, 3)
+    controls = torch.rand(20, 2) * 10.0
+    dt = torch.rand(20) * 0.05 + 0.02
+    ref = _stepwise_rollout(pose0, controls.expand(4, 20, 2), dt.expand(4, 20), torch.zeros(4, 20, 3))
+    torch.testing.assert_close(rollout(pose0, controls, dt, W), ref, rtol=0.0, atol=1e-12)
 
 
 @pytest.mark.parametrize(

@@ -308,3 +308,96 @@ def test_time_varying_controls_match_importance_sampling(seed):
         assert bool(((res.mean[kk] - mc_mean).abs() <= 5 * sd / math.sqrt(ess)).all()), (kk, res.mean[kk], mc_mean)
         rel = (res.cov[kk] - mc_cov) / torch.outer(sd, sd)
         assert float(rel.abs().max()) < 5 * math.sqrt(2 / ess), f"k={kk}: {rel}"
+
+
+def _per_loop_reference(controls, dt, z_start, z_end, R, Q, Q0, frame, alpha=1e-5):
+    """One loop at a time, a step at a time: eqs 82-96 as first written (forward pass, then
+    each row's points stepped to the end by diff_drive_step_delta, one control after another)."""
+    from torchmap.poses.motion import diff_drive_step_delta
+    from torchmap.poses.sigma import MerweSigmaPoints, weighted_moments
+    from torchmap.poses.smoother import _observe, _prior_mean
+
+    R, Q, Q0 = (torch.as_tensor(m, dtype=torch.float64) for m in (R, Q, Q0))  # module constants may be float32
+    sp = MerweSigmaPoints(3, alpha, 2.0, 0.0)
+    K = controls.shape[0]
+    mean, cov = _prior_mean(z_start, OFFSET, frame), Q0
+    means, covs = [mean], [cov]
+    for k in range(K):
+        center, delta = diff_drive_step_delta(mean, sp.offsets(cov), controls[k], dt[k], W)
+        m, c = weighted_moments(delta, sp.Wm, sp.Wc)
+        mean, cov = center + m, c + R
+        means.append(mean)
+        covs.append(cov)
+    prior_mean, prior_cov = torch.stack(means), torch.stack(covs)
+    start = sp.offsets(prior_cov)  # (K+1, 7, 3)
+    centers, deltas = [], []
+    for k in range(K + 1):
+        c, d = prior_mean[k], start[k]
+        for j in range(k, K):
+            c, d = diff_drive_step_delta(c, d, controls[j], dt[j], W)
+        centers.append(c)
+        deltas.append(d)
+    zc, zd = _observe(torch.stack(centers), torch.stack(deltas), OFFSET, frame)
+    zm, zs = weighted_moments(zd, sp.Wm, sp.Wc)
+    pz = zs[K] + Q
+    zbar = zc[K] + zm[K]
+    dev_s = start - (start * sp.Wm[:, None]).sum(1, keepdim=True)
+    dev_z = zd - zm.unsqueeze(1)
+    pkz = torch.einsum("p,kpi,kpj->kij", sp.Wc, dev_s, dev_z)  # alpha = 1e-5 loses digits here: see the tolerances
+    gain = pkz @ torch.linalg.inv(pz)
+    nu = z_end - zbar
+    nu[2] = wrap_angle(nu[2])
+    return prior_mean, prior_cov, prior_mean + gain @ nu, prior_cov - gain @ pz @ gain.transpose(-1, -2), gain, zbar, pz
+
+
+@pytest.mark.parametrize("frame", ["world", "body"])
+def test_batched_loops_equal_one_loop_at_a_time(seed, frame):
+    """smooth_loops over loops of different lengths, controls, steps and noises = each loop alone."""
+    from torchmap.poses.smoother import smooth_loops
+
+    lengths = (40, 57, 33)
+    controls = [torch.rand(k, 2) * 8.0 + 6.0 for k in lengths]
+    dts = [torch.rand(k) * 0.03 + 0.04 for k in lengths]
+    z_start = torch.tensor([45.0, 25.0, -math.pi]) + 1e-2 * torch.randn(3, 3)
+    z_end = z_start + 0.05 * torch.randn(3, 3)
+    Q = torch.diag_embed(torch.rand(3, 3) * 1e-4 + 1e-5)
+    Q0 = torch.diag_embed(torch.rand(3, 3) * 1e-4 + 1e-5)
+    R = torch.diag(torch.tensor([1e-4, 1e-4, 5e-4]))
+    alpha = 0.5  # the reference's plain cross moment keeps full precision at a moderate alpha
+    out = smooth_loops(controls, dts, z_start, z_end, motion_noise=R, mark_noise=Q, start_noise=Q0, wheel_base=W,
+                       mark_offset=OFFSET, alpha=alpha, offset_frame=frame)
+    for t, res in enumerate(out):
+        pm, pc, mean, cov, gain, zbar, pz = _per_loop_reference(controls[t], dts[t], z_start[t], z_end[t], R, Q[t],
+                                                                Q0[t], frame, alpha)
+        assert res.mean.shape == (lengths[t] + 1, 3) and res.corrected_points.shape == (lengths[t] + 1, 7, 3)
+        torch.testing.assert_close(res.prior_mean, pm, rtol=0.0, atol=1e-12)
+        torch.testing.assert_close(res.prior_cov, pc, rtol=0.0, atol=1e-15)
+        torch.testing.assert_close(res.predicted_mark, zbar, rtol=0.0, atol=1e-12)
+        torch.testing.assert_close(res.predicted_mark_cov, pz, rtol=0.0, atol=1e-15)
+        # The reference's plain cross moment and explicit inverse round differently.
+        torch.testing.assert_close(res.gain, gain, rtol=0.0, atol=1e-10)
+        torch.testing.assert_close(res.mean, mean, rtol=0.0, atol=1e-10)
+        torch.testing.assert_close(res.cov, cov, rtol=0.0, atol=1e-12)
+
+
+def test_batched_loops_at_the_papers_alpha_equal_one_loop_at_a_time(seed):
+    """alpha = 1e-5: smooth_loops on three loops = smooth_loop_full on each, to round-off."""
+    from torchmap.poses.smoother import smooth_loops
+
+    lengths = (70, 90, 50)
+    controls = [_circle_controls(k, 0.05, 12.0) + 0.5 * torch.rand(k, 2) for k in lengths]
+    z = torch.tensor([45.0, 25.0, -math.pi])
+    ends = [z + 0.01 * torch.randn(3) for _ in lengths]
+    kw = dict(motion_noise=PAPER_R, mark_noise=PAPER_Q, wheel_base=W, mark_offset=OFFSET)
+    out = smooth_loops(controls, 0.05, [z] * 3, ends, **kw)
+    for t, res in enumerate(out):
+        pm, pc, mean, cov, gain, zbar, pz = _per_loop_reference(controls[t], torch.full((lengths[t],), 0.05), z,
+                                                                ends[t], PAPER_R, PAPER_Q, PAPER_Q, "world")
+        torch.testing.assert_close(res.prior_mean, pm, rtol=0.0, atol=1e-12)
+        torch.testing.assert_close(res.prior_cov, pc, rtol=0.0, atol=1e-18)
+        torch.testing.assert_close(res.predicted_mark, zbar, rtol=0.0, atol=1e-12)
+        # The cross moment of points 1.7e-5 standard deviations from their mean keeps about
+        # 7 of its 16 digits in the plain weighted sum of the reference.
+        torch.testing.assert_close(res.gain, gain, rtol=0.0, atol=1e-6)
+        torch.testing.assert_close(res.mean, mean, rtol=0.0, atol=1e-6)
+        torch.testing.assert_close(res.cov, cov, rtol=0.0, atol=1e-11)

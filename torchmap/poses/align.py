@@ -25,7 +25,9 @@ leave-one-out prediction: a box present in loop t is predicted present from its 
 the loops around t.
 
 All loops are padded to the longest and optimised together by LBFGS (strong Wolfe) through
-the rollout, with autograd; the only Python loop is over time steps.
+the rollout, with autograd. The rollout has no loop over steps: the heading is a running sum
+of the heading changes and noise, the positions running sums of the rotated increments
+(:func:`torchmap.poses.motion.integrate_steps`).
 """
 
 from __future__ import annotations
@@ -38,7 +40,7 @@ import torch
 import torch.nn.functional as F
 
 from torchmap.model.grid import Grid
-from torchmap.poses.motion import diff_drive_step, wrap_angle
+from torchmap.poses.motion import diff_drive_step, integrate_steps, step_increments, wrap_angle
 
 __all__ = ["LoopTrack", "align_loops", "remove_mean_correction"]
 
@@ -208,12 +210,12 @@ def align_loops(
     n_hits = int(hit.sum())
     s2 = float(range_sd) ** 2
 
+    # The steps' increments do not depend on the poses: the rollout is running sums over steps.
+    chord, half, dphi = step_increments(u, dt, wheel_base)  # (L, Kmax) each
+
     def trajectory(start, w):
         noise = (w @ R_root.T) * step_mask[..., None]  # (L, Kmax, 3)
-        poses = [start]
-        for k in range(Kmax):
-            poses.append(diff_drive_step(poses[-1], u[:, k], dt[:, k], wheel_base) + noise[:, k])
-        return torch.stack(poses, dim=1)  # (L, Kmax+1, 3)
+        return integrate_steps(start, chord, half, dphi, noise)  # (L, Kmax+1, 3)
 
     def surface_terms(traj):
         pr = traj[:, :Pmax]  # (L, Pmax, 3) poses of the readings
@@ -235,7 +237,9 @@ def align_loops(
         start = start0 + x[: L * 3].reshape(L, 3)
         w = x[L * 3 :].reshape(L, Kmax, 3)
         traj = trajectory(start, w)
-        r0 = z_start - _observe(start, offset, offset_frame)
+        # Pose 0 read from the trajectory (it is ``start``), so that the start mark's gradient
+        # joins the other terms of pose 0 in the order of a step-by-step rollout's autograd.
+        r0 = z_start - _observe(traj[:, 0], offset, offset_frame)
         r0 = torch.cat([r0[:, :2], wrap_angle(r0[:, 2:])], dim=1)
         end = traj[torch.arange(L), k_end]
         r1 = z_end - _observe(end, offset, offset_frame)

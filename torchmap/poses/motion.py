@@ -29,7 +29,7 @@ import math
 
 import torch
 
-__all__ = ["wrap_angle", "diff_drive_step", "diff_drive_step_delta", "rollout"]
+__all__ = ["wrap_angle", "diff_drive_step", "diff_drive_step_delta", "step_increments", "integrate_steps", "rollout"]
 
 
 def wrap_angle(angle: torch.Tensor) -> torch.Tensor:
@@ -168,6 +168,118 @@ def diff_drive_step_delta(
     return new_center, torch.stack([dx, dy, e], dim=-1)
 
 
+def step_increments(
+    wheel_speed: torch.Tensor, dt: torch.Tensor, wheel_base: float
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """What each step adds to a pose, independent of the pose: ``(chord, half, dphi)``.
+
+    A step from heading phi moves the position by ``chord * (cos(phi + half), sin(phi + half))``
+    and the heading by ``dphi`` (module docstring). No checks: see :func:`diff_drive_step`.
+
+    Args:
+        wheel_speed: (..., K, 2) ``(v_left, v_right)``  # [unit/s]
+        dt: (..., K) or broadcastable step lengths  # [s]
+        wheel_base: W  # [unit]
+    Returns:
+        (..., K) each: signed chord length [unit], half the heading change [rad], heading change [rad]
+    """
+    chord, mid, dphi = _step_increment(torch.zeros((), dtype=wheel_speed.dtype, device=wheel_speed.device),
+                                       wheel_speed, dt, float(wheel_base))
+    return chord, mid, dphi
+
+
+def _interleaved_cumsum(first: torch.Tensor, a: torch.Tensor, b: torch.Tensor | None) -> torch.Tensor:
+    """(..., K+1) running sums ``s_0 = first``, ``s_{k+1} = (s_k + a_k) + b_k``, in that order.
+
+    torch.cumsum on the CPU adds its terms one after the other, so summing the sequence
+    ``first, a_0, b_0, a_1, b_1, ...`` and keeping every second entry rounds exactly as a loop
+    over steps that adds a step's increment and then its noise.
+    """
+    if b is None:
+        return torch.cumsum(torch.cat([first.unsqueeze(-1), a], dim=-1), dim=-1)
+    terms = torch.stack([a, b], dim=-1).flatten(-2)  # (..., 2K): a_0, b_0, a_1, b_1, ...
+    return torch.cumsum(torch.cat([first.unsqueeze(-1), terms], dim=-1), dim=-1)[..., ::2]
+
+
+def _reverse_running_sums(last: torch.Tensor, a: torch.Tensor, b: torch.Tensor | None) -> torch.Tensor:
+    """(..., K+1) sums from the end: ``s_K = last``, ``s_k = (s_{k+1} + a_k) + b_k``."""
+    return _interleaved_cumsum(last, a.flip(-1), None if b is None else b.flip(-1)).flip(-1)
+
+
+class _IntegrateSteps(torch.autograd.Function):
+    """:func:`integrate_steps` with the gradient in pose0 and the noise only (constant increments).
+
+    The backward pass is the rollout's adjoint as reverse running sums: with G_k the gradient
+    of the loss in pose k (all its uses), the position parts are G^x_k = g^x_k + G^x_{k+1}
+    (g the loss's own gradient in pose k) and the heading's
+    G^phi_k = (G^phi_{k+1} + g^phi_k) + chord_k (-sin(mid_k) G^x_{k+1} + cos(mid_k) G^y_{k+1}).
+    The terms are added in the order autograd adds them through a loop of
+    :func:`diff_drive_step` calls, so the gradient is that loop's to the last bit as well.
+    """
+
+    @staticmethod
+    def forward(ctx, pose0, noise, chord, half, dphi):  # noqa: D102
+        nx, ny, nphi = noise[..., 0], noise[..., 1], noise[..., 2]
+        phi = _interleaved_cumsum(pose0[..., 2], dphi, nphi)
+        mid = phi[..., :-1] + half
+        x = _interleaved_cumsum(pose0[..., 0], chord * torch.cos(mid), nx)
+        y = _interleaved_cumsum(pose0[..., 1], chord * torch.sin(mid), ny)
+        ctx.save_for_backward(chord, mid)
+        return torch.stack([x, y, phi], dim=-1)
+
+    @staticmethod
+    def backward(ctx, grad):  # noqa: D102
+        chord, mid = ctx.saved_tensors
+        g = grad
+        gx = _reverse_running_sums(g[..., -1, 0], g[..., :-1, 0], None)  # (..., K+1)
+        gy = _reverse_running_sums(g[..., -1, 1], g[..., :-1, 1], None)
+        g_mid = (gx[..., 1:] * chord) * (-torch.sin(mid)) + (gy[..., 1:] * chord) * torch.cos(mid)
+        gphi = _reverse_running_sums(g[..., -1, 2], g[..., :-1, 2], g_mid)
+        total = torch.stack([gx, gy, gphi], dim=-1)  # (..., K+1, 3) gradient in each pose
+        return total[..., 0, :], total[..., 1:, :], None, None, None
+
+
+def integrate_steps(
+    pose0: torch.Tensor,
+    chord: torch.Tensor,
+    half: torch.Tensor,
+    dphi: torch.Tensor,
+    noise: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """All poses of a rollout at once, from the steps' increments (eq 79, no loop over steps).
+
+    The heading is a running sum of the heading changes (and noise); each position increment
+    ``chord_k (cos, sin)(phi_k + half_k)`` then depends only on the heading before step k, so
+    the positions are running sums too. The sums are taken in the order of
+    :func:`diff_drive_step` followed by ``+ noise``: step by step, the result is the same to
+    the last bit up to the rounding of cos and sin on vectors.
+
+    Args:
+        pose0: (..., 3) start poses  # [unit, unit, rad]
+        chord, half, dphi: (..., K) from :func:`step_increments`, broadcast against ``pose0``
+        noise: optional (..., K, 3) additive noise added after each step
+    Returns:
+        (..., K+1, 3) poses 0..K (headings not wrapped); differentiable in every input. With
+        noise and constant increments (the alignment's case) the gradient in ``pose0`` and
+        ``noise`` is computed by reverse running sums, bit for bit a step-by-step rollout's.
+    """
+    batch = torch.broadcast_shapes(pose0.shape[:-1], chord.shape[:-1])
+    K = chord.shape[-1]
+    pose0 = pose0.expand(*batch, 3)
+    chord, half, dphi = (t.expand(*batch, K) for t in (chord, half, dphi))
+    nx = ny = nphi = None
+    if noise is not None:
+        noise = noise.expand(*batch, K, 3)
+        if not (chord.requires_grad or half.requires_grad or dphi.requires_grad):
+            return _IntegrateSteps.apply(pose0, noise, chord, half, dphi)
+        nx, ny, nphi = noise[..., 0], noise[..., 1], noise[..., 2]
+    phi = _interleaved_cumsum(pose0[..., 2], dphi, nphi)  # (..., K+1)
+    mid = phi[..., :-1] + half
+    x = _interleaved_cumsum(pose0[..., 0], chord * torch.cos(mid), nx)
+    y = _interleaved_cumsum(pose0[..., 1], chord * torch.sin(mid), ny)
+    return torch.stack([x, y, phi], dim=-1)
+
+
 def rollout(
     pose0: torch.Tensor,
     controls: torch.Tensor,
@@ -214,12 +326,8 @@ def rollout(
             raise ValueError(
                 f"process_noise must have shape (..., {n_steps}, 3), got {tuple(process_noise.shape)}"
             )
-    poses = [pose0]
-    pose = pose0
-    for k in range(n_steps):  # loop over time only; everything else is batched
-        dt_k = dt_t if dt_t.ndim == 0 else dt_t[k]
-        pose = diff_drive_step(pose, controls[..., k, :], dt_k, wheel_base)
-        if process_noise is not None:
-            pose = pose + process_noise[..., k, :]
-        poses.append(pose)
-    return torch.stack(torch.broadcast_tensors(*poses), dim=-2)
+    chord, half, dphi = step_increments(controls, dt_t, wheel_base)  # (..., K)
+    batch = torch.broadcast_shapes(pose0.shape[:-1], chord.shape[:-1],
+                                   () if process_noise is None else process_noise.shape[:-2])
+    chord, half, dphi = (t.expand(*batch, n_steps) for t in (chord, half, dphi))
+    return integrate_steps(pose0.expand(*batch, 3), chord, half, dphi, process_noise)

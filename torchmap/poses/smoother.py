@@ -22,7 +22,7 @@ produces cross terms and, with eq 87's mixed product, does not add R; we do not 
 
 Backward (eqs 88-96). For every k at once, the sigma points of ``N(mean_k, P_k^-)`` are
 driven noise-free through controls k..K-1 to the loop end ((K+1) x 7 points, a loop over
-time only), mapped to predicted observations ``z^i = P_zeta^i + mark_offset`` (eq 89), and
+time only: at step j every row k <= j of every loop moves), mapped to predicted observations ``z^i = P_zeta^i + mark_offset`` (eq 89), and
 
     P_z   = P_zeta^- + Q                                           (eq 91)
     P_kz  = sum_i Wc_i (P_k^i - mean_k)(z^i - zbar_k)^T              (eq 94)
@@ -48,6 +48,10 @@ mark position then depends on the heading, so the end mark also informs the head
 the lateral position (a heading error e moves the head sideways by about 4.75 e) and P_z gains
 about ``4.75^2 var(phi)`` in the lateral direction.
 
+Batches. :func:`smooth_loops` smooths many loops at once, padded to the longest (the forward
+pass loops over time only; loops and sigma points are batched); :func:`smooth_loop_full` is
+the one-loop case.
+
 Heading convention. Headings are continuous along the loop (a clockwise loop starting at
 ``-pi`` ends near ``-3 pi``); ``mean[..., 2]`` is not wrapped.
 
@@ -64,7 +68,7 @@ import torch
 from torchmap.poses.motion import diff_drive_step_delta, wrap_angle
 from torchmap.poses.sigma import PSD_TOL, MerweSigmaPoints, check_covariance, weighted_moments
 
-__all__ = ["OFFSET_FRAMES", "SmoothedLoop", "predict_loop", "smooth_loop", "smooth_loop_full"]
+__all__ = ["OFFSET_FRAMES", "SmoothedLoop", "predict_loop", "smooth_loop", "smooth_loop_full", "smooth_loops"]
 
 OFFSET_FRAMES = ("world", "body")
 
@@ -182,23 +186,62 @@ def _observe(center: torch.Tensor, delta: torch.Tensor, offset: torch.Tensor, fr
 def _prior_mean(z_start: torch.Tensor, offset: torch.Tensor, frame: str) -> torch.Tensor:
     if frame == "world":
         return z_start - offset
-    phi = z_start[2] - offset[2]
-    xy = z_start[:2] - _rotate(offset[:2], phi)
-    return torch.cat([xy, phi.reshape(1)])
+    phi = z_start[..., 2] - offset[2]
+    xy = z_start[..., :2] - _rotate(offset[:2], phi)
+    return torch.cat([xy, phi.unsqueeze(-1)], dim=-1)
 
 
-# --- the two passes -------------------------------------------------------------------
-def _forward(u, dt, mean0, cov0, R, wheel_base, sp: MerweSigmaPoints):  # noqa: N803
+# --- the two passes, batched over loops ----------------------------------------------
+def _forward(u, dt, n_steps, mean0, cov0, R, wheel_base, sp: MerweSigmaPoints):  # noqa: N803
+    """Forward pass of L loops padded to Kmax steps.
+
+    Args:
+        u: (L, Kmax, 2); dt: (L, Kmax) (padded steps: any positive dt)
+        n_steps: (L,) each loop's K; poses past it repeat pose K
+        mean0: (L, 3); cov0: (L, 3, 3)
+    Returns:
+        (means (L, Kmax+1, 3), covs (L, Kmax+1, 3, 3))
+    """
     means, covs = [mean0], [cov0]
     mean, cov = mean0, cov0
-    for k in range(u.shape[0]):  # loop over time; the sigma points are batched
-        delta = sp.offsets(cov, check=False)  # (7, 3)
-        center, delta = diff_drive_step_delta(mean, delta, u[k], dt[k], wheel_base)
+    for k in range(u.shape[1]):  # loop over time (each step needs the last covariance); loops and points batched
+        delta = sp.offsets(cov, check=False)  # (L, 7, 3)
+        center, delta = diff_drive_step_delta(mean, delta, u[:, k], dt[:, k], wheel_base)
         m, c = weighted_moments(delta, sp.Wm, sp.Wc)
-        mean, cov = center + m, c + R
+        live = (n_steps > k)[:, None]  # (L, 1) the loop has a step k
+        mean = torch.where(live, center + m, mean)
+        cov = torch.where(live[..., None], c + R, cov)
         means.append(mean)
         covs.append(cov)
-    return torch.stack(means), torch.stack(covs)
+    return torch.stack(means, dim=1), torch.stack(covs, dim=1)
+
+
+def _drive_to_end(center, delta, u, dt, n_steps, wheel_base):
+    """Drive every row's points noise-free through the rest of its loop's controls.
+
+    At step j the rows k <= j of every loop longer than j take control j
+    (:func:`torchmap.poses.motion.diff_drive_step_delta`), all loops at once: with the loops
+    sorted by length those still driving are a prefix of the batch. Each point takes the same
+    arithmetic as in a loop-by-loop pass, so the result is that pass's to the last bit.
+
+    Args:
+        center: (L, Kmax+1, 3) row k's centre (pose k's prior mean)
+        delta: (L, Kmax+1, P, 3) offsets of its points
+        u: (L, Kmax, 2); dt: (L, Kmax); n_steps: (L,) each loop's K
+    Returns:
+        ``(center_end (L, Kmax+1, 3), delta_end (L, Kmax+1, P, 3))`` at each loop's end
+    """
+    order = torch.argsort(n_steps, descending=True, stable=True)  # the loops still driving at step j are a prefix
+    c = center[order].clone()
+    d = delta[order].clone()
+    u_s, dt_s, k_s = u[order], dt[order], n_steps[order]
+    for j in range(u.shape[1]):
+        a = int((k_s > j).sum())
+        cm, dm = diff_drive_step_delta(c[:a, : j + 1], d[:a, : j + 1], u_s[:a, j, None], dt_s[:a, j, None], wheel_base)
+        c[:a, : j + 1] = cm
+        d[:a, : j + 1] = dm
+    back = torch.argsort(order)
+    return c[back], d[back]
 
 
 def _cross_moment(d, e, Wm, Wc):  # noqa: N803
@@ -215,31 +258,64 @@ def _cross_moment(d, e, Wm, Wc):  # noqa: N803
 
 
 def _solve_gain(P_kz: torch.Tensor, P_z: torch.Tensor) -> torch.Tensor:  # noqa: N803
-    """K = P_kz P_z^{-1} for a batch of P_kz (B, 3, 3) and one P_z (3, 3)."""
+    """K = P_kz P_z^{-1} for P_kz (L, N, 3, 3) and one P_z (L, 3, 3) per loop."""
     chol, info = torch.linalg.cholesky_ex(P_z)
-    if int(info) == 0:
-        return torch.cholesky_solve(P_kz.transpose(-1, -2), chol).transpose(-1, -2)
+    gain = torch.cholesky_solve(P_kz.transpose(-1, -2), chol.unsqueeze(1)).transpose(-1, -2)
+    bad = info != 0
+    if not bool(bad.any()):
+        return gain
     # P_z singular: the end observation is exact in some direction (zero noise there, e.g.
     # a heading held fixed). Conditioning then uses the pseudo-inverse.
-    eig = torch.linalg.eigvalsh(P_z)
-    if bool(eig[-1] <= 0):
+    eig = torch.linalg.eigvalsh(P_z[bad])
+    if bool((eig[:, -1] <= 0).any()):
         raise ValueError("mark_noise plus the predicted end covariance is zero: nothing to condition on")
-    return P_kz @ torch.linalg.pinv(P_z, hermitian=True, rtol=PSD_TOL)
+    pinv = torch.linalg.pinv(P_z[bad], hermitian=True, rtol=PSD_TOL)  # (n_bad, 3, 3)
+    gain = gain.clone()
+    gain[bad] = P_kz[bad] @ pinv.unsqueeze(1)
+    return gain
+
+
+def _noises(value, name: str, L: int) -> torch.Tensor:  # noqa: N803
+    """(L, 3, 3) from one (3, 3) covariance or one per loop, checked symmetric PSD."""
+    t = torch.as_tensor(value, dtype=torch.float64)
+    if t.shape == (3, 3):
+        t = t.expand(L, 3, 3)
+    if t.shape != (L, 3, 3):
+        raise ValueError(f"{name} must have shape (3, 3) or ({L}, 3, 3), got {tuple(t.shape)}")
+    return check_covariance(t, name)
 
 
 def _setup(controls, dt, z_start, motion_noise, mark_noise, wheel_base, mark_offset, alpha, beta, kappa, offset_frame,
            start_noise=None):
-    u, dt_t = _controls_and_dt(controls, dt)
-    z0 = _vector3(z_start, "z_start")
+    """Checked, padded inputs of L loops: (u (L, Kmax, 2), dt (L, Kmax), n_steps (L,), z0 (L, 3), R, Q (L, 3, 3),
+    Q0 (L, 3, 3), wheel_base, offset, point set)."""
+    if isinstance(dt, (int, float)) or (isinstance(dt, torch.Tensor) and dt.ndim == 0):
+        dt = [dt] * len(controls)
+    if len(dt) != len(controls):
+        raise ValueError(f"dt must be one float or one entry per loop, got {len(dt)} for {len(controls)} loops")
+    pairs = [_controls_and_dt(c, d) for c, d in zip(controls, dt)]
+    L = len(pairs)  # noqa: N806
+    if L == 0:
+        raise ValueError("controls must hold at least one loop")
+    n_steps = torch.tensor([p[0].shape[0] for p in pairs])
+    k_max = int(n_steps.max())
+    u = torch.zeros(L, k_max, 2, dtype=torch.float64)
+    dt_t = torch.ones(L, k_max, dtype=torch.float64)  # padded steps: zero speed, any dt
+    for i, (ui, di) in enumerate(pairs):
+        u[i, : ui.shape[0]] = ui
+        dt_t[i, : ui.shape[0]] = di
+    z0 = torch.stack([_vector3(z, "z_start") for z in z_start]) if len(z_start) == L else None
+    if z0 is None:
+        raise ValueError(f"z_start must hold one (3,) observation per loop, got {len(z_start)} for {L} loops")
     R = _noise(motion_noise, "motion_noise")  # noqa: N806
-    Q = _noise(mark_noise, "mark_noise")  # noqa: N806
-    Q0 = Q if start_noise is None else _noise(start_noise, "start_noise")  # noqa: N806
+    Q = _noises(mark_noise, "mark_noise", L)  # noqa: N806
+    Q0 = Q if start_noise is None else _noises(start_noise, "start_noise", L)  # noqa: N806
     wb = _wheel_base(wheel_base)
     offset = _vector3(mark_offset, "mark_offset")
     if offset_frame not in OFFSET_FRAMES:
         raise ValueError(f"offset_frame must be one of {OFFSET_FRAMES}, got {offset_frame!r}")
     sp = MerweSigmaPoints(3, alpha, beta, kappa)
-    return u, dt_t, z0, R, Q, Q0, wb, offset, sp
+    return u, dt_t, n_steps, z0, R, Q, Q0, wb, offset, sp
 
 
 def predict_loop(
@@ -280,11 +356,92 @@ def predict_loop(
     Raises:
         ValueError: no steps, non-finite controls, bad shapes, non-PSD noise covariances.
     """
-    u, dt_t, z0, R, Q, Q0, wb, offset, sp = _setup(  # noqa: N806
+    u, dt_t, n_steps, z0, R, Q, Q0, wb, offset, sp = _setup(  # noqa: N806
+        [controls], [dt], [z_start], motion_noise, mark_noise, wheel_base, mark_offset, alpha, beta, kappa,
+        offset_frame, start_noise,
+    )
+    mean, cov = _forward(u, dt_t, n_steps, _prior_mean(z0, offset, offset_frame), Q0, R, wb, sp)
+    return mean[0], cov[0]
+
+
+def smooth_loops(
+    controls,
+    dt,
+    z_start,
+    z_end,
+    *,
+    motion_noise: torch.Tensor,
+    mark_noise: torch.Tensor,
+    wheel_base: float,
+    mark_offset: torch.Tensor,
+    alpha: float = 1e-5,
+    beta: float = 2.0,
+    kappa: float = 0.0,
+    offset_frame: str = "world",
+    start_noise: torch.Tensor | None = None,
+) -> list[SmoothedLoop]:
+    """Smooth L loops at once (each as :func:`smooth_loop_full`), padded to the longest.
+
+    Args:
+        controls: L (K_t, 2) wheel speeds, K_t >= 1  # [unit/s]
+        dt: one positive float for all, or L step lengths (floats or (K_t,) tensors)  # [s]
+        z_start, z_end: L (3,) mark observations (a list or an (L, 3) tensor)
+        motion_noise: (3, 3) R
+        mark_noise: (3, 3) Q for every loop or (L, 3, 3) one per loop
+        start_noise: None (= ``mark_noise``), (3, 3) or (L, 3, 3)
+        other arguments: as :func:`smooth_loop`
+    Returns:
+        L :class:`SmoothedLoop`, loop t's of K_t + 1 poses.
+    Raises:
+        ValueError: as :func:`smooth_loop`, or a count of observations that is not L.
+    """
+    u, dt_t, n_steps, z0, R, Q, Q0, wb, offset, sp = _setup(  # noqa: N806
         controls, dt, z_start, motion_noise, mark_noise, wheel_base, mark_offset, alpha, beta, kappa, offset_frame,
         start_noise,
     )
-    return _forward(u, dt_t, _prior_mean(z0, offset, offset_frame), Q0, R, wb, sp)
+    L = u.shape[0]  # noqa: N806
+    if len(z_end) != L:
+        raise ValueError(f"z_end must hold one (3,) observation per loop, got {len(z_end)} for {L} loops")
+    z1 = torch.stack([_vector3(z, "z_end") for z in z_end])
+    Wm, Wc = sp.Wm, sp.Wc  # noqa: N806
+    rows = torch.arange(L)
+
+    prior_mean, prior_cov = _forward(u, dt_t, n_steps, _prior_mean(z0, offset, offset_frame), Q0, R, wb, sp)
+
+    # Backward: the sigma points of every P_k^- (k = 0..K), as offsets from their centre,
+    # driven noise-free to the loop end. Rows k <= j take control j at time j.
+    start_delta = sp.offsets(prior_cov, check=False)  # (L, Kmax+1, 7, 3)
+    center, delta = _drive_to_end(prior_mean, start_delta, u, dt_t, n_steps, wb)
+
+    z_center, z_delta = _observe(center, delta, offset, offset_frame)  # (L, Kmax+1, 3), (L, Kmax+1, 7, 3)
+    z_mean_off, z_spread = weighted_moments(z_delta, Wm, Wc)  # (L, Kmax+1, 3), (L, Kmax+1, 3, 3)
+    # Row K holds the sigma points of P_K^- itself: its moments are eqs 90-91 (before Q).
+    predicted_mark = z_center[rows, n_steps] + z_mean_off[rows, n_steps]  # (L, 3)
+    P_z = z_spread[rows, n_steps] + Q  # (L, 3, 3)  # noqa: N806
+    P_kz = _cross_moment(start_delta, z_delta, Wm, Wc)  # (L, Kmax+1, 3, 3), eq 94  # noqa: N806
+    gain = _solve_gain(P_kz, P_z)  # (L, Kmax+1, 3, 3), eq 93
+
+    innovation = z1 - predicted_mark
+    innovation[:, 2] = wrap_angle(innovation[:, 2])
+    shift = (gain @ innovation[:, None, :, None]).squeeze(-1)  # (L, Kmax+1, 3)
+    mean = prior_mean + shift  # eq 95
+    cov = prior_cov - gain @ P_z.unsqueeze(1) @ gain.transpose(-1, -2)  # eq 96
+    cov = 0.5 * (cov + cov.transpose(-1, -2))
+
+    # Eq 92 with innovations Z - z^i = (Z - zbar) - (z^i - zbar_k): offsets of each
+    # propagated point from its own row's mean, so the corrected points average to eq 95.
+    z_dev = z_delta - z_mean_off.unsqueeze(-2)  # (L, Kmax+1, 7, 3)
+    corrected = (
+        prior_mean.unsqueeze(-2) + start_delta + shift.unsqueeze(-2) - torch.einsum("lkij,lkpj->lkpi", gain, z_dev)
+    )
+    out = []
+    for i, k in enumerate(n_steps.tolist()):  # slicing the batch into loops, no arithmetic
+        n = k + 1
+        out.append(SmoothedLoop(mean=mean[i, :n].clone(), cov=cov[i, :n].clone(), prior_mean=prior_mean[i, :n].clone(),
+                                prior_cov=prior_cov[i, :n].clone(), corrected_points=corrected[i, :n].clone(),
+                                gain=gain[i, :n].clone(), predicted_mark=predicted_mark[i].clone(),
+                                predicted_mark_cov=P_z[i].clone(), Wm=Wm, Wc=Wc))
+    return out
 
 
 def smooth_loop_full(
@@ -305,62 +462,12 @@ def smooth_loop_full(
 ) -> SmoothedLoop:
     """Smooth one loop and return every intermediate (see :class:`SmoothedLoop`).
 
-    Arguments as :func:`smooth_loop`.
+    Arguments as :func:`smooth_loop`; :func:`smooth_loops` does many loops at once.
     """
-    u, dt_t, z0, R, Q, Q0, wb, offset, sp = _setup(  # noqa: N806
-        controls, dt, z_start, motion_noise, mark_noise, wheel_base, mark_offset, alpha, beta, kappa, offset_frame,
-        start_noise,
-    )
-    z1 = _vector3(z_end, "z_end")
-    n_steps = u.shape[0]
-    Wm, Wc = sp.Wm, sp.Wc  # noqa: N806
-
-    prior_mean, prior_cov = _forward(u, dt_t, _prior_mean(z0, offset, offset_frame), Q0, R, wb, sp)
-
-    # Backward: the sigma points of every P_k^- (k = 0..K), as offsets from their centre,
-    # driven noise-free to the loop end. Rows k <= j take control j at time j.
-    start_delta = sp.offsets(prior_cov, check=False)  # (K+1, 7, 3)
-    center, delta = prior_mean, start_delta
-    for j in range(n_steps):
-        c_moved, d_moved = diff_drive_step_delta(center[: j + 1], delta[: j + 1], u[j], dt_t[j], wb)
-        center = torch.cat([c_moved, center[j + 1 :]])
-        delta = torch.cat([d_moved, delta[j + 1 :]])
-
-    z_center, z_delta = _observe(center, delta, offset, offset_frame)  # (K+1, 3), (K+1, 7, 3)
-    z_mean_off, z_spread = weighted_moments(z_delta, Wm, Wc)  # (K+1, 3), (K+1, 3, 3)
-    # Row K holds the sigma points of P_K^- itself: its moments are eqs 90-91 (before Q).
-    predicted_mark = z_center[-1] + z_mean_off[-1]
-    P_z = z_spread[-1] + Q  # noqa: N806
-    P_kz = _cross_moment(start_delta, z_delta, Wm, Wc)  # (K+1, 3, 3), eq 94  # noqa: N806
-    gain = _solve_gain(P_kz, P_z)  # (K+1, 3, 3), eq 93
-
-    innovation = z1 - predicted_mark
-    innovation[2] = wrap_angle(innovation[2])
-    mean = prior_mean + gain @ innovation  # eq 95
-    cov = prior_cov - gain @ P_z @ gain.transpose(-1, -2)  # eq 96
-    cov = 0.5 * (cov + cov.transpose(-1, -2))
-
-    # Eq 92 with innovations Z - z^i = (Z - zbar) - (z^i - zbar_k): offsets of each
-    # propagated point from its own row's mean, so the corrected points average to eq 95.
-    z_dev = z_delta - z_mean_off.unsqueeze(-2)  # (K+1, 7, 3)
-    corrected = (
-        prior_mean.unsqueeze(-2)
-        + start_delta
-        + (gain @ innovation).unsqueeze(-2)
-        - torch.einsum("kij,kpj->kpi", gain, z_dev)
-    )
-    return SmoothedLoop(
-        mean=mean,
-        cov=cov,
-        prior_mean=prior_mean,
-        prior_cov=prior_cov,
-        corrected_points=corrected,
-        gain=gain,
-        predicted_mark=predicted_mark,
-        predicted_mark_cov=P_z,
-        Wm=Wm,
-        Wc=Wc,
-    )
+    return smooth_loops([controls], [dt], [z_start], [z_end], motion_noise=motion_noise, mark_noise=mark_noise,
+                        wheel_base=wheel_base, mark_offset=mark_offset, alpha=alpha, beta=beta, kappa=kappa,
+                        offset_frame=offset_frame,
+                        start_noise=None if start_noise is None else torch.as_tensor(start_noise))[0]
 
 
 def smooth_loop(

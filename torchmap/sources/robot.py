@@ -34,7 +34,7 @@ from torchmap.poses.follower import (
 )
 from torchmap.poses.markmodel import loop_mark_observations
 from torchmap.poses.motion import wrap_angle
-from torchmap.poses.smoother import predict_loop, smooth_loop_full
+from torchmap.poses.smoother import predict_loop, smooth_loop_full, smooth_loops
 from torchmap.readers.loops import split_loops as split_at_marks
 from torchmap.sensing.beam import BeamModel, ScanLayout
 from torchmap.sensing.forward_model import loop_rays
@@ -219,6 +219,22 @@ class LoopMapper:
             res = cache[key]
             return (res, obs.z_end) if full else (res.mean, res.cov)
         return predict_loop(u, dt, obs.z_start, **kw)
+
+    def smooth(self, loops) -> None:
+        """Smooth every loop not yet smoothed, all at once (torchmap.poses.smoother.smooth_loops),
+        into the cache :meth:`poses` reads; the same numbers as one loop at a time up to round-off."""
+        cache = self.__dict__.setdefault("_smoothed", {})
+        todo = [lp for lp in loops if (lp.start_seq, lp.end_seq) not in cache]
+        if not todo:
+            return
+        obs = [self.observations(lp) for lp in todo]
+        kw = dict(self.kw, mark_noise=torch.stack([o.end_noise for o in obs]),
+                  start_noise=torch.stack([o.start_noise for o in obs]))
+        smoothed = smooth_loops([torch.as_tensor(lp.controls, dtype=torch.float64) for lp in todo],
+                                [torch.as_tensor(lp.dt, dtype=torch.float64) for lp in todo],
+                                [o.z_start for o in obs], [o.z_end for o in obs], **kw)
+        for lp, res in zip(todo, smoothed):
+            cache[(lp.start_seq, lp.end_seq)] = res
 
     def consistency(self, loops, truth_poses=None) -> dict:
         """Is the pose covariance honest? (torchmap.poses.consistency; JSON-ready)
@@ -417,6 +433,7 @@ def loops_run(ctx: RunContext, grid, loops, loop_report, *, world=None, truth=No
     truth_poses = None if truth is None else truth.poses
     mapper = LoopMapper(cfg, grid, world)  # one mapper: every stage reads its smoothed loops
     mapper.prepare(loops)  # the follower's state at the mark, from the commands before it
+    mapper.smooth(loops)  # every loop's smoothed poses, in one batch
     evidence, reading_counts, loops_resumed = per_loop_grids(ctx, grid, loops, mapper, truth_poses)
     ctx.lap("poses_and_grids")
 
