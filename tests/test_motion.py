@@ -209,6 +209,19 @@ def test_integrate_steps_equals_the_step_by_step_rollout_in_value_and_gradient(s
         torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-10)
 
 
+def test_integrate_steps_gradient_in_the_controls_matches_the_step_by_step_rollout(seed):
+    # Increments that need a gradient take plain autograd through the running sums.
+    controls = (torch.rand(2, 40, 2) * 12.0 + 4.0).requires_grad_(True)
+    dt = torch.rand(2, 40) * 0.04 + 0.03
+    pose0 = torch.randn(2, 3)
+    noise = torch.randn(2, 40, 3) * 1e-3
+    weights = torch.randn(2, 41, 3)
+    (g_ref,) = torch.autograd.grad((_stepwise_rollout(pose0, controls, dt, noise) * weights).sum(), controls)
+    (g_new,) = torch.autograd.grad((integrate_steps(pose0, *step_increments(controls, dt, W), noise) * weights).sum(),
+                                   controls)
+    torch.testing.assert_close(g_new, g_ref, rtol=1e-12, atol=1e-10)
+
+
 def test_rollout_broadcasts_one_control_sequence_over_start_poses(seed):
     pose0 = torch.randn(4, 3)
     controls = torch.rand(20, 2) * 10.0

@@ -21,6 +21,7 @@ _EXPORTS = {
     "MerweSigmaPoints": "torchmap.poses.sigma",
     "smooth_loop": "torchmap.poses.smoother",
     "smooth_loop_full": "torchmap.poses.smoother",
+    "smooth_loops": "torchmap.poses.smoother",
     "loop_mark_observations": "torchmap.poses.markmodel",
     "fit_follower": "torchmap.poses.follower",
     "LoopTrack": "torchmap.poses.align",
