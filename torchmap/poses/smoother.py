@@ -22,7 +22,8 @@ produces cross terms and, with eq 87's mixed product, does not add R; we do not 
 
 Backward (eqs 88-96). For every k at once, the sigma points of ``N(mean_k, P_k^-)`` are
 driven noise-free through controls k..K-1 to the loop end ((K+1) x 7 points, a loop over
-time only: at step j every row k <= j of every loop moves), mapped to predicted observations ``z^i = P_zeta^i + mark_offset`` (eq 89), and
+time only: at step j every row k <= j of every loop moves), mapped to predicted
+observations ``z^i = P_zeta^i + mark_offset`` (eq 89), and
 
     P_z   = P_zeta^- + Q                                           (eq 91)
     P_kz  = sum_i Wc_i (P_k^i - mean_k)(z^i - zbar_k)^T              (eq 94)
