@@ -33,7 +33,6 @@ import numpy as np
 import torch
 
 from torchmap import sources
-from torchmap.pipeline import interrupt
 from torchmap.config import Config, ConfigError, config_to_dict, config_to_toml
 from torchmap.evaluation.heldout import heldout_evaluation
 from torchmap.pipeline.figures import plot_heldout_logloss
@@ -52,6 +51,7 @@ from torchmap.inference.forward_sweeps import ForwardSweeps
 from torchmap.io import atomic_savez, atomic_write_bytes, atomic_write_text
 from torchmap.model.dynmap import FREE, ClassThresholds
 from torchmap.model.posterior import step_log_odds
+from torchmap.pipeline import interrupt
 from torchmap.pipeline.components import emission_from_config, fit_components, lean_prior, solver_from_config
 from torchmap.pipeline.report import write_report
 from torchmap.sources import SOURCES, RunContext, SourceRun
