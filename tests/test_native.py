@@ -64,17 +64,80 @@ def test_native_against_enumeration_of_all_paths():
         torch.testing.assert_close(xi[c], trans, rtol=1e-12, atol=1e-14)
 
 
-def test_float32_inputs_get_float64_accuracy():
-    seed = 5
-    le, la, li = _problem(seed, 2000, 100, torch.float32)
-    ref = hmm._forward_backward(le.double(), la.double(), li.double(), True)
+@pytest.mark.parametrize("seed, N, T", [(5, 2000, 100), (13, 9, 3000), (21, 3001, 40)])
+def test_float32_kernel_against_the_float64_kernel(seed, N, T):
+    """float32 pairs run in float32 arithmetic (float64 sums): against the float64 kernel on the
+    same (float32) numbers. Measured worst cases over these seeds: gamma 5e-7, xi 8e-7
+    relative, log-likelihood 9e-8 relative; T = 3000 with |L| up to 2000 passes the float32
+    range many times over (the per-step power-of-two rescaling)."""
+    le, la, li = _problem(seed, N, T, torch.float32)
     gam, xi, ll = native.forward_backward(le, la, li, True)
-    assert gam.dtype == torch.float32
-    err_native = float((gam.double() - ref[0][..., 0]).abs().max())
-    err_torch = float((hmm._forward_backward(le, la, li, True)[0][..., 0].double() - ref[0][..., 0]).abs().max())
-    print(f"seed {seed}: gamma error, native {err_native:.2e}, torch float32 {err_torch:.2e}")
-    assert err_native <= 1e-6  # float32 output rounding (6e-8) of float64 arithmetic
-    assert err_native < err_torch
+    assert gam.dtype == xi.dtype == ll.dtype == torch.float32
+    g64, x64, l64 = native.forward_backward(le.double(), la.double(), li.double(), True)
+    torch.testing.assert_close(gam.double(), g64, rtol=0.0, atol=3e-6, msg=f"seed {seed}")
+    torch.testing.assert_close(xi.double(), x64, rtol=3e-6, atol=3e-6, msg=f"seed {seed}")
+    torch.testing.assert_close(ll.double(), l64, rtol=1e-6, atol=1e-5, msg=f"seed {seed}")
+    g0, x0, l0 = native.forward_backward(le, la, li, False)
+    torch.testing.assert_close(g0[:, 0], gam[:, 0], rtol=0.0, atol=0.0)
+    torch.testing.assert_close(x0, xi, rtol=0.0, atol=0.0)
+    # the float32 torch recursions (log space) are the less accurate of the two float32 passes
+    err_torch = float((hmm._forward_backward(le, la, li, True)[0][..., 0].double() - g64).abs().max())
+    assert float((gam.double() - g64).abs().max()) < err_torch
+
+
+def test_float32_kernel_against_enumeration_of_all_paths():
+    seed = 4
+    le, la, li = _problem(seed, 5, 6, torch.float32)  # five cells: a padded block of 16
+    le = le / 50.0
+    gam, xi, ll = native.forward_backward(le, la, li, True)
+    for c in range(5):
+        log_z, post, trans = _enumerate(le[c].double(), la[c].double(), li[c].double())
+        torch.testing.assert_close(ll[c].double(), log_z, rtol=0.0, atol=2e-6)
+        torch.testing.assert_close(gam[c].double(), post, rtol=0.0, atol=1e-6)
+        torch.testing.assert_close(xi[c].double(), trans, rtol=2e-6, atol=1e-6)
+
+
+def test_float32_ratios_with_float32_transitions_run_in_float32():
+    seed = 22
+    le, la, li = _problem(seed, 101, 60)
+    se = hmm.scale_emission(le)
+    fb32 = hmm.forward_backward(hmm.ScaledEmission(se.ratio.float(), se.log_scale), la.float(), li.float())
+    assert fb32.gamma.dtype == torch.float32
+    fb64 = hmm.forward_backward(hmm.ScaledEmission(se.ratio.float().double(), se.log_scale), la.float().double(),
+                                li.float().double())
+    torch.testing.assert_close(fb32.gamma.double(), fb64.gamma, rtol=0.0, atol=3e-6)
+    torch.testing.assert_close(fb32.xi.double(), fb64.xi, rtol=3e-6, atol=3e-6)
+    torch.testing.assert_close(fb32.log_likelihood.double(), fb64.log_likelihood, rtol=1e-6, atol=1e-4)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_nan_in_the_pairs_is_an_error(dtype):
+    le, la, li = _problem(23, 21, 7, dtype)  # a full block and a padded one in either precision
+    for cell in (0, 20):
+        bad = le.clone()
+        bad[cell, 3, 1] = math.nan
+        with pytest.raises(ValueError, match="NaN"):
+            hmm.forward_backward(bad, la, li)
+    both = le.clone()
+    both[5, 2] = -math.inf
+    with pytest.raises(ValueError, match="both states are impossible"):
+        hmm.forward_backward(both, la, li)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_pairs_with_an_impossible_state(dtype):
+    le = torch.log(torch.full((3, 5, 2), 0.5, dtype=torch.float64))
+    le[0, 2, 0] = -math.inf  # cell 0: free at t = 2
+    le[1, 3, 1] = -math.inf  # cell 1: occupied at t = 3
+    la = hmm.log_transition_from_logits(torch.tensor([1.0, -0.5, 0.2], dtype=torch.float64),
+                                        torch.tensor([0.3, 2.0, -1.0], dtype=torch.float64))
+    li = torch.log(torch.full((3, 2), 0.5, dtype=torch.float64))
+    fb = hmm.forward_backward(le.to(dtype), la.to(dtype), li.to(dtype))
+    assert float(fb.gamma[0, 2, 0]) == 0.0 and float(fb.gamma[1, 3, 0]) == 1.0
+    ref = hmm._forward_backward(le, la, li, True)
+    tol = 1e-14 if dtype == torch.float64 else 1e-6
+    torch.testing.assert_close(fb.gamma.double(), ref[0], rtol=0.0, atol=tol)
+    torch.testing.assert_close(fb.log_likelihood.double(), ref[2], rtol=0.0, atol=tol)
 
 
 def test_forward_backward_dispatch_broadcasts_and_keeps_autograd():
@@ -93,14 +156,24 @@ def test_forward_backward_dispatch_broadcasts_and_keeps_autograd():
     torch.testing.assert_close(lr.grad, out.gamma.detach(), rtol=1e-10, atol=1e-12)  # d log p / d log e = gamma
 
 
-def test_disabled_kernel_falls_back(monkeypatch):
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_disabled_kernel_falls_back(monkeypatch, dtype):
+    le, la, li = _problem(7, 20, 8, dtype)
+    fast = hmm.forward_backward(le, la, li)
     monkeypatch.setitem(native._state, "lib", None)
     monkeypatch.setitem(native._state, "why", "disabled in this test")
     assert not native.available()
-    le, la, li = _problem(7, 20, 8)
     fb = hmm.forward_backward(le, la, li)  # the torch path
     ref = hmm._forward_backward(le, la, li, True)
     torch.testing.assert_close(fb.gamma, ref[0], rtol=0.0, atol=0.0)
+    # and the two agree (float32: the torch recursions' own round-off, measured 4e-7 here)
+    tol = 1e-12 if dtype == torch.float64 else 1e-5
+    torch.testing.assert_close(fb.gamma, fast.gamma, rtol=0.0, atol=tol)
+    torch.testing.assert_close(fb.xi, fast.xi, rtol=tol, atol=tol)
+    with pytest.raises(ValueError, match="NaN"):
+        bad = le.clone()
+        bad[0, 0, 0] = math.nan
+        hmm.forward_backward(bad, la, li)
     with pytest.raises(RuntimeError, match="not available"):
         native.forward_backward(le, la, li, True)
 
@@ -240,7 +313,7 @@ def test_the_kernel_is_built_from_its_package_file_and_cached_by_its_text(tmp_pa
 
     source = native._source()
     assert source == (Path(native.__file__).parent / native.SOURCE_FILE).read_text(encoding="utf-8")
-    assert "torchmap_fbr_r64_s64" in source and "torchmap_scale_f64" in source
+    assert "torchmap_fb_pairs_f64" in source and "torchmap_fb_r64_s64" in source and "torchmap_scale_f64" in source
     changed = source + "\n/* a comment is a change */\n"
     assert native._library_path(changed) != native._library_path(source)
     monkeypatch.setenv("TORCHMAP_CACHE", str(tmp_path))

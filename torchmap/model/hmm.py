@@ -196,7 +196,9 @@ def log_transition_from_logits(logit_a11: torch.Tensor, logit_a22: torch.Tensor)
     return torch.stack([row0, row1], dim=-2)
 
 
-def _check(log_emission, log_transition, log_initial):
+def _check(log_emission, log_transition, log_initial, *, nan: bool = True):
+    """Shapes broadcast to one batch; ``nan=False`` leaves the NaN check to the caller (the
+    compiled kernel finds NaN in the pass it makes anyway, without a pass of its own)."""
     log_emission = torch.as_tensor(log_emission)
     log_transition = torch.as_tensor(log_transition)
     log_initial = torch.as_tensor(log_initial)
@@ -208,7 +210,7 @@ def _check(log_emission, log_transition, log_initial):
         raise ValueError(f"log_transition must have shape (..., 2, 2), got {tuple(log_transition.shape)}")
     if log_initial.ndim < 1 or log_initial.shape[-1] != 2:
         raise ValueError(f"log_initial must have shape (..., 2), got {tuple(log_initial.shape)}")
-    if torch.isnan(log_emission).any():
+    if nan and torch.isnan(log_emission).any():
         raise ValueError("log_emission contains NaN")
     batch = torch.broadcast_shapes(
         log_emission.shape[:-2], log_transition.shape[:-2], log_initial.shape[:-1]
@@ -297,15 +299,16 @@ def _use_native(*tensors) -> bool:
 def _fb(log_emission, log_transition, log_initial, full_gamma: bool):
     """(gamma, xi, loglik) of broadcast inputs: the compiled kernel where it applies, else torch."""
     if not _use_native(log_emission, log_transition, log_initial):
+        if torch.isnan(log_emission).any():
+            raise ValueError("log_emission contains NaN")
         return _forward_backward(log_emission, log_transition, log_initial, full_gamma)
 
     batch = log_emission.shape[:-2]
     T = log_emission.shape[-2]
     dtype = log_emission.dtype
-    occ, xi, ll = native.forward_backward(log_emission.reshape(-1, T, 2), log_transition.to(dtype).reshape(-1, 2, 2),
-                                          log_initial.to(dtype).reshape(-1, 2), full_gamma)
-    occ = occ.reshape(*batch, occ.shape[-1])
-    gamma = torch.stack([occ, 1.0 - occ], dim=-1)
+    gam, xi, ll = native.forward_backward(log_emission.reshape(-1, T, 2), log_transition.to(dtype).reshape(-1, 2, 2),
+                                          log_initial.to(dtype).reshape(-1, 2), full_gamma, both_states=True)
+    gamma = gam.reshape(*batch, T, 2) if full_gamma else torch.stack([gam, 1.0 - gam], dim=-1).reshape(*batch, 1, 2)
     return gamma, xi.reshape(*batch, 2, 2), ll.reshape(batch)
 
 
@@ -335,10 +338,11 @@ def _fb_scaled(ratio, scale, log_transition, log_initial, full_gamma: bool):
     batch, T = ratio.shape[:-1], ratio.shape[-1]
     dtype = log_transition.dtype
     if _use_native(ratio, log_transition, log_initial):
-        occ, xi, ll = native.forward_backward_scaled(ratio.reshape(-1, T), log_transition.reshape(-1, 2, 2),
-                                                     log_initial.to(dtype).reshape(-1, 2), full_gamma)
-        occ, xi, ll = occ.reshape(*batch, occ.shape[-1]), xi.reshape(*batch, 2, 2), ll.reshape(batch)
-        gamma = torch.stack([occ, 1.0 - occ], dim=-1)
+        gam, xi, ll = native.forward_backward_scaled(ratio.reshape(-1, T), log_transition.reshape(-1, 2, 2),
+                                                     log_initial.to(dtype).reshape(-1, 2), full_gamma, both_states=True)
+        xi, ll = xi.reshape(*batch, 2, 2), ll.reshape(batch)
+        gamma = (gam.reshape(*batch, T, 2) if full_gamma
+                 else torch.stack([gam, 1.0 - gam], dim=-1).reshape(*batch, 1, 2))
     else:  # the pairs (log q_occ, log q_free) of the ratio, through the torch recursions
         r = ratio.to(dtype)
         neg = torch.signbit(r)
@@ -487,8 +491,8 @@ def forward_backward(log_emission, log_transition, log_initial, *, full_gamma: b
             raise ValueError("forward_backward on a ScaledEmission does not record gradients; use log_likelihood")
         gamma, xi, loglik = _fb_scaled(*args, full_gamma)
         return FBResult(gamma=gamma, xi=xi, log_likelihood=loglik)
-    log_emission, log_transition, log_initial = _check(log_emission, log_transition, log_initial)
-    gamma, xi, loglik = _fb(log_emission, log_transition, log_initial, full_gamma)
+    log_emission, log_transition, log_initial = _check(log_emission, log_transition, log_initial, nan=False)
+    gamma, xi, loglik = _fb(log_emission, log_transition, log_initial, full_gamma)  # _fb checks NaN
     return FBResult(gamma=gamma, xi=xi, log_likelihood=loglik)
 
 

@@ -48,6 +48,11 @@ __all__ = ["available", "forward_backward", "forward_backward_scaled", "scale_pa
 #: The C source of the kernel, a package file beside this module (read when the kernel is built).
 SOURCE_FILE = "forward_backward.c"
 
+#: The compiled passes: log-emission pairs in float64 / float32 arithmetic, and ratios
+#: (float64 / float32) in the arithmetic of the output dtype.
+_PASSES = ("torchmap_fb_pairs_f64", "torchmap_fb_pairs_f32", "torchmap_fb_r64_s64", "torchmap_fb_r32_s64",
+           "torchmap_fb_r64_s32", "torchmap_fb_r32_s32")
+
 _lock = threading.Lock()
 _state: dict = {}
 
@@ -102,10 +107,10 @@ def _build() -> ctypes.CDLL | None:
         _state["why"] = f"loading {target} failed: {err}"
         return None
     p, i64, i32 = ctypes.c_void_p, ctypes.c_int64, ctypes.c_int
-    for name in ("torchmap_fbr_r64_s64", "torchmap_fbr_r32_s64", "torchmap_fbr_r64_s32", "torchmap_fbr_r32_s32"):
+    for name in _PASSES:
         fn = getattr(lib, name)
         fn.argtypes = [p, p, p, p, p, p, i64, i64, i32, i32]
-        fn.restype = None
+        fn.restype = i64
     for name in ("torchmap_scale_f64", "torchmap_scale_f32"):
         fn = getattr(lib, name)
         fn.argtypes = [p, p, p, i64, i64, i32]
@@ -132,67 +137,73 @@ def status() -> str:
     return _state.get("why", "")
 
 
-#: Cells per block when :func:`forward_backward` scales log-emission pairs for the kernel.
-_PAIR_BLOCK = 1 << 15
+def _gamma_out(N: int, T: int, full_gamma: bool, both_states: bool, dtype: torch.dtype) -> tuple[torch.Tensor, int]:
+    """The gamma output tensor and the kernel's ``full`` code (0: t = 0, 1: (N, T), 2: (N, T, 2))."""
+    if not full_gamma:
+        return torch.empty((N, 1), dtype=dtype), 0
+    if both_states:
+        return torch.empty((N, T, 2), dtype=dtype), 2
+    return torch.empty((N, T), dtype=dtype), 1
 
 
 def forward_backward(log_emission: torch.Tensor, log_transition: torch.Tensor, log_initial: torch.Tensor,
-                     full_gamma: bool) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+                     full_gamma: bool, *, both_states: bool = False) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The compiled E-step on log-emission pairs (CPU float32/float64 tensors, no autograd).
 
-    Blocks of cells are turned into scaled emissions (in C, float64: the ratio of the pair and
-    the sum of its larger member) and run through :func:`forward_backward_scaled`; the extra
-    memory is one block's.
+    The pairs are read once: each step's signed ratio and the log_scale (see
+    ``hmm.ScaledEmission``) are formed in registers (a vectorised ``exp``) and the recursions
+    run on them, in the input's precision (float32 messages and ratios with float64 sums of
+    xi, log_scale and log-likelihood, or float64 throughout).
 
     Args:
-        log_emission: (N, T, 2); log_transition: (N, 2, 2) rows = from-state; log_initial: (N, 2)
+        log_emission: (N, T, 2) float32 or float64; log_transition: (N, 2, 2) rows = from-state;
+            log_initial: (N, 2)
         full_gamma: gamma for every t or for t = 0 only
+        both_states: with ``full_gamma``, gamma as (N, T, 2) (occupied, free) instead of (N, T)
     Returns:
-        (gamma_occ (N, T) or (N, 1), xi (N, 2, 2), log_likelihood (N,)) in the input dtype
+        (gamma_occ (N, T), (N, T, 2) or (N, 1), xi (N, 2, 2), log_likelihood (N,)) in the input dtype
     Raises:
         RuntimeError: the kernel is not available (check :func:`available` first).
-        ValueError: a step where both states have log emission -inf.
+        ValueError: NaN, or a step where both states have log emission -inf.
     """
     lib = _library()
     if lib is None:
         raise RuntimeError(f"the compiled forward-backward is not available: {status()}")
     e = log_emission.contiguous()
     dtype = e.dtype
+    if dtype not in (torch.float32, torch.float64):
+        raise TypeError(f"log_emission must be float32 or float64, got {dtype}")
     N, T = int(e.shape[0]), int(e.shape[1])
-    gam = torch.empty((N, T if full_gamma else 1), dtype=dtype)
+    gam, full = _gamma_out(N, T, full_gamma, both_states, dtype)
     xi = torch.empty((N, 2, 2), dtype=dtype)
     ll = torch.empty((N,), dtype=dtype)
-    A = log_transition.to(dtype)
-    p = log_initial.to(dtype)
-    scale = lib.torchmap_scale_f64 if dtype == torch.float64 else lib.torchmap_scale_f32
-    threads = max(1, torch.get_num_threads())
-    ratio = torch.empty((min(N, _PAIR_BLOCK), T), dtype=torch.float64)
-    log_scale = torch.empty((min(N, _PAIR_BLOCK),), dtype=torch.float64)
-    for i in range(0, N, _PAIR_BLOCK):
-        j = min(N, i + _PAIR_BLOCK)
-        r, s = ratio[: j - i], log_scale[: j - i]
-        if scale(e[i:j].data_ptr(), r.data_ptr(), s.data_ptr(), j - i, T, threads):
-            raise ValueError("log_emission contains NaN, or a step where both states are impossible (-inf, -inf)")
-        g, x, lb = forward_backward_scaled(r, A[i:j].double(), p[i:j].double(), full_gamma)
-        gam[i:j], xi[i:j], ll[i:j] = g, x, lb + s
+    A = log_transition.to(dtype).contiguous()
+    p = log_initial.to(dtype).contiguous()
+    fn = lib.torchmap_fb_pairs_f64 if dtype == torch.float64 else lib.torchmap_fb_pairs_f32
+    if fn(e.data_ptr(), A.data_ptr(), p.data_ptr(), gam.data_ptr(), xi.data_ptr(), ll.data_ptr(), N, T, full,
+          max(1, torch.get_num_threads())):
+        raise ValueError("log_emission contains NaN, or a step where both states are impossible (-inf, -inf)")
     return gam, xi, ll
 
 
 def forward_backward_scaled(ratio: torch.Tensor, log_transition: torch.Tensor, log_initial: torch.Tensor,
-                            full_gamma: bool) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+                            full_gamma: bool, *, both_states: bool = False
+                            ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The compiled E-step on scaled emissions (``hmm.ScaledEmission.ratio``), no autograd.
 
-    Reads one number per cell-step (4 or 8 bytes, against 16 or 32 for the log-emission pairs)
-    and evaluates no ``exp`` or ``log`` per step; arithmetic in float64.
+    Reads one number per cell-step (4 or 8 bytes, against 8 or 16 for the log-emission pairs)
+    and evaluates no ``exp`` or ``log`` per step; arithmetic in the precision of
+    ``log_transition`` (float32 with float64 sums of xi and log-likelihood, or float64).
 
     Args:
         ratio: (N, T) float32 or float64 signed likelihood ratios (see ``hmm.ScaledEmission``)
         log_transition: (N, 2, 2) rows = from-state; log_initial: (N, 2); both float32 or
             float64, which is the outputs' dtype
         full_gamma: gamma for every t or for t = 0 only
+        both_states: with ``full_gamma``, gamma as (N, T, 2) (occupied, free) instead of (N, T)
     Returns:
-        (gamma_occ (N, T) or (N, 1), xi (N, 2, 2), log-likelihood *without* the emissions'
-        log_scale (N,)) in the dtype of ``log_transition``
+        (gamma_occ (N, T), (N, T, 2) or (N, 1), xi (N, 2, 2), log-likelihood *without* the
+        emissions' log_scale (N,)) in the dtype of ``log_transition``
     Raises:
         RuntimeError: the kernel is not available (check :func:`available` first).
     """
@@ -206,12 +217,12 @@ def forward_backward_scaled(ratio: torch.Tensor, log_transition: torch.Tensor, l
     A = log_transition.to(dtype).contiguous()
     p = log_initial.to(dtype).contiguous()
     N, T = int(r.shape[0]), int(r.shape[1])
-    gam = torch.empty((N, T if full_gamma else 1), dtype=dtype)
+    gam, full = _gamma_out(N, T, full_gamma, both_states, dtype)
     xi = torch.empty((N, 2, 2), dtype=dtype)
     ll = torch.empty((N,), dtype=dtype)
-    name = f"torchmap_fbr_r{64 if r.dtype == torch.float64 else 32}_s{64 if dtype == torch.float64 else 32}"
+    name = f"torchmap_fb_r{64 if r.dtype == torch.float64 else 32}_s{64 if dtype == torch.float64 else 32}"
     getattr(lib, name)(r.data_ptr(), A.data_ptr(), p.data_ptr(), gam.data_ptr(), xi.data_ptr(), ll.data_ptr(), N, T,
-                       int(full_gamma), max(1, torch.get_num_threads()))
+                       full, max(1, torch.get_num_threads()))
     return gam, xi, ll
 
 
