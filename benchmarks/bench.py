@@ -4,12 +4,15 @@
 
 Sections:
 
-1. ``estep``: E-step throughput (cell-loops per second) of the batched ``hmm.forward_backward``
-   against a per-cell Python loop over hmmlearn's compiled lattice code
+1. ``estep``: E-step throughput (cell-loops per second) of ``hmm.forward_backward``, each figure
+   divided by its floor measured in the same run: a warm copy (``dst.copy_(src)`` into a tensor
+   allocated and touched beforehand) of the input it reads, i.e. reading and writing it once.
+   On log-emission pairs in float64 and float32, on ``hmm.ScaledEmission`` ratios (what a fit
+   reads at every evaluation; built once per emission model) in both, with every gamma (against
+   a fresh copy, since that output is fresh memory too), and building the scaled emissions. Also
+   the torch recursions, and a per-cell Python loop over hmmlearn's compiled lattice code
    (``hmmlearn._hmmc.forward_log / backward_log / compute_log_xi_sum``) on a subset of the same
-   data; the subset's expected transition counts are checked to agree. Also the torch
-   recursions, one copy of the input, and the pass on ``hmm.ScaledEmission`` (what a fit reads
-   at every evaluation; built once per emission model). Best of three calls each.
+   data, whose expected transition counts are checked to agree. Best of several interleaved calls.
 2. ``solvers``: time and iterations for ``fit_map`` solvers "em" (dense), "map" (dense) and "em"
    with the FFT prior to reach the log posterior that ``solver="paper"`` reaches (within 1e-6
    relative), on a paper-sized synthetic problem (about 7,000 cells, 100 loops). The paper
@@ -21,9 +24,9 @@ Sections:
    eq 67 relative to sigma_f^2.
 3. ``scaling``: wall time and peak resident memory (VmHWM of a fresh subprocess per size,
    since tracemalloc does not see torch's allocations) of ``fit_map(solver="em",
-   prior="fft")`` as N grows at T = 100 loops; ratios to the smallest size.
+   prior="fft")`` as N grows at T = 100 loops (``--quick``: 50); ratios to the smallest size.
 4. ``pipeline``: stage timings of a whole ``python -m torchmap.fit`` run of the paper config (``--quick``:
-   10 loops, no figures) and the fit's share of the total.
+   10 loops, no figures, one alignment round) and the fit's share of the total.
 
 Synthetic problems are drawn from the model itself: a GRF of logits (sampled matrix-free with
 ``FFTGRFPrior``), one Markov chain per cell, noisy log-odds +-(2..6) with the uneven coverage of
@@ -126,8 +129,49 @@ def synthetic_problem(
 # --------------------------------------------------------------------------------------
 # 1. E-step throughput
 # --------------------------------------------------------------------------------------
-def bench_estep(n_cells: int, T: int, n_baseline: int, *, seed: int = 0) -> dict:
-    """forward_backward on n_cells chains against a per-cell hmmlearn loop on n_baseline of them."""
+def _race(calls: dict, repeats: int) -> tuple[dict, dict]:
+    """Each call of ``calls`` (name -> function) ``repeats`` times, interleaved (one of each per
+    round, so that a load change on a shared machine hits all alike); the least wall time of
+    each: one noisy call is not a measurement. Returns (times [s], last results)."""
+    times = {k: math.inf for k in calls}
+    out = {}
+    for _ in range(repeats):
+        for k, f in calls.items():
+            t0 = time.perf_counter()
+            out[k] = f()
+            times[k] = min(times[k], time.perf_counter() - t0)
+    return times, out
+
+
+def _warm_copy(src: torch.Tensor):
+    """``dst.copy_(src)`` into a tensor allocated (and touched) beforehand: reading and writing
+    the input once, the memory-bound floor of a pass over it."""
+    dst = torch.empty_like(src)
+    dst.copy_(src)  # touch the pages before any timed copy
+    return lambda: dst.copy_(src)
+
+
+#: The floors the E-step figures are divided by (name -> what it is).
+ESTEP_FLOORS = {
+    "copy_pairs_f64": "warm copy of the (n, T, 2) float64 log-emission pairs",
+    "copy_pairs_f32": "warm copy of the (n, T, 2) float32 log-emission pairs",
+    "copy_ratio_f64": "warm copy of the (n, T) float64 ratios",
+    "copy_ratio_f32": "warm copy of the (n, T) float32 ratios",
+    "clone_pairs_f64": "fresh copy (clone, new pages) of the float64 pairs",
+}
+
+
+def bench_estep(n_cells: int, T: int, n_baseline: int, *, seed: int = 0, repeats: int = 5) -> dict:
+    """forward_backward on n_cells chains, each figure over its floor measured in the same run.
+
+    Figures (best of ``repeats`` interleaved calls; the torch recursions and the hmmlearn loop
+    once): ``hmm.forward_backward`` on log-emission pairs (float64, float32; gamma at t = 0 as a
+    fit's M-step needs, and float64 with every gamma, whose fresh (n, T, 2) output is compared
+    with a fresh copy), on ``hmm.ScaledEmission`` ratios (float64, float32: what a fit reads at
+    every evaluation), building the scaled emissions, the torch recursions, and a per-cell
+    Python loop over hmmlearn's compiled lattice code on n_baseline cells (whose expected
+    transition counts are checked to agree).
+    """
     try:
         from hmmlearn import _hmmc
     except ImportError:  # hmmlearn is a test extra: pip install -e ".[test]"
@@ -144,27 +188,25 @@ def bench_estep(n_cells: int, T: int, n_baseline: int, *, seed: int = 0) -> dict
     l22 = 3.0 * torch.randn(n, generator=gen, dtype=torch.float64)
     log_a = hmm.log_transition_from_logits(l11, l22)  # (n, 2, 2)
     log_rho = torch.full((n, 2), math.log(0.5), dtype=torch.float64)
+    em32, a32, rho32 = log_em.float(), log_a.float(), log_rho.float()
+    scaled = hmm.scale_emission(log_em)
+    scaled32 = hmm.ScaledEmission(scaled.ratio.float(), scaled.log_scale)
 
     hmm.forward_backward(log_em[:16], log_a[:16], log_rho[:16], full_gamma=False)  # warm-up (builds the kernel)
-
-    def best_of(f, repeats=3):
-        """(result, least wall time of ``repeats`` calls): one noisy call is not a measurement."""
-        times = []
-        for _ in range(repeats):
-            t0 = time.perf_counter()
-            out = f()
-            times.append(time.perf_counter() - t0)
-        return out, min(times)
-
-    # log-emission pairs in (scaled block by block inside), the compiled kernel where available
-    fb, t_torch = best_of(lambda: hmm.forward_backward(log_em, log_a, log_rho, full_gamma=False))
-    ref, t_recursions = best_of(lambda: hmm._forward_backward(log_em, log_a, log_rho, False), 1)  # torch recursions
-    _, t_copy = best_of(log_em.clone)  # reading and writing the input once: the memory-bound floor
-    # what a fit does: the scaled emissions are built once per emission model and read at every
-    # evaluation of the objective
-    scaled, t_scale = best_of(lambda: hmm.scale_emission(log_em))
-    fb_s, t_scaled = best_of(lambda: hmm.forward_backward(scaled, log_a, log_rho, full_gamma=False))
-    _, t_copy_scaled = best_of(scaled.ratio.clone)
+    fb = hmm.forward_backward
+    times, out = _race({
+        "copy_pairs_f64": _warm_copy(log_em), "copy_pairs_f32": _warm_copy(em32),
+        "copy_ratio_f64": _warm_copy(scaled.ratio), "copy_ratio_f32": _warm_copy(scaled32.ratio),
+        "clone_pairs_f64": log_em.clone,
+        "pairs_f64": lambda: fb(log_em, log_a, log_rho, full_gamma=False),
+        "pairs_f32": lambda: fb(em32, a32, rho32, full_gamma=False),
+        "pairs_f64_full_gamma": lambda: fb(log_em, log_a, log_rho, full_gamma=True),
+        "scaled_f64": lambda: fb(scaled, log_a, log_rho, full_gamma=False),
+        "scaled_f32": lambda: fb(scaled32, a32, rho32, full_gamma=False),
+        "scale_emission": lambda: hmm.scale_emission(log_em),
+    }, repeats)
+    t_rec, ref = _race({"torch": lambda: hmm._forward_backward(log_em, log_a, log_rho, False)}, 1)
+    t_rec, ref = t_rec["torch"], ref["torch"]
 
     k = min(n_baseline, n)
     em_np, a_np = log_em[:k].numpy(), np.exp(log_a[:k].numpy())
@@ -177,20 +219,36 @@ def bench_estep(n_cells: int, T: int, n_baseline: int, *, seed: int = 0) -> dict
         bwd = _hmmc.backward_log(start, a_np[c], frame)
         xi_ref[c] = np.exp(_hmmc.compute_log_xi_sum(fwd, a_np[c], bwd, frame))
     t_ref = time.perf_counter() - t0
-    err = float(np.abs(fb.xi[:k].numpy() - xi_ref).max())
-    ours = n * T / t_torch
-    base = k * T / t_ref
+
+    # figure -> (what it is, its floor): every ratio below is time / floor time, same run
+    figures = {
+        "pairs_f64": ("forward_backward, float64 log-emission pairs", "copy_pairs_f64"),
+        "pairs_f32": ("forward_backward, float32 log-emission pairs", "copy_pairs_f32"),
+        "pairs_f64_full_gamma": ("forward_backward, float64 pairs, every gamma (a fresh (n, T, 2) output)",
+                                 "clone_pairs_f64"),
+        "scaled_f64": ("forward_backward, float64 ScaledEmission (what a fit reads)", "copy_ratio_f64"),
+        "scaled_f32": ("forward_backward, float32 ScaledEmission", "copy_ratio_f32"),
+        "scale_emission": ("building the float64 ScaledEmission from the pairs", "copy_pairs_f64"),
+    }
+    rows = {name: {"what": what, "time_s": times[name], "cell_loops_per_s": n * T / times[name], "floor": floor,
+                   "time_over_floor": times[name] / times[floor]}
+            for name, (what, floor) in figures.items()}
+    fb64, fb32 = out["pairs_f64"], out["pairs_f32"]
+    ours, base = n * T / times["pairs_f64"], k * T / t_ref
     return {
-        "cells": n, "T": T, "baseline_cells": k,
-        "torchmap_cell_loops_per_s": ours, "hmmlearn_cell_loops_per_s": base,
-        "speedup": ours / base, "max_abs_xi_difference": err,
-        "native": native.status(), "torch_recursions_cell_loops_per_s": n * T / t_recursions,
-        "native_vs_torch_recursions": t_recursions / t_torch, "time_over_input_copy": t_torch / t_copy,
-        "max_abs_xi_difference_native_vs_torch": float((fb.xi - ref[1]).abs().max()),
-        "scaled_cell_loops_per_s": n * T / t_scaled, "scaled_vs_torch_recursions": t_recursions / t_scaled,
-        "scaled_time_over_input_copy": t_scaled / t_copy, "scaled_time_over_ratio_copy": t_scaled / t_copy_scaled,
-        "scaling_time_over_scaled_pass": t_scale / t_scaled,
-        "max_abs_xi_difference_scaled_vs_torch": float((fb_s.xi - ref[1]).abs().max()),
+        "cells": n, "T": T, "baseline_cells": k, "repeats": repeats, "native": native.status(),
+        "floors": {name: {"what": ESTEP_FLOORS[name], "time_s": times[name]} for name in ESTEP_FLOORS},
+        "rows": rows,
+        "torch_recursions_s": t_rec, "hmmlearn_s": t_ref,
+        # the compiled pass against the torch recursions and hmmlearn (cell-loops/s ratios)
+        "pairs_f64_vs_torch_recursions": t_rec / times["pairs_f64"],
+        "hmmlearn_cell_loops_per_s": base, "speedup_vs_hmmlearn": ours / base,
+        "max_abs_xi_difference": float(np.abs(fb64.xi[:k].numpy() - xi_ref).max()),
+        "max_abs_xi_difference_native_vs_torch": float((fb64.xi - ref[1]).abs().max()),
+        "max_abs_xi_difference_scaled_vs_torch": float((out["scaled_f64"].xi - ref[1]).abs().max()),
+        "max_abs_xi_difference_f32_vs_f64": float((fb32.xi.double() - fb64.xi).abs().max()),
+        "max_abs_gamma0_difference_f32_vs_f64": float((fb32.gamma.double() - fb64.gamma).abs().max()),
+        "max_abs_loglik_difference_f32_vs_f64": float((fb32.log_likelihood.double() - fb64.log_likelihood).abs().max()),
     }
 
 
@@ -369,15 +427,15 @@ def bench_scaling(sizes: list[int], T: int, *, max_iter: int | None, seed: int =
 # --------------------------------------------------------------------------------------
 def bench_pipeline(quick: bool) -> dict:
     """Stage timings of a whole ``python -m torchmap.fit`` run of the paper config (quick: 10
-    loops, no figures) and the fit's share of the total."""
+    loops, no figures, one alignment round) and the fit's share of the total."""
 
-    overrides = ["run.progress=false"] + (["run.loops=10", "run.figures=false"] if quick else [])
+    overrides = ["run.progress=false"] + (["run.loops=10", "run.figures=false", "align.range_sd=[1.5]"] if quick else [])
     with tempfile.TemporaryDirectory() as tmp:
         cfg = load_config(None, overrides + [f"run.out={json.dumps(tmp)}"])
         report = fit_cli.run(cfg)
     t = report["timings"]
     return {
-        "config": "paper" + (" (10 loops, no figures)" if quick else ""),
+        "config": "paper" + (" (10 loops, no figures, one alignment round)" if quick else ""),
         "total [s]": t["total"],
         "fit [s]": t["fit"],
         "poses_and_grids [s]": t.get("poses_and_grids"),
@@ -388,6 +446,13 @@ def bench_pipeline(quick: bool) -> dict:
 # --------------------------------------------------------------------------------------
 # CLI
 # --------------------------------------------------------------------------------------
+def _cpu_s() -> float:
+    """CPU seconds (user + system) of this process and its finished children (the scaling
+    section's subprocesses)."""
+    own, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+
+
 def _fmt(x) -> str:
     if x is None:
         return "-"
@@ -408,20 +473,24 @@ def _report(results: dict) -> None:
     if "skipped" in e:
         _print_table("E-step throughput", [("skipped", e["skipped"])])
     else:
-        _print_table("E-step throughput (cell-loops/s)", [
-            ("torchmap forward_backward", e["torchmap_cell_loops_per_s"]),
-            (f"hmmlearn per-cell loop ({e['baseline_cells']} cells)", e["hmmlearn_cell_loops_per_s"]),
-            ("speedup (ratio)", e["speedup"]), ("max |xi difference|", e["max_abs_xi_difference"]),
-            ("torch recursions (cell-loops/s)", e.get("torch_recursions_cell_loops_per_s")),
-            ("compiled kernel vs torch recursions (ratio)", e.get("native_vs_torch_recursions")),
-            ("time / copying the input once (ratio)", e.get("time_over_input_copy")),
-            ("scaled emissions, as a fit reads them (cell-loops/s)", e.get("scaled_cell_loops_per_s")),
-            ("scaled vs torch recursions (ratio)", e.get("scaled_vs_torch_recursions")),
-            ("scaled time / copying the log-emission pairs once (ratio)", e.get("scaled_time_over_input_copy")),
-            ("scaled time / copying the ratios once (ratio)", e.get("scaled_time_over_ratio_copy")),
-            ("building the scaled emissions / one scaled pass (ratio)", e.get("scaling_time_over_scaled_pass")),
-            ("max |xi difference| scaled vs torch", e.get("max_abs_xi_difference_scaled_vs_torch")),
-            ("kernel", e.get("native"))])
+        rows = [(f"floor: {f['what']} [ms]", 1e3 * f["time_s"]) for f in e["floors"].values()]
+        for r in e["rows"].values():
+            rows.append((f"{r['what']} (cell-loops/s)", r["cell_loops_per_s"]))
+            rows.append((f"  / {e['floors'][r['floor']]['what']} (ratio)", r["time_over_floor"]))
+        rows += [
+            ("torch recursions, float64 pairs (cell-loops/s)", e["cells"] * e["T"] / e["torch_recursions_s"]),
+            ("  / compiled pass on the float64 pairs (ratio)", e["pairs_f64_vs_torch_recursions"]),
+            (f"hmmlearn per-cell loop, {e['baseline_cells']} cells (cell-loops/s)", e["hmmlearn_cell_loops_per_s"]),
+            ("  float64 pairs cell-loops/s / hmmlearn's (ratio)", e["speedup_vs_hmmlearn"]),
+            ("max |xi difference| vs hmmlearn", e["max_abs_xi_difference"]),
+            ("max |xi difference| compiled vs torch", e["max_abs_xi_difference_native_vs_torch"]),
+            ("max |xi difference| scaled vs torch", e["max_abs_xi_difference_scaled_vs_torch"]),
+            ("max |xi| / |gamma(0)| / |loglik difference| float32 vs float64",
+             f"{e['max_abs_xi_difference_f32_vs_f64']:.3g} / {e['max_abs_gamma0_difference_f32_vs_f64']:.3g}"
+             f" / {e['max_abs_loglik_difference_f32_vs_f64']:.3g}"),
+            ("kernel", e["native"])]
+        _print_table(f"E-step throughput, {e['cells']} cells x {e['T']} loops, best of {e['repeats']}; each figure over its "
+                     "floor, measured in the same run", rows)
     s = results["solvers"]
     if "skipped" in s:
         _print_table("solvers", [("skipped", s["skipped"])])
@@ -462,20 +531,23 @@ def _report(results: dict) -> None:
                              f"x{r['rss_ratio_to_smallest']:.3g} memory for x{r['cells_ratio_to_smallest']:.3g} cells"))
         _print_table("scaling of fit_map(em, fft) at T loops, fresh process per size", rows)
     _print_table("pipeline", [(k, v) for k, v in results["pipeline"].items()])
-    print(f"\nbenchmark wall time: {results['wall_s']:.1f} s")
+    for name, t in results.get("section_s", {}).items():
+        print(f"section {name}: wall {t['wall']:.1f} s, CPU {t['cpu']:.1f} s")
+    print(f"\nbenchmark wall time: {results['wall_s']:.1f} s (CPU time, this process and its children: "
+          f"{results['cpu_s']:.1f} s; on a shared machine the CPU time is the nearer to a run alone)")
 
 
 def main(argv: list[str] | None = None) -> dict:
     """Run the benchmarks, print the table and optionally write JSON. Returns the results dict."""
     ap = argparse.ArgumentParser(prog="python benchmarks/bench.py", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--quick", action="store_true", help="small sizes, about a minute")
+    ap.add_argument("--quick", action="store_true", help="small sizes, about a minute of one core in all")
     ap.add_argument("--json", metavar="FILE", help="write the results as JSON")
     ap.add_argument("--sections", default="estep,solvers,dense_vs_fft,scaling,pipeline",
                     help="comma-separated subset of estep,solvers,dense_vs_fft,scaling,pipeline")
     ap.add_argument("--sizes", default=None, help="comma-separated cell counts for the scaling section")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--paper-max-iter", type=int, default=None,
-                    help="iterations of the paper solver (default: quick 100, full 800 as the paper)")
+                    help="iterations of the paper solver (default: quick 30, full 800 as the paper)")
     ap.add_argument("--threads", type=int, default=None,
                     help="torch intra-op threads (default: torch's); 1 avoids oversubscription on a shared machine")
     args = ap.parse_args(argv)
@@ -495,7 +567,7 @@ def main(argv: list[str] | None = None) -> dict:
     else:
         sizes = [1_000, 4_000] if args.quick else [1_000, 10_000, 100_000, 1_000_000]
 
-    t0 = time.perf_counter()
+    t0, cpu0 = time.perf_counter(), _cpu_s()
 
     skipped = {"skipped": "not requested (--sections)"}
     results: dict = {
@@ -504,29 +576,29 @@ def main(argv: list[str] | None = None) -> dict:
                     "threads": torch.get_num_threads(), "cpus": os.cpu_count()},
         "quick": args.quick,
     }
-    if "estep" in sections:
-        results["estep"] = bench_estep(5_000 if args.quick else 100_000, 100, 200 if args.quick else 1000,
-                                       seed=args.seed)
-    else:
-        results["estep"] = skipped
-    if "solvers" in sections:
-        if args.quick:
-            results["solvers"] = bench_solvers(16, 20, 100, paper_max_iter=args.paper_max_iter or 100, seed=args.seed)
-        else:
-            results["solvers"] = bench_solvers(70, 100, 100, paper_max_iter=args.paper_max_iter or 800, seed=args.seed)
-    else:
-        results["solvers"] = skipped
-    if "dense_vs_fft" in sections:
-        hw, n_it = ((40, 50), 3) if args.quick else ((100, 100), 5)
-        results["dense_vs_fft"] = bench_dense_vs_fft(*hw, 100, n_iter=n_it, seed=args.seed)
-    else:
-        results["dense_vs_fft"] = skipped
-    # EM iterations per size are capped (quick 3, full 10): the figure is time per iteration x
-    # cap, and the cap is printed with each row.
-    scaling_iter = 3 if args.quick else 10
-    results["scaling"] = (bench_scaling(sizes, 100, max_iter=scaling_iter, seed=args.seed)
-                          if "scaling" in sections else skipped)
-    results["pipeline"] = bench_pipeline(args.quick) if "pipeline" in sections else skipped
+    q = args.quick
+    # section -> the call that runs it (--quick: sizes for about a minute on one core in all)
+    runs = {
+        "estep": lambda: bench_estep(5_000 if q else 100_000, 100, 200 if q else 1000, seed=args.seed,
+                                     repeats=3 if q else 5),
+        "solvers": lambda: (bench_solvers(10, 12, 50, paper_max_iter=args.paper_max_iter or 30, seed=args.seed) if q
+                            else bench_solvers(70, 100, 100, paper_max_iter=args.paper_max_iter or 800, seed=args.seed)),
+        "dense_vs_fft": lambda: bench_dense_vs_fft(*((30, 40, 50) if q else (100, 100, 100)), n_iter=3 if q else 5,
+                                                   seed=args.seed),
+        # EM iterations per size are capped (quick 2, full 10): the figure is time per iteration
+        # x cap, and the cap is printed with each row.
+        "scaling": lambda: bench_scaling(sizes, 50 if q else 100, max_iter=2 if q else 10, seed=args.seed),
+        "pipeline": lambda: bench_pipeline(q),
+    }
+    results["section_s"] = {}
+    for name, call in runs.items():
+        if name not in sections:
+            results[name] = skipped
+            continue
+        s0, c0 = time.perf_counter(), _cpu_s()
+        results[name] = call()
+        results["section_s"][name] = {"wall": time.perf_counter() - s0, "cpu": _cpu_s() - c0}
+    results["cpu_s"] = _cpu_s() - cpu0
     results["wall_s"] = time.perf_counter() - t0
     _report(results)
     if args.json:

@@ -41,35 +41,44 @@ class SquareClock:
         return value
 
 
+#: bench_estep's interleaved candidates, in the order of each round
+ESTEP_CALLS = ["copy_pairs_f64", "copy_pairs_f32", "copy_ratio_f64", "copy_ratio_f32", "clone_pairs_f64",
+               "pairs_f64", "pairs_f32", "pairs_f64_full_gamma", "scaled_f64", "scaled_f32", "scale_emission"]
+
+
 def test_estep_agrees_with_hmmlearn_on_the_subset(monkeypatch):
     pytest.importorskip("hmmlearn")
     clock = SquareClock()
     monkeypatch.setattr(bench, "time", clock)
-    r = bench.bench_estep(300, 12, 25, seed=1)
+    r = bench.bench_estep(300, 12, 25, seed=1, repeats=4)
     assert r["baseline_cells"] == 25 and r["cells"] == 17 * 17 and r["T"] == 12  # H = 17, W = 300 // 17
     # the baseline and the candidate compute the same answer on the subset
     assert r["max_abs_xi_difference"] < 1e-9
-    # throughputs from the separately timed spans (best of three: the clock's spans grow, so
-    # the first of each three): forward_backward [t1 - t0], the torch recursions [t7 - t6],
-    # the input copy [t9 - t8], scaling [t15 - t14], the scaled pass [t21 - t20], the ratio
-    # copy [t27 - t26], hmmlearn [t33 - t32]
-    assert clock.calls == 34
-    t_torch, t_rec = clock.t(1) - clock.t(0), clock.t(7) - clock.t(6)
-    t_copy, t_ref = clock.t(9) - clock.t(8), clock.t(33) - clock.t(32)
-    t_scale, t_scaled, t_copy_r = clock.t(15) - clock.t(14), clock.t(21) - clock.t(20), clock.t(27) - clock.t(26)
-    assert r["torchmap_cell_loops_per_s"] == pytest.approx(289 * 12 / t_torch, rel=1e-12)
+    # 4 rounds of the 11 candidates (two clock calls each), then the torch recursions and the
+    # hmmlearn loop once: the clock's spans grow, so each candidate's best is its first round's
+    assert clock.calls == 2 * 11 * 4 + 4
+    span = {k: clock.t(2 * i + 1) - clock.t(2 * i) for i, k in enumerate(ESTEP_CALLS)}
+    t_rec, t_ref = clock.t(89) - clock.t(88), clock.t(91) - clock.t(90)
+    assert set(r["floors"]) == set(bench.ESTEP_FLOORS)
+    for k, f in r["floors"].items():
+        assert f["time_s"] == pytest.approx(span[k], rel=1e-12) and f["what"] == bench.ESTEP_FLOORS[k]
+    floors = {"pairs_f64": "copy_pairs_f64", "pairs_f32": "copy_pairs_f32", "pairs_f64_full_gamma": "clone_pairs_f64",
+              "scaled_f64": "copy_ratio_f64", "scaled_f32": "copy_ratio_f32", "scale_emission": "copy_pairs_f64"}
+    assert set(r["rows"]) == set(floors)
+    for k, row in r["rows"].items():
+        assert row["floor"] == floors[k], k  # every figure names its floor
+        assert row["time_s"] == pytest.approx(span[k], rel=1e-12)
+        assert row["time_over_floor"] == pytest.approx(span[k] / span[floors[k]], rel=1e-12)
+        assert row["cell_loops_per_s"] == pytest.approx(289 * 12 / span[k], rel=1e-12)
+    assert r["torch_recursions_s"] == pytest.approx(t_rec, rel=1e-12)
+    assert r["pairs_f64_vs_torch_recursions"] == pytest.approx(t_rec / span["pairs_f64"], rel=1e-12)
     assert r["hmmlearn_cell_loops_per_s"] == pytest.approx(25 * 12 / t_ref, rel=1e-12)
-    assert r["speedup"] == pytest.approx((289 / t_torch) / (25 / t_ref), rel=1e-12)
-    assert r["torch_recursions_cell_loops_per_s"] == pytest.approx(289 * 12 / t_rec, rel=1e-12)
-    assert r["native_vs_torch_recursions"] == pytest.approx(t_rec / t_torch, rel=1e-12)
-    assert r["time_over_input_copy"] == pytest.approx(t_torch / t_copy, rel=1e-12)
-    assert r["scaled_cell_loops_per_s"] == pytest.approx(289 * 12 / t_scaled, rel=1e-12)
-    assert r["scaled_vs_torch_recursions"] == pytest.approx(t_rec / t_scaled, rel=1e-12)
-    assert r["scaled_time_over_input_copy"] == pytest.approx(t_scaled / t_copy, rel=1e-12)
-    assert r["scaled_time_over_ratio_copy"] == pytest.approx(t_scaled / t_copy_r, rel=1e-12)
-    assert r["scaling_time_over_scaled_pass"] == pytest.approx(t_scale / t_scaled, rel=1e-12)
+    assert r["speedup_vs_hmmlearn"] == pytest.approx((289 / span["pairs_f64"]) / (25 / t_ref), rel=1e-12)
     assert r["max_abs_xi_difference_scaled_vs_torch"] < 1e-9
     assert r["max_abs_xi_difference_native_vs_torch"] < 1e-9  # the two E-steps agree
+    # float32 against float64: close, and measured (not zero: float32 arithmetic)
+    assert 0 < r["max_abs_gamma0_difference_f32_vs_f64"] < 1e-5
+    assert 0 < r["max_abs_xi_difference_f32_vs_f64"] < 1e-4
 
 
 def test_estep_difference_is_measured_not_assumed(monkeypatch):
@@ -156,28 +165,34 @@ def test_main_writes_json(tmp_path, capsys, monkeypatch):
     loaded = json.loads(out.read_text())
     assert loaded == json.loads(json.dumps(results, default=str))  # the file is the returned results
     assert set(loaded) == {"command", "machine", "quick", "estep", "solvers", "dense_vs_fft", "scaling",
-                           "pipeline", "wall_s"}
+                           "pipeline", "section_s", "wall_s", "cpu_s"}
     assert loaded["command"] == "python benchmarks/bench.py --quick --sections estep,pipeline --json " + str(out)
     assert set(loaded["machine"]) == {"platform", "python", "torch", "threads", "cpus"}
     assert loaded["machine"]["torch"] == torch.__version__ and loaded["quick"] is True
     for name in ("solvers", "dense_vs_fft", "scaling"):
         assert loaded[name] == {"skipped": "not requested (--sections)"}, name
-    assert set(loaded["estep"]) == {"cells", "T", "baseline_cells", "torchmap_cell_loops_per_s",
-                                    "hmmlearn_cell_loops_per_s", "speedup", "max_abs_xi_difference", "native",
-                                    "torch_recursions_cell_loops_per_s", "native_vs_torch_recursions",
-                                    "time_over_input_copy", "max_abs_xi_difference_native_vs_torch",
-                                    "scaled_cell_loops_per_s", "scaled_vs_torch_recursions",
-                                    "scaled_time_over_input_copy", "scaled_time_over_ratio_copy",
-                                    "scaling_time_over_scaled_pass", "max_abs_xi_difference_scaled_vs_torch"}
+    assert set(loaded["estep"]) == {"cells", "T", "baseline_cells", "repeats", "native", "floors", "rows",
+                                    "torch_recursions_s", "hmmlearn_s", "pairs_f64_vs_torch_recursions",
+                                    "hmmlearn_cell_loops_per_s", "speedup_vs_hmmlearn", "max_abs_xi_difference",
+                                    "max_abs_xi_difference_native_vs_torch", "max_abs_xi_difference_scaled_vs_torch",
+                                    "max_abs_xi_difference_f32_vs_f64", "max_abs_gamma0_difference_f32_vs_f64",
+                                    "max_abs_loglik_difference_f32_vs_f64"}
     assert loaded["estep"]["cells"] == 70 * 71 and loaded["estep"]["baseline_cells"] == 200  # --quick sizes
-    assert loaded["pipeline"] == {"config": "paper (10 loops, no figures)", "total [s]": 8.0, "fit [s]": 2.0,
+    assert loaded["estep"]["repeats"] == 3
+    assert loaded["pipeline"] == {"config": "paper (10 loops, no figures, one alignment round)", "total [s]": 8.0, "fit [s]": 2.0,
                                   "poses_and_grids [s]": 5.0, "fit share of total": 0.25}
-    cfg = seen["cfg"]  # the quick run: the paper config, 10 loops, no figures, no progress bar
+    cfg = seen["cfg"]  # the quick run: the paper config, 10 loops, no figures, one round, no progress bar
     assert cfg.run.loops == 10 and cfg.run.figures is False and cfg.run.progress is False
+    assert tuple(cfg.align.range_sd) == (1.5,)
     assert cfg.sim.world == load_config(None, []).sim.world
-    # main's own span: call 0 (start) to its last call, after the estep section's 34 (two per
-    # timed call: five best-of-three timings, the torch recursions once, the hmmlearn loop)
-    assert clock.calls == 36 and loaded["wall_s"] == pytest.approx(clock.t(35) - clock.t(0), rel=1e-12)
+    # main's own span: call 0 (start) to its last call; each section is timed by two calls
+    # around it (the estep section's own 70: 3 rounds of 11 candidates, the torch recursions,
+    # the hmmlearn loop; the stubbed pipeline none)
+    assert clock.calls == 76 and loaded["wall_s"] == pytest.approx(clock.t(75) - clock.t(0), rel=1e-12)
+    assert set(loaded["section_s"]) == {"estep", "pipeline"}
+    assert loaded["section_s"]["estep"]["wall"] == pytest.approx(clock.t(72) - clock.t(1), rel=1e-12)
+    assert loaded["section_s"]["pipeline"]["wall"] == pytest.approx(clock.t(74) - clock.t(73), rel=1e-12)
+    assert loaded["cpu_s"] >= loaded["section_s"]["estep"]["cpu"] >= 0.0
     text = capsys.readouterr().out
     assert "pipeline" in text and "E-step throughput" in text and f"wrote {out}" in text
     with pytest.raises(SystemExit):
