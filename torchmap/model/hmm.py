@@ -91,7 +91,9 @@ class ScaledEmission(NamedTuple):
     E-step of a fit: 8 or 4 bytes per cell-step against 16 (or 32) for the pairs, and no
     ``exp`` per step. Made by :func:`scale_emission` or :func:`scale_log_odds`; accepted by
     :func:`forward_backward` and :func:`log_likelihood` in place of ``log_emission``
-    (not differentiable with respect to the emission).
+    (not differentiable with respect to the emission). The compiled pass runs in the
+    precision of the transition matrices it is given (float32 ones: float32 messages with
+    float64 sums).
 
     Attributes:
         ratio: (..., T) float32 or float64
@@ -483,7 +485,8 @@ def forward_backward(log_emission, log_transition, log_initial, *, full_gamma: b
         FBResult(gamma, xi, log_likelihood); see its docstring for shapes. Differentiable
         by autograd (through the torch recursions) when an input requires grad; otherwise, on
         the CPU, the compiled kernel of :mod:`torchmap.model.native` computes the same quantities
-        (scaled recursions in float64, equal to round-off) when it is available.
+        (scaled recursions in the input's precision, float64 sums; equal to round-off) when it
+        is available.
     """
     if isinstance(log_emission, ScaledEmission):
         args = _check_scaled(log_emission, log_transition, log_initial)

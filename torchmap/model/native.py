@@ -1,32 +1,35 @@
-"""A compiled two-state forward-backward pass: four cells per vector (for E-step speed).
+"""A compiled two-state forward-backward pass: 8 or 16 cells per vector (for E-step speed).
 
 The torch recursions in :mod:`torchmap.model.hmm` make about twenty passes over (N,)-sized tensors
 per time step (each ``logaddexp`` is several kernels), so at 10^5-10^6 cells the E-step runs
 at tens of times the cost of reading its input once. Here the chains run in one C loop over
-time, four cells to a vector, with the forward messages in a per-thread buffer:
+time, one 64-byte vector of cells at a time (8 float64 or 16 float32 lanes), with the forward
+messages in a per-thread buffer:
 
-- the input is :class:`torchmap.model.hmm.ScaledEmission`: one signed likelihood ratio per
-  cell-step (which state is likelier, and by how much), so a step costs no ``exp``;
-- the recursions are in probability space without per-step normalisation: a message is
-  multiplied by 2^300 when it falls below 2^-300 (exact, counted for the log-likelihood), and
-  each step's four xi terms are normalised by their own sum, which is p(y) times that step's
-  scale factors. No ``exp``, ``log``, division or data-dependent branch sits on a chain, and
-  four independent chains share each instruction (AVX2 where the CPU has it, picked at run
-  time; SSE2 otherwise). This is the same quantity as the log-space recursions, to round-off;
-- arithmetic is double precision whatever the input dtype (float32 inputs get float64
-  accumulation and float32 outputs);
-- cells are split over OpenMP threads (``torch.get_num_threads()`` of them).
-
-Log-emission pairs (:func:`forward_backward`) are scaled block by block on the way in.
-Earlier versions normalised every step and branched on the likelier state per step: 4 to 8
-times slower (``python benchmarks/bench.py --sections estep``).
+- log-emission pairs (:func:`forward_backward`) are read once: each step's signed likelihood
+  ratio (``hmm.ScaledEmission``) and the per-cell log scale are formed in registers (a
+  vectorised ``exp``, within 2 ulp), W steps of W cells at a time, transposed in registers;
+  scaled emissions (:func:`forward_backward_scaled`) are read as they are;
+- the recursions are in probability space without per-step normalisation by a division:
+  float64 messages are multiplied by 2^300 when they fall below 2^-300, float32 messages by
+  the power of two that brings their sum into [1, 2) at every step (both exact, counted for
+  the log-likelihood); each step's four xi terms are normalised by their own sum, which is
+  p(y) times that step's scale factors. No ``exp``, ``log`` or data-dependent branch sits on
+  a chain. This is the same quantity as the log-space recursions, to round-off;
+- arithmetic is in the precision of the input (log-emission pairs) or of the transition
+  matrices (scaled emissions): float32 passes keep float32 ratios and messages and sum the xi
+  terms, the log scale and the log-likelihood in float64 (measured against the float64 pass:
+  gamma within 5e-7, xi and the log-likelihood within 1e-6 relative; ``tests/test_native.py``),
+  and read half the bytes;
+- AVX-512 or AVX2 + FMA code where the CPU has it, picked at run time (the baseline SSE2
+  code otherwise); cells are split over OpenMP threads (``torch.get_num_threads()`` of them).
 
 The C source (``forward_backward.c`` beside this module, a package file) is compiled once per
-machine and source version with the system C compiler (``cc``/``gcc``, ``-O3 -fopenmp``, under
-a second) into ``$TORCHMAP_CACHE`` (default ``~/.cache/torchmap``; the library is named by a
-hash of the source) and loaded with ctypes, so there are no torch headers to build against.
-Without a compiler :func:`available` is False and torchmap uses the torch recursions; set
-``TORCHMAP_NATIVE=0`` to force that.
+machine and source version with the system C compiler (``cc``/``gcc``, ``-O3 -fopenmp``, a few
+seconds) into ``$TORCHMAP_CACHE`` (default ``~/.cache/torchmap``; the library is named by a
+hash of the source, so a changed source is built anew) and loaded with ctypes, so there are
+no torch headers to build against. Without a compiler :func:`available` is False and
+torchmap uses the torch recursions; set ``TORCHMAP_NATIVE=0`` to force that.
 """
 
 from __future__ import annotations
@@ -49,7 +52,8 @@ __all__ = ["available", "forward_backward", "forward_backward_scaled", "scale_pa
 SOURCE_FILE = "forward_backward.c"
 
 #: The compiled passes: log-emission pairs in float64 / float32 arithmetic, and ratios
-#: (float64 / float32) in the arithmetic of the output dtype.
+#: (float64 / float32) in the arithmetic of the output dtype. Each returns the number of NaN
+#: ratios it met (nonzero: NaN input, or a step where both states are impossible).
 _PASSES = ("torchmap_fb_pairs_f64", "torchmap_fb_pairs_f32", "torchmap_fb_r64_s64", "torchmap_fb_r32_s64",
            "torchmap_fb_r64_s32", "torchmap_fb_r32_s32")
 
