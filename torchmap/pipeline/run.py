@@ -32,7 +32,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from torchmap import interrupt, sources
+from torchmap import sources
+from torchmap.pipeline import interrupt
 from torchmap.config import Config, ConfigError, config_to_dict, config_to_toml
 from torchmap.evaluation.heldout import heldout_evaluation, plot_heldout_logloss
 from torchmap.evaluation.metrics import (
