@@ -24,6 +24,11 @@ Sections:
    prior="fft")`` as N grows at T = 100 loops; ratios to the smallest size.
 4. ``pipeline``: stage timings of a whole ``python -m torchmap.fit`` run of the paper config (``--quick``:
    10 loops, no figures) and the fit's share of the total.
+5. ``em``: the "em" solver against "map" on the same problem (dense prior, 32 x 32 cells x 100 loops;
+   ``--quick``: 16 x 16 x 50), both with their defaults, timed in the same run after one warm-up
+   fit of each (the first fit of a process imports torch._dynamo and sympy, about 1.5 s each); also
+   "em" with the L-BFGS-by-autograd M-step (``options={"precondition": False}``, what other
+   priors use) and how far the three optima are apart.
 
 Synthetic problems are drawn from the model itself: a GRF of logits (sampled matrix-free with
 ``FFTGRFPrior``), one Markov chain per cell, noisy log-odds +-(2..6) with the uneven coverage of
@@ -57,7 +62,8 @@ from torchmap.model.grid import Grid
 from torchmap.prior.fft import FFTGRFPrior
 from torchmap.prior.kernel import OUKernel
 
-__all__ = ["main", "synthetic_problem", "coverage_pattern", "bench_estep", "bench_solvers", "bench_scaling", "bench_pipeline"]
+__all__ = ["main", "synthetic_problem", "coverage_pattern", "bench_estep", "bench_solvers", "bench_scaling", "bench_pipeline",
+           "bench_em"]
 
 #: Relative tolerance for "reached the same objective".
 OBJECTIVE_RTOL = 1e-6
@@ -386,6 +392,73 @@ def bench_pipeline(quick: bool) -> dict:
 
 
 # --------------------------------------------------------------------------------------
+# 5. em against map on one problem
+# --------------------------------------------------------------------------------------
+def bench_em(H: int, W: int, T: int, *, seed: int = 0, autograd: bool = True) -> dict:
+    """Wall time of ``fit_map(solver="em")`` as a ratio to ``solver="map"``, dense prior, defaults.
+
+    One warm-up fit of each solver (two iterations) comes first, so that neither pays the
+    process's one-time imports. With ``autograd``, also "em" with ``precondition=False`` (its
+    M-step by L-BFGS through autograd, as for the FFT prior). Objectives are the last log
+    posteriors; the differences of a11 / a22 (probabilities) are over the observed cells.
+    """
+    grid, log_odds, kw = synthetic_problem(H, W, T, seed=seed)
+    for solver in ("em", "map"):  # warm-up
+        fit_map(log_odds, grid, solver=solver, prior="dense", max_iter=2, **kw)
+    runs = {"map": {"solver": "map"}, "em": {"solver": "em"}}
+    if autograd:
+        runs["em_autograd"] = {"solver": "em", "options": {"precondition": False}}
+    fits, out = {}, {"cells": H * W, "T": T}
+    for name, fit_kw in runs.items():
+        t0 = time.perf_counter()
+        m = fit_map(log_odds, grid, prior="dense", **fit_kw, **kw)
+        fits[name] = m
+        row = {"time_s": time.perf_counter() - t0, "iterations": m.meta["iterations"], "converged": m.meta["converged"],
+               "objective": float(m.history[fit_kw["solver"]]["history"][-1])}
+        if fit_kw["solver"] == "em":
+            row.update({k: m.meta.get(k) for k in ("em_evaluations", "e_steps", "mstep_iterations",
+                                                   "mstep_preconditioner_builds")})
+        out[name] = row
+    obs = fits["map"].observed
+    out["observed_cells"] = int(obs.sum())
+
+    def max_diff(a, b) -> float:
+        return max(float((a.a11 - b.a11)[obs].abs().max()), float((a.a22 - b.a22)[obs].abs().max()))
+
+    f_map = out["map"]["objective"]
+    out["em_time_over_map"] = out["em"]["time_s"] / out["map"]["time_s"]
+    out["em_minus_map_objective_relative"] = (out["em"]["objective"] - f_map) / abs(f_map)
+    out["em_vs_map_max_abs_a_difference"] = max_diff(fits["em"], fits["map"])
+    if autograd:
+        out["em_autograd_time_over_map"] = out["em_autograd"]["time_s"] / out["map"]["time_s"]
+        out["em_autograd_time_over_em"] = out["em_autograd"]["time_s"] / out["em"]["time_s"]
+        out["em_minus_em_autograd_objective_relative"] = ((out["em"]["objective"] - out["em_autograd"]["objective"])
+                                                          / abs(out["em_autograd"]["objective"]))
+        out["em_vs_em_autograd_max_abs_a_difference"] = max_diff(fits["em"], fits["em_autograd"])
+    return out
+
+
+def _report_em(r: dict) -> None:
+    if "skipped" in r:
+        _print_table("em vs map", [("skipped", r["skipped"])])
+        return
+    rows = [("problem", f"{r['cells']} cells ({r['observed_cells']} observed) x {r['T']} loops, dense prior")]
+    for k in ("map", "em", "em_autograd"):
+        if k in r:
+            x = r[k]
+            rows.append((f"{k}: time [s] / iterations / converged", f"{x['time_s']:.4g} / {x['iterations']} / {x['converged']}"))
+    rows += [("em time / map time (ratio)", r["em_time_over_map"]),
+             ("(em - map objective) / |map|", r["em_minus_map_objective_relative"]),
+             ("max |a em - a map| observed", r["em_vs_map_max_abs_a_difference"])]
+    if "em_autograd" in r:
+        rows += [("em_autograd time / map time (ratio)", r["em_autograd_time_over_map"]),
+                 ("em_autograd time / em time (ratio)", r["em_autograd_time_over_em"]),
+                 ("(em - em_autograd objective) / |em_autograd|", r["em_minus_em_autograd_objective_relative"]),
+                 ("max |a em - a em_autograd| observed", r["em_vs_em_autograd_max_abs_a_difference"])]
+    _print_table("em vs map, same problem, same run (ratios)", rows)
+
+
+# --------------------------------------------------------------------------------------
 # CLI
 # --------------------------------------------------------------------------------------
 def _fmt(x) -> str:
@@ -462,6 +535,8 @@ def _report(results: dict) -> None:
                              f"x{r['rss_ratio_to_smallest']:.3g} memory for x{r['cells_ratio_to_smallest']:.3g} cells"))
         _print_table("scaling of fit_map(em, fft) at T loops, fresh process per size", rows)
     _print_table("pipeline", [(k, v) for k, v in results["pipeline"].items()])
+    if "em" in results:
+        _report_em(results["em"])
     print(f"\nbenchmark wall time: {results['wall_s']:.1f} s")
 
 
@@ -470,8 +545,8 @@ def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(prog="python benchmarks/bench.py", description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="small sizes, about a minute")
     ap.add_argument("--json", metavar="FILE", help="write the results as JSON")
-    ap.add_argument("--sections", default="estep,solvers,dense_vs_fft,scaling,pipeline",
-                    help="comma-separated subset of estep,solvers,dense_vs_fft,scaling,pipeline")
+    ap.add_argument("--sections", default="estep,solvers,dense_vs_fft,scaling,pipeline,em",
+                    help="comma-separated subset of estep,solvers,dense_vs_fft,scaling,pipeline,em")
     ap.add_argument("--sizes", default=None, help="comma-separated cell counts for the scaling section")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--paper-max-iter", type=int, default=None,
@@ -484,7 +559,7 @@ def main(argv: list[str] | None = None) -> dict:
             ap.error("--threads must be >= 1")
         torch.set_num_threads(args.threads)
     sections = {s.strip() for s in args.sections.split(",") if s.strip()}
-    unknown = sections - {"estep", "solvers", "dense_vs_fft", "scaling", "pipeline"}
+    unknown = sections - {"estep", "solvers", "dense_vs_fft", "scaling", "pipeline", "em"}
     if unknown:
         ap.error(f"--sections: unknown {sorted(unknown)}")
     if args.sizes is not None:
@@ -527,6 +602,8 @@ def main(argv: list[str] | None = None) -> dict:
     results["scaling"] = (bench_scaling(sizes, 100, max_iter=scaling_iter, seed=args.seed)
                           if "scaling" in sections else skipped)
     results["pipeline"] = bench_pipeline(args.quick) if "pipeline" in sections else skipped
+    results["em"] = (bench_em(*((16, 16, 50) if args.quick else (32, 32, 100)), seed=args.seed)
+                     if "em" in sections else skipped)
     results["wall_s"] = time.perf_counter() - t0
     _report(results)
     if args.json:

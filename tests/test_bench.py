@@ -134,6 +134,45 @@ def test_dense_vs_fft_section_tiny(monkeypatch):
     assert r["fft_speedup"] == pytest.approx(dense_s / fft_s, rel=1e-12)
 
 
+def test_em_section_tiny(monkeypatch):
+    """bench_em: its fits are the ones fit_map gives here (objectives, iterations, the
+    differences of the maps), and its times and ratios are the spans of the scripted clock."""
+    pytest.importorskip("torchmap.inference.fit")
+    from torchmap.inference.fit import fit_map
+
+    grid, log_odds, kw = bench.synthetic_problem(6, 7, 10, seed=2)
+    own = {"map": fit_map(log_odds, grid, solver="map", prior="dense", **kw),
+           "em": fit_map(log_odds, grid, solver="em", prior="dense", **kw),
+           "em_autograd": fit_map(log_odds, grid, solver="em", prior="dense", options={"precondition": False}, **kw)}
+    clock = SquareClock()
+    monkeypatch.setattr(bench, "time", clock)
+    r = bench.bench_em(6, 7, 10, seed=2)
+    assert r["cells"] == 42 and r["T"] == 10 and r["observed_cells"] == int(own["map"].observed.sum())
+    for name, m in own.items():
+        solver = "map" if name == "map" else "em"
+        assert r[name]["objective"] == m.history[solver]["history"][-1], name
+        assert r[name]["iterations"] == m.meta["iterations"], name
+    assert r["em"]["mstep_iterations"] == own["em"].meta["mstep_iterations"] > 0
+    assert r["em_autograd"]["mstep_iterations"] is None  # the autograd M-step does not count them
+    obs = own["map"].observed
+
+    def max_diff(a, b):
+        return max(float((a.a11 - b.a11)[obs].abs().max()), float((a.a22 - b.a22)[obs].abs().max()))
+
+    assert r["em_vs_map_max_abs_a_difference"] == pytest.approx(max_diff(own["em"], own["map"]), rel=1e-12)
+    assert r["em_vs_em_autograd_max_abs_a_difference"] == pytest.approx(max_diff(own["em"], own["em_autograd"]),
+                                                                       rel=1e-12)
+    f_map, f_em = r["map"]["objective"], r["em"]["objective"]
+    assert r["em_minus_map_objective_relative"] == pytest.approx((f_em - f_map) / abs(f_map), rel=1e-12)
+    # the timed fits are calls 0-1 (map), 2-3 (em), 4-5 (em_autograd): fit_map reads no clock of bench's
+    assert clock.calls == 6
+    t_map, t_em, t_ag = (clock.t(1) - clock.t(0)), (clock.t(3) - clock.t(2)), (clock.t(5) - clock.t(4))
+    assert r["map"]["time_s"] == pytest.approx(t_map, rel=1e-12)
+    assert r["em_time_over_map"] == pytest.approx(t_em / t_map, rel=1e-12)
+    assert r["em_autograd_time_over_em"] == pytest.approx(t_ag / t_em, rel=1e-12)
+    assert "em_autograd" not in bench.bench_em(6, 7, 10, seed=2, autograd=False)
+
+
 def test_main_writes_json(tmp_path, capsys, monkeypatch):
     """The JSON file: its schema, the sections not asked for, the pipeline section's arithmetic
     (torchmap.cli.fit.run stubbed: a real fit is tested in test_fit.py; here its report's timings are
@@ -156,11 +195,11 @@ def test_main_writes_json(tmp_path, capsys, monkeypatch):
     loaded = json.loads(out.read_text())
     assert loaded == json.loads(json.dumps(results, default=str))  # the file is the returned results
     assert set(loaded) == {"command", "machine", "quick", "estep", "solvers", "dense_vs_fft", "scaling",
-                           "pipeline", "wall_s"}
+                           "pipeline", "em", "wall_s"}
     assert loaded["command"] == "python benchmarks/bench.py --quick --sections estep,pipeline --json " + str(out)
     assert set(loaded["machine"]) == {"platform", "python", "torch", "threads", "cpus"}
     assert loaded["machine"]["torch"] == torch.__version__ and loaded["quick"] is True
-    for name in ("solvers", "dense_vs_fft", "scaling"):
+    for name in ("solvers", "dense_vs_fft", "scaling", "em"):
         assert loaded[name] == {"skipped": "not requested (--sections)"}, name
     assert set(loaded["estep"]) == {"cells", "T", "baseline_cells", "torchmap_cell_loops_per_s",
                                     "hmmlearn_cell_loops_per_s", "speedup", "max_abs_xi_difference", "native",

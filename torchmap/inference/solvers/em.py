@@ -54,6 +54,7 @@ import torch
 from torch.nn.functional import logsigmoid
 
 from torchmap.model import hmm
+from torchmap.prior.dense import DenseGRFPrior
 from torchmap.inference.monitor import ConvergenceMonitor
 from torchmap.inference.solvers.base import (
     MAX_LOGIT, Problem, Solution, check_state, checkpoint_state, field_logits, initial_w, log_rho_from_gamma,
@@ -105,6 +106,164 @@ def _lbfgs_maximise(objective: Callable[[torch.Tensor], torch.Tensor], x0: torch
     return x.detach()
 
 
+#: The dense prior's M-step (``_PreconditionedMStep``): stop when |grad Q| has fallen by this
+#: factor from the M-step's start, where it equals |grad F| (the inner tolerance follows the
+#: outer progress; option ``mstep_rtol``).
+MSTEP_RTOL = 1e-3
+#: Rebuild the preconditioner before an M-step when the previous one took more iterations than this.
+PRECONDITION_REFRESH_AFTER = 4
+#: The preconditioner holds three (n_obs, n_obs) matrices per field pair (K and the two fields'
+#: Cholesky factors): used by default up to this many observed cells (about 0.4 GB in float64).
+PRECONDITION_MAX_CELLS = 4096
+#: Curvature pairs of the preconditioned L-BFGS (it rarely takes more than a few iterations).
+PRECONDITION_HISTORY = 10
+
+
+class _PreconditionedMStep:
+    """The w part of EM's M-step with a dense prior, by preconditioned L-BFGS.
+
+    Maximises Q(w) = sum_c [xi_ii log a_c + xi_ij log(1 - a_c)] - |w|^2 / 2 (eqs 57-58) over
+    the whitened w (2, n_w), with the logits at the observed cells l = mu + A w, A (n_obs, n_w)
+    the prior's Cholesky rows of the observed cells. Its Hessian is -(I + A^T D A), D the
+    per-cell binomial curvature tot * a (1 - a) (tot = xi_i0 + xi_i1): a condition number of
+    thousands where cells are densely observed, which is why plain L-BFGS needed its 50
+    iterations per M-step. The inverse of P = I + A^T D_ref A, with D_ref the curvature at
+    some earlier M-step, is L-BFGS's initial inverse Hessian: by Woodbury,
+    P^-1 v = v - A^T S B^-1 S A v with S = D_ref^(1/2), B = I + S K S, K = A A^T, so a
+    refresh is one Cholesky factorisation of B per field and an application is two
+    matrix-vector products and two triangular solves. D changes slowly from one EM step to
+    the next, so P stays a good model for many M-steps; it is rebuilt (at the M-step's start
+    point) when the previous M-step needed more than ``PRECONDITION_REFRESH_AFTER`` iterations.
+    D_ref is part of the checkpoint, so that a resumed run repeats the uninterrupted one.
+
+    The line search is exact arithmetic along a line: l(t) = l + t A d is one product per
+    iteration, so every trial step costs elementwise work only (Q is concave along the line;
+    strong Wolfe, c1 = 1e-4, c2 = 0.9, by safeguarded 1-D Newton steps from t = 1). One
+    iteration: four products with A or A^T and two triangular solves.
+
+    Stops when |grad Q| <= rtol |grad Q at the start| (at the start grad Q = grad F over w,
+    Fisher's identity, so the fixed point of EM is the optimum of F whatever rtol), after
+    ``max_iter`` iterations, or when the line search finds no ascent (round-off).
+    """
+
+    def __init__(self, p: Problem, *, max_iter: int, rtol: float, history: int = PRECONDITION_HISTORY) -> None:
+        self.p, self.max_iter, self.rtol, self.history = p, max_iter, rtol, history
+        self.n_w = p.prior.n
+        chol = p.prior.chol  # (n_points, n_w) lower
+        identity = p.obs_pos.numel() == chol.shape[0] and torch.equal(
+            p.obs_pos, torch.arange(chol.shape[0], device=p.obs_pos.device))
+        self.A = chol if identity else chol[p.obs_pos].contiguous()  # (n_obs, n_w)
+        self.K = self.A @ self.A.T  # (n_obs, n_obs) prior covariance of the observed logits
+        self.curvature: torch.Tensor | None = None  # (2, n_obs) D_ref
+        self.last_iterations = 0
+        self.iterations = 0  # totals over the fit (reported in the solution's extra)
+        self.refreshes = 0
+
+    def set_curvature(self, D: torch.Tensor) -> None:
+        """Build P^-1 from the per-cell curvature D (2, n_obs) (>= 0)."""
+        self.curvature = D
+        self._S = D.sqrt()
+        B = self.K.mul(self._S[:, :, None])  # (2, n_obs, n_obs)
+        B.mul_(self._S[:, None, :])
+        B.diagonal(dim1=-2, dim2=-1).add_(1.0)
+        self._LB = torch.linalg.cholesky(B)
+        self.refreshes += 1
+
+    def _pinv(self, v: torch.Tensor) -> torch.Tensor:
+        """P^-1 v for a flat v (2 n_w,)."""
+        v2 = v.reshape(2, self.n_w)
+        b = (v2 @ self.A.T * self._S).unsqueeze(-1)  # (2, n_obs, 1)
+        b = torch.linalg.solve_triangular(self._LB, b, upper=False)
+        b = torch.linalg.solve_triangular(self._LB.mT, b, upper=True).squeeze(-1)
+        return (v2 - (self._S * b) @ self.A).reshape(-1)
+
+    def _direction(self, g: torch.Tensor, S: list, Y: list, R: list) -> torch.Tensor:
+        """-H g by the two-loop recursion with H_0 = P^-1."""
+        q = -g
+        al = [0.0] * len(S)
+        for i in range(len(S) - 1, -1, -1):
+            al[i] = R[i] * float(torch.dot(S[i], q))
+            q = q - al[i] * Y[i]
+        r = self._pinv(q)
+        for i in range(len(S)):
+            r = r + (al[i] - R[i] * float(torch.dot(Y[i], r))) * S[i]
+        return r
+
+    def __call__(self, w0: torch.Tensor, xi: torch.Tensor,
+                 l0: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, float, float]:
+        """The M-step from w0 (2, n_w) for the expected counts xi (n_obs, 2, 2); l0 (2, n_obs)
+        = ``field_logits(p, w0)[:, p.obs_pos]``. Returns (new w, its logits at the observed
+        cells (exact, not accumulated), Q at w0, Q at the new w)."""
+        p, n_w = self.p, self.n_w
+        stay = torch.stack([xi[:, 0, 0], xi[:, 1, 1]])  # (2, n_obs): a11's and a22's "stay" counts
+        leave = torch.stack([xi[:, 0, 1], xi[:, 1, 0]])
+        tot = stay + leave
+        l = l0
+        q_old = float(_q_transition(xi, l[0], l[1]) - 0.5 * (w0 * w0).sum())
+        if self.curvature is None or self.last_iterations > PRECONDITION_REFRESH_AFTER:
+            a = torch.sigmoid(l)
+            self.set_curvature(tot * a * (1.0 - a))
+        x = w0.reshape(-1).clone()
+
+        def grad(x_, l_):  # gradient of -Q
+            return x_ - ((stay - tot * torch.sigmoid(l_)) @ self.A).reshape(-1)
+
+        g = grad(x, l)
+        g_stop = self.rtol * float(torch.linalg.vector_norm(g))
+        S: list = []
+        Y: list = []
+        R: list = []
+        it = 0
+        while it < self.max_iter and float(torch.linalg.vector_norm(g)) > g_stop:
+            d = self._direction(g, S, Y, R)
+            gd = float(torch.dot(g, d))
+            if not gd < 0.0:  # round-off: restart from the preconditioned gradient
+                S, Y, R = [], [], []
+                d = -self._pinv(g)
+                gd = float(torch.dot(g, d))
+                if not gd < 0.0:
+                    break
+            u = d.reshape(2, n_w) @ self.A.T  # (2, n_obs): l moves along u
+            xd, dd = float(torch.dot(x, d)), float(torch.dot(d, d))
+            ls_pos, ls_neg = logsigmoid(l), logsigmoid(-l)
+            t, lo, hi, found = 1.0, 0.0, math.inf, False
+            for _ in range(30):
+                lt = l + t * u
+                # -Q(x + t d) + Q(x), as a sum of differences (no cancellation of the totals)
+                df = float(-(stay * (logsigmoid(lt) - ls_pos) + leave * (logsigmoid(-lt) - ls_neg)).sum())
+                df += t * xd + 0.5 * t * t * dd
+                at = torch.sigmoid(lt)
+                slope = float(-((stay - tot * at) * u).sum()) + xd + t * dd
+                armijo = df <= 1e-4 * t * gd
+                if armijo and abs(slope) <= 0.9 * abs(gd):
+                    found = True
+                    break
+                if not armijo or slope > 0.0:
+                    hi = t
+                else:
+                    lo = t
+                curv = float((tot * at * (1.0 - at) * u * u).sum()) + dd
+                t_new = t - slope / curv
+                t = t_new if lo < t_new < hi else (0.5 * (lo + hi) if math.isfinite(hi) else 4.0 * t)
+            if not found:
+                break
+            x_new, l = x + t * d, l + t * u
+            g_new = grad(x_new, l)
+            s, y = x_new - x, g_new - g
+            sy = float(torch.dot(s, y))
+            if sy > 0.0:  # always, up to round-off: -Q is strongly convex
+                if len(S) == self.history:
+                    S.pop(0), Y.pop(0), R.pop(0)
+                S.append(s), Y.append(y), R.append(1.0 / sy)
+            x, g = x_new, g_new
+            it += 1
+        self.last_iterations = it
+        self.iterations += it
+        w = x.reshape(2, n_w)
+        l = field_logits(p, w)[:, p.obs_pos]  # exact (l above accumulated the steps)
+        return w, l, q_old, float(_q_transition(xi, l[0], l[1]) - 0.5 * (w * w).sum())
+
+
 @dataclass
 class _Point:
     """EM's parameters: whitened fields w (2, n_w), log rho (n_obs, 2), rates q (K, 2) or None."""
@@ -112,14 +271,16 @@ class _Point:
     w: torch.Tensor
     log_rho: torch.Tensor
     q: torch.Tensor | None
+    l_obs: torch.Tensor | None = None  # (2, n_obs) field_logits of w at the observed cells, where known
 
 
 @dataclass
 class _EStep:
-    """What the E-step at a point gives: its log posterior F and the posteriors."""
+    """What the E-step at a point gives: its log posterior F, the posteriors and the logits."""
 
     objective: float
     fb: object  # hmm forward-backward result (gamma, xi, log_likelihood)
+    l_obs: torch.Tensor  # (2, n_obs) the point's logits at the observed cells
 
 
 def _logit(q: torch.Tensor) -> torch.Tensor:
@@ -163,11 +324,23 @@ def solve_em(p: Problem) -> Solution:
         mstep_max_iter (int, 50): LBFGS iterations per M-step.
         accelerate (str, "squarem"): "squarem" or "none".
     """
-    opts = pop_options(p.options, {"mstep_max_iter": 50, "accelerate": "squarem"}, "em")
+    opts = pop_options(p.options, {"mstep_max_iter": 50, "accelerate": "squarem", "precondition": None,
+                                    "mstep_rtol": MSTEP_RTOL}, "em")
     accelerate = opts["accelerate"]
     if accelerate not in ACCELERATIONS:
         raise ValueError(f"options['accelerate'] must be one of {ACCELERATIONS}, got {accelerate!r}")
     mstep_max_iter = int(opts["mstep_max_iter"])
+    rtol = opts["mstep_rtol"]
+    if isinstance(rtol, bool) or not isinstance(rtol, (int, float)) or not 0.0 <= rtol < 1.0:
+        raise ValueError(f"options['mstep_rtol'] must be a number in [0, 1), got {rtol!r}")
+    precondition = opts["precondition"]
+    dense = isinstance(p.prior, DenseGRFPrior)
+    if precondition is None:
+        precondition = dense and p.obs_cells.numel() <= PRECONDITION_MAX_CELLS
+    elif not isinstance(precondition, bool):
+        raise ValueError(f"options['precondition'] must be None, True or False, got {precondition!r}")
+    elif precondition and not dense:
+        raise ValueError('options[\'precondition\'] = True needs the dense prior (prior="dense")')
     max_iter = 200 if p.max_iter is None else p.max_iter
     tol = 1e-10 if p.tol is None else p.tol
     n_obs = p.obs_cells.numel()
@@ -187,9 +360,17 @@ def solve_em(p: Problem) -> Solution:
     accel = {"method": accelerate, "step_max": STEP_MAX0, "step_max_rho": STEP_MAX0, "em_evaluations": 0, "e_steps": 0,
              "squarem_rejected": 0, "mstep_rejected": 0}
     saved = p.state.get("accel") if isinstance(p.state, dict) else None
+    pre = _PreconditionedMStep(p, max_iter=mstep_max_iter, rtol=float(rtol)) if precondition else None
     if isinstance(saved, dict):
         for k in ("em_evaluations", "e_steps", "squarem_rejected", "mstep_rejected"):
             accel[k] = int(saved.get(k, 0))
+        if pre is not None and saved.get("mstep_curvature") is not None:
+            D = torch.as_tensor(saved["mstep_curvature"], dtype=p.dtype, device=p.device)
+            if D.shape != (2, n_obs) or not bool(torch.isfinite(D).all() and (D >= 0).all()):
+                raise ValueError(f"state['accel']['mstep_curvature'] must be a finite (2, {n_obs}) tensor >= 0")
+            pre.set_curvature(D)
+            pre.refreshes = 0
+            pre.last_iterations = int(saved.get("mstep_last_iterations", 0))
         if saved.get("method") == accelerate == "squarem":
             for key in ("step_max", "step_max_rho"):
                 step_max = float(saved.get(key, STEP_MAX0))
@@ -203,14 +384,14 @@ def solve_em(p: Problem) -> Solution:
         if em.learned:
             em.set_rates(pt.q, record=False)
         with torch.no_grad():
-            l_obs = field_logits(p, pt.w)[:, p.obs_pos]  # (2, n_obs)
+            l_obs = field_logits(p, pt.w)[:, p.obs_pos] if pt.l_obs is None else pt.l_obs  # (2, n_obs)
             fb = hmm.forward_backward(
                 scaled_emission(em), hmm.log_transition_from_logits(l_obs[0], l_obs[1]), pt.log_rho,
                 full_gamma=em.learned,
             )
             objective = fb.log_likelihood.sum() + em.log_prior() - 0.5 * (pt.w * pt.w).sum()
         accel["e_steps"] += 1
-        return _EStep(float(objective), fb)
+        return _EStep(float(objective), fb, l_obs)
 
     def m_step(pt: _Point, es: _EStep, record: bool) -> _Point:
         """The M-step from pt's E-step: rho closed form (eq 62), rates closed form, w by LBFGS
@@ -228,18 +409,23 @@ def solve_em(p: Problem) -> Solution:
             l_ = field_logits(p, w_)[:, p.obs_pos]
             return _q_transition(xi, l_[0], l_[1]) - 0.5 * (w_ * w_).sum()
 
-        with torch.no_grad():
-            q_old = q_fn(pt.w)
-        w_new = _lbfgs_maximise(q_fn, pt.w, mstep_max_iter)
-        with torch.no_grad():
-            q_val = q_fn(w_new)
+        l_new = None
+        if pre is not None:  # the dense prior: preconditioned L-BFGS, analytic gradient
+            with torch.no_grad():
+                w_new, l_new, q_old, q_val = pre(pt.w, xi, es.l_obs)
+        else:  # any prior: L-BFGS by autograd
+            with torch.no_grad():
+                q_old = float(q_fn(pt.w))
+            w_new = _lbfgs_maximise(q_fn, pt.w, mstep_max_iter)
+            with torch.no_grad():
+                q_val = float(q_fn(w_new))
         # Generalised EM needs Q(new) >= Q(old); keep the old w otherwise (never seen with
-        # strong-Wolfe LBFGS, which only accepts decreasing steps, but cheap to guarantee).
-        if not (torch.isfinite(q_val) and q_val >= q_old):
-            w_new = pt.w
+        # strong-Wolfe line searches, which only accept ascent steps, but cheap to guarantee).
+        if not (math.isfinite(q_val) and q_val >= q_old):
+            w_new, l_new = pt.w, es.l_obs
             accel["mstep_rejected"] += 1
         accel["em_evaluations"] += 1
-        return _Point(w_new, new_log_rho, q_new)
+        return _Point(w_new, new_log_rho, q_new, l_new)
 
     # --- SQUAREM -------------------------------------------------------------------------------
     # x = (w, logit rates | logit rho): the main block and the rho block, each with its own
@@ -329,6 +515,9 @@ def solve_em(p: Problem) -> Solution:
         if p.callback is not None:
             st = checkpoint_state("em", pt.w, pt.log_rho, monitor, em)
             st["accel"] = dict(accel)
+            if pre is not None:  # the M-step's preconditioner, so that a resumed run repeats this one
+                st["accel"].update(mstep_curvature=pre.curvature.detach().cpu().clone(),
+                                   mstep_last_iterations=pre.last_iterations)
             p.callback(st)
     if bar is not None:
         bar.close()
@@ -336,7 +525,9 @@ def solve_em(p: Problem) -> Solution:
         em.set_rates(pt.q, record=False)
     l = field_logits(p, pt.w).detach()
     extra = {"w": pt.w, "accelerate": accelerate, "mstep_rejected": accel["mstep_rejected"],
-             "em_evaluations": accel["em_evaluations"], "e_steps": accel["e_steps"]}
+             "em_evaluations": accel["em_evaluations"], "e_steps": accel["e_steps"], "mstep_preconditioned": pre is not None}
+    if pre is not None:
+        extra.update(mstep_iterations=pre.iterations, mstep_preconditioner_builds=pre.refreshes)
     if accelerate == "squarem":
         extra.update(squarem_rejected=accel["squarem_rejected"], squarem_step_max=accel["step_max"],
                      squarem_step_max_rho=accel["step_max_rho"])
