@@ -47,9 +47,9 @@ def test_default_em_lands_within_0_01_of_the_map_optimum(H, T, seed):
     """make_reference_problem(12, 12, T=50, seed=2) is test_estimate's sparse-cells problem.
 
     This test fails with options={"accelerate": "none"} (plain EM) at the same default
-    max_iter = 200 (checked): plain EM stops there, not converged, 0.0158 (seed 2) and 0.0305
-    (seed 3) away from map's a11 / a22. SQUAREM converges (tol 1e-10) in 32 / 35 cycles and
-    lands within 4.5e-5 / 2.8e-5 (measured; the em solver's docstring has the runs)."""
+    max_iter = 200 (checked): plain EM stops there, not converged, 0.016 (seed 2) and 0.031
+    (seed 3) away from map's a11 / a22. SQUAREM converges (tol 1e-10) in 32 / 39 cycles and
+    lands within 8.8e-5 / 2.6e-5 (measured; the em solver's docstring has the runs)."""
     pr = make_reference_problem(H, H, T=T, seed=seed)
     kw = pr.fit_kwargs()
     mp = fit_map(pr.log_odds, pr.grid, solver="map", max_iter=5000, tol=1e-12, **kw)

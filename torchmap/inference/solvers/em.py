@@ -2,33 +2,53 @@
 
 One EM evaluation M(x) maps the parameters x = (w, rho, emission rates) to the next: E-step
 ``hmm.forward_backward`` on all observed cells at once at x; M-step eqs 57-58 maximised over the
-whitened parameters w by ``torch.optim.LBFGS(line_search_fn="strong_wolfe")`` with autograd,
-warm started from x's w; rho = gamma(0) (eq 62); a learned emission takes its closed-form
-M-step. Every M-step is checked to be an ascent step on Q, so no EM evaluation decreases the
-log posterior F.
+whitened parameters w, warm started from x's w; rho = gamma(0) (eq 62); a learned emission takes
+its closed-form M-step. With the dense prior (up to ``PRECONDITION_MAX_CELLS`` observed cells)
+the w step is L-BFGS with the analytic gradient and a preconditioner I + A^T D A that is
+rebuilt only now and then (:class:`_PreconditionedMStep`): about 3.5 iterations per M-step,
+where ``torch.optim.LBFGS(line_search_fn="strong_wolfe")`` by autograd (every other prior, or
+``options={"precondition": False}``) takes about 50. Every M-step is checked to be an ascent
+step on Q, so no EM evaluation decreases the log posterior F.
 
 Plain EM (``options={"accelerate": "none"}``) converges linearly, at a rate set by the fraction
 of missing information, which is close to 1 for the weakly identified a11 of free cells.
 SQUAREM (Varadhan & Roland 2008, scheme S3; step lengths as ``squarem1`` of the R package
 SQUAREM) extrapolates along two EM steps and takes one stabilising EM step; the cycle falls
 back to the two plain EM steps when F came out lower than where it started, so F never
-decreases. Measured (float64, 1 thread, a shared 2-core CPU; defaults: max_iter 200, tol 1e-10,
-prior "auto"; the reference is "map" with tol 1e-12; "diff" is the max |a11 - a11_map|,
-|a22 - a22_map| over the observed cells, as probabilities; one run each):
+decreases. Measured (float64, 1 thread, a shared 2-core CPU, so CPU seconds of the process,
+not wall time; defaults: max_iter 200, tol 1e-10, prior "dense"; the reference is "map" with
+tol 1e-12; "diff" is the max |a11 - a11_map|, |a22 - a22_map| over the observed cells, as
+probabilities; "dF" is (F - F_map) / |F_map|; one run each, all in one process):
 
-    problem (observed cells)                       plain EM (200 iterations)   SQUAREM (default)
-    make_reference_problem(12, 12, T=50, seed=2) (99)    diff 0.016, 17 s      32 cycles (92 EM evaluations), 8 s, diff 4.5e-5
-    make_reference_problem(10, 10, T=50, seed=3) (67)    diff 0.031, 15 s      35 cycles (101), 7 s, diff 2.8e-5
-    make_reference_problem(30, 30, T=80, seed=0) (612)   diff 0.22, 29 s       47 cycles (137), 13 s, diff 1.8e-4
-    bench.synthetic_problem(30, 30, 100, seed=0) (613)   diff 0.28, 27 s       72 cycles (212), 29 s, diff 4.1e-4
-    bench.synthetic_problem(100, 100, 100, seed=0) (6831, FFT prior)
-                                                         diff 0.43, 135 s      200 cycles (596), 328 s, diff 9.7e-4
+    problem (observed cells)               plain EM (200 it.)   SQUAREM (default)                    SQUAREM, M-step by autograd
+    make_reference_problem(12, 12, T=50, seed=2) (99)
+                                           diff 0.016, 0.40 s   32 cycles (92 EM evaluations),       28 cycles (80), 5.4 s,
+                                                                0.18 s, diff 8.8e-5, dF -3.3e-9      diff 2.3e-4, dF -1.0e-8
+    make_reference_problem(10, 10, T=50, seed=3) (67)
+                                           diff 0.031, 0.43 s   39 cycles (113), 0.28 s,             35 cycles (101), 6.6 s,
+                                                                diff 2.6e-5, dF -3.4e-10             diff 8.5e-5, dF -4.2e-9
+    make_reference_problem(30, 30, T=80, seed=0) (612)
+                                           diff 0.22, 1.5 s     84 cycles (248), 2.3 s,              54 cycles (158), 19 s,
+                                                                diff 2.1e-4, dF -2.3e-8              diff 1.0e-4, dF -5.5e-9
+    bench.synthetic_problem(30, 30, 100, seed=0) (613)
+                                           diff 0.28, 2.1 s     65 cycles (191), 2.0 s,              57 cycles (167), 21 s,
+                                                                diff 4.9e-4, dF -4.4e-9              diff 2.9e-4, dF -3.9e-9
+    (the "map" default, tol 1e-8: 0.32, 0.30, 0.80 and 0.84 s on the four)
+
+and, with the FFT prior (the autograd M-step) and an earlier, less loaded measurement in wall
+seconds: bench.synthetic_problem(100, 100, 100, seed=0) (6831 observed): plain EM diff 0.43,
+135 s; SQUAREM 200 cycles (596), 328 s, diff 9.7e-4.
 
 Plain EM converged in none of them (it does on the 36-cell problem of tests/test_estimate.py,
 43 iterations; SQUAREM 7 cycles); SQUAREM converged in all but the last, which needs 238
 cycles (F at 200 cycles is 1.1e-7 relative below map's; the last cycles still gain about
 1e-9 relative each, from weakly identified a11 of sparse cells and rho of cells first observed
-late). The first two are tests/test_em_accel.py's.
+late). The first two are tests/test_em_accel.py's. Where the two M-steps' cycle counts differ
+(84 against 54) the stopping test decided it: both converge (relative change of F per cycle
+below 1e-10) on a slow tail whose last digits set how far F is from map's; with
+``mstep_rtol`` 1e-2, 1e-4 or 1e-6 the same problem took 52, 62 or 46 cycles (dF -1.3e-8,
+-3e-11, -1.5e-8). Keeping the L-BFGS pairs of one M-step for the next, without a
+preconditioner, made no M-step shorter (the same about 50 iterations).
 
 rho has a step length of its own. For one chain the maximum of F over rho is 0 or 1, so EM's
 rho = gamma(0) has no interior fixed point: its logit moves towards +-inf by about
@@ -302,12 +322,13 @@ def solve_em(p: Problem) -> Solution:
     Logits are clamped to +-MAX_LOGIT (rho) and to the rates' [1e-9, 1 - 1e-9].
 
     Iterations: the monitor gets one value per cycle (F at the cycle's result), so
-    ``max_iter`` and ``tol`` count cycles. A cycle costs 3 EM evaluations (E-step + LBFGS
-    M-step) and 3 E-steps (4 when the extrapolation is rejected), 2 and 2 when it does not
+    ``max_iter`` and ``tol`` count cycles. A cycle costs 3 EM evaluations (E-step + M-step)
+    and 3 E-steps (4 when the extrapolation is rejected), 2 and 2 when it does not
     extrapolate; the M-steps dominate the time. ``Solution.extra`` (the map's ``meta``)
     reports ``em_evaluations`` (M-steps), ``e_steps``, ``squarem_rejected`` (cycles that fell
-    back) and the final ``squarem_step_max`` / ``squarem_step_max_rho``. A learned emission's
-    rate ``history`` gets one entry per cycle (the accepted rates).
+    back), the final ``squarem_step_max`` / ``squarem_step_max_rho``, ``mstep_preconditioned``
+    and, when it is, ``mstep_iterations`` (their total) and ``mstep_preconditioner_builds``. A
+    learned emission's rate ``history`` gets one entry per cycle (the accepted rates).
 
     ``accelerate="none"``: plain generalised EM, one iteration = one EM evaluation (bit for
     bit the solver before SQUAREM).
@@ -320,9 +341,18 @@ def solve_em(p: Problem) -> Solution:
     without ``"accel"`` (saved before SQUAREM) or from ``accelerate="none"`` resumes with fresh
     step limits; a step limit below 1 or not finite is refused (ValueError).
 
+    With the preconditioned M-step the state's ``"accel"`` also holds ``mstep_curvature``
+    ((2, n_obs), the preconditioner's D) and ``mstep_last_iterations``; a state without them
+    resumes with a fresh preconditioner, a malformed one is refused (ValueError).
+
     Options:
-        mstep_max_iter (int, 50): LBFGS iterations per M-step.
+        mstep_max_iter (int, 50): L-BFGS iterations per M-step (at most).
         accelerate (str, "squarem"): "squarem" or "none".
+        precondition (None, True or False; None): the preconditioned M-step
+            (:class:`_PreconditionedMStep`); None = with the dense prior up to
+            ``PRECONDITION_MAX_CELLS`` observed cells, True needs the dense prior.
+        mstep_rtol (float in [0, 1), ``MSTEP_RTOL``): the preconditioned M-step stops when
+            |grad Q| fell by this factor.
     """
     opts = pop_options(p.options, {"mstep_max_iter": 50, "accelerate": "squarem", "precondition": None,
                                     "mstep_rtol": MSTEP_RTOL}, "em")
@@ -394,8 +424,8 @@ def solve_em(p: Problem) -> Solution:
         return _EStep(float(objective), fb, l_obs)
 
     def m_step(pt: _Point, es: _EStep, record: bool) -> _Point:
-        """The M-step from pt's E-step: rho closed form (eq 62), rates closed form, w by LBFGS
-        on eqs 57-58 (the two fields are independent, so one LBFGS run on both is the same)."""
+        """The M-step from pt's E-step: rho closed form (eq 62), rates closed form, w by L-BFGS
+        on eqs 57-58 (the two fields are independent, so one L-BFGS run on both is the same)."""
         fb = es.fb
         new_log_rho = log_rho_from_gamma(fb.gamma)
         q_new = None
