@@ -5,8 +5,8 @@ One EM evaluation M(x) maps the parameters x = (w, rho, emission rates) to the n
 whitened parameters w, warm started from x's w; rho = gamma(0) (eq 62); a learned emission takes
 its closed-form M-step. With the dense prior (up to ``PRECONDITION_MAX_CELLS`` observed cells)
 the w step is L-BFGS with the analytic gradient and a preconditioner I + A^T D A that is
-rebuilt only now and then (:class:`_PreconditionedMStep`): about 3.5 iterations per M-step,
-where ``torch.optim.LBFGS(line_search_fn="strong_wolfe")`` by autograd (every other prior, or
+rebuilt only now and then (:class:`_PreconditionedMStep`): 2.7 to 3.5 iterations per M-step
+on the problems below, where ``torch.optim.LBFGS(line_search_fn="strong_wolfe")`` by autograd (every other prior, or
 ``options={"precondition": False}``) takes about 50. Every M-step is checked to be an ascent
 step on Q, so no EM evaluation decreases the log posterior F.
 
@@ -132,8 +132,9 @@ def _lbfgs_maximise(objective: Callable[[torch.Tensor], torch.Tensor], x0: torch
 MSTEP_RTOL = 1e-3
 #: Rebuild the preconditioner before an M-step when the previous one took more iterations than this.
 PRECONDITION_REFRESH_AFTER = 4
-#: The preconditioner holds three (n_obs, n_obs) matrices per field pair (K and the two fields'
-#: Cholesky factors): used by default up to this many observed cells (about 0.4 GB in float64).
+#: The preconditioner holds three (n_obs, n_obs) matrices (K and the two fields' Cholesky
+#: factors; two more while it is rebuilt): used by default up to this many observed cells
+#: (3 x 4096^2 float64 = 0.4 GB).
 PRECONDITION_MAX_CELLS = 4096
 #: Curvature pairs of the preconditioned L-BFGS (it rarely takes more than a few iterations).
 PRECONDITION_HISTORY = 10
@@ -145,9 +146,10 @@ class _PreconditionedMStep:
     Maximises Q(w) = sum_c [xi_ii log a_c + xi_ij log(1 - a_c)] - |w|^2 / 2 (eqs 57-58) over
     the whitened w (2, n_w), with the logits at the observed cells l = mu + A w, A (n_obs, n_w)
     the prior's Cholesky rows of the observed cells. Its Hessian is -(I + A^T D A), D the
-    per-cell binomial curvature tot * a (1 - a) (tot = xi_i0 + xi_i1): a condition number of
-    thousands where cells are densely observed, which is why plain L-BFGS needed its 50
-    iterations per M-step. The inverse of P = I + A^T D_ref A, with D_ref the curvature at
+    per-cell binomial curvature tot * a (1 - a) (tot = xi_i0 + xi_i1), large where cells are
+    densely observed: plain L-BFGS ran into its 50-iteration cap in every M-step, having
+    reduced the gradient by only 1e-3 to 1e-2 (measured on bench.synthetic_problem(32, 32,
+    100)). The inverse of P = I + A^T D_ref A, with D_ref the curvature at
     some earlier M-step, is L-BFGS's initial inverse Hessian: by Woodbury,
     P^-1 v = v - A^T S B^-1 S A v with S = D_ref^(1/2), B = I + S K S, K = A A^T, so a
     refresh is one Cholesky factorisation of B per field and an application is two
