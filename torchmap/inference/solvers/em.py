@@ -147,9 +147,9 @@ class _PreconditionedMStep:
     the whitened w (2, n_w), with the logits at the observed cells l = mu + A w, A (n_obs, n_w)
     the prior's Cholesky rows of the observed cells. Its Hessian is -(I + A^T D A), D the
     per-cell binomial curvature tot * a (1 - a) (tot = xi_i0 + xi_i1), large where cells are
-    densely observed: plain L-BFGS ran into its 50-iteration cap in every M-step, having
-    reduced the gradient by only 1e-3 to 1e-2 (measured on bench.synthetic_problem(32, 32,
-    100)). The inverse of P = I + A^T D_ref A, with D_ref the curvature at
+    densely observed: plain L-BFGS ran into its 50-iteration cap in most M-steps (45 on
+    average), having reduced the gradient by only 1e-4 to 1e-2 (measured on
+    bench.synthetic_problem(32, 32, 100)). The inverse of P = I + A^T D_ref A, with D_ref the curvature at
     some earlier M-step, is L-BFGS's initial inverse Hessian: by Woodbury,
     P^-1 v = v - A^T S B^-1 S A v with S = D_ref^(1/2), B = I + S K S, K = A A^T, so a
     refresh is one Cholesky factorisation of B per field and an application is two
