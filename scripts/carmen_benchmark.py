@@ -99,7 +99,10 @@ def baseline_predictions(name: str, choice, L: torch.Tensor, states: torch.Tenso
     raise ValueError(name)
 
 
-def fit_hmm(name: str, ev: Evidence, n_fit: int, grid, emission: str, means, args, max_iter: int | None = None):
+def fit_hmm(name: str, ev: Evidence, n_fit: int, grid, emission: str, means, args, max_iter: int | None = None,
+            priors: dict | None = None):
+    """One HMM fit on steps < n_fit. ``priors`` caches the GRF prior per kind across the fits of
+    one log (same grid and kernel): the FFT prior then whitens its constant start only once."""
     from torchmap.inference.fit import fit_map
     from torchmap.evaluation.heldout import _default_grf_prior
 
@@ -109,7 +112,10 @@ def fit_hmm(name: str, ev: Evidence, n_fit: int, grid, emission: str, means, arg
         kw.update(solver="independent")
     else:
         kw.update(solver="map", mean_a11=means[0], mean_a22=means[1], max_iter=max_iter or args.max_iter, tol=args.tol)
-        kw["prior"] = _default_grf_prior(sub.log_odds, grid, kw)
+        prior = _default_grf_prior(sub.log_odds, grid, kw)
+        if priors is not None and not isinstance(prior, str):
+            prior = priors.setdefault(type(prior).__name__, prior)
+        kw["prior"] = prior
     return fit_map(sub if emission != "paper" else sub.log_odds, grid, **kw)
 
 
@@ -149,6 +155,7 @@ def run_log(path: Path, args) -> dict:
 
     # --- validation: choices on steps < n_train only --------------------------------------
     Lv = L[:n_train]
+    priors = {}  # the GRF prior object, shared by every fit of this log
     evv = ev.steps(slice(0, n_train))
     validation = {}
     choice = {"static": None, "octomap": None}
@@ -167,7 +174,7 @@ def run_log(path: Path, args) -> dict:
             for emission in EMISSIONS:
                 for means in (MEANS if name == "grf" else (None,)):
                     t0 = time.perf_counter()
-                    dm = fit_hmm(name, evv, n_fit, grid, emission, means, args, max_iter=args.val_max_iter)
+                    dm = fit_hmm(name, evv, n_fit, grid, emission, means, args, max_iter=args.val_max_iter, priors=priors)
                     dt = time.perf_counter() - t0
                     for predictor in PREDICTORS:
                         p = hmm_predictions(dm, evv, predictor, 1)[1]
@@ -192,7 +199,7 @@ def run_log(path: Path, args) -> dict:
         t0 = time.perf_counter()
         if name in ("independent", "grf"):
             emission, means, predictor = choice[name]
-            dm = fit_hmm(name, ev, n_train, grid, emission, means, args)
+            dm = fit_hmm(name, ev, n_train, grid, emission, means, args, priors=priors)
             preds[name] = hmm_predictions(dm, ev, predictor, K)
             maps[name] = dm
         else:

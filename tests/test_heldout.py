@@ -264,27 +264,59 @@ def test_bootstrap_matches_the_known_sampling_distribution(seed):
     assert math.isnan(sa["auc"]["value"]) or 0.0 <= sa["auc"]["value"] <= 1.0
 
 
+def _expanded_weight_scores(p, y, w, eps=1e-6):
+    """Oracle: scores under per-pair weights w (R, n), the weighted Mann-Whitney pair by pair."""
+    q = p.clamp(eps, 1.0 - eps)
+    ll = -(y * torch.log(q) + (1.0 - y) * torch.log1p(-q))
+    tot = w.sum(1)
+    pos, neg = w * y, w * (1.0 - y)
+    gt = (p[:, None] > p[None, :]).to(torch.float64) + 0.5 * (p[:, None] == p[None, :]).to(torch.float64)
+    num = torch.einsum("ri,ij,rj->r", pos, gt, neg)
+    return {"logloss": (w * ll).sum(1) / tot, "brier": (w * (q - y) ** 2).sum(1) / tot,
+            "auc": num / (pos.sum(1) * neg.sum(1))}
+
+
 def test_bootstrap_weighted_auc_equals_plain_auc_without_resampling(seed):
-    """With every weight 1 the weighted Mann-Whitney of the bootstrap is roc_auc (ties included)."""
-    from torchmap.evaluation.bootstrap import _weighted_scores
+    """With every weight 1 the group scores of the bootstrap are roc_auc etc. (ties included)."""
+    from torchmap.evaluation.bootstrap import _group_stats, _replicate_scores
 
     g = torch.Generator().manual_seed(seed)
     n = 300
     y = (torch.rand(n, generator=g) < 0.4).to(torch.float64)
     p = torch.round(torch.rand(n, generator=g, dtype=torch.float64) * 10) / 10  # many ties
-    s, order = torch.sort(p)
-    _, tg = torch.unique_consecutive(s, return_inverse=True)
-    w = torch.ones(2, n, dtype=torch.float64)
-    out = _weighted_scores(p, y, w, 1e-6, tg, order, int(tg.max()) + 1)
-    assert float(out["auc"][0]) == pytest.approx(roc_auc(p, y), abs=1e-13)
-    assert float(out["logloss"][1]) == pytest.approx(log_loss(p, y), abs=1e-13)
-    assert float(out["brier"][0]) == pytest.approx(brier_score(p, y), abs=1e-13)
-    # Integer weights = repeating the pairs.
+    gidx = torch.arange(n)
     k = torch.randint(0, 3, (n,), generator=g).to(torch.float64)
     k[0] = 1.0
     rep = torch.repeat_interleave(torch.arange(n), k.long())
-    out = _weighted_scores(p, y, k[None, :], 1e-6, tg, order, int(tg.max()) + 1)
-    assert float(out["auc"][0]) == pytest.approx(roc_auc(p[rep], y[rep]), abs=1e-12)
+    for pair_matrix in (True, False):
+        st = _group_stats(p, y, gidx, n, 1e-6, pair_matrix=pair_matrix)
+        out = _replicate_scores(st, torch.ones(2, n, dtype=torch.float64))
+        assert float(out["auc"][0]) == pytest.approx(roc_auc(p, y), abs=1e-13)
+        assert float(out["logloss"][1]) == pytest.approx(log_loss(p, y), abs=1e-13)
+        assert float(out["brier"][0]) == pytest.approx(brier_score(p, y), abs=1e-13)
+        # Integer weights = repeating the pairs.
+        out = _replicate_scores(st, k[None, :])
+        assert float(out["auc"][0]) == pytest.approx(roc_auc(p[rep], y[rep]), abs=1e-12)
+
+
+@pytest.mark.parametrize("pair_matrix", [True, False])
+def test_bootstrap_group_scores_match_pair_weights(seed, pair_matrix):
+    """Per-group sums (either AUC route, the pair counts built in several chunks) equal the
+    scores with the group multiplicities expanded to every pair."""
+    from torchmap.evaluation.bootstrap import _group_stats, _replicate_scores
+
+    g = torch.Generator().manual_seed(seed)
+    n, G = 500, 37
+    y = (torch.rand(n, generator=g) < 0.35).to(torch.float64)
+    p = torch.round(torch.rand(n, generator=g, dtype=torch.float64) * 40) / 40  # ties within and across groups
+    gidx = torch.randint(0, G, (n,), generator=g)
+    mult = torch.randint(0, 4, (7, G), generator=g).to(torch.float64)
+    mult[:, 0] += 1.0
+    st = _group_stats(p, y, gidx, G, 1e-6, pair_matrix=pair_matrix, chunk_elems=5 * G)
+    got = _replicate_scores(st, mult, batch=3)
+    want = _expanded_weight_scores(p, y, mult[:, gidx])
+    for key in ("auc", "logloss", "brier"):
+        torch.testing.assert_close(got[key], want[key], rtol=1e-12, atol=1e-14)
 
 
 def test_bootstrap_winner_needs_the_interval_to_exclude_zero(seed):

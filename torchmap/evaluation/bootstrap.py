@@ -4,6 +4,8 @@ a model wins only where the interval of its difference to every other model excl
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import torch
 
 from torchmap.evaluation.scores import METRICS, score_predictions
@@ -25,22 +27,92 @@ def block_groups(shape: tuple[int, int], block: int) -> torch.Tensor:
     return i * ((W + block - 1) // block) + j
 
 
-def _weighted_scores(p: torch.Tensor, y: torch.Tensor, w: torch.Tensor, eps: float, tie_group: torch.Tensor,
-                     order: torch.Tensor, n_groups: int) -> dict[str, torch.Tensor]:
-    """AUC, log-loss, Brier of one set of predictions under R weight vectors w (R, n)."""
+# Above this many groups the AUC's (G, G) pair-count matrix would outgrow the pairs themselves:
+# the replicates then sum their weights per tie group instead (memory: batch x tie groups).
+PAIR_MATRIX_MAX_GROUPS = 2048
+
+
+class _GroupStats(NamedTuple):
+    """Per-group sufficient statistics of one model's scores; every replicate's scores follow
+    from its (R, G) group multiplicities m alone (log-loss and Brier are linear in m, the AUC
+    is a quadratic form in m)."""
+
+    ll: torch.Tensor  # (G,) sum of the pairs' log-losses per group
+    br: torch.Tensor  # (G,) sum of the pairs' squared errors per group
+    count: torch.Tensor  # (G,) pairs per group
+    n_pos: torch.Tensor  # (G,) positive pairs per group
+    n_neg: torch.Tensor  # (G,) negative pairs per group
+    pairs: torch.Tensor | None  # (G, G) Mann-Whitney counts of (positive in g, negative in h), or None
+    ties: tuple | None  # (positive, negative) sparse (G, n_tie) counts per tie group, when pairs is None
+
+
+def _group_stats(p: torch.Tensor, y: torch.Tensor, gidx: torch.Tensor, n_groups: int, eps: float,
+                 *, pair_matrix: bool | None = None, chunk_elems: int = 1 << 22) -> _GroupStats:
+    """Per-group sums of one model's scored pairs.
+
+    Args:
+        p: (n,) predictions; y: (n,) 0 / 1 labels; gidx: (n,) int64 group in [0, n_groups)
+        eps: clipping of p for log-loss and Brier (the AUC uses p unclipped)
+        pair_matrix: build the (G, G) pair counts (default: G <= ``PAIR_MATRIX_MAX_GROUPS``)
+        chunk_elems: memory bound of the pair-count construction (tie levels x G per chunk)
+    """
+    G = n_groups
+    dt = torch.float64
     q = p.clamp(eps, 1.0 - eps)
     ll = -(y * torch.log(q) + (1.0 - y) * torch.log1p(-q))
     br = (q - y) ** 2
-    tot = w.sum(1)
-    out = {"logloss": (w * ll).sum(1) / tot, "brier": (w * br).sum(1) / tot}
-    # Weighted Mann-Whitney: sum over tie groups of W_pos(g) (W_neg(< g) + W_neg(g) / 2).
-    ws, ys = w[:, order], y[order]
-    R = w.shape[0]
-    pos = torch.zeros(R, n_groups, dtype=w.dtype).index_add_(1, tie_group, ws * ys)
-    neg = torch.zeros(R, n_groups, dtype=w.dtype).index_add_(1, tie_group, ws * (1.0 - ys))
-    below = torch.cumsum(neg, 1) - neg
-    num = (pos * (below + 0.5 * neg)).sum(1)
-    den = pos.sum(1) * neg.sum(1)
+    zeros = torch.zeros(G, dtype=dt)
+    count = zeros.index_add(0, gidx, torch.ones_like(y))
+    n_pos = zeros.index_add(0, gidx, y)
+    sorted_s, order = torch.sort(p)
+    _, tg = torch.unique_consecutive(sorted_s, return_inverse=True)  # tie level of each sorted pair
+    n_tie = int(tg.max()) + 1 if p.numel() else 0
+    gs, ys = gidx[order], y[order]
+    pos = ys > 0
+    if pair_matrix is None:
+        pair_matrix = G <= PAIR_MATRIX_MAX_GROUPS
+    if not pair_matrix:
+        def counts(sel):
+            idx = torch.stack([gs[sel], tg[sel]])
+            return torch.sparse_coo_tensor(idx, torch.ones(int(sel.sum()), dtype=dt), (G, n_tie), check_invariants=True).coalesce()
+        return _GroupStats(zeros.index_add(0, gidx, ll), zeros.index_add(0, gidx, br), count, n_pos,
+                           count - n_pos, None, (counts(pos), counts(~pos)))
+    # pairs[g, h] = sum over positives i in g of (#negatives of h below p_i + half those tied with it):
+    # tie levels in chunks, the negatives' running counts per group (G,) carried between chunks.
+    pairs = torch.zeros(G, G, dtype=dt)
+    below = torch.zeros(G, dtype=dt)
+    step = max(1, chunk_elems // max(G, 1))
+    bounds = torch.searchsorted(tg, torch.arange(0, n_tie + step, step).clamp_max(n_tie))
+    for t0, a, b in zip(range(0, n_tie, step), bounds[:-1].tolist(), bounds[1:].tolist()):
+        c = min(step, n_tie - t0)
+        t, g_, pp = tg[a:b] - t0, gs[a:b], pos[a:b]
+        neg = torch.zeros(c * G, dtype=dt).index_add_(0, (t * G + g_)[~pp], torch.ones(int((~pp).sum()), dtype=dt))
+        neg = neg.reshape(c, G)
+        cum = torch.cumsum(neg, 0)
+        level = below + cum - 0.5 * neg  # (c, G): negatives strictly below, plus half the tied ones
+        below = below + cum[-1]
+        if bool(pp.any()):
+            pairs.index_add_(0, g_[pp], level[t[pp]])
+    return _GroupStats(zeros.index_add(0, gidx, ll), zeros.index_add(0, gidx, br), count, n_pos,
+                       count - n_pos, pairs, None)
+
+
+def _replicate_scores(st: _GroupStats, mult: torch.Tensor, batch: int = 50) -> dict[str, torch.Tensor]:
+    """AUC, log-loss, Brier (each (R,)) of the replicates with group multiplicities mult (R, G)."""
+    tot = mult @ st.count
+    out = {"logloss": (mult @ st.ll) / tot, "brier": (mult @ st.br) / tot}
+    den = (mult @ st.n_pos) * (mult @ st.n_neg)
+    if st.pairs is not None:
+        num = ((mult @ st.pairs) * mult).sum(1)
+    else:
+        cpos, cneg = st.ties
+        parts = []
+        for i in range(0, mult.shape[0], batch):
+            m = mult[i : i + batch]
+            pos = torch.sparse.mm(cpos.t(), m.t()).t()  # (r, n_tie) positive weight per tie level
+            neg = torch.sparse.mm(cneg.t(), m.t()).t()
+            parts.append((pos * (torch.cumsum(neg, 1) - 0.5 * neg)).sum(1))
+        num = torch.cat(parts) if parts else mult.new_zeros(0)
     out["auc"] = torch.where(den > 0, num / den.clamp_min(1e-300), torch.full_like(num, float("nan")))
     return out
 
@@ -62,6 +134,9 @@ def bootstrap_scores(
     replicate draws G groups with replacement (each group's multiplicity ~ Multinomial(G, 1/G))
     and weighs every pair by its group's multiplicity. All models are scored on the same
     replicate (paired), so the interval of a difference accounts for their correlation.
+    A replicate's scores are computed from per-group sums (log-loss and Brier are linear in
+    the multiplicities, the AUC's Mann-Whitney sum a quadratic form in them), so the cost per
+    replicate grows with G, not with the n pairs.
     Intervals are percentile intervals at ``level``. A model's win on a score is marked by
     :func:`bootstrap_winner` only where the interval of its difference to every other model
     excludes 0.
@@ -74,7 +149,8 @@ def bootstrap_scores(
         level: interval level in (0, 1)
         seed: seed of the replicate draws (torch.Generator)
         eps: clipping of the predictions (log-loss, Brier; the AUC is taken unclipped)
-        batch: replicates per batch (memory: batch x n per model)
+        batch: replicates per batch of the draws (and of the AUC's tie-level sums above
+            ``PAIR_MATRIX_MAX_GROUPS`` groups: memory batch x tie levels)
     Returns:
         dict: ``"scores"`` {model: {metric: {"value", "lo", "hi", "se"}}} (value = the full
         sample's score), ``"diff"`` {"a|b": {metric: {"value", "lo", "hi"}}} (a minus b),
@@ -96,26 +172,17 @@ def bootstrap_scores(
     _, gidx = torch.unique(g, return_inverse=True)
     G = int(gidx.max()) + 1 if n else 0
     P = {m: torch.as_tensor(preds[m], dtype=torch.float64).reshape(-1) for m in names}
-    ties = {}
-    for m in names:
-        sorted_s, order = torch.sort(P[m])
-        _, tg = torch.unique_consecutive(sorted_s, return_inverse=True)
-        ties[m] = (order, tg, int(tg.max()) + 1 if n else 0)
     gen = torch.Generator().manual_seed(int(seed))
-    reps = {m: {k: [] for k in METRICS} for m in names}
+    mults = []
     done = 0
-    while done < n_boot:
+    while done < n_boot:  # the draws in batches of ``batch`` (the replicates do not depend on the model count)
         r = min(batch, n_boot - done)
         draw = torch.randint(0, G, (r, G), generator=gen)
-        mult = torch.zeros(r, G, dtype=torch.float64).scatter_add_(1, draw, torch.ones(r, G, dtype=torch.float64))
-        w = mult[:, gidx]  # (r, n)
-        for m in names:
-            order, tg, ng = ties[m]
-            sc = _weighted_scores(P[m], y, w, eps, tg, order, ng)
-            for k in METRICS:
-                reps[m][k].append(sc[k])
+        mults.append(torch.zeros(r, G, dtype=torch.float64).scatter_add_(1, draw, torch.ones(r, G, dtype=torch.float64)))
         done += r
-    reps = {m: {k: torch.cat(v) for k, v in d.items()} for m, d in reps.items()}
+    mult = torch.cat(mults)  # (n_boot, G) multiplicity of every group in every replicate
+    # Every score of a replicate is a function of its group multiplicities: per-group sums, no (R, n) weights.
+    reps = {m: _replicate_scores(_group_stats(P[m], y, gidx, G, eps), mult, batch) for m in names}
     a = (1.0 - level) / 2.0
     full = {m: score_predictions(P[m], y, eps=eps) for m in names}
 
