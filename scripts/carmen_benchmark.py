@@ -44,7 +44,7 @@ from torchmap.model.forecast import chain_forecast, persistence_forecasts
 from torchmap.evaluation.heldout import ALL_MODELS
 from torchmap.evaluation.scores import METRICS, score_predictions
 from torchmap.evaluation.bootstrap import block_groups, bootstrap_scores, bootstrap_winner
-from torchmap.evaluation.predictors import emission_log_odds, hmm_horizon_predictions, predict_static
+from torchmap.evaluation.predictors import emission_log_odds, hmm_horizon_predictions, hmm_predictor_set, predict_static
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "carmen"
 LOGS = ("aces", "fhw", "acapulco", "edmonton", "freiburg-101", "csail", "belgioioso", "orebro")
@@ -124,6 +124,12 @@ def hmm_predictions(dm, ev: Evidence, predictor: str, K: int) -> dict[int, torch
     return hmm_horizon_predictions(L_f, dm, predictor, K)
 
 
+def hmm_predictions_all(dm, ev: Evidence, K: int) -> dict[str, dict[int, torch.Tensor]]:
+    """Every predictor's k-step predictions from one forward filter of the map."""
+    L_f = emission_log_odds(ev, dm.meta.get("emission"))
+    return hmm_predictor_set(L_f, dm, PREDICTORS, K)
+
+
 # --------------------------------------------------------------------------------------
 # One log
 # --------------------------------------------------------------------------------------
@@ -176,8 +182,9 @@ def run_log(path: Path, args) -> dict:
                     t0 = time.perf_counter()
                     dm = fit_hmm(name, evv, n_fit, grid, emission, means, args, max_iter=args.val_max_iter, priors=priors)
                     dt = time.perf_counter() - t0
+                    by_predictor = hmm_predictions_all(dm, evv, 1)
                     for predictor in PREDICTORS:
-                        p = hmm_predictions(dm, evv, predictor, 1)[1]
+                        p = by_predictor[predictor][1]
                         key = (emission, means, predictor)
                         s = score_steps(p, Lv, val_steps, thr, eps)
                         s["fit_seconds"] = dt

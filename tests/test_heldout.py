@@ -353,6 +353,16 @@ def test_hmm_horizon_predictions_bma_weights_lag_with_k(seed):
     plain = hmm_horizon_predictions(L, dm, "hmm", 2)
     torch.testing.assert_close(plain[1], one, rtol=0, atol=0)
     assert out[2].shape == (T, H, W) and bool(((out[2] >= 0) & (out[2] <= 1)).all())
+    # Both predictors from one filter: the same numbers as one call each.
+    from torchmap.evaluation.predictors import hmm_predictor_set
+
+    both = hmm_predictor_set(L, dm, ("bma", "hmm"), 2)
+    assert list(both) == ["bma", "hmm"]
+    for k in (1, 2):
+        torch.testing.assert_close(both["bma"][k], out[k], rtol=0, atol=0)
+        torch.testing.assert_close(both["hmm"][k], plain[k], rtol=0, atol=0)
+    with pytest.raises(ValueError, match="predictor"):
+        hmm_predictor_set(L, dm, ("hmm", "bogus"), 2)
 
 
 def test_emission_log_odds_of_learned_hit_rates_by_hand():

@@ -26,6 +26,7 @@ __all__ = [
     "predict_bma",
     "emission_log_odds",
     "hmm_horizon_predictions",
+    "hmm_predictor_set",
 ]
 
 
@@ -167,17 +168,34 @@ def hmm_horizon_predictions(L_filter: torch.Tensor, dm, predictor: str, horizons
     Returns:
         {k: (T, H, W)}
     """
-    if predictor not in PREDICTORS:
-        raise ValueError(f"predictor must be one of {PREDICTORS}, got {predictor!r}")
+    return hmm_predictor_set(L_filter, dm, (predictor,), horizons)[predictor]
+
+
+def hmm_predictor_set(L_filter: torch.Tensor, dm, predictors, horizons: int) -> dict[str, dict[int, torch.Tensor]]:
+    """:func:`hmm_horizon_predictions` of several predictors from one forward filter.
+
+    Args:
+        L_filter, dm, horizons: as :func:`hmm_horizon_predictions`
+        predictors: names from ``PREDICTORS``
+    Returns:
+        {predictor: {k: (T, H, W)}}
+    """
+    predictors = tuple(predictors)
+    for predictor in predictors:
+        if predictor not in PREDICTORS:
+            raise ValueError(f"predictor must be one of {PREDICTORS}, got {predictor!r}")
     one = predict_hmm(L_filter, dm.logit_a11, dm.logit_a22, dm.rho)
     by_k = hmm_forecasts(one, dm.a11.to(torch.float64), dm.a22.to(torch.float64), horizons)
-    if predictor == "hmm":
-        return by_k
-    p_st = predict_static(L_filter)
-    st_k = persistence_forecasts(p_st, horizons)
-    e_model = _log_one_step_evidence(one, L_filter)
-    e_static = _log_one_step_evidence(p_st, L_filter)
-    log_ratio = torch.cumsum(e_model - e_static, dim=0) - (e_model - e_static)  # steps < t
-    w1 = torch.sigmoid(log_ratio)
-    w_k = persistence_forecasts(w1, horizons)  # the weight known at t - k + 1
-    return {k: w_k[k] * by_k[k] + (1.0 - w_k[k]) * st_k[k] for k in by_k}
+    out = {}
+    if "hmm" in predictors:
+        out["hmm"] = by_k
+    if "bma" in predictors:
+        p_st = predict_static(L_filter)
+        st_k = persistence_forecasts(p_st, horizons)
+        e_model = _log_one_step_evidence(one, L_filter)
+        e_static = _log_one_step_evidence(p_st, L_filter)
+        log_ratio = torch.cumsum(e_model - e_static, dim=0) - (e_model - e_static)  # steps < t
+        w1 = torch.sigmoid(log_ratio)
+        w_k = persistence_forecasts(w1, horizons)  # the weight known at t - k + 1
+        out["bma"] = {k: w_k[k] * by_k[k] + (1.0 - w_k[k]) * st_k[k] for k in by_k}
+    return {predictor: out[predictor] for predictor in predictors}
