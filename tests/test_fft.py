@@ -197,25 +197,29 @@ def test_whiten_and_quad_against_dense():
     torch.testing.assert_close((w * w).sum(-1), dense.quad(logit), rtol=1e-8, atol=0.0)
 
 
-def test_whiten_of_a_constant_field_reuses_one_solve():
-    """Constant rows (a cold start away from the mean) scale one cached CG solve of the ones
-    field; the result equals the direct solve and the dense prior's minimum-norm whitening."""
+def test_whiten_of_a_constant_field_is_solved_once():
+    """Constant rows (a fit's cold start away from the mean): the first call solves, a repeat
+    returns the same numbers from the cache; the solution is the dense prior's minimum-norm
+    whitening, and an all-zero field is w = 0 without a solve."""
     grid = Grid((0.0, 0.0), 1.0, (6, 9))
     kernel = OUKernel(3.0, 16.0)
     fft = FFTGRFPrior(grid, kernel, 0.4)
     dense = DenseGRFPrior(grid.centers(), kernel, 0.4, jitter=0.0)
-    c = torch.tensor([[-2.2], [0.0], [4.6]], dtype=DT)
-    logit = 0.4 + c.expand(3, grid.n_cells)
+    c = torch.tensor([[-2.2], [4.6]], dtype=DT)
+    logit = 0.4 + c.expand(2, grid.n_cells)
     w = fft.whiten(logit)
-    direct = fft._whiten_solve(logit - 0.4, 1e-10, None)
-    torch.testing.assert_close(w, direct, rtol=1e-9, atol=1e-12)
-    assert bool((w[1] == 0).all())
+    torch.testing.assert_close(w, fft._whiten_solve(logit - 0.4, 1e-10, None), rtol=0.0, atol=0.0)
     torch.testing.assert_close(fft.to_logit(w), logit, rtol=0.0, atol=1e-8)
     torch.testing.assert_close((w * w).sum(-1), dense.quad(logit), rtol=1e-8, atol=1e-12)
-    assert list(fft._whiten_ones_cache) == [(1e-10, None)]
-    torch.testing.assert_close(fft.whiten(0.4 + torch.full((grid.n_cells,), 1.5, dtype=DT)), 1.5 * direct[2] / 4.6,
-                               rtol=1e-9, atol=1e-11)
-    assert len(fft._whiten_ones_cache) == 1  # the same solve, not a second one
+    again = fft.whiten(logit.clone())
+    torch.testing.assert_close(again, w, rtol=0.0, atol=0.0)
+    again += 1.0  # the caller's copy: the cached solution stays as it was
+    torch.testing.assert_close(fft.whiten(logit), w, rtol=0.0, atol=0.0)
+    assert len(fft._whiten_cache) == 1
+    fft.whiten(logit[:1])  # other constants (or shape): a solve of their own
+    assert len(fft._whiten_cache) == 2
+    zero = fft.whiten(torch.full((2, grid.n_cells), 0.4, dtype=DT))
+    assert zero.shape == (2, fft.n) and bool((zero == 0).all()) and len(fft._whiten_cache) == 2
 
 
 def test_cov_matvec_and_conjugate_gradient():

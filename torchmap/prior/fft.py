@@ -321,27 +321,23 @@ class FFTGRFPrior:
         """
         r = torch.as_tensor(logit, dtype=self.dtype, device=self.device) - self.mean
         if r.shape[-1:] == (self.grid.n_cells,) and bool((r == r[..., :1]).all()):
-            # A constant field per row (a cold start away from the prior mean): whitening is
-            # linear and CG equivariant to scaling, so w = c * whiten(1), one solve per prior.
-            c = r[..., :1]
+            # Constant rows: the cold start of every fit whose prior mean is not its initial
+            # value, the same field for every fit with that mean. Solved once per prior and
+            # kept, keyed by the constants themselves, so a repeat returns the same numbers.
+            c = r[..., 0]
             if not bool(c.any()):
                 return r.new_zeros(*r.shape[:-1], self.n)
-            return c * self._whiten_ones(tol, max_iter)
+            cache = self.__dict__.setdefault("_whiten_cache", {})
+            key = (tuple(r.shape), tuple(c.reshape(-1).tolist()), float(tol), max_iter)
+            if key not in cache:
+                cache[key] = self._whiten_solve(r, tol, max_iter)
+            return cache[key].clone()
         return self._whiten_solve(r, tol, max_iter)
 
     def _whiten_solve(self, r: torch.Tensor, tol: float, max_iter: int | None) -> torch.Tensor:
         """(..., H*W) centred logits -> (..., M) minimum-norm whitened parameters, by CG."""
         u = conjugate_gradient(self.cov_matvec, r, tol=tol, max_iter=max_iter).solution
         return self._apply_spectrum(self._embed(u), self._sqrt_lam).reshape(*u.shape[:-1], self.n)
-
-    def _whiten_ones(self, tol: float, max_iter: int | None) -> torch.Tensor:
-        """(M,) whitened parameters of the all-ones field, cached per (tol, max_iter)."""
-        cache = self.__dict__.setdefault("_whiten_ones_cache", {})
-        key = (float(tol), max_iter)
-        if key not in cache:
-            ones = torch.ones(self.grid.n_cells, dtype=self.dtype, device=self.device)
-            cache[key] = self._whiten_solve(ones, tol, max_iter)
-        return cache[key]
 
     def quad(self, logit: torch.Tensor, *, tol: float = 1e-10, max_iter: int | None = None) -> torch.Tensor:
         """U = (l - mu)^T K^-1 (l - mu) over all cells (eq 43), by CG.  (..., H*W) -> (...)."""
