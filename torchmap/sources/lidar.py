@@ -26,9 +26,9 @@ from torchmap.model.evidence import Evidence
 from torchmap.readers.range_max import RANGE_MAX_ATOL, RANGE_MAX_RTOL, detect_range_max, range_max_tolerance
 from torchmap.readers.steps import min_steps_for, step_indices
 from torchmap.sensing.scan_evidence import build_window_grids, grid_for_scans, lidar_beam_model
-from torchmap.sources.base import InputError, RunContext, SourceRun, progress
+from torchmap.sources.base import InputError, RunContext, SourceRun, input_warning, progress
 
-__all__ = ["scans_run", "window_evidence", "laser_range", "apply_laser_range", "input_summary"]
+__all__ = ["scans_run", "window_evidence", "laser_range", "apply_laser_range", "input_summary", "reader_warnings"]
 
 
 def laser_range(cfg: Config, scans) -> dict:
@@ -192,6 +192,24 @@ _DROPPED = {
 }
 
 
+def reader_warnings(path: str, reader_counts: dict) -> list[str]:
+    """The warning line (:func:`torchmap.sources.base.input_warning`, printed on stderr) of a
+    lidar input the reader could not read whole: a gzip file cut short, scans it skipped (the
+    kinds of ``_DROPPED``), a bag's messages that do not deserialize and its unusable tf
+    transforms or pose messages; [] when none."""
+    problems = []
+    if reader_counts.get("truncated_gzip"):
+        problems.append("gzip stream cut short (a truncated file): read up to the cut")
+    if reader_counts.get("unreadable"):
+        problems.append(f"{reader_counts['unreadable']} messages unreadable (damaged bytes) skipped")
+    if reader_counts.get("bad_transforms"):
+        problems.append(f"{reader_counts['bad_transforms']} tf transforms or pose messages with a zero or non-finite "
+                        "quaternion or position skipped")
+    what = "FLASER lines" if "flaser" in reader_counts else "scan messages"
+    skipped = {k: reader_counts.get(k, 0) for k in _DROPPED}
+    return input_warning(path, problems, skipped, what, labels=_DROPPED)
+
+
 def input_summary(cfg: Config, scans_read: int | None, reader_counts: dict, range_info: dict,
                   range_counts: dict, stats: dict, n_beams_raw: int) -> dict:
     """report.json "lidar_input": scans read / used / left out by rule, beams, readings, range_max, steps.
@@ -300,7 +318,8 @@ def scans_run(ctx: RunContext, read: Callable[[], tuple]) -> SourceRun:
         the SourceRun: per-window evidence, the reader's counts as report.json "carmen_counts",
         :func:`input_summary` as "lidar_input", reading counts / scans per window / beams per
         scan in "extra", map.npz "observations" (beams that touched each cell), "hit_counts" and
-        "pass_counts" (summed over the steps), held-out scoring on, no pathwise map variance.
+        "pass_counts" (summed over the steps), held-out scoring on, no pathwise map variance,
+        and :func:`reader_warnings` (printed on stderr) when the input was read only in part.
     Raises:
         InputError: unreadable input, no usable scan, unusable steps.
     """
@@ -311,6 +330,7 @@ def scans_run(ctx: RunContext, read: Callable[[], tuple]) -> SourceRun:
         raise InputError(str(err)) from None
     if scans.n_scans == 0:
         raise InputError(f"no usable scan in {cfg.input.path!r} (reader counts: {reader_counts})")
+    warnings = reader_warnings(cfg.input.path, reader_counts)
     grid = grid_for_scans(scans, resolution=cfg.grid.resolution, margin=cfg.grid.margin)
     range_info = laser_range(cfg, scans)
     if range_info["message"]:
@@ -331,4 +351,5 @@ def scans_run(ctx: RunContext, read: Callable[[], tuple]) -> SourceRun:
                 "pass_counts": stats["passes"].numpy()},
         heldout=True,
         map_variance=False,
+        warnings=warnings,
     )
