@@ -52,7 +52,7 @@ from torchmap.model.forecast import chain_forecast, persistence_forecasts
 from torchmap.evaluation.heldout import ALL_MODELS
 from torchmap.evaluation.scores import METRICS, score_predictions
 from torchmap.evaluation.bootstrap import block_groups, bootstrap_scores, bootstrap_winner
-from torchmap.evaluation.predictors import emission_log_odds, hmm_horizon_predictions, predict_static
+from torchmap.evaluation.predictors import emission_log_odds, hmm_horizon_predictions, hmm_predictor_set, predict_static
 
 DATA = Path(__file__).resolve().parents[1] / "data" / "carmen"  # the shipped log(s)
 LOGS = ("aces", "fhw", "acapulco", "edmonton", "freiburg-101", "csail", "belgioioso", "orebro")
@@ -107,7 +107,10 @@ def baseline_predictions(name: str, choice, L: torch.Tensor, states: torch.Tenso
     raise ValueError(name)
 
 
-def fit_hmm(name: str, ev: Evidence, n_fit: int, grid, emission: str, means, args, max_iter: int | None = None):
+def fit_hmm(name: str, ev: Evidence, n_fit: int, grid, emission: str, means, args, max_iter: int | None = None,
+            priors: dict | None = None):
+    """One HMM fit on steps < n_fit. ``priors`` caches the GRF prior per kind across the fits of
+    one log (same grid and kernel): the FFT prior then whitens its constant start only once."""
     from torchmap.inference.fit import fit_map
     from torchmap.evaluation.heldout import _default_grf_prior
 
@@ -117,13 +120,22 @@ def fit_hmm(name: str, ev: Evidence, n_fit: int, grid, emission: str, means, arg
         kw.update(solver="independent")
     else:
         kw.update(solver="map", mean_a11=means[0], mean_a22=means[1], max_iter=max_iter or args.max_iter, tol=args.tol)
-        kw["prior"] = _default_grf_prior(sub.log_odds, grid, kw)
+        prior = _default_grf_prior(sub.log_odds, grid, kw)
+        if priors is not None and not isinstance(prior, str):
+            prior = priors.setdefault(type(prior).__name__, prior)
+        kw["prior"] = prior
     return fit_map(sub if emission != "paper" else sub.log_odds, grid, **kw)
 
 
 def hmm_predictions(dm, ev: Evidence, predictor: str, K: int) -> dict[int, torch.Tensor]:
     L_f = emission_log_odds(ev, dm.meta.get("emission"))
     return hmm_horizon_predictions(L_f, dm, predictor, K)
+
+
+def hmm_predictions_all(dm, ev: Evidence, K: int) -> dict[str, dict[int, torch.Tensor]]:
+    """Every predictor's k-step predictions from one forward filter of the map."""
+    L_f = emission_log_odds(ev, dm.meta.get("emission"))
+    return hmm_predictor_set(L_f, dm, PREDICTORS, K)
 
 
 # --------------------------------------------------------------------------------------
@@ -157,6 +169,7 @@ def run_log(path: Path, args) -> dict:
 
     # --- validation: choices on steps < n_train only --------------------------------------
     Lv = L[:n_train]
+    priors = {}  # the GRF prior object, shared by every fit of this log
     evv = ev.steps(slice(0, n_train))
     validation = {}
     choice = {"static": None, "octomap": None}
@@ -175,10 +188,11 @@ def run_log(path: Path, args) -> dict:
             for emission in EMISSIONS:
                 for means in (MEANS if name == "grf" else (None,)):
                     t0 = time.perf_counter()
-                    dm = fit_hmm(name, evv, n_fit, grid, emission, means, args, max_iter=args.val_max_iter)
+                    dm = fit_hmm(name, evv, n_fit, grid, emission, means, args, max_iter=args.val_max_iter, priors=priors)
                     dt = time.perf_counter() - t0
+                    by_predictor = hmm_predictions_all(dm, evv, 1)
                     for predictor in PREDICTORS:
-                        p = hmm_predictions(dm, evv, predictor, 1)[1]
+                        p = by_predictor[predictor][1]
                         key = (emission, means, predictor)
                         s = score_steps(p, Lv, val_steps, thr, eps)
                         s["fit_seconds"] = dt
@@ -200,7 +214,7 @@ def run_log(path: Path, args) -> dict:
         t0 = time.perf_counter()
         if name in ("independent", "grf"):
             emission, means, predictor = choice[name]
-            dm = fit_hmm(name, ev, n_train, grid, emission, means, args)
+            dm = fit_hmm(name, ev, n_train, grid, emission, means, args, priors=priors)
             preds[name] = hmm_predictions(dm, ev, predictor, K)
             maps[name] = dm
         else:

@@ -197,6 +197,31 @@ def test_whiten_and_quad_against_dense():
     torch.testing.assert_close((w * w).sum(-1), dense.quad(logit), rtol=1e-8, atol=0.0)
 
 
+def test_whiten_of_a_constant_field_is_solved_once():
+    """Constant rows (a fit's cold start away from the mean): the first call solves, a repeat
+    returns the same numbers from the cache; the solution is the dense prior's minimum-norm
+    whitening, and an all-zero field is w = 0 without a solve."""
+    grid = Grid((0.0, 0.0), 1.0, (6, 9))
+    kernel = OUKernel(3.0, 16.0)
+    fft = FFTGRFPrior(grid, kernel, 0.4)
+    dense = DenseGRFPrior(grid.centers(), kernel, 0.4, jitter=0.0)
+    c = torch.tensor([[-2.2], [4.6]], dtype=DT)
+    logit = 0.4 + c.expand(2, grid.n_cells)
+    w = fft.whiten(logit)
+    torch.testing.assert_close(w, fft._whiten_solve(logit - 0.4, 1e-10, None), rtol=0.0, atol=0.0)
+    torch.testing.assert_close(fft.to_logit(w), logit, rtol=0.0, atol=1e-8)
+    torch.testing.assert_close((w * w).sum(-1), dense.quad(logit), rtol=1e-8, atol=1e-12)
+    again = fft.whiten(logit.clone())
+    torch.testing.assert_close(again, w, rtol=0.0, atol=0.0)
+    again += 1.0  # the caller's copy: the cached solution stays as it was
+    torch.testing.assert_close(fft.whiten(logit), w, rtol=0.0, atol=0.0)
+    assert len(fft._whiten_cache) == 1
+    fft.whiten(logit[:1])  # other constants (or shape): a solve of their own
+    assert len(fft._whiten_cache) == 2
+    zero = fft.whiten(torch.full((2, grid.n_cells), 0.4, dtype=DT))
+    assert zero.shape == (2, fft.n) and bool((zero == 0).all()) and len(fft._whiten_cache) == 2
+
+
 def test_cov_matvec_and_conjugate_gradient():
     gen = torch.Generator().manual_seed(2)
     grid = Grid((0.0, 0.0), 1.0, (5, 8))
