@@ -26,9 +26,11 @@ Usage::
 Exit status: 1 if any mutation survived, 2 if none survived but some are invalid, errored or
 have a failing baseline, 0 when every selected mutation was killed.
 
-Last full run (77 mutations, 2-core development machine, another job beside it): "77 killed,
-0 survived, 0 invalid, 0 error, 0 baseline-fails of 77 in 828 s". Too long for every CI run at
-present; run it by hand after changing a listed module or its tests.
+Last runs (2-core development machine, other jobs beside it): all 77 mutations of commit 26045df,
+"70 killed, 0 survived, 7 invalid, 0 error, 0 baseline-fails of 77 in 759 s" (the 7 targeted code
+that had been rewritten); those 7, retargeted, one new float32 one and the eight ``fft-*`` at
+commit ffaa344: "16 killed, 0 survived, 0 invalid, 0 error, 0 baseline-fails of 16 in 214 s". Too
+long for every CI run at present; run it by hand after changing a listed module or its tests.
 """
 
 from __future__ import annotations
