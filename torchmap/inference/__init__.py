@@ -5,7 +5,8 @@ settings; gives a ``DynamicMap``. :func:`fit_map` composes an emission, a prior 
 (``MapSolver``, ``EMSolver``, ``PaperSolver``, ``IndependentSolver``; by name in ``SOLVERS``),
 with the convergence monitor;
 ``tiles`` fits a large map tile by tile (here or on Dask); ``forward_sweeps`` alternates the
-forward beam model's mean-field messages with the fit.
+forward beam model's mean-field messages with the fit; ``online`` (``OnlineMapper``) filters the
+chains step by step as the evidence comes in, with warm refits.
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ _EXPORTS = {
     "fit_tiled": "torchmap.inference.tiles",
     "plan_tiles": "torchmap.inference.tiles",
     "ForwardSweeps": "torchmap.inference.forward_sweeps",
+    "OnlineMapper": "torchmap.inference.online",
 }
 
 __all__ = sorted(_EXPORTS)
