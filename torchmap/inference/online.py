@@ -330,7 +330,8 @@ class OnlineMapper:
         cap = self.refit_iter if max_iter is None else int(max_iter)
         if cap < 0:
             raise ValueError(f"max_iter must be >= 0 or None, got {max_iter!r}")
-        kw = {k: v for k, v in self.fit_options.items() if k not in ("lengthscale", "variance", "mean_a11", "mean_a22", "emission_options")}  # in the specs already
+        in_specs = ("lengthscale", "variance", "mean_a11", "mean_a22", "emission_options")  # applied at __init__
+        kw = {k: v for k, v in self.fit_options.items() if k not in in_specs}
         warm_map = self._map if (warm and self._solver.resumable) else None
         self._map = fit_map(self.evidence(), self.grid, emission=self._resolved_emission(), prior=self._prior,
                             solver=self._solver, dtype=self.dtype, warm_start=warm_map, max_iter=cap or None, **kw)
