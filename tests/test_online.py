@@ -14,6 +14,7 @@ from torchmap.inference.online import OnlineMapper
 from torchmap.inference.solvers import MapSolver
 from torchmap.model import hmm
 from torchmap.model.dynmap import DynamicMap
+from torchmap.model.emission import LearnedRates
 from torchmap.model.evidence import Evidence
 from torchmap.model.forecast import chain_forecast
 from torchmap.model.grid import Grid
@@ -103,6 +104,36 @@ def test_after_a_refit_the_filtered_state_is_the_batch_filter_of_the_new_paramet
     assert mapper.map.meta["iterations"] <= 5 and mapper.map.meta["T"] == 24
     want = _batch_filter(mapper.map, hmm.log_emission_from_log_odds(p.log_odds.permute(1, 2, 0)))[-1]
     torch.testing.assert_close(mapper.log_filtered()[0], want, rtol=0.0, atol=1e-12)
+
+
+def test_after_a_refit_learned_rates_per_class_filter_as_the_batch_filter():
+    grid = Grid((0.0, 0.0), 1.0, (8, 8))
+    T = 12
+    hits, passes = _counts(T, 8, 8, seed=16)
+    ev = Evidence(grid, 2.0 * hits - 0.5 * passes, hits, passes)
+    classes = (torch.arange(64) % 2).reshape(8, 8)  # two emission classes, a checkerboard of columns
+    mapper = OnlineMapper(grid, emission=LearnedRates(classes=classes), refit_every=6, refit_iter=5)
+    mapper.extend(ev)
+    state = mapper.map.meta["emission"]
+    assert state["n_classes"] == 2 and state["q_occ"][0] != state["q_occ"][1]
+    q = torch.tensor([state["q_occ"], state["q_free"]], dtype=torch.float64).T[classes]  # (H, W, 2)
+    log_e = (hits[..., None] * torch.log(q) + passes[..., None] * torch.log1p(-q)).permute(1, 2, 0, 3)
+    want = _batch_filter(mapper.map, log_e)[-1]
+    torch.testing.assert_close(mapper.log_filtered()[0], want, rtol=0.0, atol=1e-12)
+
+
+def test_a_ring_of_fixed_capacity_refits_and_filters_the_last_steps():
+    p = make_reference_problem(H=9, W=9, T=20, seed=17)
+    mapper = OnlineMapper(p.grid, emission="paper", refit_every=4, refit_iter=5, capacity=8, fit_options=p.fit_kwargs())
+    for t in range(20):
+        mapper.update(p.log_odds[t])
+    assert (mapper.T, mapper.stored, mapper.refits, mapper.map.meta["T"]) == (20, 8, 5, 8)
+    torch.testing.assert_close(mapper.evidence().log_odds, p.log_odds[12:], rtol=0.0, atol=0.0)
+    # the state after the refit: the batch filter of the 8 stored steps from the fitted rho
+    want = _batch_filter(mapper.map, hmm.log_emission_from_log_odds(p.log_odds[12:].permute(1, 2, 0)))[-1]
+    torch.testing.assert_close(mapper.log_filtered()[0], want, rtol=0.0, atol=1e-12)
+    again = OnlineMapper.restore(mapper.state())
+    assert (again.T, again.stored, again.capacity) == (20, 8, 8)
 
 
 # --- (b) warm refits, then a full one: the batch fit ---------------------------------------------
@@ -224,12 +255,12 @@ def test_bad_input_names_the_argument():
     m.update(p.log_odds[0])
     with pytest.raises(ValueError, match="hits/passes"):
         m.update(p.log_odds[1], hits=torch.ones(5, 6), passes=torch.ones(5, 6))
-    with pytest.raises(ValueError, match="refit needs at least two steps"):
+    with pytest.raises(ValueError, match="refit needs at least two stored steps"):
         m.refit()
     with pytest.raises(ValueError, match="needs hits and passes"):
         OnlineMapper(p.grid, emission="learned").update(p.log_odds[0])
     for kw, name in (({"refit_every": 0}, "refit_every"), ({"refit_iter": 0}, "refit_iter"),
-                     ({"fit_options": {"max_iter": 3}}, "fit_options"), ({"solver": "nope"}, "solver"),
+                     ({"capacity": 1}, "capacity"), ({"fit_options": {"max_iter": 3}}, "fit_options"), ({"solver": "nope"}, "solver"),
                      ({"warm_start": "map"}, "warm_start")):
         with pytest.raises(ValueError, match=name):
             OnlineMapper(p.grid, **kw)

@@ -15,12 +15,14 @@ step is the one :func:`~torchmap.inference.fit.fit_map` fits with: the paper's n
 fitted hit rates q of each cell's class for ``LearnedRates``.
 
 Every ``refit_every`` steps (from the second step on, ``fit_map`` needing T >= 2) the parameters
-are refitted on all the evidence so far (kept in memory, (T, H, W) per layer), warm-started from
-the previous fit (``fit_map(..., warm_start=previous map, max_iter=refit_iter)``), and the stored
-steps are filtered again with the new parameters, so that the filtered state is the forward
-filter of the whole record under the parameters :attr:`OnlineMapper.map` holds. A refit
-therefore costs the warm fit plus O(cells x steps) for the re-filter; between refits a step is
-O(cells).
+are refitted on the stored evidence (kept in memory, (T, H, W) per layer: every step, or the
+last ``capacity`` steps), warm-started from the previous fit (``fit_map(..., warm_start=previous
+map, max_iter=refit_iter)``), and the stored steps are filtered again with the new parameters,
+so that the filtered state is the forward filter of the stored record under the parameters
+:attr:`OnlineMapper.map` holds (with a capacity: from the fitted rho of the oldest stored step).
+A refit therefore costs the warm fit plus O(cells x stored steps) for the re-filter; between
+refits a step is O(cells), and the filter carries on from its state (it forgets a dropped step
+only at the next refit).
 
 Until the first refit (fewer than two steps, or ``refit_every=None`` without ``warm_start``) the
 chains use the prior's mean parameters (a11 = ``mean_a11``, a22 = ``mean_a22`` of the prior
@@ -66,6 +68,8 @@ class OnlineMapper:
         refit_every: refit after every this many new steps (an integer >= 1), or None: never
             by itself (:meth:`refit` does it on request)
         refit_iter: the iteration cap of a scheduled warm refit (>= 1)
+        capacity: keep only the last this many steps (an integer >= 2; a ring: memory and refit
+            time stay bounded on a long run), or None: keep every step
         warm_start: a DynamicMap on this grid whose parameters the chains use until the first
             refit, and which that refit starts from (None: the prior's mean parameters)
         fit_options: further fit_map keywords applied to every refit: ``lengthscale``,
@@ -77,7 +81,7 @@ class OnlineMapper:
     """
 
     def __init__(self, grid: Grid, *, emission="auto", prior="dense", solver="map", refit_every: int | None = 1,
-                 refit_iter: int = 10, warm_start: DynamicMap | None = None, fit_options: dict | None = None,
+                 refit_iter: int = 10, capacity: int | None = None, warm_start: DynamicMap | None = None, fit_options: dict | None = None,
                  dtype: torch.dtype = torch.float64) -> None:
         if not isinstance(grid, Grid):
             raise ValueError(f"grid must be a torchmap.model.grid.Grid, got {type(grid).__name__}")
@@ -86,6 +90,8 @@ class OnlineMapper:
             raise ValueError(f"refit_every must be an integer >= 1 or None, got {refit_every!r}")
         if isinstance(refit_iter, bool) or int(refit_iter) != refit_iter or refit_iter < 1:
             raise ValueError(f"refit_iter must be an integer >= 1, got {refit_iter!r}")
+        if capacity is not None and (isinstance(capacity, bool) or int(capacity) != capacity or capacity < 2):
+            raise ValueError(f"capacity must be an integer >= 2 or None, got {capacity!r}")
         if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
             raise ValueError(f"dtype must be a floating torch.dtype, got {dtype!r}")
         fit_options = dict(fit_options or {})
@@ -106,6 +112,7 @@ class OnlineMapper:
         self.grid = grid
         self.refit_every = None if refit_every is None else int(refit_every)
         self.refit_iter = int(refit_iter)
+        self.capacity = None if capacity is None else int(capacity)
         self.fit_options = fit_options
         self.dtype = dtype
         self._map: DynamicMap | None = warm_start
@@ -114,6 +121,7 @@ class OnlineMapper:
         self._passes: list[torch.Tensor] | None = None
         self._meta: dict = {}
         self._since_refit = 0
+        self._fed = 0
         self._refits = 0
         self._log_f: torch.Tensor | None = None  # (2, H, W) normalised log filtered state, None before any step
 
@@ -133,6 +141,11 @@ class OnlineMapper:
     @property
     def T(self) -> int:  # noqa: N802 - the number of steps, as Evidence.T
         """Number of steps fed so far."""
+        return self._fed
+
+    @property
+    def stored(self) -> int:
+        """Number of steps held (the refits' evidence): T, or at most ``capacity``."""
         return len(self._log_odds)
 
     @property
@@ -170,16 +183,16 @@ class OnlineMapper:
         H, W = self.grid.shape
         spec = self._resolved_emission()
         state = (self._map.meta.get("emission") or {}) if self._map is not None else {}
-        if "q_occ" in state:
-            q = torch.tensor([state["q_occ"], state["q_free"]], dtype=self.dtype).T  # (K, 2)
-        else:
-            init = spec.init if isinstance(spec, LearnedRates) else (0.5, 0.01)
-            q = torch.tensor([list(init)], dtype=self.dtype)
         classes = getattr(spec, "classes", None)
         if classes is None:
             cls = torch.zeros(H * W, dtype=torch.int64)
         else:
             cls = torch.as_tensor(classes).to(torch.int64).reshape(-1)
+        if "q_occ" in state:
+            q = torch.tensor([state["q_occ"], state["q_free"]], dtype=self.dtype).T  # (K, 2)
+        else:  # before the first fit: the spec's starting rates in every class
+            init = spec.init if isinstance(spec, LearnedRates) else (0.5, 0.01)
+            q = torch.tensor([list(init)], dtype=self.dtype).expand(int(cls.max()) + 1, 2)
         qc = q[cls].T.reshape(2, H, W)
         return torch.log(qc), torch.log1p(-qc)
 
@@ -293,8 +306,13 @@ class OnlineMapper:
             self._hits.append(h)
             self._passes.append(m)
         self._log_f = self._filter_step(self._log_f, self._log_emission(-1)[0], self._log_transition())
+        self._fed += 1
+        if self.capacity is not None and self.stored > self.capacity:  # the ring: drop the oldest step
+            for xs in (self._log_odds, self._hits, self._passes):
+                if xs is not None:
+                    del xs[0]
         self._since_refit += 1
-        if self.refit_every is not None and self.T >= 2 and self._since_refit >= self.refit_every:
+        if self.refit_every is not None and self.stored >= 2 and self._since_refit >= self.refit_every:
             self.refit()
             return True
         return False
@@ -307,14 +325,19 @@ class OnlineMapper:
             self.update(evidence.steps(slice(t, t + 1)))
 
     def evidence(self) -> Evidence:
-        """All steps so far as one Evidence (T, H, W)."""
+        """The stored steps as one Evidence (stored, H, W): all so far, or the last ``capacity``."""
         if not self.T:
             raise ValueError("no step has been fed yet")
         st = lambda xs: None if xs is None else torch.stack(xs)  # noqa: E731
         return Evidence(self.grid, st(self._log_odds), st(self._hits), st(self._passes), dict(self._meta))
 
     def refit(self, max_iter: int | None = None, *, warm: bool = True) -> DynamicMap:
-        """Refit the parameters on all steps so far, then filter the stored steps again with them.
+        """Refit the parameters on the stored steps, then filter them again with the new parameters.
+
+        A solver with an ``emission_every`` option (the map solver: LBFGS iterations between
+        updates of a learned emission) that is not below the cap updates the emission every
+        ``max(1, cap // 2)`` iterations in this refit, so that the hit rates are learned online
+        too (fit_options' ``options`` still override it).
 
         Args:
             max_iter: the solver's iteration cap (None: ``refit_iter``; 0: the solver's own,
@@ -325,16 +348,22 @@ class OnlineMapper:
         Raises:
             ValueError: fewer than two steps (fit_map needs T >= 2), or fit_map's own errors.
         """
-        if self.T < 2:
-            raise ValueError(f"refit needs at least two steps, got {self.T}")
+        if self.stored < 2:
+            raise ValueError(f"refit needs at least two stored steps, got {self.stored}")
         cap = self.refit_iter if max_iter is None else int(max_iter)
         if cap < 0:
             raise ValueError(f"max_iter must be >= 0 or None, got {max_iter!r}")
         in_specs = ("lengthscale", "variance", "mean_a11", "mean_a22", "emission_options")  # applied at __init__
         kw = {k: v for k, v in self.fit_options.items() if k not in in_specs}
         warm_map = self._map if (warm and self._solver.resumable) else None
+        solver = self._solver
+        every = solver.options().get("emission_every")
+        if cap and every is not None and every >= cap:
+            # A solver that updates a learned emission every `every` iterations would never do so
+            # within a shorter refit, and the rates would stay where the first refit started them.
+            solver = solver.replace(options={"emission_every": max(1, cap // 2)})
         self._map = fit_map(self.evidence(), self.grid, emission=self._resolved_emission(), prior=self._prior,
-                            solver=self._solver, dtype=self.dtype, warm_start=warm_map, max_iter=cap or None, **kw)
+                            solver=solver, dtype=self.dtype, warm_start=warm_map, max_iter=cap or None, **kw)
         self._refits += 1
         self._since_refit = 0
         self._refilter()
@@ -371,13 +400,13 @@ class OnlineMapper:
         return {
             "format": ONLINE_STATE_FORMAT,
             "grid": self.grid.to_dict(),
-            "settings": {"refit_every": self.refit_every, "refit_iter": self.refit_iter,
+            "settings": {"refit_every": self.refit_every, "refit_iter": self.refit_iter, "capacity": self.capacity,
                          "fit_options": copy.deepcopy(self.fit_options), "dtype": str(self.dtype).replace("torch.", "")},
             "components": {"emission": self._emission, "prior": self._prior, "solver": self._solver},
             "log_odds": st(self._log_odds), "hits": st(self._hits), "passes": st(self._passes),
             "meta": copy.deepcopy(self._meta),
             "map": copy.deepcopy(self._map),
-            "refits": self._refits, "since_refit": self._since_refit,
+            "refits": self._refits, "since_refit": self._since_refit, "fed": self._fed,
             "log_filtered": None if self._log_f is None else self._log_f.clone(),
         }
 
@@ -394,19 +423,19 @@ class OnlineMapper:
             s, c = state["settings"], state["components"]
             dtype = getattr(torch, s["dtype"])
             out = cls(Grid.from_dict(state["grid"]), emission=c["emission"], prior=c["prior"], solver=c["solver"],
-                      refit_every=s["refit_every"], refit_iter=s["refit_iter"], fit_options=s["fit_options"],
+                      refit_every=s["refit_every"], refit_iter=s["refit_iter"], capacity=s["capacity"], fit_options=s["fit_options"],
                       dtype=dtype)
             out._map = copy.deepcopy(state["map"])
             out._log_odds = [x.to(dtype) for x in state["log_odds"]]
             out._hits = None if state["hits"] is None else [x.to(dtype) for x in state["hits"]]
             out._passes = None if state["passes"] is None else [x.to(dtype) for x in state["passes"]]
             out._meta = dict(state["meta"])
-            out._refits, out._since_refit = int(state["refits"]), int(state["since_refit"])
+            out._refits, out._since_refit, out._fed = int(state["refits"]), int(state["since_refit"]), int(state["fed"])
             lf = state["log_filtered"]
             out._log_f = None if lf is None else lf.to(dtype).clone()
         except KeyError as err:
             raise ValueError(f"state lacks the key {err.args[0]!r}") from None
-        if (out._log_f is None) != (out.T == 0):
+        if (out._log_f is None) != (out.T == 0) or out.stored > out.T:
             raise ValueError("state: log_filtered must be given exactly when steps are")
         return out
 
