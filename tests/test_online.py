@@ -122,6 +122,28 @@ def test_after_a_refit_learned_rates_per_class_filter_as_the_batch_filter():
     torch.testing.assert_close(mapper.log_filtered()[0], want, rtol=0.0, atol=1e-12)
 
 
+def test_short_refits_learn_the_hit_rates():
+    # two-state chains with known a11 = 0.9, a22 = 0.95, read by Bernoulli hits at q = (0.8, 0.05)
+    g = torch.Generator().manual_seed(18)
+    H, W, T = 10, 10, 20
+    occ = torch.rand(H, W, generator=g) < 1.0 / 3.0
+    hits, passes = [], []
+    for _ in range(T):
+        stay = torch.where(occ, 0.9, 0.95)
+        occ = torch.where(torch.rand(H, W, generator=g) < stay, occ, ~occ)
+        n = torch.randint(1, 5, (H, W), generator=g).to(torch.float64)
+        h = (torch.rand(H, W, 4, generator=g) < torch.where(occ, 0.8, 0.05)[..., None]).to(torch.float64)
+        h = (h * (torch.arange(4) < n[..., None])).sum(-1)
+        hits.append(h)
+        passes.append(n - h)
+    hits, passes = torch.stack(hits), torch.stack(passes)
+    ev = Evidence(Grid((0.0, 0.0), 1.0, (H, W)), 2.0 * hits - 0.5 * passes, hits, passes)
+    mapper = OnlineMapper(ev.grid, emission="learned", refit_every=5, refit_iter=10)  # the map solver's emission_every is 10
+    mapper.extend(ev)
+    q = mapper.map.meta["emission"]
+    assert abs(q["q_occ"][0] - 0.8) < 0.1 and abs(q["q_free"][0] - 0.05) < 0.03
+
+
 def test_a_ring_of_fixed_capacity_refits_and_filters_the_last_steps():
     p = make_reference_problem(H=9, W=9, T=20, seed=17)
     mapper = OnlineMapper(p.grid, emission="paper", refit_every=4, refit_iter=5, capacity=8, fit_options=p.fit_kwargs())
@@ -260,7 +282,7 @@ def test_bad_input_names_the_argument():
     with pytest.raises(ValueError, match="needs hits and passes"):
         OnlineMapper(p.grid, emission="learned").update(p.log_odds[0])
     for kw, name in (({"refit_every": 0}, "refit_every"), ({"refit_iter": 0}, "refit_iter"),
-                     ({"capacity": 1}, "capacity"), ({"fit_options": {"max_iter": 3}}, "fit_options"), ({"solver": "nope"}, "solver"),
+                     ({"capacity": 1}, "capacity"), ({"refit_every": "2"}, "refit_every"), ({"fit_options": {"max_iter": 3}}, "fit_options"), ({"solver": "nope"}, "solver"),
                      ({"warm_start": "map"}, "warm_start")):
         with pytest.raises(ValueError, match=name):
             OnlineMapper(p.grid, **kw)

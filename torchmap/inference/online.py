@@ -36,6 +36,7 @@ solver's fake unknown observations) fits on its own version, the filter reads th
 from __future__ import annotations
 
 import copy
+import numbers
 
 import torch
 import torch.nn.functional as F
@@ -55,6 +56,16 @@ ONLINE_STATE_FORMAT = 1
 
 #: fit_map keywords that ``fit_options`` may set (the others are the mapper's own).
 _FIT_OPTIONS = ("lengthscale", "variance", "mean_a11", "mean_a22", "init_a", "tol", "options", "emission_options")
+
+
+def _count(name: str, value, least: int, *, none: bool = False) -> int | None:
+    """``value`` as an int >= ``least`` (None passes when ``none``), else a ValueError naming ``name``."""
+    if value is None and none:
+        return None
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < least:
+        also = " or None" if none else ""
+        raise ValueError(f"{name} must be an integer >= {least}{also}, got {value!r}")
+    return int(value)
 
 
 class OnlineMapper:
@@ -81,17 +92,13 @@ class OnlineMapper:
     """
 
     def __init__(self, grid: Grid, *, emission="auto", prior="dense", solver="map", refit_every: int | None = 1,
-                 refit_iter: int = 10, capacity: int | None = None, warm_start: DynamicMap | None = None, fit_options: dict | None = None,
-                 dtype: torch.dtype = torch.float64) -> None:
+                 refit_iter: int = 10, capacity: int | None = None, warm_start: DynamicMap | None = None,
+                 fit_options: dict | None = None, dtype: torch.dtype = torch.float64) -> None:
         if not isinstance(grid, Grid):
             raise ValueError(f"grid must be a torchmap.model.grid.Grid, got {type(grid).__name__}")
-        if refit_every is not None and (isinstance(refit_every, bool) or int(refit_every) != refit_every
-                                        or refit_every < 1):
-            raise ValueError(f"refit_every must be an integer >= 1 or None, got {refit_every!r}")
-        if isinstance(refit_iter, bool) or int(refit_iter) != refit_iter or refit_iter < 1:
-            raise ValueError(f"refit_iter must be an integer >= 1, got {refit_iter!r}")
-        if capacity is not None and (isinstance(capacity, bool) or int(capacity) != capacity or capacity < 2):
-            raise ValueError(f"capacity must be an integer >= 2 or None, got {capacity!r}")
+        refit_every = _count("refit_every", refit_every, 1, none=True)
+        refit_iter = _count("refit_iter", refit_iter, 1)
+        capacity = _count("capacity", capacity, 2, none=True)
         if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
             raise ValueError(f"dtype must be a floating torch.dtype, got {dtype!r}")
         fit_options = dict(fit_options or {})
@@ -110,9 +117,7 @@ class OnlineMapper:
             emission = emission_spec(emission)  # a spec: checked as fit_map checks it
         self._emission = emission
         self.grid = grid
-        self.refit_every = None if refit_every is None else int(refit_every)
-        self.refit_iter = int(refit_iter)
-        self.capacity = None if capacity is None else int(capacity)
+        self.refit_every, self.refit_iter, self.capacity = refit_every, refit_iter, capacity
         self.fit_options = fit_options
         self.dtype = dtype
         self._map: DynamicMap | None = warm_start
