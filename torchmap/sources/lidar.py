@@ -28,7 +28,7 @@ from torchmap.readers.steps import min_steps_for, step_indices
 from torchmap.sensing.scan_evidence import build_window_grids, grid_for_scans, lidar_beam_model
 from torchmap.sources.base import InputError, RunContext, SourceRun, input_warning, progress
 
-__all__ = ["scans_run", "window_evidence", "laser_range", "apply_laser_range", "input_summary", "reader_warnings"]
+__all__ = ["scans_run", "prepare_scans", "step_plan", "step_grids", "step_meta", "window_evidence", "laser_range", "apply_laser_range", "input_summary", "reader_warnings"]
 
 
 def laser_range(cfg: Config, scans) -> dict:
@@ -120,19 +120,21 @@ def apply_laser_range(scans, info: dict, beam_step: int = 1):
     return dataclasses.replace(scans, ranges=ranges), counts
 
 
-def window_evidence(cfg: Config, scans, grid, *, max_range: float | None = None):
-    """The windows' Evidence (T, H, W), one tqdm step per window, and the summed stats.
+def step_plan(cfg: Config, scans, *, max_range: float | None = None, prog: str = "torchmap.fit"):
+    """How the run cuts ``scans`` into steps, and the beam model each step's evidence uses.
+
+    Prints steps.step_indices's message and the ``input.window = "auto"`` choice on stderr,
+    prefixed with ``prog``.
 
     Args:
-        cfg: the run's config ([input] steps, [sensor] beam model, ``sensor.hit_rule``,
-            ``heldout.train_fraction`` for ``input.window = "auto"``)
+        cfg: the run's config ([input] steps, [sensor] beam model, ``heldout.train_fraction``
+            for ``input.window = "auto"``)
         scans: torchmap.readers.carmen.LaserScans
-        grid: the Grid around the scans
         max_range: the modelling range [m]; None = ``sensor.max_range``
+        prog: the command named in the printed lines
     Returns:
-        (Evidence, {"n_scans": scans per window, "n_beams": beams per scan, "readings": reading
-        counts by kind, "observations": (H, W) int64 beams that saw each cell, "hits", "passes":
-        (H, W) float64 summed over the steps, "step_info": steps.step_indices's info})
+        (windows: list of (n_k,) int64 scan indices, one per step in time order,
+        step_info: steps.step_indices's info, model: the LidarBeamModel)
     Raises:
         InputError: timestamps unusable for ``input.step = "time"``, or fewer than 2 steps.
     """
@@ -149,11 +151,56 @@ def window_evidence(cfg: Config, scans, grid, *, max_range: float | None = None)
     except ValueError as err:  # unusable timestamps for step = "time", or fewer than 2 steps
         raise InputError(str(err)) from None
     if step_info["message"]:
-        print(f"torchmap.fit: {step_info['message']}", file=sys.stderr)
+        print(f"{prog}: {step_info['message']}", file=sys.stderr)
     if step_info["auto"] is not None:
         a = step_info["auto"]
-        print(f"torchmap.fit: input.window = \"auto\": steps of {a['choice']}, {step_info['n_steps']} steps "
+        print(f"{prog}: input.window = \"auto\": steps of {a['choice']}, {step_info['n_steps']} steps "
               f"({a['reason']})", file=sys.stderr)
+    return windows, step_info, model
+
+
+def step_grids(cfg: Config, scans, window: torch.Tensor, grid, model):
+    """The evidence of one step: its scans' log-odds, hits and passes.
+
+    Args:
+        cfg: the run's config (``input.beam_step``, ``sensor.hit_rule``)
+        scans: torchmap.readers.carmen.LaserScans
+        window: (n,) int64 indices of the step's scans (:func:`step_plan`'s windows)
+        grid: the Grid around the scans
+        model: :func:`step_plan`'s beam model
+    Returns:
+        (L, hits, passes: (H, W) float64 [log-odds, counts, counts], stats: build_window_grids's
+        stats of this one window)
+    """
+    Lk, st = build_window_grids(scans, [window], grid, model, beam_step=cfg.input.beam_step,
+                                hit_rule=cfg.sensor.hit_rule)
+    return Lk[0], st["hits"][0], st["passes"][0], st
+
+
+def step_meta(cfg: Config, step_info: dict, model) -> dict:
+    """The Evidence meta of a lidar run's steps."""
+    return {"source": "carmen", "unit": cfg.input.unit, "step": step_info["description"],
+            "step_kind": step_info["kind"], "step_message": step_info["message"],
+            "hit_rule": cfg.sensor.hit_rule, "pose_points": "mean", "max_range": model.max_range}
+
+
+def window_evidence(cfg: Config, scans, grid, *, max_range: float | None = None):
+    """The windows' Evidence (T, H, W), one tqdm step per window, and the summed stats.
+
+    Args:
+        cfg: the run's config ([input] steps, [sensor] beam model, ``sensor.hit_rule``,
+            ``heldout.train_fraction`` for ``input.window = "auto"``)
+        scans: torchmap.readers.carmen.LaserScans
+        grid: the Grid around the scans
+        max_range: the modelling range [m]; None = ``sensor.max_range``
+    Returns:
+        (Evidence, {"n_scans": scans per window, "n_beams": beams per scan, "readings": reading
+        counts by kind, "observations": (H, W) int64 beams that saw each cell, "hits", "passes":
+        (H, W) float64 summed over the steps, "step_info": steps.step_indices's info})
+    Raises:
+        InputError: timestamps unusable for ``input.step = "time"``, or fewer than 2 steps.
+    """
+    windows, step_info, model = step_plan(cfg, scans, max_range=max_range)
     H, W = grid.shape
     L = torch.zeros(len(windows), H, W, dtype=torch.float64)
     hits, passes = torch.zeros_like(L), torch.zeros_like(L)
@@ -161,19 +208,14 @@ def window_evidence(cfg: Config, scans, grid, *, max_range: float | None = None)
     readings: dict[str, int] = {}
     n_scans, n_beams = [], 0
     for k in progress(range(len(windows)), len(windows), "per-window grids", cfg.run.progress):
-        Lk, st = build_window_grids(scans, [windows[k]], grid, model, beam_step=cfg.input.beam_step,
-                                    hit_rule=cfg.sensor.hit_rule)
-        L[k], hits[k], passes[k] = Lk[0], st["hits"][0], st["passes"][0]
+        L[k], hits[k], passes[k], st = step_grids(cfg, scans, windows[k], grid, model)
         observations += st["observations"][0]
         for key, v in st["readings"].items():
             readings[key] = readings.get(key, 0) + v
         n_scans += st["n_scans"]
         n_beams = st["n_beams"]
 
-    meta = {"source": "carmen", "unit": cfg.input.unit, "step": step_info["description"],
-            "step_kind": step_info["kind"], "step_message": step_info["message"],
-            "hit_rule": cfg.sensor.hit_rule, "pose_points": "mean", "max_range": model.max_range}
-    evidence = Evidence(grid, L, hits, passes, meta)
+    evidence = Evidence(grid, L, hits, passes, step_meta(cfg, step_info, model))
     return evidence, {"n_scans": n_scans, "n_beams": n_beams, "readings": readings, "observations": observations,
                       "hits": hits.sum(dim=0), "passes": passes.sum(dim=0), "step_info": step_info}
 
@@ -307,6 +349,34 @@ def _table(s: dict) -> list[list[str]]:
     return rows
 
 
+def prepare_scans(cfg: Config, read: Callable[[], tuple], *, prog: str = "torchmap.fit"):
+    """Read the scans, put a grid around them and apply the laser's range_max.
+
+    Args:
+        cfg: the run's config
+        read: ``read() -> (LaserScans, reader counts)``; a ValueError it raises is bad input
+        prog: the command named in the printed warning
+    Returns:
+        (scans with no-returns at +inf, reader counts, Grid, :func:`laser_range`'s dict,
+        :func:`apply_laser_range`'s counts, :func:`reader_warnings`'s lines)
+    Raises:
+        InputError: unreadable input, no usable scan.
+    """
+    try:
+        scans, reader_counts = read()
+    except ValueError as err:  # a bag without the map frame, ...: bad input, one line
+        raise InputError(str(err)) from None
+    if scans.n_scans == 0:
+        raise InputError(f"no usable scan in {cfg.input.path!r} (reader counts: {reader_counts})")
+    warnings = reader_warnings(cfg.input.path, reader_counts)
+    grid = grid_for_scans(scans, resolution=cfg.grid.resolution, margin=cfg.grid.margin)
+    range_info = laser_range(cfg, scans)
+    if range_info["message"]:
+        print(f"{prog}: warning: {range_info['message']}", file=sys.stderr)
+    scans, range_counts = apply_laser_range(scans, range_info, cfg.input.beam_step)
+    return scans, reader_counts, grid, range_info, range_counts, warnings
+
+
 def scans_run(ctx: RunContext, read: Callable[[], tuple]) -> SourceRun:
     """The SourceRun of a lidar input.
 
@@ -324,18 +394,7 @@ def scans_run(ctx: RunContext, read: Callable[[], tuple]) -> SourceRun:
         InputError: unreadable input, no usable scan, unusable steps.
     """
     cfg = ctx.cfg
-    try:
-        scans, reader_counts = read()
-    except ValueError as err:  # a bag without the map frame, ...: bad input, one line
-        raise InputError(str(err)) from None
-    if scans.n_scans == 0:
-        raise InputError(f"no usable scan in {cfg.input.path!r} (reader counts: {reader_counts})")
-    warnings = reader_warnings(cfg.input.path, reader_counts)
-    grid = grid_for_scans(scans, resolution=cfg.grid.resolution, margin=cfg.grid.margin)
-    range_info = laser_range(cfg, scans)
-    if range_info["message"]:
-        print(f"torchmap.fit: warning: {range_info['message']}", file=sys.stderr)
-    scans, range_counts = apply_laser_range(scans, range_info, cfg.input.beam_step)
+    scans, reader_counts, grid, range_info, range_counts, warnings = prepare_scans(cfg, read)
     ctx.lap("read_carmen")
     evidence, stats = window_evidence(cfg, scans, grid, max_range=range_info["modelling_range"])
     ctx.lap("window_grids")

@@ -11,7 +11,7 @@ from torchmap.readers.rosbag import bag_topics, check_topics, read_rosbag
 from torchmap.sources.base import RunContext, Source, SourceRun
 from torchmap.sources.lidar import scans_run
 
-__all__ = ["SOURCE"]
+__all__ = ["SOURCE", "read_scans"]
 
 
 def _validate(cfg: Config) -> None:
@@ -34,11 +34,16 @@ def _check(cfg: Config) -> None:
         raise ConfigError(f"input.scan_topic / input.pose_source: {err}") from None
 
 
+def read_scans(cfg: Config):
+    """(LaserScans, reader counts) of the config's bag (torchmap.readers.rosbag.read_rosbag)."""
+    i = cfg.input
+    return read_rosbag(i.path, scan_topic=i.scan_topic, pose_source=i.pose_source, map_frame=i.map_frame,
+                       base_frame=i.base_frame, pose_tolerance=i.pose_tolerance,
+                       min_scan_interval=i.min_scan_interval)
+
+
 def _load(ctx: RunContext) -> SourceRun:
-    i = ctx.cfg.input
-    return scans_run(ctx, lambda: read_rosbag(i.path, scan_topic=i.scan_topic, pose_source=i.pose_source,
-                                              map_frame=i.map_frame, base_frame=i.base_frame,
-                                              pose_tolerance=i.pose_tolerance, min_scan_interval=i.min_scan_interval))
+    return scans_run(ctx, lambda: read_scans(ctx.cfg))
 
 
 SOURCE = Source("rosbag", load=_load, validate=_validate, check=_check,
