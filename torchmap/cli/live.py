@@ -153,7 +153,7 @@ def _write_outputs(out: Path, mapper: OnlineMapper, forecasts, unit: str, *, ste
     a0, a1 = fig.subplots(1, 2)
     plot_probability_map(a0, dynmap.stationary(), mapper.grid, hide=~dynmap.observed,
                          title=f"stationary occupancy, step {steps}", label="P(occupied), stationary", unit=unit)
-    plot_probability_map(a1, p_now, mapper.grid, title=f"p_now, t = {t_end:.1f} s", label="P(occupied now)",
+    plot_probability_map(a1, p_now, mapper.grid, hide=~dynmap.observed, title=f"p_now, t = {t_end:.1f} s", label="P(occupied now)",
                          unit=unit)
     save_figure(fig, out / "live.png")
 
