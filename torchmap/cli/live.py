@@ -61,7 +61,7 @@ from torchmap.pipeline.components import fit_components
 from torchmap.pipeline.export import export_ros
 from torchmap.pipeline.figures import plot_probability_map
 from torchmap.pipeline.interrupt import check, sigint_guard
-from torchmap.pipeline.run import _save_map
+from torchmap.pipeline.run import save_map
 from torchmap.sources import InputError
 from torchmap.sources.carmen import read_scans as read_carmen_scans
 from torchmap.sources.lidar import prepare_scans, step_grids, step_plan
@@ -147,7 +147,7 @@ def _write_outputs(out: Path, mapper: OnlineMapper, forecasts, unit: str, *, ste
     extra = {"p_now": p_now.numpy(), "steps": torch.tensor(steps), "t_end": torch.tensor(float(t_end))}
     for k in forecasts:
         extra[f"forecast_k{k}"] = mapper.forecast(k).numpy()
-    _save_map(out / "map.npz", dynmap, **extra)
+    save_map(out / "map.npz", dynmap, **extra)
     export_ros(dynmap, out / "map", unit=unit)
     fig = Figure(figsize=(11, 4.5))
     a0, a1 = fig.subplots(1, 2)

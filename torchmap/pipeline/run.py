@@ -56,7 +56,7 @@ from torchmap.pipeline.components import emission_from_config, fit_components, l
 from torchmap.pipeline.report import write_report
 from torchmap.sources import SOURCES, RunContext, SourceRun
 
-__all__ = ["run", "run_source", "start_run", "fit_with_checkpoints"]
+__all__ = ["run", "run_source", "start_run", "fit_with_checkpoints", "save_map"]
 
 
 # --------------------------------------------------------------------------------------
@@ -227,8 +227,10 @@ def _history(dynmap) -> tuple[dict, list]:
     return {}, []
 
 
-def _save_map(path: Path, dynmap, **extra) -> None:
-    """map.npz: the DynamicMap's own file format (DynamicMap.load reads it) plus extra arrays."""
+def save_map(path: Path, dynmap, **extra) -> None:
+    """Write map.npz atomically: the DynamicMap's own file format (DynamicMap.load reads it) plus
+    ``extra`` arrays (e.g. the live command's ``p_now``); an extra name that is a DynamicMap field
+    raises ValueError."""
     with tempfile.TemporaryDirectory(dir=path.parent) as tmp:
         dm_path = Path(tmp) / "map.npz"
         dynmap.save(dm_path)
@@ -348,7 +350,7 @@ def run_source(ctx: RunContext, source: SourceRun) -> dict:
         lap("heldout")
 
     # --- write -------------------------------------------------------------------------------
-    _save_map(out / "map.npz", dynmap, **_map_arrays(source, ev))
+    save_map(out / "map.npz", dynmap, **_map_arrays(source, ev))
     figures = _figures(out, source, dynmap, ev, heldout, cfg.input.unit) if cfg.run.figures else []
     lap("write_outputs")
     history_dict, _ = _history(dynmap)
