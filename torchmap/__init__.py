@@ -10,7 +10,7 @@ The public names below are imported lazily, so that light command-line tools
 
 from __future__ import annotations
 
-import importlib
+from torchmap._lazy import lazy_exports
 
 __version__ = "0.1.0"
 
@@ -31,7 +31,4 @@ _EXPORTS = {
 __all__ = sorted(_EXPORTS)
 
 
-def __getattr__(name: str):
-    if name in _EXPORTS:
-        return getattr(importlib.import_module(_EXPORTS[name]), name)
-    raise AttributeError(f"module 'torchmap' has no attribute {name!r}")
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)

@@ -10,7 +10,7 @@ lidar log the held-out one-step predictions of the map and of the baselines user
 
 from __future__ import annotations
 
-import importlib
+from torchmap._lazy import lazy_exports
 
 # public name -> module that defines it (imported on first use)
 _EXPORTS = {
@@ -24,11 +24,4 @@ _EXPORTS = {
 __all__ = sorted(_EXPORTS)
 
 
-def __getattr__(name: str):
-    if name in _EXPORTS:
-        return getattr(importlib.import_module(_EXPORTS[name]), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(_EXPORTS))
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)
