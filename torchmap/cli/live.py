@@ -1,37 +1,56 @@
-"""``python -m torchmap.live``: the map while the robot drives, replayed from a lidar log.
+"""``python -m torchmap.live``: the map while the robot drives.
 
-The command replays a CARMEN log or a ROS bag (``input.source = "carmen"`` or ``"rosbag"``) in
-time order. It reads the input, puts the run's grid around its scans and cuts them into steps
-exactly as ``python -m torchmap.fit`` does (torchmap.sources.lidar: ``input.step``,
-``input.window``); the grid and the steps therefore come from the whole input, which is what a
-replay can know. Then, step by step, it builds the evidence of that step's scans only
-(:func:`torchmap.sources.lidar.step_grids`), scores the mapper's one-step prediction of it on
-the step's confident cells (|L| > ``heldout.threshold``: a held-out score, the step was not yet
-used), feeds it to :class:`torchmap.inference.online.OnlineMapper` (emission "learned", the
-config's prior and solver, a warm refit every ``--every`` steps) and writes, atomically:
+Two kinds of input, each mapped step by step into
+:class:`torchmap.inference.online.OnlineMapper` (the chains' filtered state, a warm refit every
+``--every`` steps), with the map written after every step:
+
+**A robot's loops** (``input.source = "sim"`` or ``"telemetry"``, or ``--port``): the samples
+are read as they arrive (the simulator's run, a TM1 recording, a recording that is still being
+written with ``--follow``, or a serial port with ``--port URL``, recorded to
+``DIR/recording.tm1`` as it is mapped, raw bytes flushed to disk as they arrive); each loop is
+handed on when the mark that closes it is seen (torchmap.readers.loop_stream), smoothed (and
+with ``--align`` aligned to the current map) and turned into evidence
+(torchmap.sources.loop_feed). A step is a
+loop. Inputs that are read as they grow (``--follow``, ``--port``) end after ``--idle``
+seconds without new bytes, or at ``run.loops`` loops. A simulated run also prints, at the end,
+the live map's precision / recall per class against the simulator's truth.
+
+**A lidar log** (``input.source = "carmen"`` or ``"rosbag"``), replayed in time order: the run's
+grid is put around its scans and they are cut into steps exactly as ``python -m torchmap.fit``
+does (torchmap.sources.lidar: ``input.step``, ``input.window``); the grid and the steps
+therefore come from the whole input, which is what a replay can know. Each step's evidence is
+built from that step's scans only (:func:`torchmap.sources.lidar.step_grids`).
+
+For both, each step's evidence is first scored against the mapper's one-step prediction of it
+on the step's confident cells (|L| > ``heldout.threshold``: a held-out score, the step was not
+yet used), then fed to the mapper (emission "learned", or "paper" when ``emission.model`` says
+so; the config's prior and solver). After each step, atomically:
 
 * ``DIR/map.npz``: the DynamicMap (``DynamicMap.load`` reads it) plus ``p_now`` (H, W)
   P(occupied now | steps so far), ``forecast_k{K}`` (H, W) for each ``--forecast K``,
-  ``steps`` (the number of steps fed) and ``t_end`` (the last scan's time [s]);
+  ``steps`` (the number of steps fed) and ``t_end`` (the last sample's or scan's time [s]);
 * ``DIR/map.pgm`` / ``DIR/map.yaml``: the ROS map_server pair of the stationary occupancy
   (torchmap.pipeline.export.export_ros);
-* ``DIR/live.png``: the stationary occupancy and ``p_now``, axes in the input's unit.
+* ``DIR/live.png``: the stationary occupancy and ``p_now``, axes in the input's unit (and, with
+  ``--show`` where a display exists, the same two panels in a window, redrawn each step);
+* ``DIR/steps.jsonl``: one JSON line per step (its times, the held-out log-loss, refit or not),
+  appended and flushed as each step ends.
 
-The first step has no map yet (a fit needs two steps): it prints its line and writes nothing.
+The first step has no map yet (a fit needs two steps): it prints its line and writes no map.
 At the end of the input one full refit (to the solver's tolerance) gives the final map.
-Each step prints one line: step, time, seconds of the update (evidence, filter and refit),
-the held-out log-loss [nats] ("-" for a step with no confident cell) and the number of
-cells it was scored on.
+Each step prints one line: step, time, seconds of the update, the held-out log-loss [nats]
+("-" for a step with no confident cell) and the number of cells it was scored on.
 
 A bad config (an unknown key, a wrong value, a missing input) exits with status 2 and one line
 naming the key. Ctrl-C lets the current step's files be written whole and exits with status
-130; ``DIR`` then holds the map of the last finished step.
+130; ``DIR`` then holds the map of the last finished step (and with ``--port`` the recording,
+fsynced, up to the interruption).
 
-Not offered: following a growing telemetry recording (``input.source = "telemetry"``); this
-command replays lidar logs only.
+Examples::
 
-Example::
-
+    python -m torchmap.live --out runs/live                      # the paper's experiment, simulated, loop by loop
+    python -m torchmap.live --port /dev/ttyACM0 --out runs/robot # a robot on the serial link
+    python -m torchmap.live --set input.source='"telemetry"' --set input.path=run1.tm1 --follow --out runs/live
     python -m torchmap.live --config configs/carmen.toml --set input.path=data/carmen/fhw-corrected.log.gz \\
         --out runs/live --forecast 1 --forecast 5
 """
@@ -40,50 +59,67 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import json
 import math
+import os
 import signal
 import sys
 import threading
 import time
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Iterable
 
 import torch
 from matplotlib.figure import Figure
 
 from torchmap import sources
 from torchmap.config import Config, ConfigError, load_config
+from torchmap.evaluation.metrics import evaluate_map, identifiable_cells
 from torchmap.evaluation.scores import log_loss
 from torchmap.inference.online import OnlineMapper
 from torchmap.io import save_figure
+from torchmap.model.thresholds import ClassThresholds
 from torchmap.pipeline.components import fit_components
 from torchmap.pipeline.export import export_ros
 from torchmap.pipeline.figures import plot_probability_map
 from torchmap.pipeline.interrupt import check, sigint_guard
 from torchmap.pipeline.run import save_map
+from torchmap.readers.follow import FollowError
+from torchmap.readers.loop_stream import LoopStream
+from torchmap.readers.record import RecorderError, RecorderThread
 from torchmap.sources import InputError
+from torchmap.sources import robot
 from torchmap.sources.carmen import read_scans as read_carmen_scans
 from torchmap.sources.lidar import prepare_scans, step_grids, step_plan
+from torchmap.sources.loop_feed import LIVE_EMISSIONS, LoopFeed, format_step
 from torchmap.sources.rosbag import read_scans as read_rosbag_scans
+from torchmap.sources.sample_chunks import RecordingChunks, simulated_chunks
+from torchmap.sources.telemetry import recording_warnings
 
-__all__ = ["main", "replay", "LIVE_SOURCES"]
+__all__ = ["main", "replay", "replay_loops", "LIVE_SOURCES", "ROBOT_SOURCES"]
 
 PROG = "torchmap.live"
 
-#: input.source -> read(cfg) -> (LaserScans, reader counts): the inputs the command replays.
+#: input.source -> read(cfg) -> (LaserScans, reader counts): the lidar inputs the command replays.
 LIVE_SOURCES = {"carmen": read_carmen_scans, "rosbag": read_rosbag_scans}
+#: The robot inputs, mapped loop by loop as their marks arrive.
+ROBOT_SOURCES = ("sim", "telemetry")
+#: Seconds of simulated samples per chunk handed to the loop stream (as a link would deliver them).
+SIM_CHUNK_S = 1.0
 
 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m torchmap.live",
-        description="Replay a CARMEN log or a ROS bag (input.source = \"carmen\" or \"rosbag\") in time order and "
-                    "keep the dynamic map up to date after every step: DIR/map.npz (with p_now and forecasts), "
-                    "DIR/map.pgm + map.yaml (ROS map_server) and DIR/live.png. Not offered: following a growing "
-                    "telemetry recording (input.source = \"telemetry\").",
+        description="Keep the dynamic map up to date while the data arrive: a robot's loops (the simulated "
+                    "paper experiment by default, a TM1 recording, a growing one with --follow, a serial port with "
+                    "--port) or a lidar log replayed in time order (input.source = \"carmen\" or \"rosbag\"). "
+                    "After every step: DIR/map.npz (with p_now and forecasts), DIR/map.pgm + map.yaml "
+                    "(ROS map_server), DIR/live.png and DIR/steps.jsonl.",
     )
-    p.add_argument("--config", metavar="FILE", default=None, help="TOML run config (e.g. configs/carmen.toml)")
+    p.add_argument("--config", metavar="FILE", default=None,
+                   help="TOML run config (default: the paper's experiment, simulated; e.g. configs/carmen.toml)")
     p.add_argument("--out", metavar="DIR", required=True, help="output directory (overrides run.out)")
     p.add_argument("--set", metavar="SECTION.KEY=VALUE", action="append", default=[], dest="overrides",
                    help="override one config value (TOML literal; repeatable)")
@@ -93,28 +129,62 @@ def _parser() -> argparse.ArgumentParser:
                    help="refit the parameters every N steps (warm, capped at --refit-iter iterations; default 1)")
     p.add_argument("--refit-iter", metavar="I", type=int, default=10,
                    help="iteration cap of each warm refit (default 10)")
+    p.add_argument("--port", metavar="URL", default=None,
+                   help="map a robot on this serial port or pyserial URL (socket://host:port), recording its bytes "
+                        "to --record (input.source becomes \"telemetry\")")
+    p.add_argument("--baud", metavar="N", type=int, default=9600, help="baud rate of --port (default 9600)")
+    p.add_argument("--record", metavar="FILE", default=None,
+                   help="where --port records (default DIR/recording.tm1; must not exist)")
+    p.add_argument("--follow", action="store_true",
+                   help="input.path is a recording still being written: read it as it grows")
+    p.add_argument("--idle", metavar="S", type=float, default=30.0,
+                   help="with --follow / --port: end after S seconds without new bytes (default 30)")
+    p.add_argument("--align", action="store_true",
+                   help="robot inputs: align each new loop to the current map before its evidence is built (off by "
+                        "default: without the batch fit's gauge the loops drift with the map; docs/results.md "
+                        "\"Live map\")")
+    p.add_argument("--show", action="store_true",
+                   help="also show the map in a matplotlib window, redrawn after every step (where a display exists)")
     return p
 
 
 def _resolve_config(args: argparse.Namespace) -> Config:
     if args.config is not None and Path(args.config).is_dir():
         raise ConfigError(f"--config: {str(args.config)!r} is a directory, not a TOML file")
-    for name, value, least in (("--every", args.every, 1), ("--refit-iter", args.refit_iter, 1)):
+    for name, value, least in (("--every", args.every, 1), ("--refit-iter", args.refit_iter, 1), ("--baud", args.baud, 1)):
         if value < least:
             raise ConfigError(f"{name} must be an integer >= {least}, got {value}")
+    if not (math.isfinite(args.idle) and args.idle >= 0):
+        raise ConfigError(f"--idle must be a number of seconds >= 0, got {args.idle}")
     bad = [k for k in args.forecast if k < 0]
     if bad:
         raise ConfigError(f"--forecast: K must be >= 0, got {bad[0]}")
+    if args.port is not None and args.follow:
+        raise ConfigError("--port and --follow: --port already follows the recording it writes")
+    if args.record is not None and args.port is None:
+        raise ConfigError("--record is where --port records; give --port too")
     overrides = [*args.overrides, f"run.out={json.dumps(str(args.out))}"]
+    if args.port is not None:
+        record = args.record or str(Path(args.out) / "recording.tm1")
+        if Path(record).exists():
+            raise ConfigError(f"--record: {record!r} exists; the recording is never overwritten (choose another --out "
+                              "or --record)")
+        overrides += ['input.source="telemetry"', f"input.path={json.dumps(record)}"]
     try:
         cfg = load_config(args.config, overrides)
     except (OSError, UnicodeDecodeError) as err:
         raise ConfigError(f"--config: cannot read {str(args.config)!r}: {getattr(err, 'strerror', None) or err}") from None
-    if cfg.input.source not in LIVE_SOURCES:
-        raise ConfigError(f"input.source: the live command replays {sorted(LIVE_SOURCES)} inputs, got "
-                          f"{cfg.input.source!r} (following a telemetry recording is not offered)")
-    sources.check(cfg)  # the source's keys, and the input exists and opens
-    fit_components(cfg, emission="learned")  # the prior and solver the refits use, checked now
+    if cfg.input.source not in LIVE_SOURCES and cfg.input.source not in ROBOT_SOURCES:
+        raise ConfigError(f"input.source: the live command maps {sorted((*ROBOT_SOURCES, *LIVE_SOURCES))} inputs, "
+                          f"got {cfg.input.source!r}")
+    if args.follow and cfg.input.source != "telemetry":
+        raise ConfigError(f"--follow reads a growing TM1 recording: input.source must be \"telemetry\", got "
+                          f"{cfg.input.source!r}")
+    if args.port is not None or args.follow:
+        sources.validate(cfg)  # the recording need not exist yet
+    else:
+        sources.check(cfg)  # the source's keys, and the input exists and opens
+    fit_components(cfg, emission=live_emission(cfg))  # the prior and solver the refits use, checked now
     out = Path(cfg.run.out)
     for q in (out, *out.parents):
         if q.exists():
@@ -122,6 +192,12 @@ def _resolve_config(args: argparse.Namespace) -> Config:
                 raise ConfigError(f"run.out: {str(out)!r} lies on a file, not a directory")
             break
     return cfg
+
+
+def live_emission(cfg: Config) -> str:
+    """The fit_map emission the live map fits: ``emission.model`` when it is one the online mapper
+    fits ("learned", "paper"), else "learned" (the forward beam model needs every step's rays at once)."""
+    return cfg.emission.model if cfg.emission.model in LIVE_EMISSIONS else "learned"
 
 
 @contextlib.contextmanager
@@ -140,6 +216,17 @@ def _hold_sigint():
         raise KeyboardInterrupt
 
 
+def _figure(fig: Figure, mapper: OnlineMapper, p_now: torch.Tensor, unit: str, *, steps: int, t_end: float) -> None:
+    """The two panels of live.png (stationary occupancy, p_now) drawn on ``fig``."""
+    dynmap = mapper.map
+    fig.clear()
+    a0, a1 = fig.subplots(1, 2)
+    plot_probability_map(a0, dynmap.stationary(), mapper.grid, hide=~dynmap.observed,
+                         title=f"stationary occupancy, step {steps}", label="P(occupied), stationary", unit=unit)
+    plot_probability_map(a1, p_now, mapper.grid, hide=~dynmap.observed, title=f"p_now, t = {t_end:.1f} s",
+                         label="P(occupied now)", unit=unit)
+
+
 def _write_outputs(out: Path, mapper: OnlineMapper, forecasts, unit: str, *, steps: int, t_end: float) -> None:
     """map.npz (DynamicMap + p_now, forecast_k*), map.pgm / map.yaml and live.png, each atomically."""
     dynmap = mapper.map
@@ -150,15 +237,74 @@ def _write_outputs(out: Path, mapper: OnlineMapper, forecasts, unit: str, *, ste
     save_map(out / "map.npz", dynmap, **extra)
     export_ros(dynmap, out / "map", unit=unit)
     fig = Figure(figsize=(11, 4.5))
-    a0, a1 = fig.subplots(1, 2)
-    plot_probability_map(a0, dynmap.stationary(), mapper.grid, hide=~dynmap.observed,
-                         title=f"stationary occupancy, step {steps}", label="P(occupied), stationary", unit=unit)
-    plot_probability_map(a1, p_now, mapper.grid, hide=~dynmap.observed, title=f"p_now, t = {t_end:.1f} s", label="P(occupied now)",
-                         unit=unit)
+    _figure(fig, mapper, p_now, unit, steps=steps, t_end=t_end)
     save_figure(fig, out / "live.png")
 
 
-def replay(cfg: Config, *, forecasts=(), every: int = 1, refit_iter: int = 10,
+def has_display() -> bool:
+    """Whether a matplotlib window can open here: macOS / Windows, or a DISPLAY / WAYLAND_DISPLAY."""
+    return sys.platform in ("darwin", "win32") or bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
+class _Window:
+    """The ``--show`` window: live.png's two panels, redrawn after every step (pyplot, interactive)."""
+
+    def __init__(self) -> None:
+        import matplotlib.pyplot as plt  # only here: the rest of the command draws off screen
+
+        self.plt = plt
+        plt.ion()
+        self.fig = plt.figure(figsize=(11, 4.5), num="torchmap.live")
+
+    def draw(self, mapper: OnlineMapper, unit: str, *, steps: int, t_end: float) -> None:
+        _figure(self.fig, mapper, mapper.filtered(), unit, steps=steps, t_end=t_end)
+        self.fig.canvas.draw_idle()
+        self.plt.pause(0.001)  # let the GUI event loop paint it
+
+
+class _Outputs:
+    """Everything written after a step: the map files (atomically), the window, the step log line."""
+
+    def __init__(self, out: Path, forecasts, unit: str, *, show: bool, log: Callable[[str], None]) -> None:
+        self.out, self.forecasts, self.unit = out, tuple(forecasts), unit
+        out.mkdir(parents=True, exist_ok=True)
+        self.window = None
+        if show:
+            if has_display():
+                self.window = _Window()
+            else:
+                log(f"{PROG}: --show: no display here (no DISPLAY / WAYLAND_DISPLAY); {out / 'live.png'} is redrawn instead")
+        self.steps_log = open(out / "steps.jsonl", "w", encoding="utf-8")
+
+    def step(self, record: dict) -> None:
+        """Append one step's JSON line, flushed (a crash keeps every finished step's line)."""
+        self.steps_log.write(json.dumps(_finite(record), allow_nan=False) + "\n")
+        self.steps_log.flush()
+
+    def write(self, mapper: OnlineMapper, *, steps: int, t_end: float) -> None:
+        with _hold_sigint():
+            _write_outputs(self.out, mapper, self.forecasts, self.unit, steps=steps, t_end=t_end)
+        if self.window is not None:
+            self.window.draw(mapper, self.unit, steps=steps, t_end=t_end)
+
+    def close(self) -> None:
+        self.steps_log.close()
+
+
+def _finite(x):
+    """``x`` with every non-finite float as None (JSON has no NaN) and tensors as numbers."""
+    if isinstance(x, dict):
+        return {str(k): _finite(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_finite(v) for v in x]
+    if isinstance(x, torch.Tensor):
+        return _finite(x.tolist())
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
+
+
+def replay(cfg: Config, *, forecasts=(), every: int = 1, refit_iter: int = 10, show: bool = False,
            on_step: Callable[[int, OnlineMapper], None] | None = None, log: Callable[[str], None] = print) -> OnlineMapper:
     """Replay the config's lidar input step by step into an OnlineMapper, writing ``run.out`` after each.
 
@@ -166,6 +312,7 @@ def replay(cfg: Config, *, forecasts=(), every: int = 1, refit_iter: int = 10,
         cfg: a resolved config with ``input.source`` in :data:`LIVE_SOURCES`
         forecasts: horizons K >= 0 [steps] of the ``forecast_k{K}`` layers
         every: refit every this many steps; refit_iter: each warm refit's iteration cap
+        show: also draw the map in a matplotlib window (where a display exists)
         on_step: called as ``on_step(step, mapper)`` after each step's files are written
             (step counts from 1; the final full refit is reported as step ``n_steps`` again)
         log: where the progress lines go
@@ -181,43 +328,156 @@ def replay(cfg: Config, *, forecasts=(), every: int = 1, refit_iter: int = 10,
     for line in warnings:
         print(f"{PROG}: {line}", file=sys.stderr)
     windows, step_info, model = step_plan(cfg, scans, max_range=range_info["modelling_range"], prog=PROG)
-    emission, prior, solver = fit_components(cfg, emission="learned")
+    emission, prior, solver = fit_components(cfg, emission=live_emission(cfg))
     mapper = OnlineMapper(grid, emission=emission, prior=prior, solver=solver, refit_every=every,
                           refit_iter=refit_iter)
-    out.mkdir(parents=True, exist_ok=True)
-    unit, n, threshold = cfg.input.unit, len(windows), cfg.heldout.threshold
+    outputs = _Outputs(out, forecasts, cfg.input.unit, show=show, log=log)
+    n, threshold = len(windows), cfg.heldout.threshold
     t0 = float(scans.t[0]) if scans.n_scans else 0.0
     t_end = 0.0
     log(f"{PROG}: {n} steps of {step_info['description']} on a {grid.H} x {grid.W} grid; outputs in {out}")
-    for k, window in enumerate(windows):
-        check()  # a Ctrl-C swallowed elsewhere stops here, between steps
+    try:
+        for k, window in enumerate(windows):
+            check()  # a Ctrl-C swallowed elsewhere stops here, between steps
+            start = time.perf_counter()
+            L, hits, passes, _ = step_grids(cfg, scans, window, grid, model)
+            p = mapper.predict_next()  # before the step is used: a held-out prediction of it
+            confident = L.abs() > threshold
+            loss = log_loss(p[confident], (L[confident] > 0).to(p.dtype))
+            refitted = mapper.update(L, hits, passes)
+            seconds = time.perf_counter() - start
+            if len(window):
+                t_end = float(scans.t[window].max()) - t0
+            note = "refit" if refitted else ("no map yet (a fit needs two steps)" if mapper.map is None else "filter")
+            shown = "-" if math.isnan(loss) else f"{loss:.4f}"  # "-": no confident cell in this step
+            log(f"step {k + 1}/{n}  t {t_end:8.1f} s  update {seconds:7.3f} s  held-out log-loss {shown} "
+                f"({int(confident.sum())} cells)  {note}")
+            outputs.step({"step": k + 1, "t_end": t_end, "seconds": seconds, "log_loss": loss,
+                          "scored": int(confident.sum()), "refit": refitted})
+            if mapper.map is not None:
+                outputs.write(mapper, steps=k + 1, t_end=t_end)
+            if on_step is not None:
+                on_step(k + 1, mapper)
+        check()
         start = time.perf_counter()
-        L, hits, passes, _ = step_grids(cfg, scans, window, grid, model)
-        p = mapper.predict_next()  # before the step is used: a held-out prediction of it
-        confident = L.abs() > threshold
-        loss = log_loss(p[confident], (L[confident] > 0).to(p.dtype))
-        refitted = mapper.update(L, hits, passes)
-        seconds = time.perf_counter() - start
-        if len(window):
-            t_end = float(scans.t[window].max()) - t0
-        note = "refit" if refitted else ("no map yet (a fit needs two steps)" if mapper.map is None else "filter")
-        shown = "-" if math.isnan(loss) else f"{loss:.4f}"  # "-": no confident cell in this step
-        log(f"step {k + 1}/{n}  t {t_end:8.1f} s  update {seconds:7.3f} s  held-out log-loss {shown} "
-            f"({int(confident.sum())} cells)  {note}")
-        if mapper.map is not None:
-            with _hold_sigint():
-                _write_outputs(out, mapper, forecasts, unit, steps=k + 1, t_end=t_end)
+        mapper.refit(max_iter=0)  # the end of the input: one full refit to the solver's tolerance
+        log(f"final fit on {mapper.stored} steps  {time.perf_counter() - start:7.3f} s")
+        outputs.write(mapper, steps=n, t_end=t_end)
         if on_step is not None:
-            on_step(k + 1, mapper)
-    check()
-    start = time.perf_counter()
-    mapper.refit(max_iter=0)  # the end of the input: one full refit to the solver's tolerance
-    log(f"final fit on {mapper.stored} steps  {time.perf_counter() - start:7.3f} s")
-    with _hold_sigint():
-        _write_outputs(out, mapper, forecasts, unit, steps=n, t_end=t_end)
-    if on_step is not None:
-        on_step(n, mapper)
+            on_step(n, mapper)
+    finally:
+        outputs.close()
     return mapper
+
+
+def _robot_chunks(cfg: Config, *, follow: bool, idle: float, stop: threading.Event | None):
+    """(chunks of RobotSamples, grid, world, truth, reader) of a robot input; reader is the
+    RecordingChunks of a recording (its parser counts), None for the simulator."""
+    if cfg.input.source == "sim":
+        world, run = sources.sim.simulate(cfg)
+        return simulated_chunks(run.samples, SIM_CHUNK_S), robot.grid_for(cfg, world), world, run.truth, None
+    reader = RecordingChunks(cfg.input.path, idle=idle if follow else 0.0, stop=stop,
+                             wait_for_file=idle if follow else 0.0)
+    return reader, robot.grid_for(cfg, None), None, None, reader
+
+
+def _truth_scores(feed: LoopFeed, truth, cfg: Config) -> dict:
+    """The live map's identifiable-cell confusion against the simulator's truth (report.json's block)."""
+    grid, dynmap, evidence = feed.grid, feed.mapper.map, feed.mapper.evidence()
+    labels = truth.labels(grid).cpu()
+    occupancy = truth.occupancy(grid).cpu()[: evidence.T]
+    identifiable = identifiable_cells(evidence.seen, occupancy, labels)
+    thresholds = ClassThresholds(**dataclasses.asdict(cfg.classify))
+    return evaluate_map(dynmap, labels, thresholds, identifiable=identifiable)
+
+
+def replay_loops(cfg: Config, *, forecasts=(), every: int = 1, refit_iter: int = 10, align: bool = False,
+                 follow: bool = False, idle: float = 30.0, stop: threading.Event | None = None, show: bool = False,
+                 on_step: Callable[[int, OnlineMapper], None] | None = None,
+                 log: Callable[[str], None] = print) -> LoopFeed:
+    """Map a robot input loop by loop as its samples arrive, writing ``run.out`` after each loop.
+
+    Args:
+        cfg: a resolved config with ``input.source`` in :data:`ROBOT_SOURCES`
+        forecasts, every, refit_iter, show, on_step, log: as :func:`replay`
+        align: align each new loop to the current map (``align.range_sd``, coarse to fine; off by
+            default: measured on the paper world, it lets the loops drift with the map)
+        follow: ``input.path`` is still being written: read it as it grows, until ``idle``
+            seconds [s] pass without new bytes (or ``stop`` is set)
+        stop: set it to end the input after the current read (the ``--port`` recorder's end)
+    Returns:
+        the LoopFeed after the final full refit (its ``mapper``, ``loops`` and ``poses``)
+    Raises:
+        InputError: an unreadable recording, fewer than two loops.
+        KeyboardInterrupt: Ctrl-C (the files on disk are those of the last finished loop).
+    """
+    out = Path(cfg.run.out)
+    chunks, grid, world, truth, reader = _robot_chunks(cfg, follow=follow, idle=idle, stop=stop)
+    feed = LoopFeed(cfg, grid, world=world, emission=live_emission(cfg),
+                    align=align and bool(cfg.align.range_sd) and not cfg.pose.oracle_poses, every=every,
+                    refit_iter=refit_iter, truth_poses=None if truth is None else truth.poses)
+    stream = LoopStream(max_loops=cfg.run.loops)
+    outputs = _Outputs(out, forecasts, cfg.input.unit, show=show, log=log)
+    what = "the simulated experiment" if cfg.input.source == "sim" else f"{cfg.input.path}" + (
+        f" (followed; ends after {idle:g} s without new bytes)" if follow else "")
+    log(f"{PROG}: mapping {what} loop by loop (at most {cfg.run.loops}) on a {grid.H} x {grid.W} grid, emission "
+        f"{feed.emission!r}, {'aligned to the map' if feed.align else 'smoothed poses'}; outputs in {out}")
+    t0 = None
+
+    def take(loops) -> None:
+        nonlocal t0
+        for loop in loops:
+            check()
+            info = feed.add(loop)
+            t0 = float(feed.loops[0].samples.t[0]) if t0 is None else t0
+            t_end = float(loop.samples.t[-1]) - t0
+            log(format_step(info, cfg.run.loops, t_end) + ("" if feed.mapper.map is not None else
+                                                            "  (no map yet: a fit needs two loops)"))
+            outputs.step({**info, "t_end": t_end, "start_seq": loop.start_seq, "end_seq": loop.end_seq})
+            if feed.mapper.map is not None:
+                outputs.write(feed.mapper, steps=info["step"], t_end=t_end)
+            if on_step is not None:
+                on_step(info["step"], feed.mapper)
+
+    try:
+        try:
+            for chunk in chunks:
+                check()
+                take(stream.feed(chunk))
+                if stream.full:
+                    break
+            take(stream.finish())
+        except FollowError as err:
+            raise InputError(f"input.path: {err}") from None
+        if reader is not None:
+            for line in recording_warnings(cfg.input.path, reader.counts):
+                print(f"{PROG}: {line}", file=sys.stderr)
+        if len(feed.loops) < 2:
+            raise InputError(f"only {len(feed.loops)} complete loop(s) between marks arrived; a map needs at least 2")
+        check()
+        seconds = feed.finish()  # the end of the input: one full refit to the solver's tolerance
+        log(f"final fit on {feed.mapper.stored} loops  {seconds:7.3f} s")
+        n = len(feed.loops)
+        t_end = float(feed.loops[-1].samples.t[-1]) - (t0 or 0.0)
+        outputs.write(feed.mapper, steps=n, t_end=t_end)
+        if truth is not None:
+            scores = _truth_scores(feed, truth, cfg)
+            block = scores["identifiable"]
+            pr = ", ".join(f"{name.replace('_', ' ')} {_fmt(block['precision'].get(name))} / "
+                           f"{_fmt(block['recall'].get(name))}" for name in ("free", "occupied", "low_dynamic",
+                                                                              "high_dynamic"))
+            log(f"live map against the simulator's truth, identifiable cells, precision / recall: {pr}; "
+                f"called dynamic {100 * block['dynamic_share']:.1f} %")
+            outputs.step({"final": True, "truth": {k: scores[k] for k in ("identifiable", "observed")}})
+        if on_step is not None:
+            on_step(n, feed.mapper)
+    finally:
+        outputs.close()
+    return feed
+
+
+def _fmt(x) -> str:
+    return "-" if x is None else f"{x:.3f}"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -235,16 +495,28 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     if cfg.run.threads:  # 0 = torch's default
         torch.set_num_threads(cfg.run.threads)
+    common = dict(forecasts=tuple(args.forecast), every=args.every, refit_iter=args.refit_iter, show=args.show)
+    recorder = None
     try:
         with sigint_guard():
-            replay(cfg, forecasts=tuple(args.forecast), every=args.every, refit_iter=args.refit_iter)
-    except (ConfigError, InputError) as err:
-        kind = "config error" if isinstance(err, ConfigError) else "input error"
+            if cfg.input.source in LIVE_SOURCES:
+                replay(cfg, **common)
+            else:
+                if args.port is not None:
+                    Path(cfg.input.path).parent.mkdir(parents=True, exist_ok=True)
+                    recorder = RecorderThread(args.port, cfg.input.path, baudrate=args.baud).start()
+                replay_loops(cfg, **common, align=args.align, follow=args.follow or args.port is not None,
+                             idle=args.idle)
+    except (ConfigError, InputError, RecorderError) as err:
+        kind = {ConfigError: "config error", InputError: "input error"}.get(type(err), "port error")
         print(f"{PROG}: {kind}: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"{PROG}: interrupted; {cfg.run.out} holds the map of the last finished step", file=sys.stderr)
         return 130
+    finally:
+        if recorder is not None:
+            recorder.stop()
     print(f"outputs in {cfg.run.out}")
     return 0
 

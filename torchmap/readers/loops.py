@@ -106,7 +106,8 @@ def _check_int(name: str, value, *, allow_none: bool) -> None:
 
 def split_loops(samples: RobotSamples, *, min_steps: int | None = None, max_steps: int | None = None,
                 merge_steps: int = 10, spurious_tolerance: float = 0.2, short_factor: float = 0.5,
-                long_factor: float = 1.5, max_lost_fraction: float = 0.05) -> tuple[list[Loop], LoopReport]:
+                long_factor: float = 1.5, max_lost_fraction: float = 0.05,
+                median: float | None = None) -> tuple[list[Loop], LoopReport]:
     """Split samples at mark detections into loops (rules in the module docstring).
 
     Args:
@@ -120,6 +121,9 @@ def split_loops(samples: RobotSamples, *, min_steps: int | None = None, max_step
         long_factor: loops over this multiple of the median span are dropped
         max_lost_fraction: loops with more lost samples than this fraction of their span
             are dropped
+        median: the typical span [steps] that rules 2 and 4 compare with; None: the median of
+            these samples' own marks (a whole recording). A stream that cuts the loops as they
+            arrive (torchmap.readers.loop_stream) passes the median of the loops it already has.
 
     Returns:
         (loops, report): the kept loops, indexed 0..T-1 in time order, and every decision
@@ -151,8 +155,11 @@ def split_loops(samples: RobotSamples, *, min_steps: int | None = None, max_step
         else:
             kept_marks.append(i)
     marks = np.asarray(kept_marks, dtype=np.int64)
-    if marks.size > 2:
-        median = float(np.median(np.diff(seq[marks])))
+    if median is not None and not (np.isfinite(median) and median > 0):
+        raise ValueError(f"median must be None or a span > 0 [steps], got {median!r}")
+    given = median
+    if marks.size > 2 or (given is not None and marks.size > 1):
+        median = float(np.median(np.diff(seq[marks]))) if given is None else float(given)
         lo, hi = (1 - spurious_tolerance) * median, (1 + spurious_tolerance) * median
         clean = [int(marks[0])]
         for j in range(1, marks.size):  # loop over marks
@@ -167,7 +174,7 @@ def split_loops(samples: RobotSamples, *, min_steps: int | None = None, max_step
     span = seq[ends] - seq[starts]  # (L,) steps including lost samples
     n_rows = ends - starts  # (L,) steps actually received
     lost = span - n_rows
-    median = float(np.median(span)) if span.size else 0.0
+    median = (float(np.median(span)) if span.size else 0.0) if given is None else float(given)
     # Non-positive step durations, per candidate: count them with a cumulative sum.
     bad_step = np.concatenate([[0], np.cumsum(np.diff(samples.t) <= 0)]) if len(samples) else np.zeros(1)
     bad_time = bad_step[ends] - bad_step[starts] if span.size else np.zeros(0)

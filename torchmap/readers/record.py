@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 
 from torchmap.readers.telemetry import StreamParser
 
-__all__ = ["RecorderError", "RecordSummary", "record"]
+__all__ = ["RecorderError", "RecordSummary", "record", "RecorderThread"]
 
 #: The name on every line the recorder writes.
 PROG = "torchmap.record"
@@ -209,3 +209,59 @@ def _reconnect(open_port, url, baudrate, timeout, stop, log, delay, delay_max, s
         print(f"{PROG}: reconnected to {url} after {attempt} attempt(s)", file=log, flush=True)
         return port
     return None
+
+
+class RecorderThread:
+    """:func:`record` in a background thread, for a program that reads the recording as it grows
+    (``python -m torchmap.live --port``): the file is written exactly as the recorder writes it.
+
+    Args:
+        port_url, out_path: as :func:`record`
+        **options: the other keywords of :func:`record` (``baudrate``, ``overwrite``, ``log``, ...)
+    Attributes:
+        summary: the RecordSummary once stopped (None before)
+        error: the exception that ended the recording, or None
+    """
+
+    def __init__(self, port_url: str, out_path, **options) -> None:
+        self.port_url, self.out_path, self.options = port_url, os.fspath(out_path), options
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name=PROG, daemon=True)
+        self.summary: RecordSummary | None = None
+        self.error: BaseException | None = None
+
+    def _run(self) -> None:
+        try:
+            self.summary = record(self.port_url, self.out_path, stop=self._stop, **self.options)
+        except BaseException as exc:  # handed to the caller (start, running, stop)
+            self.error = exc
+
+    def start(self, timeout: float = 10.0) -> "RecorderThread":
+        """Start recording; return once the file exists.
+
+        Raises:
+            RecorderError: the port cannot be opened or the file created (as :func:`record`),
+                or neither happened within ``timeout`` seconds
+        """
+        self._thread.start()
+        deadline = time.monotonic() + timeout
+        while not os.path.exists(self.out_path):
+            if not self._thread.is_alive():
+                raise self.error if isinstance(self.error, RecorderError) else RecorderError(
+                    f"the recorder stopped before creating {self.out_path}: {self.error}")
+            if time.monotonic() >= deadline:
+                self._stop.set()
+                raise RecorderError(f"the recorder did not create {self.out_path} within {timeout:g} s")
+            time.sleep(0.01)
+        return self
+
+    @property
+    def running(self) -> bool:
+        return self._thread.is_alive()
+
+    def stop(self, timeout: float = 10.0) -> RecordSummary | None:
+        """Stop (final fsync, summary line) and wait for the thread; returns the summary."""
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout)
+        return self.summary

@@ -49,6 +49,7 @@ __all__ = [
     "encode_samples",
     "TelemetrySample",
     "StreamParser",
+    "to_robot_samples",
     "decode_bytes",
     "read_recording",
     "stream_samples",
@@ -507,7 +508,9 @@ class StreamParser:
             self._release(seq, out)
 
 
-def _to_robot_samples(parsed: list[TelemetrySample], meta: dict, n_sensors: int | None) -> RobotSamples:
+def to_robot_samples(parsed: list[TelemetrySample], meta: dict, n_sensors: int | None) -> RobotSamples:
+    """The parser's samples as one RobotSamples (``meta``: the header in force, ``parser.meta``;
+    ``n_sensors``: ``parser.n_sensors``, or None for the header's count)."""
     n = len(parsed)
     s = n_sensors if n_sensors is not None else int(meta.get("sensors", 2))
     if n == 0:
@@ -537,7 +540,7 @@ def decode_bytes(data: bytes, *, reorder_window: int = 4) -> tuple[RobotSamples,
     """
     parser = StreamParser(reorder_window=reorder_window)
     parsed = parser.feed(data) + parser.flush()
-    return _to_robot_samples(parsed, parser.meta, parser.n_sensors), dict(parser.counts)
+    return to_robot_samples(parsed, parser.meta, parser.n_sensors), dict(parser.counts)
 
 
 def read_recording(path, *, reorder_window: int = 4) -> tuple[RobotSamples, dict]:

@@ -1,0 +1,163 @@
+"""A robot's loops into the online mapper, one at a time: poses, alignment, evidence, filter, refit.
+
+The batch robot sources (torchmap.sources.robot) see every loop before any pose is computed;
+a live map gets them as the marks close them (torchmap.readers.loop_stream). For each new loop
+:class:`LoopFeed`:
+
+1. fits the line follower to the commands of the loops so far (:meth:`LoopMapper.prepare`; the
+   fixed mark spreads until there are 10 loops, then refitted at 20, 40, 80, ... loops, each fit
+   costing about a second) and smooths the new loop with
+   the unscented loop-closure smoother, closed at its two marks;
+2. once a map exists, aligns the new loop's trajectory to the occupancy the mapper predicts
+   for it (:meth:`OnlineMapper.predict_next`: the map of the loops before, one transition
+   ahead), coarse to fine over ``align.range_sd`` as the batch rounds do, anchored at the
+   smoother's trajectory (``align.anchor_sd`` when set). The batch rounds' gauge (the mean
+   correction over all loops removed) needs every loop; without it the loops and the map can
+   drift together, which is why it is optional;
+3. builds the loop's evidence at those poses (:meth:`LoopMapper.evidence`), scores the
+   mapper's one-step prediction of it on its confident cells (a held-out score: the loop was
+   not used yet) and feeds it to the :class:`~torchmap.inference.online.OnlineMapper`
+   (filter, and a warm refit on the schedule).
+
+The emission is a fit_map one (the "learned" hit rates, or "paper"): the forward beam model of
+the batch default needs the rays of every loop at once and is not offered online.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import torch
+
+from torchmap.config import Config
+from torchmap.evaluation.scores import log_loss
+from torchmap.inference.online import OnlineMapper
+from torchmap.pipeline.components import fit_components
+from torchmap.poses.align import align_loops
+from torchmap.sources.robot import LoopMapper
+
+__all__ = ["LoopFeed", "LIVE_EMISSIONS", "format_step"]
+
+#: The follower is first fitted at this many loops (LoopMapper.prepare's minimum), then at twice as many, ...
+FOLLOWER_FIRST = 10
+#: The emission models a live map fits (the forward model needs every loop's rays at once).
+LIVE_EMISSIONS = ("learned", "paper")
+
+
+class LoopFeed:
+    """Loops in, an up-to-date dynamic map out.
+
+    Args:
+        cfg: a resolved config (``[pose]``, ``[sensor]``, ``[robot]``, ``[align]``, ``[prior]``, ``[fit]``)
+        grid: the Grid of the map
+        world: the simulated World (the mark geometry), or None for a robot's recording
+        emission: the fit_map emission name, one of :data:`LIVE_EMISSIONS` (the config's
+            ``emission.model`` when that is one of them, else "learned")
+        align: align each new loop to the map (``align.range_sd`` non-empty and no oracle poses;
+            None: when those hold). Measured on the paper world at 30 loops it hurts: each loop
+            follows the map of the loops before and they drift together (mean correction 1.2 cm
+            at loop 10, 2.3 cm at loop 30; occupied precision 0.50 against 0.84 without), so
+            the live command leaves it off unless asked
+        every: refit every this many loops; refit_iter: iteration cap of a warm refit
+        threshold: |L| above which a cell of the new loop is scored (``heldout.threshold``)
+        truth_poses: (N, 3) the simulator's true poses with ``pose.oracle_poses``, else None
+    """
+
+    def __init__(self, cfg: Config, grid, *, world=None, emission: str | None = None, align: bool | None = None,
+                 every: int = 1, refit_iter: int = 10, threshold: float | None = None, truth_poses=None) -> None:
+        if emission is None:
+            emission = cfg.emission.model if cfg.emission.model in LIVE_EMISSIONS else "learned"
+        if emission not in LIVE_EMISSIONS:
+            raise ValueError(f"emission must be one of {LIVE_EMISSIONS}, got {emission!r}")
+        self.cfg, self.grid = cfg, grid
+        self.loop_mapper = LoopMapper(cfg, grid, world)
+        self.loop_mapper.truth_poses = truth_poses if cfg.pose.oracle_poses else None
+        if align is None:
+            align = bool(cfg.align.range_sd) and not cfg.pose.oracle_poses
+        self.align = bool(align)
+        self.threshold = cfg.heldout.threshold if threshold is None else float(threshold)
+        spec, prior, solver = fit_components(cfg, emission=emission)
+        self.emission = emission
+        self.mapper = OnlineMapper(grid, emission=spec, prior=prior, solver=solver, refit_every=every,
+                                   refit_iter=refit_iter)
+        self.loops: list = []
+        self.poses: list[torch.Tensor] = []  # (K+1, 3) the poses each loop's evidence was built at
+        self.counts: dict[str, int] = {}  # summed reading counts (readings, valid, hits, ...)
+
+    def add(self, loop) -> dict:
+        """Map one more loop (its ``index`` must be the number of loops fed so far).
+
+        Returns:
+            what the step did: ``step`` (from 1), ``seconds`` (the whole update), ``poses_s``,
+            ``align_s``, ``evidence_s``, ``update_s`` [s], ``aligned`` (bool), ``shift`` (mean
+            |position correction| of the alignment [unit], or None), ``refit`` (bool),
+            ``log_loss`` (held-out, nats; NaN without a confident cell), ``scored`` (cells)
+        """
+        if loop.index != len(self.loops):
+            raise ValueError(f"loop.index must be {len(self.loops)} (loops are fed in order), got {loop.index}")
+        start = time.perf_counter()
+        lm, cfg = self.loop_mapper, self.cfg
+        self.loops.append(loop)
+        n = len(self.loops)
+        if n == 1 or (n >= FOLLOWER_FIRST and (n // FOLLOWER_FIRST) & (n // FOLLOWER_FIRST - 1) == 0
+                      and n % FOLLOWER_FIRST == 0):
+            # The follower's mark state from the loops so far (the fixed spreads below
+            # FOLLOWER_FIRST loops), refitted at 10, 20, 40, ... loops: a new loop's detections
+            # take the fitted population's state, which more loops only sharpen.
+            lm.prepare(self.loops)
+        lm.smooth([loop])
+        smoothed = lm.poses(loop)[0]
+        t_poses = time.perf_counter()
+        poses, shift = None, None
+        p_next = self.mapper.predict_next()  # before the loop is used: the map's prediction of it
+        aligned = self.align and self.mapper.map is not None
+        if aligned:
+            poses = self._align(loop, smoothed, p_next)
+            shift = float((poses[:, :2] - smoothed[:, :2]).norm(dim=1).mean())
+        t_align = time.perf_counter()
+        ev = lm.evidence(loop, seed=cfg.run.seed * 100003 + loop.index, poses=poses)
+        for k in ("readings", "valid", "hits", "no_return", "nan", "negative", "below_min"):
+            self.counts[k] = self.counts.get(k, 0) + int(ev.stats.get(k, 0))
+        t_evidence = time.perf_counter()
+        confident = ev.log_odds.abs() > self.threshold
+        loss = log_loss(p_next[confident], (ev.log_odds[confident] > 0).to(p_next.dtype))
+        refit = self.mapper.update(ev.log_odds, ev.hits, ev.passes)
+        end = time.perf_counter()
+        self.poses.append(smoothed if poses is None else poses)
+        return {"step": len(self.loops), "seconds": end - start, "poses_s": t_poses - start,
+                "align_s": t_align - t_poses, "evidence_s": t_evidence - t_align, "update_s": end - t_evidence,
+                "aligned": aligned, "shift": shift, "refit": refit, "log_loss": loss, "scored": int(confident.sum())}
+
+    def _align(self, loop, smoothed: torch.Tensor, occupancy: torch.Tensor) -> torch.Tensor:
+        """(K+1, 3) the loop's trajectory aligned to ``occupancy`` (H, W), coarse to fine."""
+        lm, cfg, a = self.loop_mapper, self.cfg, self.cfg.align
+        known = self.mapper.map.observed.to(torch.float64)
+        init = smoothed
+        for range_sd in a.range_sd:
+            track = lm.track(loop, init)
+            aligned, _ = align_loops([track], occupancy[None].to(torch.float64), known, self.grid,
+                                     lm.layout.beam_angles, lm.layout.mounts, motion_noise=lm.kw["motion_noise"],
+                                     wheel_base=cfg.robot.wheel_base, mark_offset=lm.kw["mark_offset"],
+                                     offset_frame=cfg.pose.offset_frame, range_sd=range_sd, outlier=a.outlier,
+                                     max_iter=a.max_iter, anchor_sd=a.anchor_sd if a.anchor_sd > 0 else None)
+            init = aligned[0]
+        return init
+
+    def finish(self) -> float:
+        """One full refit of the stored loops to the solver's tolerance; returns its seconds."""
+        start = time.perf_counter()
+        self.mapper.refit(max_iter=0)
+        return time.perf_counter() - start
+
+
+def format_step(info: dict, n: int | None, t_end: float | None = None) -> str:
+    """The console line of one step (``info`` from :meth:`LoopFeed.add`)."""
+    loss = info["log_loss"]
+    shown = "-" if math.isnan(loss) else f"{loss:.4f}"
+    of = f"/{n}" if n else ""
+    when = f"  t {t_end:8.1f} s" if t_end is not None else ""
+    align = f"  aligned {info['shift']:.2f}" if info["aligned"] else ""
+    note = "refit" if info["refit"] else "filter"
+    return (f"loop {info['step']}{of}{when}  update {info['seconds']:7.3f} s{align}  held-out log-loss {shown} "
+            f"({info['scored']} cells)  {note}")
