@@ -1,5 +1,7 @@
 """The live command on a simulated lidar log: per-step outputs, agreement with the API, Ctrl-C, bad config.
 
+The robot inputs (simulator, recordings, a serial port) are tests/test_live_robot.py.
+
 The log is written by torchmap.sim.lidar (a laser driving an ellipse in a static room, few
 beams, a coarse grid) so that the whole replay takes seconds.
 """
@@ -159,6 +161,6 @@ def test_bad_config_key_exits_2_naming_it(sim_log, tmp_path, capsys):
     assert not (tmp_path / "o").exists()
 
 
-def test_other_sources_are_refused(tmp_path, capsys):
-    assert live.main(["--out", str(tmp_path / "o")]) == 2  # the packaged paper.toml: the simulator
-    assert "input.source" in capsys.readouterr().err
+def test_follow_is_for_recordings_only(sim_log, tmp_path, capsys):
+    assert live.main(_args(sim_log, tmp_path / "o", "--follow")) == 2
+    assert "--follow" in capsys.readouterr().err

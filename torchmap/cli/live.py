@@ -323,10 +323,8 @@ def replay(cfg: Config, *, forecasts=(), every: int = 1, refit_iter: int = 10, s
         KeyboardInterrupt: Ctrl-C (the files on disk are those of the last finished step).
     """
     out = Path(cfg.run.out)
-    scans, _, grid, range_info, _, warnings = prepare_scans(cfg, lambda: LIVE_SOURCES[cfg.input.source](cfg),
+    scans, _, grid, range_info, _, _ = prepare_scans(cfg, lambda: LIVE_SOURCES[cfg.input.source](cfg),
                                                             prog=PROG)
-    for line in warnings:
-        print(f"{PROG}: {line}", file=sys.stderr)
     windows, step_info, model = step_plan(cfg, scans, max_range=range_info["modelling_range"], prog=PROG)
     emission, prior, solver = fit_components(cfg, emission=live_emission(cfg))
     mapper = OnlineMapper(grid, emission=emission, prior=prior, solver=solver, refit_every=every,
@@ -450,8 +448,7 @@ def replay_loops(cfg: Config, *, forecasts=(), every: int = 1, refit_iter: int =
         except FollowError as err:
             raise InputError(f"input.path: {err}") from None
         if reader is not None:
-            for line in recording_warnings(cfg.input.path, reader.counts):
-                print(f"{PROG}: {line}", file=sys.stderr)
+            recording_warnings(cfg.input.path, reader.counts, prog=PROG)  # printed on stderr
         if len(feed.loops) < 2:
             raise InputError(f"only {len(feed.loops)} complete loop(s) between marks arrived; a map needs at least 2")
         check()

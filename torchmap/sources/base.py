@@ -209,9 +209,9 @@ def check_input_file(path: str, what: str) -> None:
 
 
 def input_warning(path: str, problems: list[str], skipped: dict[str, int], what: str,
-                  labels: dict[str, str] | None = None) -> list[str]:
+                  labels: dict[str, str] | None = None, *, prog: str = "torchmap.fit") -> list[str]:
     """One warning line for an input file that was cut short or partly unreadable, printed on
-    stderr at once (``torchmap.fit: warning: ...``) and returned for ``SourceRun.warnings``.
+    stderr at once (``<prog>: warning: ...``) and returned for ``SourceRun.warnings``.
 
     Args:
         path: the input file
@@ -219,6 +219,7 @@ def input_warning(path: str, problems: list[str], skipped: dict[str, int], what:
         skipped: kind -> number of ``what`` skipped for it (zeros are left out)
         what: the unit skipped, plural ("FLASER lines", "lines", "scan messages")
         labels: kind -> a few words saying what the kind means (default: the kind itself)
+        prog: the command named on the printed line
     Returns:
         [the line], or [] when nothing was wrong
     """
@@ -231,7 +232,7 @@ def input_warning(path: str, problems: list[str], skipped: dict[str, int], what:
     if not parts:
         return []
     line = f"{path}: " + "; ".join(parts)
-    print(f"torchmap.fit: warning: {line}", file=sys.stderr, flush=True)
+    print(f"{prog}: warning: {line}", file=sys.stderr, flush=True)
     return [line]
 
 

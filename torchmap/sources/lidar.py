@@ -234,7 +234,7 @@ _DROPPED = {
 }
 
 
-def reader_warnings(path: str, reader_counts: dict) -> list[str]:
+def reader_warnings(path: str, reader_counts: dict, *, prog: str = "torchmap.fit") -> list[str]:
     """The warning line (:func:`torchmap.sources.base.input_warning`, printed on stderr) of a
     lidar input the reader could not read whole: a gzip file cut short, scans it skipped (the
     kinds of ``_DROPPED``), a bag's messages that do not deserialize and its unusable tf
@@ -249,7 +249,7 @@ def reader_warnings(path: str, reader_counts: dict) -> list[str]:
                         "quaternion or position skipped")
     what = "FLASER lines" if "flaser" in reader_counts else "scan messages"
     skipped = {k: reader_counts.get(k, 0) for k in _DROPPED}
-    return input_warning(path, problems, skipped, what, labels=_DROPPED)
+    return input_warning(path, problems, skipped, what, labels=_DROPPED, prog=prog)
 
 
 def input_summary(cfg: Config, scans_read: int | None, reader_counts: dict, range_info: dict,
@@ -368,7 +368,7 @@ def prepare_scans(cfg: Config, read: Callable[[], tuple], *, prog: str = "torchm
         raise InputError(str(err)) from None
     if scans.n_scans == 0:
         raise InputError(f"no usable scan in {cfg.input.path!r} (reader counts: {reader_counts})")
-    warnings = reader_warnings(cfg.input.path, reader_counts)
+    warnings = reader_warnings(cfg.input.path, reader_counts, prog=prog)
     grid = grid_for_scans(scans, resolution=cfg.grid.resolution, margin=cfg.grid.margin)
     range_info = laser_range(cfg, scans)
     if range_info["message"]:

@@ -89,14 +89,15 @@ class LoopFeed:
         """Map one more loop (its ``index`` must be the number of loops fed so far).
 
         Returns:
-            what the step did: ``step`` (from 1), ``seconds`` (the whole update), ``poses_s``,
+            what the step did: ``step`` (from 1), ``seconds`` (the whole update; ``cpu_s``
+            the process's CPU time in it, which other jobs on the machine do not inflate), ``poses_s``,
             ``align_s``, ``evidence_s``, ``update_s`` [s], ``aligned`` (bool), ``shift`` (mean
             |position correction| of the alignment [unit], or None), ``refit`` (bool),
             ``log_loss`` (held-out, nats; NaN without a confident cell), ``scored`` (cells)
         """
         if loop.index != len(self.loops):
             raise ValueError(f"loop.index must be {len(self.loops)} (loops are fed in order), got {loop.index}")
-        start = time.perf_counter()
+        start, cpu = time.perf_counter(), time.process_time()
         lm, cfg = self.loop_mapper, self.cfg
         self.loops.append(loop)
         n = len(self.loops)
@@ -125,7 +126,8 @@ class LoopFeed:
         refit = self.mapper.update(ev.log_odds, ev.hits, ev.passes)
         end = time.perf_counter()
         self.poses.append(smoothed if poses is None else poses)
-        return {"step": len(self.loops), "seconds": end - start, "poses_s": t_poses - start,
+        return {"step": len(self.loops), "seconds": end - start, "cpu_s": time.process_time() - cpu,
+                "poses_s": t_poses - start,
                 "align_s": t_align - t_poses, "evidence_s": t_evidence - t_align, "update_s": end - t_evidence,
                 "aligned": aligned, "shift": shift, "refit": refit, "log_loss": loss, "scored": int(confident.sum())}
 

@@ -50,7 +50,7 @@ _BAD_LINES = {"overlong": "longer than 255 bytes", "non_ascii": "with a non-ASCI
               "bad_header": "unusable header"}
 
 
-def recording_warnings(path: str, counts: dict) -> list[str]:
+def recording_warnings(path: str, counts: dict, *, prog: str = "torchmap.fit") -> list[str]:
     """The warning line (:func:`torchmap.sources.base.input_warning`, printed on stderr) of a
     recording with unusable lines (by kind), dropped samples (duplicate, late) or samples missing
     between the ones read; [] when none."""
@@ -62,7 +62,8 @@ def recording_warnings(path: str, counts: dict) -> list[str]:
     if counts.get("lost"):
         problems.append(f"{counts['lost']} samples missing in {counts.get('gaps', 0)} gaps of the sequence numbers")
     skipped = {k: counts.get(k, 0) for k in BAD_LINE_KEYS}
-    return input_warning(path, problems, skipped, "lines", labels={k: f"{_BAD_LINES[k]} ({k})" for k in BAD_LINE_KEYS})
+    return input_warning(path, problems, skipped, "lines", labels={k: f"{_BAD_LINES[k]} ({k})" for k in BAD_LINE_KEYS},
+                         prog=prog)
 
 
 def _load(ctx: RunContext) -> SourceRun:

@@ -1,0 +1,260 @@
+"""The live command on a robot's loops: the simulator, a TM1 recording (whole and followed as it
+grows) and a serial port (a pseudo-terminal the simulated robot writes to), against the batch fit.
+
+The run is torchmap/configs/small.toml (the paper's world, 3 loops, a 3 cm grid, a short fit),
+so that each replay takes seconds.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import torchmap.cli.live as live
+from torchmap.config import load_config
+from torchmap.inference.fit import fit_map
+from torchmap.model.dynmap import DynamicMap
+from torchmap.model.forecast import chain_forecast
+from torchmap.pipeline.components import fit_components
+from torchmap.readers.loops import split_loops
+from torchmap.readers.telemetry import encode_samples, read_recording, stream_samples
+from torchmap.sources.sim import simulate
+
+SMALL = str(Path(__file__).resolve().parent.parent / "torchmap" / "configs" / "small.toml")
+SETS = ["--set", "run.loops=4", "--set", 'pose.mark_spread="fixed"']
+
+
+def _cfg(*overrides):
+    return load_config(SMALL, ["run.loops=4", 'pose.mark_spread="fixed"', *overrides])
+
+
+@pytest.fixture(scope="module")
+def sim_live(tmp_path_factory):
+    """The live command on the simulated experiment, with what map.npz held after every loop."""
+    out = tmp_path_factory.mktemp("robot_live") / "out"
+    seen = []
+    write = live._write_outputs
+
+    def spy(out_dir, mapper, forecasts, unit, *, steps, t_end):
+        write(out_dir, mapper, forecasts, unit, steps=steps, t_end=t_end)
+        with np.load(out_dir / "map.npz", allow_pickle=False) as z:
+            seen.append((steps, {k: z[k] for k in z.files}))
+
+    mp = pytest.MonkeyPatch()
+    mp.setattr(live, "_write_outputs", spy)
+    feeds = []
+    replay = live.replay_loops
+    mp.setattr(live, "replay_loops", lambda *a, **k: feeds.append(replay(*a, **k)) or feeds[-1])
+    try:
+        assert live.main(["--config", SMALL, *SETS, "--out", str(out), "--forecast", "2"]) == 0
+    finally:
+        mp.undo()
+    return out, seen, feeds[0]
+
+
+@pytest.fixture(scope="module")
+def batch_run(tmp_path_factory):
+    """python -m torchmap.fit on the same run: its per-loop evidence is the oracle of the wiring."""
+    from torchmap.cli.fit import main as fit_main
+
+    out = tmp_path_factory.mktemp("robot_batch") / "out"
+    assert fit_main(["--config", SMALL, *SETS, "--out", str(out), "--quiet"]) == 0
+    with np.load(out / "checkpoint" / "grids.npz", allow_pickle=False) as z:
+        return {k: torch.from_numpy(z[k]) for k in ("log_odds", "hits", "passes")}
+
+
+def test_every_loop_writes_its_map_and_a_step_line(sim_live):
+    out, seen, feed = sim_live
+    assert [s for s, _ in seen] == [2, 3, 4, 4]  # loop 1 has no map yet; the final refit rewrites loop 4
+    for steps, z in seen:
+        assert int(z["steps"]) == steps and z["p_now"].shape == (24, 30)
+        assert np.all((z["p_now"] >= 0) & (z["p_now"] <= 1))
+    lines = [json.loads(x) for x in (out / "steps.jsonl").read_text().splitlines()]
+    assert [x.get("step") for x in lines[:-1]] == [1, 2, 3, 4] and lines[-1]["final"]
+    assert lines[0]["log_loss"] == pytest.approx(np.log(2.0), abs=1e-12)  # before any map: p = 1/2 everywhere
+    assert all(x["log_loss"] < np.log(2.0) for x in lines[2:4])  # later loops are predicted
+    block = lines[-1]["truth"]["identifiable"]
+    assert block["recall"]["free"] > 0.8 and block["recall"]["occupied"] > 0.5
+    assert (out / "map.yaml").is_file() and (out / "live.png").is_file()
+    dm = DynamicMap.load(out / "map.npz")
+    expect = chain_forecast(torch.from_numpy(seen[-1][1]["p_now"]), dm.a11, dm.a22, 2)
+    torch.testing.assert_close(torch.from_numpy(seen[-1][1]["forecast_k2"]), expect, rtol=1e-12, atol=1e-12)
+
+
+def test_loops_and_evidence_are_the_batch_fits(sim_live, batch_run):
+    _, _, feed = sim_live
+    cfg = _cfg()
+    _, run = simulate(cfg)
+    batch_loops, _ = split_loops(run.samples)
+    assert [(lp.start_seq, lp.end_seq) for lp in feed.loops] == [(lp.start_seq, lp.end_seq) for lp in batch_loops[:4]]
+    ev = feed.mapper.evidence()
+    for name in ("log_odds", "hits", "passes"):
+        assert torch.equal(getattr(ev, name), batch_run[name]), name
+
+
+def test_final_map_agrees_with_a_batch_fit_of_the_same_evidence(sim_live):
+    out, _, feed = sim_live
+    cfg = _cfg()
+    emission, prior, solver = fit_components(cfg, emission="learned")
+    ev = feed.mapper.evidence()
+    batch = fit_map(ev, ev.grid, emission=emission, prior=prior, solver=solver, dtype=torch.float64)
+    final = DynamicMap.load(out / "map.npz")
+    observed = batch.observed & final.observed
+    assert int(observed.sum()) > 200
+    agree = (batch.classify() == final.classify())[observed].to(torch.float64).mean()
+    assert float(agree) >= 0.98, float(agree)
+
+
+def _recording(tmp_path, bad_lines=0) -> tuple[Path, bytes]:
+    _, run = simulate(_cfg())
+    data = encode_samples(run.samples)
+    if bad_lines:
+        lines = data.splitlines(keepends=True)
+        for k in range(bad_lines):  # corrupt lines: a wrong checksum, garbage
+            i = 50 + 97 * k
+            lines[i] = lines[i][:-6] + b"0000\n" if k % 2 else b"#!garbage\x07\n"
+        data = b"".join(lines)
+    path = tmp_path / "run.tm1"
+    path.write_bytes(data)
+    return path, data
+
+
+def _telemetry_args(path, out, *extra):
+    return ["--config", SMALL, *SETS, "--set", 'input.source="telemetry"', "--set", f"input.path={json.dumps(str(path))}",
+            "--out", str(out), *extra]
+
+
+def _arrays(out):
+    with np.load(out / "map.npz", allow_pickle=False) as z:
+        return {k: z[k] for k in z.files}
+
+
+def _same_maps(a, b):
+    """Every layer bit for bit; the fit's meta apart from its timings."""
+    assert sorted(a) == sorted(b)
+    for k in a:
+        if k == "meta":
+            ma, mb = json.loads(str(a[k])), json.loads(str(b[k]))
+            ma.pop("timings"), mb.pop("timings")
+            assert ma == mb
+        else:
+            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
+def test_a_followed_recording_maps_as_the_finished_one(tmp_path, capsys):
+    path, data = _recording(tmp_path, bad_lines=4)
+    assert live.main(_telemetry_args(path, tmp_path / "whole")) == 0
+    err = capsys.readouterr().err
+    warnings = [ln for ln in err.splitlines() if "warning" in ln]
+    assert len(warnings) == 1 and warnings[0].startswith("torchmap.live: warning:")  # counted and skipped
+    assert "4 lines skipped" in warnings[0] and "non_ascii" in warnings[0] and "truncated" in warnings[0]
+    growing = tmp_path / "growing.tm1"
+
+    def write_slowly():
+        with open(growing, "wb", buffering=0) as fh:
+            for a in range(0, len(data), 4096):
+                fh.write(data[a: a + 4096])
+                time.sleep(0.002)
+
+    t = threading.Thread(target=write_slowly, daemon=True)
+    t.start()
+    assert live.main(_telemetry_args(growing, tmp_path / "followed", "--follow", "--idle", "2")) == 0
+    t.join()
+    _same_maps(_arrays(tmp_path / "whole"), _arrays(tmp_path / "followed"))
+
+
+class _Master:
+    """The robot's end of a pseudo-terminal, as stream_samples' port."""
+
+    def __init__(self, fd):
+        self.fd = fd
+
+    def write(self, data):
+        view = memoryview(data)
+        while view:
+            view = view[os.write(self.fd, view):]
+
+    def flush(self):
+        pass
+
+    def close(self):
+        pass
+
+
+@pytest.mark.skipif(not hasattr(os, "openpty"), reason="needs a pseudo-terminal (POSIX)")
+def test_the_simulated_robot_on_a_pseudo_terminal_is_mapped_as_it_drives(tmp_path):
+    import tty
+
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    _, run = simulate(_cfg())
+    out = tmp_path / "port"
+
+    def send():  # once the recorder has opened the port (opening a serial port drops what came before)
+        while not (out / "recording.tm1").exists():
+            time.sleep(0.01)
+        stream_samples(run.samples, "pty", rate_factor=0, open_port=lambda *a, **k: _Master(master))
+
+    sender = threading.Thread(target=send, daemon=True)
+    try:
+        sender.start()
+        code = live.main(["--config", SMALL, *SETS, "--port", os.ttyname(slave), "--idle", "3", "--out", str(out)])
+        sender.join(10)
+    finally:
+        os.close(master)
+        os.close(slave)
+    assert code == 0
+    recorded, counts = read_recording(out / "recording.tm1")
+    sent, _ = read_recording_bytes(encode_samples(run.samples))
+    assert recorded.equals(sent) and counts["bad_checksum"] == 0
+    steps = [json.loads(x) for x in (out / "steps.jsonl").read_text().splitlines()]
+    assert [x["step"] for x in steps] == [1, 2, 3, 4]
+    # the map of the port equals the replay of what it recorded
+    assert live.main(_telemetry_args(out / "recording.tm1", tmp_path / "replay")) == 0
+    _same_maps(_arrays(out), _arrays(tmp_path / "replay"))
+
+
+def read_recording_bytes(data: bytes):
+    from torchmap.readers.telemetry import decode_bytes
+
+    return decode_bytes(data)
+
+
+def test_interrupt_keeps_the_map_of_the_last_finished_loop(tmp_path, monkeypatch, capsys):
+    out = tmp_path / "o"
+
+    def fire_after_loop_three():
+        if (out / "map.npz").is_file() and int(np.load(out / "map.npz")["steps"]) == 3:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(live, "check", fire_after_loop_three)
+    assert live.main(["--config", SMALL, *SETS, "--out", str(out)]) == 130
+    assert "interrupted" in capsys.readouterr().err
+    assert int(_arrays(out)["steps"]) == 3
+    assert len((out / "steps.jsonl").read_text().splitlines()) == 3
+
+
+@pytest.mark.parametrize("extra, needle", [
+    (["--record", "x.tm1"], "--record"),
+    (["--port", "/dev/torchmap-no-such-port"], "port error"),
+    (["--port", "loop://", "--follow"], "--follow"),
+    (["--idle", "-1"], "--idle"),
+])
+def test_bad_live_options_exit_2_naming_them(tmp_path, capsys, extra, needle):
+    assert live.main(["--config", SMALL, *SETS, "--out", str(tmp_path / "o"), *extra]) == 2
+    assert needle in capsys.readouterr().err
+
+
+def test_an_existing_recording_is_never_overwritten(tmp_path, capsys):
+    record = tmp_path / "keep.tm1"
+    record.write_bytes(b"precious")
+    assert live.main(["--config", SMALL, *SETS, "--out", str(tmp_path / "o"), "--port", "loop://",
+                      "--record", str(record)]) == 2
+    assert "exists" in capsys.readouterr().err and record.read_bytes() == b"precious"
