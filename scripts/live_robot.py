@@ -1,0 +1,133 @@
+"""The live map of the simulated robot against the batch fit of the same run, per world.
+
+    python scripts/live_robot.py [--worlds paper hall ...] [--loops 100] [--align] [--out runs/live_robot]
+
+For each world (torchmap/configs/worlds/<name>.toml) this runs, in one process, on the default
+config (configs/paper.toml) with that world:
+
+* the live command's robot path (``torchmap.cli.live.replay_loops``: loops as their marks arrive,
+  smoothed poses, or aligned to the current map with ``--align``, a warm refit after every loop,
+  one full refit at the end), and
+* the batch run (``torchmap.pipeline.run.run``: the default forward beam model, three alignment
+  rounds over all loops),
+
+and prints per world: the update time per loop (wall and the process's CPU time, median and
+90th percentile over the loops after the 10th, or all of them on a shorter run), the final refit, precision / recall per class
+on the identifiable cells (live, batch), the share of identifiable cells called dynamic, and the
+share of identifiable cells on which the two maps give the same class. A Markdown table at the
+end; everything in ``OUT/live_robot.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from torchmap.cli.live import replay_loops
+from torchmap.config import load_config
+from torchmap.model.dynmap import DynamicMap
+from torchmap.pipeline.run import run as batch_run
+
+ROOT = Path(__file__).resolve().parent.parent
+WORLDS = ROOT / "torchmap" / "configs" / "worlds"
+CLASSES = ("free", "occupied", "low_dynamic", "high_dynamic")
+
+
+def _pr(block: dict) -> dict:
+    return {c: (block["precision"].get(c), block["recall"].get(c)) for c in CLASSES}
+
+
+def _quantile(xs, q):
+    return float(np.quantile(np.asarray(xs, dtype=np.float64), q)) if xs else float("nan")
+
+
+def run_world(name: str, args) -> dict:
+    out = Path(args.out) / name
+    sets = [f"sim.world={json.dumps(str(WORLDS / (name + '.toml')))}", f"run.loops={args.loops}", "run.progress=false"]
+    cfg_live = load_config(None, [*sets, f"run.out={json.dumps(str(out / 'live'))}"])
+    torch.set_num_threads(cfg_live.run.threads or torch.get_num_threads())
+    start = time.perf_counter()
+    feed = replay_loops(cfg_live, align=args.align, log=lambda line: None)
+    live_s = time.perf_counter() - start
+    lines = [json.loads(x) for x in (out / "live" / "steps.jsonl").read_text().splitlines()]
+    loops = [x for x in lines if "step" in x]
+    final = [x for x in lines if x.get("final")][0]
+    later = [x for x in loops if x["step"] > 10] or loops
+
+    cfg_batch = load_config(None, [*sets, f"run.out={json.dumps(str(out / 'batch'))}"])
+    start = time.perf_counter()
+    report = batch_run(cfg_batch)
+    batch_s = time.perf_counter() - start
+
+    # class agreement on the cells identifiable in the live run and observed by both
+    live_map = feed.mapper.map
+    batch_map = DynamicMap.load(out / "batch" / "map.npz")
+    from torchmap.evaluation.metrics import identifiable_cells
+    from torchmap.sources.sim import simulate
+
+    _, sim_run = simulate(cfg_live)
+    ev = feed.mapper.evidence()
+    ident = identifiable_cells(ev.seen, sim_run.truth.occupancy(feed.grid)[: ev.T].cpu(), sim_run.truth.labels(feed.grid).cpu())
+    both = ident & live_map.observed & batch_map.observed
+    agree = float((live_map.classify() == batch_map.classify())[both].to(torch.float64).mean())
+    live_block = final["truth"]["identifiable"]
+    batch_block = report["identifiable"]
+    result = {
+        "world": name, "loops": len(loops), "align": bool(args.align),
+        "update_wall_s": {"median": statistics.median(x["seconds"] for x in later), "p90": _quantile([x["seconds"] for x in later], 0.9)},
+        "update_cpu_s": {"median": statistics.median(x["cpu_s"] for x in later), "p90": _quantile([x["cpu_s"] for x in later], 0.9)},
+        "live_total_s": live_s, "batch_total_s": batch_s,
+        "live": {"pr": _pr(live_block), "dynamic_share": live_block["dynamic_share"], "accuracy": live_block["accuracy"]},
+        "batch": {"pr": _pr(batch_block), "dynamic_share": batch_block["dynamic_share"], "accuracy": batch_block["accuracy"]},
+        "agreement_identifiable": agree, "agreement_cells": int(both.sum()),
+    }
+    print(json.dumps(result), flush=True)
+    return result
+
+
+def _cell(pr) -> str:
+    p, r = pr
+    f = lambda v: "-" if v is None else f"{v:.3f}"  # noqa: E731
+    return f"{f(p)} / {f(r)}"
+
+
+def markdown(results: list[dict]) -> str:
+    head = ("| world | map | free | occupied | low dyn. | high dyn. | called dyn. | update / loop (CPU) | agree |\n"
+            "| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    rows = []
+    for r in results:
+        for kind in ("live", "batch"):
+            m = r[kind]
+            t = (f"{r['update_wall_s']['median']:.2f} s ({r['update_cpu_s']['median']:.2f} s)" if kind == "live"
+                 else f"batch {r['batch_total_s']:.0f} s")
+            agree = f"{100 * r['agreement_identifiable']:.1f} %" if kind == "live" else ""
+            rows.append(f"| {r['world']} | {kind} | " + " | ".join(_cell(m["pr"][c]) for c in CLASSES)
+                        + f" | {100 * m['dynamic_share']:.1f} % | {t} | {agree} |")
+    return head + "\n" + "\n".join(rows)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--worlds", nargs="+", default=["paper"], help="world names in torchmap/configs/worlds")
+    ap.add_argument("--loops", type=int, default=100)
+    ap.add_argument("--align", action="store_true", help="align each live loop to the current map")
+    ap.add_argument("--out", default="runs/live_robot")
+    args = ap.parse_args(argv)
+    missing = [w for w in args.worlds if not (WORLDS / f"{w}.toml").is_file()]
+    if missing:
+        ap.error(f"no world file for {missing} in {WORLDS}")
+    results = [run_world(w, args) for w in args.worlds]
+    Path(args.out).mkdir(parents=True, exist_ok=True)
+    (Path(args.out) / "live_robot.json").write_text(json.dumps(results, indent=1))
+    print(markdown(results))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
