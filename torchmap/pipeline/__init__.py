@@ -6,6 +6,7 @@ Takes a resolved config; gives the run folder: ``map.npz``, ``report.json`` / ``
 
 - :mod:`.run`: ``run(cfg)`` (``torchmap.pipeline.run.run``), ``run_source``, ``start_run``
 - :mod:`.report`, :mod:`.figures`, :mod:`.export`: the outputs; :mod:`.interrupt`: Ctrl-C
+- :mod:`.foxglove`: map layers to a Foxglove WebSocket server and MCAP files (the ``foxglove`` extra)
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ _EXPORTS = {
     "render_all": "torchmap.pipeline.figures",
     "export_ros": "torchmap.pipeline.export",
     "sigint_guard": "torchmap.pipeline.interrupt",
+    "FoxglovePublisher": "torchmap.pipeline.foxglove",
 }
 
 __all__ = sorted(_EXPORTS)
