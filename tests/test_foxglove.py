@@ -12,10 +12,12 @@ from __future__ import annotations
 
 import base64
 import json
+import math
 import struct
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -24,9 +26,14 @@ from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 from mcap.reader import make_reader
 from websockets.sync.client import connect
 
+import torchmap.cli.live as live
+from torchmap.config import load_config
 from torchmap.model.dynmap import DynamicMap
 from torchmap.model.grid import Grid
 from torchmap.pipeline import foxglove as fx
+from torchmap.sim.lidar import simulate_lidar, write_carmen_log
+
+ROOT = Path(__file__).resolve().parents[1]
 
 GRID = Grid(origin=(-150.0, 40.0), resolution=5.0, shape=(4, 6))  # cm
 TIMES = (0.0, 120.0, 240.5)  # [s]
@@ -205,7 +212,8 @@ def test_bad_input_names_the_key_and_publishes_nothing_of_that_step(tmp_path):
     good = _layers(31)
     with fx.FoxglovePublisher(GRID, mcap_path=path) as pub:
         pub.publish(1, 5.0, good)
-        with pytest.raises(ValueError, match=r"layer 'p_now' must have the grid's shape \(H, W\) = \(4, 6\), got \(6, 4\)"):
+        wrong = r"layer 'p_now' must have the grid's shape \(H, W\) = \(4, 6\), got \(6, 4\)"
+        with pytest.raises(ValueError, match=wrong):
             pub.publish(2, 6.0, {"occupancy": good["occupancy"], "p_now": good["p_now"].T})
         with pytest.raises(ValueError, match=r"layer 'class': integer values must lie in \[0, 255\]"):
             pub.publish(2, 6.0, {"class": np.full(GRID.shape, 256)})
@@ -276,3 +284,51 @@ def test_map_layers_match_the_map_and_hide_unobserved_cells():
     assert not torch.isnan(p_now).any()  # the caller's tensor is left alone
     with pytest.raises(ValueError, match=r"p_now must have the map's shape"):
         fx.map_layers(m, p_now.T)
+
+
+@pytest.mark.slow
+def test_a_live_replay_published_step_by_step_matches_its_map_files(tmp_path):
+    """The live command's replay with a publisher fed at every step: the MCAP's last grids are the
+    map.npz the command wrote last (stationary occupancy, p_now, a forecast, classes), cell for cell."""
+    run = simulate_lidar(duration=30.0, scan_rate=2.0, n_beams=31, fov=math.pi, range_max=5.0, seed=5)
+    log = write_carmen_log(run, tmp_path / "room.log")
+    out = tmp_path / "out"
+    cfg = load_config(str(ROOT / "configs" / "carmen.toml"), [
+        f"input.path={json.dumps(str(log))}", "input.window=5.0", "sensor.max_range=4.0", "grid.margin=1.0",
+        "grid.resolution=0.5", "run.threads=1", f"run.out={json.dumps(str(out))}"])
+    path = tmp_path / "live.mcap"
+    times, pubs = [], []
+
+    def on_step(step, mapper):
+        if mapper.map is None:
+            return
+        if not pubs:
+            pubs.append(fx.FoxglovePublisher(mapper.grid, mcap_path=path, unit=cfg.input.unit))
+        with np.load(out / "map.npz", allow_pickle=False) as z:
+            t_end = float(z["t_end"])
+        times.append(t_end)
+        pubs[0].publish(step, t_end, fx.map_layers(mapper.map, mapper.filtered(), {1: mapper.forecast(1)}))
+
+    try:
+        live.replay(cfg, forecasts=(1,), on_step=on_step, log=lambda line: None)
+    finally:
+        for pub in pubs:
+            pub.close()
+    topics = _read_mcap(path)[0]
+    assert len(times) >= 3
+    assert {t: len(m) for t, m in topics.items()} == {
+        f"/torchmap/{k}": len(times) for k in ("occupancy", "p_now", "class", "log10_expected_duration", "forecast_k1")}
+    assert [lt for lt, _ in topics["/torchmap/p_now"]] == [round(t * 1e9) for t in times]
+    final = DynamicMap.load(out / "map.npz")
+    with np.load(out / "map.npz", allow_pickle=False) as z:
+        p_now, f1 = z["p_now"], z["forecast_k1"]
+    hide = ~final.observed.numpy()
+    assert 0 < hide.sum() < hide.size
+    H = final.grid.H
+    for name, want in (("occupancy", final.stationary().numpy()), ("p_now", p_now), ("forecast_k1", f1)):
+        got = _cells(topics[f"/torchmap/{name}"][-1][1], H).astype(np.float64)
+        assert np.isnan(got[hide]).all()
+        # atol: float32's smallest normal number (below it float32 keeps fewer digits)
+        torch.testing.assert_close(torch.from_numpy(got[~hide]), torch.from_numpy(want[~hide]),
+                                   rtol=F32_RTOL, atol=1.2e-38)
+    np.testing.assert_array_equal(_cells(topics["/torchmap/class"][-1][1], H), final.classify().numpy())

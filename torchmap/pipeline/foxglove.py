@@ -226,7 +226,8 @@ class FoxglovePublisher:
         self.close()
 
 
-def map_layers(dynmap, p_now, forecasts: Mapping[int, object] | None = None, *, thresholds=None) -> dict[str, np.ndarray]:
+def map_layers(dynmap, p_now, forecasts: Mapping[int, object] | None = None, *,
+               thresholds=None) -> dict[str, np.ndarray]:
     """The layers ``python -m torchmap.live`` publishes, from a DynamicMap and its filtered state.
 
     Args:
