@@ -59,9 +59,8 @@ def _message_class(schema_name: str, schema_data: bytes):
 def _cells(msg, n_rows: int) -> np.ndarray:
     """(rows, columns) cell values of a decoded foxglove.Grid with one field."""
     (field,) = msg.fields
-    dtype = {"FLOAT32": "<f4", "FLOAT64": "<f8", "UINT8": "<u1"}[type(msg).DESCRIPTOR.fields_by_name["fields"]
-                                                                   .message_type.fields_by_name["type"]
-                                                                   .enum_type.values_by_number[field.type].name]
+    numeric_type = field.DESCRIPTOR.fields_by_name["type"].enum_type.values_by_number[field.type].name
+    dtype = {"FLOAT32": "<f4", "FLOAT64": "<f8", "UINT8": "<u1"}[numeric_type]
     assert field.offset == 0
     assert msg.cell_stride == np.dtype(dtype).itemsize
     assert msg.row_stride == msg.column_count * msg.cell_stride
