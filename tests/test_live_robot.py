@@ -258,3 +258,19 @@ def test_an_existing_recording_is_never_overwritten(tmp_path, capsys):
     assert live.main(["--config", SMALL, *SETS, "--out", str(tmp_path / "o"), "--port", "loop://",
                       "--record", str(record)]) == 2
     assert "exists" in capsys.readouterr().err and record.read_bytes() == b"precious"
+
+
+def test_each_map_is_published_to_an_mcap_file(tmp_path):
+    pytest.importorskip("foxglove")
+    reader = pytest.importorskip("mcap.reader")
+    out, path = tmp_path / "o", tmp_path / "live.mcap"
+    assert live.main(["--config", SMALL, *SETS, "--out", str(out), "--forecast", "1", "--foxglove-mcap", str(path)]) == 0
+    with open(path, "rb") as fh:
+        r = reader.make_reader(fh)
+        per_topic = {}
+        for schema, channel, message in r.iter_messages():
+            assert schema.name == "foxglove.Grid"
+            per_topic.setdefault(channel.topic, []).append(message.log_time)
+    assert {"/torchmap/occupancy", "/torchmap/p_now", "/torchmap/class", "/torchmap/forecast_k1"} <= set(per_topic)
+    stamps = per_topic["/torchmap/p_now"]
+    assert len(stamps) == 4 and stamps == sorted(stamps)  # loops 2, 3, 4 and the final refit

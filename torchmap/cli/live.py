@@ -83,6 +83,7 @@ from torchmap.model.thresholds import ClassThresholds
 from torchmap.pipeline.components import fit_components
 from torchmap.pipeline.export import export_ros
 from torchmap.pipeline.figures import plot_probability_map
+from torchmap.pipeline.foxglove import FoxglovePublisher, map_layers
 from torchmap.pipeline.interrupt import check, sigint_guard
 from torchmap.pipeline.run import save_map
 from torchmap.readers.follow import FollowError
@@ -143,6 +144,11 @@ def _parser() -> argparse.ArgumentParser:
                    help="robot inputs: align each new loop to the current map before its evidence is built (off by "
                         "default: without the batch fit's gauge the loops drift with the map; docs/results.md "
                         "\"Live map\")")
+    p.add_argument("--foxglove-mcap", metavar="FILE", default=None,
+                   help="also write the map's layers after every step to this MCAP file, one foxglove.Grid topic per "
+                        "layer (pip install \"torchmap[foxglove]\")")
+    p.add_argument("--foxglove-port", metavar="N", type=int, default=None,
+                   help="also serve them on a Foxglove WebSocket at ws://127.0.0.1:N (0: a free port)")
     p.add_argument("--show", action="store_true",
                    help="also show the map in a matplotlib window, redrawn after every step (where a display exists)")
     return p
@@ -161,6 +167,13 @@ def _resolve_config(args: argparse.Namespace) -> Config:
         raise ConfigError(f"--forecast: K must be >= 0, got {bad[0]}")
     if args.port is not None and args.follow:
         raise ConfigError("--port and --follow: --port already follows the recording it writes")
+    if args.foxglove_port is not None and not 0 <= args.foxglove_port <= 65535:
+        raise ConfigError(f"--foxglove-port must be a port number in 0..65535 (0: a free one), got {args.foxglove_port}")
+    if args.foxglove_mcap is not None or args.foxglove_port is not None:
+        try:
+            import foxglove  # noqa: F401  (the optional extra: checked before any work)
+        except ImportError:
+            raise ConfigError('--foxglove-mcap / --foxglove-port need the Foxglove SDK: pip install "torchmap[foxglove]"') from None
     if args.record is not None and args.port is None:
         raise ConfigError("--record is where --port records; give --port too")
     overrides = [*args.overrides, f"run.out={json.dumps(str(args.out))}"]
@@ -265,9 +278,18 @@ class _Window:
 class _Outputs:
     """Everything written after a step: the map files (atomically), the window, the step log line."""
 
-    def __init__(self, out: Path, forecasts, unit: str, *, show: bool, log: Callable[[str], None]) -> None:
+    def __init__(self, out: Path, forecasts, unit: str, *, show: bool, log: Callable[[str], None], grid=None,
+                 foxglove: dict | None = None) -> None:
         self.out, self.forecasts, self.unit = out, tuple(forecasts), unit
         out.mkdir(parents=True, exist_ok=True)
+        self.publisher = None
+        if foxglove and (foxglove.get("mcap_path") is not None or foxglove.get("port") is not None):
+            try:
+                self.publisher = FoxglovePublisher(grid, unit=unit, **foxglove)
+            except (OSError, ValueError, ImportError) as err:  # a taken port, a bad path, no SDK
+                raise ConfigError(f"--foxglove-mcap / --foxglove-port: {err}") from None
+            if self.publisher.url:
+                log(f"{PROG}: Foxglove WebSocket at {self.publisher.url}")
         self.window = None
         if show:
             if has_display():
@@ -284,11 +306,16 @@ class _Outputs:
     def write(self, mapper: OnlineMapper, *, steps: int, t_end: float) -> None:
         with _hold_sigint():
             _write_outputs(self.out, mapper, self.forecasts, self.unit, steps=steps, t_end=t_end)
+            if self.publisher is not None:
+                self.publisher.publish(steps, t_end, map_layers(mapper.map, mapper.filtered(),
+                                                                {k: mapper.forecast(k) for k in self.forecasts}))
         if self.window is not None:
             self.window.draw(mapper, self.unit, steps=steps, t_end=t_end)
 
     def close(self) -> None:
         self.steps_log.close()
+        if self.publisher is not None:
+            self.publisher.close()
 
 
 def _finite(x):
@@ -305,6 +332,7 @@ def _finite(x):
 
 
 def replay(cfg: Config, *, forecasts=(), every: int = 1, refit_iter: int = 10, show: bool = False,
+           foxglove: dict | None = None,
            on_step: Callable[[int, OnlineMapper], None] | None = None, log: Callable[[str], None] = print) -> OnlineMapper:
     """Replay the config's lidar input step by step into an OnlineMapper, writing ``run.out`` after each.
 
@@ -313,6 +341,8 @@ def replay(cfg: Config, *, forecasts=(), every: int = 1, refit_iter: int = 10, s
         forecasts: horizons K >= 0 [steps] of the ``forecast_k{K}`` layers
         every: refit every this many steps; refit_iter: each warm refit's iteration cap
         show: also draw the map in a matplotlib window (where a display exists)
+        foxglove: keywords of :class:`torchmap.pipeline.foxglove.FoxglovePublisher` (``mcap_path``,
+            ``port``): each step's layers published there too; None: not published
         on_step: called as ``on_step(step, mapper)`` after each step's files are written
             (step counts from 1; the final full refit is reported as step ``n_steps`` again)
         log: where the progress lines go
@@ -329,7 +359,7 @@ def replay(cfg: Config, *, forecasts=(), every: int = 1, refit_iter: int = 10, s
     emission, prior, solver = fit_components(cfg, emission=live_emission(cfg))
     mapper = OnlineMapper(grid, emission=emission, prior=prior, solver=solver, refit_every=every,
                           refit_iter=refit_iter)
-    outputs = _Outputs(out, forecasts, cfg.input.unit, show=show, log=log)
+    outputs = _Outputs(out, forecasts, cfg.input.unit, show=show, log=log, grid=grid, foxglove=foxglove)
     n, threshold = len(windows), cfg.heldout.threshold
     t0 = float(scans.t[0]) if scans.n_scans else 0.0
     t_end = 0.0
@@ -391,13 +421,14 @@ def _truth_scores(feed: LoopFeed, truth, cfg: Config) -> dict:
 
 def replay_loops(cfg: Config, *, forecasts=(), every: int = 1, refit_iter: int = 10, align: bool = False,
                  follow: bool = False, idle: float = 30.0, stop: threading.Event | None = None, show: bool = False,
+                 foxglove: dict | None = None,
                  on_step: Callable[[int, OnlineMapper], None] | None = None,
                  log: Callable[[str], None] = print) -> LoopFeed:
     """Map a robot input loop by loop as its samples arrive, writing ``run.out`` after each loop.
 
     Args:
         cfg: a resolved config with ``input.source`` in :data:`ROBOT_SOURCES`
-        forecasts, every, refit_iter, show, on_step, log: as :func:`replay`
+        forecasts, every, refit_iter, show, foxglove, on_step, log: as :func:`replay`
         align: align each new loop to the current map (``align.range_sd``, coarse to fine; off by
             default: measured on the paper world, it lets the loops drift with the map)
         follow: ``input.path`` is still being written: read it as it grows, until ``idle``
@@ -415,7 +446,7 @@ def replay_loops(cfg: Config, *, forecasts=(), every: int = 1, refit_iter: int =
                     align=align and bool(cfg.align.range_sd) and not cfg.pose.oracle_poses, every=every,
                     refit_iter=refit_iter, truth_poses=None if truth is None else truth.poses)
     stream = LoopStream(max_loops=cfg.run.loops)
-    outputs = _Outputs(out, forecasts, cfg.input.unit, show=show, log=log)
+    outputs = _Outputs(out, forecasts, cfg.input.unit, show=show, log=log, grid=grid, foxglove=foxglove)
     what = "the simulated experiment" if cfg.input.source == "sim" else f"{cfg.input.path}" + (
         f" (followed; ends after {idle:g} s without new bytes)" if follow else "")
     log(f"{PROG}: mapping {what} loop by loop (at most {cfg.run.loops}) on a {grid.H} x {grid.W} grid, emission "
@@ -492,7 +523,8 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     if cfg.run.threads:  # 0 = torch's default
         torch.set_num_threads(cfg.run.threads)
-    common = dict(forecasts=tuple(args.forecast), every=args.every, refit_iter=args.refit_iter, show=args.show)
+    common = dict(forecasts=tuple(args.forecast), every=args.every, refit_iter=args.refit_iter, show=args.show,
+                  foxglove={"mcap_path": args.foxglove_mcap, "port": args.foxglove_port})
     recorder = None
     try:
         with sigint_guard():

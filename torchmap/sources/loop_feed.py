@@ -34,15 +34,18 @@ from torchmap.config import Config
 from torchmap.evaluation.scores import log_loss
 from torchmap.inference.online import OnlineMapper
 from torchmap.pipeline.components import fit_components
-from torchmap.poses.align import align_loops
+from torchmap.inference.forward_sweeps import ForwardSweeps
+from torchmap.poses.align import align_loops, remove_mean_correction
+from torchmap.sensing.forward_model import ray_messages, update_parameters
 from torchmap.sources.robot import LoopMapper
 
 __all__ = ["LoopFeed", "LIVE_EMISSIONS", "format_step"]
 
 #: The follower is first fitted at this many loops (LoopMapper.prepare's minimum), then at twice as many, ...
 FOLLOWER_FIRST = 10
-#: The emission models a live map fits (the forward model needs every loop's rays at once).
-LIVE_EMISSIONS = ("learned", "paper")
+#: The emission models a live map fits: the per-cell counts ("learned"), the inverse sensor
+#: model ("paper") and the forward beam model ("forward", one mean-field pass per loop).
+LIVE_EMISSIONS = ("forward", "learned", "paper")
 
 
 class LoopFeed:
@@ -77,12 +80,16 @@ class LoopFeed:
             align = bool(cfg.align.range_sd) and not cfg.pose.oracle_poses
         self.align = bool(align)
         self.threshold = cfg.heldout.threshold if threshold is None else float(threshold)
-        spec, prior, solver = fit_components(cfg, emission=emission)
+        # The forward model's messages are per-step log-odds, fitted as the batch sweeps fit them ("paper").
+        spec, prior, solver = fit_components(cfg, emission="paper" if emission == "forward" else emission)
         self.emission = emission
+        self.forward = ForwardSweeps.from_config(cfg.emission, grid) if emission == "forward" else None
         self.mapper = OnlineMapper(grid, emission=spec, prior=prior, solver=solver, refit_every=every,
                                    refit_iter=refit_iter)
         self.loops: list = []
         self.poses: list[torch.Tensor] = []  # (K+1, 3) the poses each loop's evidence was built at
+        self._aligned: list[torch.Tensor] = []  # the alignment's own trajectories (before the gauge) ...
+        self._smoothed: list[torch.Tensor] = []  # ... and the smoother's they started from
         self.counts: dict[str, int] = {}  # summed reading counts (readings, valid, hits, ...)
 
     def add(self, loop) -> dict:
@@ -114,22 +121,50 @@ class LoopFeed:
         p_next = self.mapper.predict_next()  # before the loop is used: the map's prediction of it
         aligned = self.align and self.mapper.map is not None
         if aligned:
-            poses = self._align(loop, smoothed, p_next)
+            self._aligned.append(self._align(loop, smoothed, p_next))
+            self._smoothed.append(smoothed)
+            poses = self._aligned[-1]
+            if cfg.align.gauge == "mean":
+                # The batch gauge, causal: the mean correction over the loops aligned so far (at
+                # each fraction of the loop) is the drift the loops and the map share; it goes.
+                poses = remove_mean_correction(self._aligned, self._smoothed)[-1]
             shift = float((poses[:, :2] - smoothed[:, :2]).norm(dim=1).mean())
         t_align = time.perf_counter()
         ev = lm.evidence(loop, seed=cfg.run.seed * 100003 + loop.index, poses=poses)
+        step_log_odds, hits, passes = ev.log_odds, ev.hits, ev.passes
+        if self.forward is not None:
+            step_log_odds, hits, passes = self._forward_log_odds(loop, poses, p_next), None, None
         for k in ("readings", "valid", "hits", "no_return", "nan", "negative", "below_min"):
             self.counts[k] = self.counts.get(k, 0) + int(ev.stats.get(k, 0))
         t_evidence = time.perf_counter()
         confident = ev.log_odds.abs() > self.threshold
         loss = log_loss(p_next[confident], (ev.log_odds[confident] > 0).to(p_next.dtype))
-        refit = self.mapper.update(ev.log_odds, ev.hits, ev.passes)
+        refit = self.mapper.update(step_log_odds, hits, passes)
         end = time.perf_counter()
         self.poses.append(smoothed if poses is None else poses)
         return {"step": len(self.loops), "seconds": end - start, "cpu_s": time.process_time() - cpu,
                 "poses_s": t_poses - start,
                 "align_s": t_align - t_poses, "evidence_s": t_evidence - t_align, "update_s": end - t_evidence,
                 "aligned": aligned, "shift": shift, "refit": refit, "log_loss": loss, "scored": int(confident.sum())}
+
+    def _forward_log_odds(self, loop, poses, occupancy: torch.Tensor) -> torch.Tensor:
+        """(H, W) the forward beam model's messages of the loop's readings (the batch sweeps'
+        ``ray_messages``), in ``emission.forward_sweeps`` mean-field passes: the first with the
+        map's prediction ``occupancy`` (H, W) of this loop's cells as the beliefs, each later one
+        with the beliefs after this loop's messages so far, ``sigmoid(logit(occupancy) + L)`` (the
+        filtered state of the newest step: the causal form of the batch's smoothed beliefs),
+        damped as the batch sweeps are. The model's parameters take their M-step on each pass."""
+        f, (H, W) = self.forward, self.grid.shape
+        rays = self.loop_mapper.rays([loop], None if poses is None else [poses])
+        prior_logit = torch.logit(occupancy.to(torch.float64).clamp(1e-12, 1.0 - 1e-12))
+        beliefs, L = occupancy.to(torch.float64), None
+        for _ in range(f.sweeps):
+            msg = ray_messages(rays, beliefs.reshape(1, -1), f.params, window=f.window, reach=f.reach, surface=f.surface)
+            f.params = update_parameters(msg, f.params, resolution=self.grid.resolution, **f.priors)
+            new = msg.log_odds(1, (H, W))[0]
+            L = new if L is None else torch.where(new != 0, f.damping * new + (1.0 - f.damping) * L, new)
+            beliefs = torch.sigmoid(prior_logit + L)
+        return L
 
     def _align(self, loop, smoothed: torch.Tensor, occupancy: torch.Tensor) -> torch.Tensor:
         """(K+1, 3) the loop's trajectory aligned to ``occupancy`` (H, W), coarse to fine."""
