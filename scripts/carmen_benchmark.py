@@ -36,6 +36,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import statistics
 import sys
 import time
 from pathlib import Path
@@ -57,7 +58,8 @@ from torchmap.evaluation.predictors import emission_log_odds, hmm_horizon_predic
 DATA = Path(__file__).resolve().parents[1] / "data" / "carmen"  # the shipped log(s)
 LOGS = ("aces", "fhw", "acapulco", "edmonton", "freiburg-101", "csail", "belgioioso", "orebro")
 LABELS = {"static": "static grid", "octomap": "OctoMap (clamped)", "forgetting": "forgetting grid",
-          "imac": "IMAC", "fremen": "FreMEn", "independent": "per-cell HMM", "grf": "GRF-HMM (torchmap)"}
+          "imac": "IMAC", "fremen": "FreMEn", "independent": "per-cell HMM", "grf": "GRF-HMM (torchmap)",
+          "grf_online": "GRF-HMM online (torchmap)"}
 
 # Candidate choices (validation split inside the training steps).
 FORGET = (0.5, 0.7, 0.8, 0.9, 0.95)
@@ -66,6 +68,9 @@ FREMEN = tuple((order, floor) for order in (0, 1, 2) for floor in (0.01, 0.05))
 EMISSIONS = ("paper", "learned")
 MEANS = ((0.5, 0.5), (0.9, 0.99))
 PREDICTORS = ("hmm", "bma")
+# The online GRF-HMM's (refit_every, refit_iter): a warm refit of at most refit_iter LBFGS
+# iterations after every refit_every-th step.
+ONLINE = ((1, 10), (1, 40), (2, 10))
 
 
 # --------------------------------------------------------------------------------------
@@ -125,6 +130,27 @@ def fit_hmm(name: str, ev: Evidence, n_fit: int, grid, emission: str, means, arg
             prior = priors.setdefault(type(prior).__name__, prior)
         kw["prior"] = prior
     return fit_map(sub if emission != "paper" else sub.log_odds, grid, **kw)
+
+
+def online_predictions(ev: Evidence, n_prior: int, grid, emission: str, means, cadence, args, K: int,
+                       priors: dict | None = None) -> dict:
+    """The GRF-HMM scored online (:func:`torchmap.evaluation.online.predict_online`) over every
+    step of ``ev``: step t predicted by ``OnlineMapper.predict_next()`` before it is fed, the
+    parameters refitted warm every ``cadence[0]`` steps (at most ``cadence[1]`` iterations).
+    The same evidence, emission, prior means, kernel and prior kind (chosen, like the batch
+    fits', from the steps ``< n_prior``) as :func:`fit_hmm`; "paper" is fed the log-odds only."""
+    from torchmap.evaluation.heldout import _default_grf_prior
+    from torchmap.evaluation.online import predict_online
+
+    prior = _default_grf_prior(ev.log_odds[:n_prior], grid, {"lengthscale": args.lengthscale,
+                                                              "variance": args.variance})
+    if priors is not None and not isinstance(prior, str):
+        prior = priors.setdefault(type(prior).__name__, prior)
+    refit_every, refit_iter = cadence
+    return predict_online(ev if emission != "paper" else ev.log_odds, grid=grid, horizons=K, emission=emission,
+                          prior=prior, solver="map", refit_every=refit_every, refit_iter=refit_iter,
+                          fit_options={"lengthscale": args.lengthscale, "variance": args.variance,
+                                       "mean_a11": means[0], "mean_a22": means[1], "tol": args.tol})
 
 
 def hmm_predictions(dm, ev: Evidence, predictor: str, K: int) -> dict[int, torch.Tensor]:
@@ -203,16 +229,40 @@ def run_log(path: Path, args) -> dict:
             validation[name] = res
             print(f"  validation {name}: " + ", ".join(f"{k} ll {v['logloss']:.4f} auc {v['auc']:.4f} ({v['fit_seconds']:.0f} s)"
                                                      for k, v in res.items()), flush=True)
+        if "grf_online" in args.models:
+            # the batch GRF-HMM's emission and prior means; the refit cadence validated here
+            emission, means, _ = choice["grf"]
+            res = {}
+            for cadence in ONLINE:
+                t0 = time.perf_counter()
+                on = online_predictions(evv, n_fit, grid, emission, means, cadence, args, 1, priors=priors)
+                s = score_steps(on["p"][1], Lv, val_steps, thr, eps)
+                s["seconds"] = time.perf_counter() - t0
+                res[str(cadence)] = s
+            best = min(ONLINE, key=lambda c: res[str(c)]["logloss"])
+            choice["grf_online"] = (emission, means, best)
+            validation["grf_online"] = res
+            print(f"  validation grf_online: " + ", ".join(f"{k} ll {v['logloss']:.4f} auc {v['auc']:.4f} "
+                                                          f"({v['seconds']:.0f} s)" for k, v in res.items()), flush=True)
     else:
         choice.update(forgetting=0.9, imac=20.0, fremen=(0, 0.05), independent=("paper", None, "bma"),
-                      grf=("paper", MEANS[0], "bma"))
+                      grf=("paper", MEANS[0], "bma"), grf_online=("paper", MEANS[0], ONLINE[0]))
     print("  choices: " + ", ".join(f"{k} {v}" for k, v in choice.items() if v is not None), flush=True)
 
     # --- final: fit on the training steps, score the test steps ---------------------------
-    preds, fit_seconds, maps = {}, {}, {}
+    preds, fit_seconds, maps, online = {}, {}, {}, {}
     for name in args.models:
         t0 = time.perf_counter()
-        if name in ("independent", "grf"):
+        if name == "grf_online":
+            # every step 0..T-1 fed in order; the test steps' predictions made before each is fed
+            emission, means, cadence = choice[name]
+            on = online_predictions(ev, n_train, grid, emission, means, cadence, args, K, priors=priors)
+            preds[name] = on["p"]
+            secs = on["step_seconds"]
+            online = {"refit_every": cadence[0], "refit_iter": cadence[1], "refits": len(on["refit_steps"]),
+                      "step_seconds": secs, "total_seconds": sum(secs),
+                      "median_step_seconds": statistics.median(secs)}
+        elif name in ("independent", "grf"):
             emission, means, predictor = choice[name]
             dm = fit_hmm(name, ev, n_train, grid, emission, means, args, priors=priors)
             preds[name] = hmm_predictions(dm, ev, predictor, K)
@@ -239,7 +289,7 @@ def run_log(path: Path, args) -> dict:
     out = {
         "log": path.name.split("-corrected")[0], "scans": scans.n_scans, "steps": info, "T": T, "n_train": n_train,
         "n_fit": n_fit, "grid": list(grid.shape), "counts": counts, "choices": {k: str(v) for k, v in choice.items()},
-        "validation": validation, "bootstrap": boot, "by_horizon": by_k, "fit_seconds": fit_seconds,
+        "validation": validation, "bootstrap": boot, "by_horizon": by_k, "fit_seconds": fit_seconds, "online": online,
         "seconds": {"prepare": t_prep, "total": total}, "n_scored": int(labels.numel()),
         "unseen_in_training": float((~ev.steps(slice(0, n_train)).observed.expand(len(test_steps), *grid.shape)[mask])
                                     .to(torch.float64).mean()),
@@ -261,6 +311,13 @@ def _cell(s: dict, bold: bool) -> str:
     return f"**{txt}**" if bold else txt
 
 
+def _seconds(r: dict, m: str) -> str:
+    """The time column: the fit and predictions [s]; online, the whole run and its median step."""
+    if m == "grf_online" and r.get("online"):
+        return f"{r['fit_seconds'][m]:.1f} ({r['online']['median_step_seconds']:.1f} / step)"
+    return f"{r['fit_seconds'][m]:.1f}"
+
+
 def markdown(results: list[dict], args) -> str:
     lines = [
         f"| log (steps, scored pairs) | model | AUC | log-loss | Brier | fit [s] |",
@@ -275,9 +332,14 @@ def markdown(results: list[dict], args) -> str:
             head = (f"{r['log']} ({r['T']} x {r['steps']['description']}, {r['n_scored']:,})" if first else "")
             first = False
             lines.append(f"| {head} | {LABELS[m]} | " + " | ".join(_cell(s[k], win[k] == m) for k in METRICS)
-                         + f" | {r['fit_seconds'][m]:.1f} |")
+                         + f" | {_seconds(r, m)} |")
         lines.append(f"| | *whole log, validation included* | | | | {r['seconds']['total']:.1f} |")
     lines.append("")
+    if "grf_online" in args.models:
+        lines.append(f"{LABELS['grf_online']}: every step fed in order to torchmap's OnlineMapper, each evaluation "
+                     "step predicted (predict_next) before it is fed, the parameters refitted warm as steps arrive; "
+                     "its time is the whole run over all steps, refits included, with the median step in brackets.")
+        lines.append("")
     lines.append(f"Intervals: {int(100 * args.level)} % paired bootstrap over {args.block} x {args.block}-cell spatial "
                  f"blocks ({args.block * args.resolution:g} m), {args.n_boot} replicates, seed {args.seed}; bold only "
                  f"where the interval of the difference to every other model excludes 0.")

@@ -40,7 +40,8 @@ predictions.
 The predictions are :mod:`torchmap.evaluation.predictors`, the scores
 :mod:`torchmap.evaluation.scores`; the benchmark over the CARMEN logs
 (``scripts/carmen_benchmark.py``) runs :data:`ALL_MODELS` (the baselines of
-:mod:`torchmap.evaluation.baselines` beside these three) and puts intervals on the scores with
+:mod:`torchmap.evaluation.baselines` beside these three, and the GRF-HMM scored online,
+:func:`torchmap.evaluation.online.predict_online`) and puts intervals on the scores with
 :mod:`torchmap.evaluation.bootstrap`; the per-window log-loss figure is
 :func:`torchmap.pipeline.figures.plot_heldout_logloss`.
 """
@@ -74,7 +75,7 @@ MODELS = ("static", "independent", "grf")
 
 
 #: Every model of the benchmark (scripts/carmen_benchmark.py), in report order.
-ALL_MODELS = ("static", "octomap", "forgetting", "imac", "fremen", "independent", "grf")
+ALL_MODELS = ("static", "octomap", "forgetting", "imac", "fremen", "independent", "grf", "grf_online")
 
 
 def _default_grf_prior(log_odds_train: torch.Tensor, grid: Grid, fit_kwargs: dict):
