@@ -69,8 +69,9 @@ EMISSIONS = ("paper", "learned")
 MEANS = ((0.5, 0.5), (0.9, 0.99))
 PREDICTORS = ("hmm", "bma")
 # The online GRF-HMM's (refit_every, refit_iter): a warm refit of at most refit_iter LBFGS
-# iterations after every refit_every-th step.
-ONLINE = ((1, 10), (1, 40), (2, 10))
+# iterations after every refit_every-th step. Short refits only: on fhw's validation split
+# (8 steps) a cap of 40 took 2.3 times as long as 10 and scored worse (log-loss 0.295 vs 0.271).
+ONLINE = ((1, 5), (1, 10), (2, 10))
 
 
 # --------------------------------------------------------------------------------------
