@@ -27,6 +27,16 @@ Beta priors, FreMEn's order and floor, and for both HMMs the observation model (
 log-odds or "learned" hit rates), the predictor ("hmm" or "bma"), and for the GRF-HMM the
 prior means of a11 / a22. OctoMap keeps its published defaults.
 
+One row scores the GRF-HMM online (``grf_online``, :func:`torchmap.evaluation.online.predict_online`):
+an :class:`~torchmap.inference.online.OnlineMapper` is fed every step 0 .. T - 1 in order,
+each step is predicted (``predict_next()``) before it is fed, and the parameters are refitted
+warm as the steps arrive, so the test steps are predicted with parameters that have seen every
+step before them, not only the training steps. It takes the batch GRF-HMM's validated emission
+and prior means; its refit cadence (``refit_every``, ``refit_iter``) is chosen on the same
+validation split (the mapper fed steps ``0 .. n_train - 1``, scored on ``n_fit .. n_train - 1``).
+Its time is the whole online run over the T steps, refits included (the JSON adds every step's
+time and the median step).
+
 Writes ``<out>/benchmark.md`` (the table and notes), ``<out>/benchmark.json`` (everything) and
 ``<out>/maps_<log>.png`` (predicted occupancy of one evaluation step per model).
 """

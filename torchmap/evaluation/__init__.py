@@ -5,7 +5,8 @@ confusion, precision / recall / F1 per class, Table 1, the evidence per true cla
 lidar log the held-out one-step predictions of the map and of the baselines users run
 (OctoMap, IMAC, FreMEn, forgetting grids) scored by one protocol.
 
-- :mod:`.metrics`: against the truth; :mod:`.heldout`: held-out scores; :mod:`.baselines`
+- :mod:`.metrics`: against the truth; :mod:`.heldout`: held-out scores; :mod:`.baselines`;
+  :mod:`.online`: held-out scores of the online mapper, each step predicted before it is fed
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ _EXPORTS = {
     "identifiable_cells": "torchmap.evaluation.metrics",
     "heldout_evaluation": "torchmap.evaluation.heldout",
     "BASELINES": "torchmap.evaluation.baselines",
+    "predict_online": "torchmap.evaluation.online",
 }
 
 __all__ = sorted(_EXPORTS)
