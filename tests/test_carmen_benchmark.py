@@ -63,3 +63,31 @@ def test_only_present_logs_exit_0(tmp_path, monkeypatch):
     assert (tmp_path / "out" / "benchmark.md").read_text() == "1 logs\n"
     assert cb.main(["--out", str(tmp_path / "default")]) == (1 if len(ran) - 1 < len(cb.LOGS) else 0)
     assert ran[1:] == cb.resolve_logs(list(cb.LOGS), [cb.DATA])[0]  # the default runs every log found
+
+
+def test_the_online_row_in_the_table_with_its_whole_run_and_median_step_time():
+    # a results entry as run_log writes it, from random predictions (the table only formats them)
+    import argparse
+
+    import torch
+
+    from torchmap.evaluation.bootstrap import bootstrap_scores
+    from torchmap.evaluation.scores import score_predictions
+
+    g = torch.Generator().manual_seed(0)
+    models = ["static", "grf", "grf_online"]
+    labels = torch.rand(400, generator=g, dtype=torch.float64) < 0.3
+    flat = {m: (0.6 * labels + 0.4 * torch.rand(400, generator=g, dtype=torch.float64)).clamp(0, 1) for m in models}
+    groups = torch.arange(400) // 20
+    boot = bootstrap_scores(flat, labels, groups, n_boot=50, seed=0, eps=1e-6)
+    score = {m: {1: score_predictions(flat[m], labels, eps=1e-6)} for m in models}
+    r = {"log": "toy", "T": 6, "steps": {"description": "window of 120 s"}, "n_scored": 400, "bootstrap": boot,
+         "by_horizon": score, "by_training_coverage": {}, "unseen_in_training": 0.0, "choices": {"grf_online": "x"},
+         "fit_seconds": {"static": 0.01, "grf": 3.0, "grf_online": 12.34}, "seconds": {"total": 20.0},
+         "online": {"median_step_seconds": 1.26}}
+    args = argparse.Namespace(models=models, level=0.95, block=20, resolution=0.25, n_boot=50, seed=0, horizons=1)
+    md = cb.markdown([r], args)
+    row = next(line for line in md.splitlines() if "| GRF-HMM online (torchmap) |" in line)
+    assert row.endswith("| 12.3 (1.3 / step) |")
+    assert "| GRF-HMM (torchmap) |" in md and "predicted (predict_next) before it is fed" in md
+    assert "grf_online" in cb.ALL_MODELS and cb.LABELS["grf_online"] == "GRF-HMM online (torchmap)"
