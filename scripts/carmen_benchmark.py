@@ -325,7 +325,7 @@ def _cell(s: dict, bold: bool) -> str:
 def _seconds(r: dict, m: str) -> str:
     """The time column: the fit and predictions [s]; online, the whole run and its median step."""
     if m == "grf_online" and r.get("online"):
-        return f"{r['fit_seconds'][m]:.1f} ({r['online']['median_step_seconds']:.1f} / step)"
+        return f"{r['fit_seconds'][m]:.1f} (median step {r['online']['median_step_seconds']:.2f})"
     return f"{r['fit_seconds'][m]:.1f}"
 
 
@@ -349,7 +349,8 @@ def markdown(results: list[dict], args) -> str:
     if "grf_online" in args.models:
         lines.append(f"{LABELS['grf_online']}: every step fed in order to torchmap's OnlineMapper, each evaluation "
                      "step predicted (predict_next) before it is fed, the parameters refitted warm as steps arrive; "
-                     "its time is the whole run over all steps, refits included, with the median step in brackets.")
+                     "its time is the whole run over all steps, refits included, with the median step's beside it "
+                     "(a step without a refit is the filter alone, O(cells)).")
         lines.append("")
     lines.append(f"Intervals: {int(100 * args.level)} % paired bootstrap over {args.block} x {args.block}-cell spatial "
                  f"blocks ({args.block * args.resolution:g} m), {args.n_boot} replicates, seed {args.seed}; bold only "

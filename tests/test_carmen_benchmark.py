@@ -88,6 +88,6 @@ def test_the_online_row_in_the_table_with_its_whole_run_and_median_step_time():
     args = argparse.Namespace(models=models, level=0.95, block=20, resolution=0.25, n_boot=50, seed=0, horizons=1)
     md = cb.markdown([r], args)
     row = next(line for line in md.splitlines() if "| GRF-HMM online (torchmap) |" in line)
-    assert row.endswith("| 12.3 (1.3 / step) |")
+    assert row.endswith("| 12.3 (median step 1.26) |")
     assert "| GRF-HMM (torchmap) |" in md and "predicted (predict_next) before it is fed" in md
     assert "grf_online" in cb.ALL_MODELS and cb.LABELS["grf_online"] == "GRF-HMM online (torchmap)"
