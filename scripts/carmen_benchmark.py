@@ -244,20 +244,20 @@ def run_log(path: Path, args) -> dict:
             # the batch GRF-HMM's emission and prior means; the refit cadence validated here
             emission, means, _ = choice["grf"]
             res = {}
-            for cadence in ONLINE:
+            for cadence in args.online_cadences:
                 t0 = time.perf_counter()
                 on = online_predictions(evv, n_fit, grid, emission, means, cadence, args, 1, priors=priors)
                 s = score_steps(on["p"][1], Lv, val_steps, thr, eps)
                 s["seconds"] = time.perf_counter() - t0
                 res[str(cadence)] = s
-            best = min(ONLINE, key=lambda c: res[str(c)]["logloss"])
+            best = min(args.online_cadences, key=lambda c: res[str(c)]["logloss"])
             choice["grf_online"] = (emission, means, best)
             validation["grf_online"] = res
             print(f"  validation grf_online: " + ", ".join(f"{k} ll {v['logloss']:.4f} auc {v['auc']:.4f} "
                                                           f"({v['seconds']:.0f} s)" for k, v in res.items()), flush=True)
     else:
         choice.update(forgetting=0.9, imac=20.0, fremen=(0, 0.05), independent=("paper", None, "bma"),
-                      grf=("paper", MEANS[0], "bma"), grf_online=("paper", MEANS[0], ONLINE[0]))
+                      grf=("paper", MEANS[0], "bma"), grf_online=("paper", MEANS[0], args.online_cadences[0]))
     print("  choices: " + ", ".join(f"{k} {v}" for k, v in choice.items() if v is not None), flush=True)
 
     # --- final: fit on the training steps, score the test steps ---------------------------
@@ -450,6 +450,17 @@ def resolve_logs(entries: list[str], data_dirs: list[Path]) -> tuple[list[Path],
     return found, missing
 
 
+def _cadence(text: str) -> tuple[int, int]:
+    """``"EVERY,ITER"`` -> (refit_every, refit_iter), both integers >= 1."""
+    try:
+        every, cap = (int(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--online-cadences: {text!r} is not EVERY,ITER (two integers)") from None
+    if every < 1 or cap < 1:
+        raise argparse.ArgumentTypeError(f"--online-cadences: {text!r} needs EVERY >= 1 and ITER >= 1")
+    return every, cap
+
+
 def main(argv=None) -> int:
     """Run the benchmark; returns the exit status: 0, or 1 when a requested log was not found
     (the found ones are still run and tabled)."""
@@ -476,6 +487,9 @@ def main(argv=None) -> int:
     p.add_argument("--tol", type=float, default=1e-8)
     p.add_argument("--val-max-iter", type=int, default=40, help="iteration cap of the GRF fits on the validation split")
     p.add_argument("--horizons", type=int, default=3, help="K of the k-step forecasts")
+    p.add_argument("--online-cadences", nargs="+", type=_cadence, default=list(ONLINE), metavar="EVERY,ITER",
+                   help="the online GRF-HMM's candidate (refit_every, refit_iter) pairs, validated like the other "
+                        "choices (default: " + " ".join(f"{a},{b}" for a, b in ONLINE) + ")")
     p.add_argument("--block", type=int, default=20, help="bootstrap block side [cells]")
     p.add_argument("--n-boot", type=int, default=1000)
     p.add_argument("--level", type=float, default=0.95)

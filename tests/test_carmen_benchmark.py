@@ -91,3 +91,15 @@ def test_the_online_row_in_the_table_with_its_whole_run_and_median_step_time():
     assert row.endswith("| 12.3 (median step 1.26) |")
     assert "| GRF-HMM (torchmap) |" in md and "predicted (predict_next) before it is fed" in md
     assert "grf_online" in cb.ALL_MODELS and cb.LABELS["grf_online"] == "GRF-HMM online (torchmap)"
+
+
+def test_online_cadences_option(tmp_path, monkeypatch, capsys):
+    seen = []
+    monkeypatch.setattr(cb, "run_log", lambda path, args: seen.append(args.online_cadences) or {"log": path.name})
+    monkeypatch.setattr(cb, "markdown", lambda results, args: "")
+    assert cb.main(["--logs", "fhw", "--out", str(tmp_path / "a")]) == 0
+    assert cb.main(["--logs", "fhw", "--out", str(tmp_path / "b"), "--online-cadences", "1,150", "3,5"]) == 0
+    assert seen == [list(cb.ONLINE), [(1, 150), (3, 5)]]
+    with pytest.raises(SystemExit):
+        cb.main(["--logs", "fhw", "--out", str(tmp_path / "c"), "--online-cadences", "0,10"])
+    assert "EVERY >= 1" in capsys.readouterr().err
