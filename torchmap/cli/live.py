@@ -8,9 +8,10 @@ Two kinds of input, each mapped step by step into
 are read as they arrive (the simulator's run, a TM1 recording, a recording that is still being
 written with ``--follow``, or a serial port with ``--port URL``, recorded to
 ``DIR/recording.tm1`` as it is mapped, raw bytes flushed to disk as they arrive); each loop is
-handed on when the mark that closes it is seen (torchmap.readers.loop_stream), smoothed (and
-with ``--align`` aligned to the current map) and turned into evidence
-(torchmap.sources.loop_feed). A step is a
+handed on when the mark that closes it is seen (torchmap.readers.loop_stream), smoothed,
+aligned to the current map (not with ``--no-align``) and turned into evidence
+(torchmap.sources.loop_feed), with the batch fit's emission model where it has an online form
+(the forward beam model by default, one mean-field pass sequence per loop). A step is a
 loop. Inputs that are read as they grow (``--follow``, ``--port``) end after ``--idle``
 seconds without new bytes, or at ``run.loops`` loops. A simulated run also prints, at the end,
 the live map's precision / recall per class against the simulator's truth.
@@ -24,7 +25,7 @@ built from that step's scans only (:func:`torchmap.sources.lidar.step_grids`).
 For both, each step's evidence is first scored against the mapper's one-step prediction of it
 on the step's confident cells (|L| > ``heldout.threshold``: a held-out score, the step was not
 yet used), then fed to the mapper (emission "learned", or "paper" when ``emission.model`` says
-so; the config's prior and solver). After each step, atomically:
+so; the forward beam model's messages for the robot path; the config's prior and solver). After each step, atomically:
 
 * ``DIR/map.npz``: the DynamicMap (``DynamicMap.load`` reads it) plus ``p_now`` (H, W)
   P(occupied now | steps so far), ``forecast_k{K}`` (H, W) for each ``--forecast K``,
@@ -140,10 +141,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="input.path is a recording still being written: read it as it grows")
     p.add_argument("--idle", metavar="S", type=float, default=30.0,
                    help="with --follow / --port: end after S seconds without new bytes (default 30)")
-    p.add_argument("--align", action="store_true",
-                   help="robot inputs: align each new loop to the current map before its evidence is built (off by "
-                        "default: without the batch fit's gauge the loops drift with the map; docs/results.md "
-                        "\"Live map\")")
+    p.add_argument("--no-align", dest="align", action="store_false",
+                   help="robot inputs: build each loop's evidence at its smoothed poses, without aligning it to the "
+                        "current map first (faster per loop; more false dynamics: docs/results.md \"Live map\")")
     p.add_argument("--foxglove-mcap", metavar="FILE", default=None,
                    help="also write the map's layers after every step to this MCAP file, one foxglove.Grid topic per "
                         "layer (pip install \"torchmap[foxglove]\")")
@@ -419,7 +419,7 @@ def _truth_scores(feed: LoopFeed, truth, cfg: Config) -> dict:
     return evaluate_map(dynmap, labels, thresholds, identifiable=identifiable)
 
 
-def replay_loops(cfg: Config, *, forecasts=(), every: int = 1, refit_iter: int = 10, align: bool = False,
+def replay_loops(cfg: Config, *, forecasts=(), every: int = 1, refit_iter: int = 10, align: bool = True,
                  follow: bool = False, idle: float = 30.0, stop: threading.Event | None = None, show: bool = False,
                  foxglove: dict | None = None,
                  on_step: Callable[[int, OnlineMapper], None] | None = None,
@@ -429,8 +429,8 @@ def replay_loops(cfg: Config, *, forecasts=(), every: int = 1, refit_iter: int =
     Args:
         cfg: a resolved config with ``input.source`` in :data:`ROBOT_SOURCES`
         forecasts, every, refit_iter, show, foxglove, on_step, log: as :func:`replay`
-        align: align each new loop to the current map (``align.range_sd``, coarse to fine; off by
-            default: measured on the paper world, it lets the loops drift with the map)
+        align: align each new loop to the current map (``align.range_sd``, coarse to fine, with the
+            causal gauge of :class:`~torchmap.sources.loop_feed.LoopFeed`)
         follow: ``input.path`` is still being written: read it as it grows, until ``idle``
             seconds [s] pass without new bytes (or ``stop`` is set)
         stop: set it to end the input after the current read (the ``--port`` recorder's end)
