@@ -275,9 +275,9 @@ def counts_evidence(grid, rays, T):
     return Evidence(grid, h * 6.2 - m * 4.8, h, m)
 
 
-def plain_fit(evidence, *, state_name="", warm=None, max_iter=None, label="", emission="learned"):
+def plain_fit(evidence, *, state_name="", warm=None, max_iter=None, label="", emission="learned", predict_variance=True):
     dm = fit_map(evidence, evidence.grid, solver="map", emission=emission, prior="dense", warm_start=warm,
-                 max_iter=max_iter or 150, **MEANS)
+                 max_iter=max_iter or 150, predict_variance=predict_variance, **MEANS)
     return dm, False
 
 

@@ -316,6 +316,22 @@ def test_prior_over_all_cells_gives_the_two_step_answer():
     assert float(joint.logit_variance[:, pr.observed].abs().max()) == 0.0
 
 
+def test_predict_variance_false_skips_only_the_variance():
+    """predict_variance=False: the same logits, rho and record statistics, bit for bit; the
+    covered, unobserved cells' variance is NaN instead of the prior's predictive variance."""
+    pr = make_reference_problem(12, 12, T=20, seed=5)
+    kw = dict(solver="map", max_iter=15, prior="fft", **pr.fit_kwargs())
+    with_var = fit_map(pr.log_odds, pr.grid, **kw)
+    without = fit_map(pr.log_odds, pr.grid, predict_variance=False, **kw)
+    for name in ("logit_a11", "logit_a22", "rho", "state_counts"):
+        torch.testing.assert_close(getattr(without, name), getattr(with_var, name), rtol=0.0, atol=0.0, equal_nan=True)
+    unobs = ~pr.observed
+    assert bool(unobs.any())
+    assert bool((with_var.logit_variance[:, unobs] > 0).all())
+    assert bool(torch.isnan(without.logit_variance[:, unobs]).all())
+    assert float(without.logit_variance[:, pr.observed].abs().max()) == 0.0
+
+
 def test_paper_solver_halt_at_freezes_the_cells_that_reach_it():
     """options["halt_at"]: a cell's a11 (a22) stops being searched once it reaches halt_at.
 

@@ -120,6 +120,7 @@ def fit_map(
     tol: float | None = None,
     options: dict | None = None,
     emission_options: dict | None = None,
+    predict_variance: bool = True,
 ) -> DynamicMap:
     """Estimate the Markov-chain field from per-step evidence (or per-loop log-odds grids).
 
@@ -176,6 +177,10 @@ def fit_map(
             fields ``classes`` ((H, W) int64 emission class of every cell, default one class),
             ``init`` ((q_occ, q_free), default (0.5, 0.01)), ``prior_occ`` / ``prior_free``
             (Beta (a, b), default flat).
+        predict_variance: compute the prior's predictive variance of the covered, unobserved
+            cells (its ``predictive_variance`` hook, e.g. the FFT prior's local kriging);
+            False leaves them NaN in ``logit_variance``: for a map that is only read for its
+            logits and rho (a warm start, step posteriors), which the variance does not change.
     Returns:
         DynamicMap with ``meta`` = {solver, prior, kernel, mean_a11, mean_a22, mean_logit_a11,
         mean_logit_a22, init_a, iterations, converged, n_observed, T, dtype, device, options
@@ -298,7 +303,7 @@ def fit_map(
     covered_unobs = covered & ~flat_obs
     if bool(covered_unobs.any()):
         pv = getattr(prior_obj, "predictive_variance", None)
-        if pv is not None:
+        if pv is not None and predict_variance:
             var[sol.cells] = torch.where(flat_obs[sol.cells], torch.zeros_like(var[sol.cells]), pv(flat_obs[sol.cells]))
         else:
             var[covered_unobs] = math.nan

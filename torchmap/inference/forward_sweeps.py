@@ -88,7 +88,8 @@ class ForwardSweeps:
                 "window": self.window, "reach": self.reach, "surface": self.surface, "history": list(self.history)}
 
     def __call__(self, fit: Callable[..., tuple], evidence: Evidence, rays: Rays, *, warm=None,
-                 state_name: str = "fit_state.pt", max_iter: int | None = None, label: str = "fit"):
+                 state_name: str = "fit_state.pt", max_iter: int | None = None, label: str = "fit",
+                 predict_variance: bool = True):
         """Sweep, fit, sweep, fit, ... at one set of rays (one round of poses).
 
         Args:
@@ -97,6 +98,8 @@ class ForwardSweeps:
                 and the "seen" bookkeeping of the evaluation)
             rays: the rays of the same readings
             warm, state_name, max_iter, label: as the fit's
+            predict_variance: the last fit's predictive variance of unobserved cells (as the
+                fit's); the fits before it are read for their logits and rho only, never with it
         Returns:
             (DynamicMap, the Evidence it was fitted on (log-odds = the last messages), whether
             the last fit resumed from a checkpoint)
@@ -106,7 +109,7 @@ class ForwardSweeps:
         dm, resumed = warm, False
         if self.occupancy is None:
             dm, resumed = fit(evidence, state_name=state_name.replace(".pt", "_counts.pt"), warm=warm,
-                              max_iter=max_iter, label=f"{label}, counts", emission="learned")
+                              max_iter=max_iter, label=f"{label}, counts", emission="learned", predict_variance=False)
             em = dm.meta.get("emission") or {}
             if "q_occ" in em:
                 q_occ, q_free = float(em["q_occ"][0]), max(float(em["q_free"][0]), self.q_free_floor)
@@ -127,7 +130,8 @@ class ForwardSweeps:
             soft = Evidence(grid, L, meta=dict(evidence.meta, emission="forward"))
             t1 = time.perf_counter()
             dm, resumed = fit(soft, state_name=state_name.replace(".pt", f"_sweep{k}.pt"), warm=dm, max_iter=max_iter,
-                              label=f"{label}, sweep {k + 1}/{self.sweeps}", emission="paper")
+                              label=f"{label}, sweep {k + 1}/{self.sweeps}", emission="paper",
+                              predict_variance=predict_variance and k == self.sweeps - 1)
             self.occupancy = step_posteriors(dm, soft, "smoothed").reshape(T, H * W)
             st = msg.stats
             self.history.append({

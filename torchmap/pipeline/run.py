@@ -105,7 +105,8 @@ def start_run(cfg: Config, resume: bool = False) -> RunContext:
 # Fit
 # --------------------------------------------------------------------------------------
 def fit_with_checkpoints(ctx: RunContext, evidence, *, prior=None, state_name: str = "fit_state.pt", warm=None,
-                         max_iter: int | None = None, label: str = "fit", emission: str | None = None):
+                         max_iter: int | None = None, label: str = "fit", emission: str | None = None,
+                         predict_variance: bool = True):
     """``fit_map`` with the config's components (:func:`~torchmap.pipeline.components.fit_components`)
     and checkpoints.
 
@@ -119,6 +120,8 @@ def fit_with_checkpoints(ctx: RunContext, evidence, *, prior=None, state_name: s
         max_iter: iteration cap; None = the [fit] section's
         label: names the stage on the progress bar ("fit" -> "fit (MAP)")
         emission: the emission model to fit with; None = ``emission.model``
+        predict_variance: the prior's predictive variance of unobserved cells (``fit_map``'s);
+            False for an intermediate map (NaN there)
     Returns:
         (DynamicMap, whether the fit resumed from its checkpoint)
     """
@@ -147,7 +150,7 @@ def fit_with_checkpoints(ctx: RunContext, evidence, *, prior=None, state_name: s
     dynmap = fit_map(
         evidence, evidence.grid, emission=emission_spec, prior=config_prior if prior is None else prior, solver=solver,
         device=cfg.run.device, dtype=dtype, progress=label if cfg.run.progress else False, callback=callback,
-        state=state, warm_start=warm if state is None and resumable else None,
+        state=state, warm_start=warm if state is None and resumable else None, predict_variance=predict_variance,
     )
     return dynmap, state is not None
 

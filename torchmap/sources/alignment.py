@@ -100,8 +100,10 @@ class AlignRounds:
         for r, range_sd in enumerate(a.range_sd):
             if r < first:
                 continue
+            # a round's map is read for its logits and rho only: no predictive variance
             dynmap, fitted, _ = refit(evidence, state_name=f"fit_state_round{r}.pt", warm=dynmap,
-                                      max_iter=a.fit_max_iter, label=f"alignment round {r + 1}/{len(a.range_sd)} fit")
+                                      max_iter=a.fit_max_iter, label=f"alignment round {r + 1}/{len(a.range_sd)} fit",
+                                      predict_variance=False)
             lap(f"fit_round{r}")
             occupancy = step_posteriors(dynmap, fitted, "leave_one_out")
             known = fitted.observed.to(torch.float64)

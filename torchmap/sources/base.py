@@ -115,10 +115,12 @@ class Refined:
 class Refinement(Protocol):
     """A source's own fit procedure, e.g. fits alternating with map-based pose alignment.
 
-    ``fit(evidence, *, state_name="fit_state.pt", warm=None, max_iter=None, label="fit") ->
-    (DynamicMap, resumed)`` is the pipeline's fit with the config's settings and checkpoints
-    (``state_name`` under ``ctx.ckpt``; ``warm`` a map to start from; ``label`` names the stage
-    on its progress bar). The refinement's last call of ``fit`` gives the map.
+    ``fit(evidence, *, state_name="fit_state.pt", warm=None, max_iter=None, label="fit",
+    predict_variance=True) -> (DynamicMap, resumed)`` is the pipeline's fit with the config's
+    settings and checkpoints (``state_name`` under ``ctx.ckpt``; ``warm`` a map to start from;
+    ``label`` names the stage on its progress bar; ``predict_variance=False`` skips the
+    unobserved cells' predictive variance of an intermediate map). The refinement's last call
+    of ``fit`` gives the map.
     """
 
     def __call__(self, ctx: RunContext, evidence: Evidence, fit: Callable[..., tuple]) -> Refined: ...
