@@ -68,6 +68,26 @@ def test_atomic_writes_round_trip(tmp_path):
         assert z["b"].dtype == bool and z["b"].all()
 
 
+def test_atomic_savez_compresslevel_reads_back_the_same_arrays(tmp_path):
+    rng = np.random.default_rng(3)
+    sparse = np.where(rng.random((20, 30, 40)) < 0.05, rng.normal(size=(20, 30, 40)), 0.0)
+    arrays = dict(grid=sparse, done=np.int64(7), tag=np.array("abc"), mask=sparse > 0)
+    atomic_savez(tmp_path / "six.npz", **arrays)
+    atomic_savez(tmp_path / "one.npz", compresslevel=1, **arrays)
+    for name in ("six.npz", "one.npz"):
+        with np.load(tmp_path / name, allow_pickle=False) as z:
+            assert sorted(z.files) == sorted(arrays)
+            for k, a in arrays.items():
+                assert z[k].dtype == a.dtype and z[k].shape == a.shape
+                np.testing.assert_array_equal(z[k], a)
+    # level 1 compresses less than numpy's level 6, and far below the raw bytes
+    one, six = (tmp_path / "one.npz").stat().st_size, (tmp_path / "six.npz").stat().st_size
+    assert six < one < sparse.nbytes / 4
+    for bad in (0, 10, True, 2.0):
+        with pytest.raises(ValueError, match="compresslevel"):
+            atomic_savez(tmp_path / "bad.npz", compresslevel=bad, a=np.zeros(2))
+
+
 class _Boom(RuntimeError):
     pass
 

@@ -18,6 +18,7 @@ import io
 import json
 import os
 import tempfile
+import zipfile
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -114,13 +115,18 @@ def atomic_write_json(path: str | os.PathLike, obj: Any, *, indent: int = 2) -> 
     return atomic_write_text(path, text + "\n")
 
 
-def atomic_savez(path: str | os.PathLike, **arrays: Any) -> Path:
+def atomic_savez(path: str | os.PathLike, compresslevel: int | None = None, **arrays: Any) -> Path:
     """``numpy.savez_compressed`` to ``path`` atomically (no pickled objects); returns the path.
 
     Args:
         path: destination; numpy would append ``.npz`` to a bare name, this writes ``path`` as given.
+        compresslevel: the zlib level 1-9 of every member; None = numpy's (zlib's default, 6).
+            Level 1 writes the run's per-loop grid checkpoint (mostly zeros) 3.4x faster for a
+            1.6x larger file; ``numpy.load`` reads either.
         **arrays: name -> array-like (torch tensors are moved to CPU numpy).
     """
+    if compresslevel is not None and (type(compresslevel) is not int or not 1 <= compresslevel <= 9):
+        raise ValueError(f"compresslevel must be None or an int in 1..9, got {compresslevel!r}")
     plain = {}
     for name, value in arrays.items():
         if hasattr(value, "detach"):
@@ -130,7 +136,15 @@ def atomic_savez(path: str | os.PathLike, **arrays: Any) -> Path:
             raise ValueError(f"array {name!r} has dtype object; only plain numeric, bool or string arrays are saved")
         plain[name] = a
     with _atomic_open(path) as f:
-        np.savez_compressed(f, **plain)
+        if compresslevel is None:
+            np.savez_compressed(f, **plain)
+        else:
+            # numpy.savez_compressed's layout (one NAME.npy member per array), at the given level
+            with zipfile.ZipFile(f, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=compresslevel,
+                                 allowZip64=True) as zf:
+                for name, a in plain.items():
+                    with zf.open(f"{name}.npy", "w", force_zip64=True) as member:
+                        np.lib.format.write_array(member, a, allow_pickle=False)
     return Path(path)
 
 

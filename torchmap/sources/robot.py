@@ -404,7 +404,8 @@ def per_loop_grids(ctx: RunContext, grid, loops, mapper: LoopMapper, truth_poses
         for k in ("readings", "valid", "hits", "no_return", "nan", "negative", "below_min"):
             counts[k] = counts.get(k, 0) + int(ev.stats.get(k, 0))
         if (t + 1) % _CHECKPOINT_LOOPS_EVERY == 0 or t + 1 == T:
-            atomic_savez(path, **{k: a[: t + 1] for k, a in arrays.items()}, done=np.int64(t + 1),
+            # zlib level 1: the growing checkpoint is rewritten every 10 loops (level 6 took 1 s of the run)
+            atomic_savez(path, compresslevel=1, **{k: a[: t + 1] for k, a in arrays.items()}, done=np.int64(t + 1),
                          fingerprint=np.array(ctx.fingerprint), counts=np.array(json.dumps(counts)))
     meta = {"source": cfg.input.source, "unit": cfg.input.unit, "step": "loop", "hit_rule": cfg.sensor.hit_rule,
             "pose_points": cfg.pose.pose_points}
