@@ -528,16 +528,18 @@ def ray_messages(
     rho_junk = torch.exp(lj - G)  # (Rf, C)
     rho_stop = torch.exp(log_real + EX[fr, None, None] + term - G[:, :, None])  # (Rf, C, w)
     junk = (P * rho_junk).sum(dim=1)  # (Rf,) posterior probability the reading is junk
-    omega = (P[:, :, None] * rho_stop).sum(dim=1)  # (Rf, w) posterior probability slot k stopped it
+    p_stop = P[:, :, None] * rho_stop  # (Rf, C, w) P(combination) x P(slot k stopped it | combination)
+    omega = p_stop.sum(dim=1)  # (Rf, w) posterior probability slot k stopped it
     expected_finite = (P * G).sum(dim=1)  # (Rf,)
     stops = torch.zeros(2, dtype=torch.float64)
     passes = torch.zeros(2, dtype=torch.float64)
+    # a window slot passed the beam when a later slot stopped it
+    later = torch.flip(torch.cumsum(torch.flip(rho_stop, [2]), 2), [2]) - rho_stop  # (Rf, C, w)
+    p_later = P[:, :, None] * later
     for s in (0, 1):
         sel = (state == s)[None]  # (1, C, w)
-        stops[s] = (P[:, :, None] * rho_stop * sel).sum()
-        # a window slot passed the beam when a later slot stopped it
-        later = torch.flip(torch.cumsum(torch.flip(rho_stop, [2]), 2), [2]) - rho_stop  # (Rf, C, w)
-        passes[s] = (P[:, :, None] * later * sel * wvalid[:, None, :]).sum()
+        stops[s] = (p_stop * sel).sum()
+        passes[s] = (p_later * sel * wvalid[:, None, :]).sum()
 
     # --- the cells before the window (and every cell of a no-return ray) -------------------
     e_occ = torch.zeros(T * N, dtype=torch.float64)
@@ -557,12 +559,14 @@ def ray_messages(
     row_of_ray[fr] = torch.arange(Rf)
     for c0 in range(0, fpre.numel(), max(1, chunk_entries // (2 * C))):
         idx = fpre[c0 : c0 + max(1, chunk_entries // (2 * C))]
-        row = row_of_ray[ray_e[idx]]
-        base = log_real + (EX[ray_e[idx]] - xbar[idx])[:, None] + log_S[row]  # (n, C)
+        ray_i, key_i = ray_e[idx], key[idx]
+        row = row_of_ray[ray_i]
+        base = log_real + (EX[ray_i] - xbar[idx])[:, None] + log_S[row]  # (n, C)
+        P_row, junk_floor = P[row], torch.full_like(base, log_junk)
         for s, out in ((0, e_occ), (1, e_free)):
-            g = torch.logaddexp(torch.full_like(base, log_junk), base + log_1mq[s])
-            out.index_add_(0, key[idx], (P[row] * g).sum(dim=1))
-        seen[key[idx]] = True
+            g = torch.logaddexp(junk_floor, base + log_1mq[s])
+            out.index_add_(0, key_i, (P_row * g).sum(dim=1))
+        seen[key_i] = True
     passes[0] += (mu[pidx] * real_of_ray[ray_e[pidx]]).sum()
     passes[1] += ((1.0 - mu[pidx]) * real_of_ray[ray_e[pidx]]).sum()
 
