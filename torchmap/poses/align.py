@@ -39,6 +39,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from torchmap.inference.lbfgs import LBFGS
 from torchmap.model.grid import Grid
 from torchmap.poses.motion import diff_drive_step, integrate_steps, step_increments, wrap_angle
 
@@ -256,7 +257,7 @@ def align_loops(
     x = torch.cat([torch.zeros(L * 3, dtype=f64), w0.reshape(-1)]).requires_grad_(True)
     with torch.no_grad():
         j0, near0, _ = objective(x)
-    opt = torch.optim.LBFGS([x], lr=1.0, max_iter=int(max_iter), history_size=20, line_search_fn="strong_wolfe",
+    opt = LBFGS(x, lr=1.0, max_iter=int(max_iter), history_size=20, line_search_fn="strong_wolfe",
                             tolerance_grad=1e-9, tolerance_change=1e-12)
 
     def closure():

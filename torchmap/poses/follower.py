@@ -61,6 +61,8 @@ from typing import Callable
 import numpy as np
 import torch
 
+from torchmap.inference.lbfgs import LBFGS
+
 __all__ = [
     "FollowerFit",
     "fit_follower",
@@ -353,7 +355,7 @@ def fit_follower(
         g, s2, mu0, s_0 = unpack(th)
         return -_posterior(g, s2, mu0, torch.linalg.inv(s_0), noise_prec, omega, T, c)[0].sum()
 
-    opt = torch.optim.LBFGS([theta], lr=1.0, max_iter=int(max_iter), history_size=20, line_search_fn="strong_wolfe",
+    opt = LBFGS(theta, lr=1.0, max_iter=int(max_iter), history_size=20, line_search_fn="strong_wolfe",
                             tolerance_grad=1e-9, tolerance_change=1e-13)
 
     def closure():

@@ -75,6 +75,7 @@ from torch.nn.functional import logsigmoid
 
 from torchmap.model import hmm
 from torchmap.prior.dense import DenseGRFPrior
+from torchmap.inference.lbfgs import LBFGS
 from torchmap.inference.monitor import ConvergenceMonitor
 from torchmap.inference.solvers.base import (
     MAX_LOGIT, Problem, Solution, check_state, checkpoint_state, field_logits, initial_w, log_rho_from_gamma,
@@ -111,8 +112,8 @@ def _q_transition(xi: torch.Tensor, l11: torch.Tensor, l22: torch.Tensor) -> tor
 def _lbfgs_maximise(objective: Callable[[torch.Tensor], torch.Tensor], x0: torch.Tensor, max_iter: int) -> torch.Tensor:
     """Maximise ``objective(x)`` from x0 with LBFGS (strong Wolfe); returns the new x (detached)."""
     x = x0.detach().clone().requires_grad_(True)
-    opt = torch.optim.LBFGS(
-        [x], lr=1.0, max_iter=max_iter, history_size=20, line_search_fn="strong_wolfe",
+    opt = LBFGS(
+        x, lr=1.0, max_iter=max_iter, history_size=20, line_search_fn="strong_wolfe",
         tolerance_grad=1e-10, tolerance_change=1e-14,
     )
 

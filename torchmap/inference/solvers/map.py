@@ -14,6 +14,7 @@ import torch
 from torch.nn.functional import logsigmoid
 
 from torchmap.model import hmm
+from torchmap.inference.lbfgs import LBFGS
 from torchmap.inference.monitor import ConvergenceMonitor
 from torchmap.inference.solvers.base import (
     MAX_LOGIT, Problem, Solution, check_state, checkpoint_state, field_logits, initial_w, log_initial,
@@ -180,8 +181,8 @@ def solve_map(p: Problem) -> Solution:
         return map_objective(log_em, l_[0], l_[1], lr_, w_) + em.log_prior()
 
     def new_optimiser():
-        return torch.optim.LBFGS(
-            [x], lr=1.0, max_iter=1, max_eval=30, history_size=history, line_search_fn="strong_wolfe",
+        return LBFGS(
+            x, lr=1.0, max_iter=1, max_eval=30, history_size=history, line_search_fn="strong_wolfe",
             tolerance_grad=1e-12, tolerance_change=1e-15,
         )
 

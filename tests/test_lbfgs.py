@@ -1,0 +1,76 @@
+"""torchmap.inference.lbfgs.LBFGS: torch.optim.LBFGS's iterates bit for bit, without torch._dynamo."""
+
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from torchmap.inference.lbfgs import LBFGS
+
+
+def _rosenbrock(x):
+    """Sum of the 2-D Rosenbrock function over consecutive pairs; x (n,)."""
+    return (100.0 * (x[1:] - x[:-1] ** 2) ** 2 + (1.0 - x[:-1]) ** 2).sum()
+
+
+def _run(make, x0, steps, **kw):
+    x = x0.clone().requires_grad_(True)
+    opt = make(x, **kw)
+    values = []
+
+    def closure():
+        opt.zero_grad()
+        f = _rosenbrock(x)
+        f.backward()
+        return f
+
+    for _ in range(steps):
+        values.append(float(opt.step(closure)))
+    return x.detach(), values, opt.state[x]
+
+
+@pytest.mark.parametrize("kw", [dict(max_iter=1, max_eval=30, history_size=30, line_search_fn="strong_wolfe",
+                                     tolerance_grad=1e-12, tolerance_change=1e-15),
+                                dict(max_iter=40, history_size=5, line_search_fn="strong_wolfe"),
+                                dict(max_iter=15, lr=0.01)])
+def test_same_iterates_and_state_as_torch(kw):
+    x0 = torch.linspace(-1.5, 1.2, 12, dtype=torch.float64)
+    ours = _run(lambda x, **k: LBFGS(x, lr=k.pop("lr", 1.0), **k), x0, 6, **dict(kw))
+    theirs = _run(lambda x, **k: torch.optim.LBFGS([x], lr=k.pop("lr", 1.0), **k), x0, 6, **dict(kw))
+    torch.testing.assert_close(ours[0], theirs[0], rtol=0.0, atol=0.0)
+    assert ours[1] == theirs[1]
+    assert ours[2]["n_iter"] == theirs[2]["n_iter"] and ours[2]["func_evals"] == theirs[2]["func_evals"]
+    torch.testing.assert_close(ours[2]["prev_flat_grad"], theirs[2]["prev_flat_grad"], rtol=0.0, atol=0.0)
+    assert float(_rosenbrock(ours[0])) < float(_rosenbrock(x0))
+
+
+def test_zero_grad_and_bad_arguments():
+    x = torch.ones(3, dtype=torch.float64, requires_grad=True)
+    opt = LBFGS(x)
+    (x * x).sum().backward()
+    opt.zero_grad(set_to_none=False)
+    assert x.grad is not None and float(x.grad.abs().max()) == 0.0
+    opt.zero_grad()
+    assert x.grad is None
+    with pytest.raises(ValueError, match="param"):
+        LBFGS([x])
+    with pytest.raises(ValueError, match="lr"):
+        LBFGS(x, lr=-1.0)
+
+
+def test_a_step_does_not_import_torch_dynamo():
+    code = ("import sys, torch\n"
+            "from torchmap.inference.lbfgs import LBFGS\n"
+            "x = torch.zeros(4, dtype=torch.float64, requires_grad=True)\n"
+            "opt = LBFGS(x, max_iter=5, line_search_fn='strong_wolfe')\n"
+            "def closure():\n"
+            "    opt.zero_grad()\n"
+            "    f = ((x - 1.0) ** 2).sum()\n"
+            "    f.backward()\n"
+            "    return f\n"
+            "opt.step(closure)\n"
+            "assert float((x - 1.0).abs().max()) < 1e-9\n"
+            "print('torch._dynamo' in sys.modules)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"

@@ -1,0 +1,63 @@
+"""``torch.optim.LBFGS`` on one tensor, without ``torch.optim.Optimizer``'s set-up.
+
+:class:`LBFGS` runs torch's own ``LBFGS.step`` (the same two-loop recursion and strong-Wolfe
+line search, operation for operation, so the same iterates to the last bit) on a single
+parameter tensor. What it leaves out is ``Optimizer.__init__`` and ``Optimizer.zero_grad``:
+they are wrapped in ``torch._disable_dynamo``, whose first call imports ``torch._dynamo``
+(1.75 s of CPU time on this project's machine, once per process), and a parameter-group,
+hook and profiler machinery that one tensor does not need. Every LBFGS in torchmap (the map solver, the em M-step, the pose
+alignment, the follower fit) is this one.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict, defaultdict
+
+import torch
+
+__all__ = ["LBFGS"]
+
+
+class LBFGS(torch.optim.LBFGS):
+    """``torch.optim.LBFGS([param], ...)`` for one tensor; the same ``step(closure)`` and ``state``.
+
+    Args:
+        param: the tensor optimised in place (``requires_grad``), any shape
+        lr, max_iter, max_eval, tolerance_grad, tolerance_change, history_size, line_search_fn:
+            as ``torch.optim.LBFGS`` (``max_eval`` None = ``max_iter * 5 // 4``)
+    Attributes:
+        state: ``{param: {...}}`` as torch's (``n_iter``, ``func_evals``, ``prev_flat_grad``, ...)
+    Raises:
+        ValueError: ``param`` is not a tensor, or a negative ``lr``.
+    """
+
+    def __init__(self, param: torch.Tensor, lr: float = 1.0, max_iter: int = 20, max_eval: int | None = None,
+                 tolerance_grad: float = 1e-7, tolerance_change: float = 1e-9, history_size: int = 100,
+                 line_search_fn: str | None = None) -> None:
+        # torch.optim.Optimizer.__init__ replaced by the state its LBFGS.step reads
+        if not isinstance(param, torch.Tensor):
+            raise ValueError(f"param must be one torch.Tensor, got {type(param).__name__}")
+        if not 0.0 <= lr:
+            raise ValueError(f"lr must be >= 0, got {lr!r}")
+        if max_eval is None:
+            max_eval = max_iter * 5 // 4
+        self.defaults = {"lr": lr, "max_iter": max_iter, "max_eval": max_eval, "tolerance_grad": tolerance_grad,
+                         "tolerance_change": tolerance_change, "history_size": history_size,
+                         "line_search_fn": line_search_fn}
+        self.state = defaultdict(dict)
+        self.param_groups = [{"params": [param], **self.defaults}]
+        self._params = self.param_groups[0]["params"]
+        self._numel_cache = None
+        # read by Optimizer.profile_hook_step when torch has wrapped LBFGS.step with it
+        self._optimizer_step_pre_hooks = OrderedDict()
+        self._optimizer_step_post_hooks = OrderedDict()
+
+    def zero_grad(self, set_to_none: bool = True) -> None:
+        """Drop the parameter's gradient (``set_to_none=False``: zero it in place)."""
+        for p in self._params:
+            if p.grad is None:
+                continue
+            if set_to_none:
+                p.grad = None
+            else:
+                p.grad.detach_().zero_()
