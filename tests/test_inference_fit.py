@@ -332,6 +332,24 @@ def test_predict_variance_false_skips_only_the_variance():
     assert float(without.logit_variance[:, pr.observed].abs().max()) == 0.0
 
 
+def test_map_solver_trims_the_heap_only_for_large_parameters(monkeypatch):
+    """The malloc_trim every TRIM_EVERY iterations runs only from TRIM_MIN_BYTES of parameters
+    on; the iterates do not depend on it."""
+    import torchmap.inference.solvers.map as map_solver
+
+    calls = []
+    monkeypatch.setattr(map_solver, "release_freed_memory", lambda: calls.append(1))
+    pr = make_reference_problem(8, 8, T=20, seed=6)
+    kw = dict(solver="map", max_iter=25, tol=0.0, **pr.fit_kwargs())
+    small = fit_map(pr.log_odds, pr.grid, **kw)
+    assert calls == []
+    monkeypatch.setattr(map_solver, "TRIM_MIN_BYTES", 0)
+    trimmed = fit_map(pr.log_odds, pr.grid, **kw)
+    assert len(calls) == 25 // map_solver.TRIM_EVERY
+    for name in ("logit_a11", "logit_a22", "rho"):
+        torch.testing.assert_close(getattr(trimmed, name), getattr(small, name), rtol=0.0, atol=0.0)
+
+
 def test_paper_solver_halt_at_freezes_the_cells_that_reach_it():
     """options["halt_at"]: a cell's a11 (a22) stops being searched once it reaches halt_at.
 

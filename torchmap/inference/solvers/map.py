@@ -68,6 +68,11 @@ DEFAULT_KEEP_CURVATURE = False
 #: every iteration re-faults the ~0.6 GB of temporaries an iteration allocates at 10^6 cells
 #: (measured +61 s of system time over 150 iterations), never lets glibc's fragments grow.
 TRIM_EVERY = 10
+#: Trim only when the parameters (w, logit rho) take at least this many bytes: below it an
+#: iteration's temporaries are a few hundred kB, nothing to give back, and each trim only makes
+#: the next iteration fault its pages in again (the default run's final fit, 3990 observed
+#: cells, 150 iterations: 0.33 s of system time with trims, 0.10 s without, the same iterates).
+TRIM_MIN_BYTES = 4 * 2**20
 
 
 @dataclass(frozen=True)
@@ -167,6 +172,7 @@ def solve_map(p: Problem) -> Solution:
     x = torch.cat([w.reshape(-1), logit_rho]).detach().requires_grad_(True)
     if history is None:
         history = auto_history(x.numel(), x.element_size())
+    trim = x.numel() * x.element_size() >= TRIM_MIN_BYTES
     # The compiled E-step's compact form (one ratio per cell-step, no exp per step): built
     # once per emission, read at every evaluation.
     log_em = scaled_emission(em)
@@ -246,7 +252,7 @@ def solve_map(p: Problem) -> Solution:
             since_update = 0
         opt.step(closure)  # one LBFGS iteration (direction + strong-Wolfe line search)
         since_update += 1
-        if monitor.iter % TRIM_EVERY == 0:
+        if monitor.iter % TRIM_EVERY == 0 and trim:
             release_freed_memory()  # the line searches' temporaries (docs/speed.md "Peak memory: 10^6 cells x 100 loops")
         f, g = current()
         converged = monitor.report(f, grad_norm=g)
