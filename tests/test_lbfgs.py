@@ -26,7 +26,7 @@ def _run(make, x0, steps, **kw):
         return f
 
     for _ in range(steps):
-        values.append(float(opt.step(closure)))
+        values.append(float(opt.step(closure).detach()))
     return x.detach(), values, opt.state[x]
 
 
