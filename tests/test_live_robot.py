@@ -35,8 +35,7 @@ def _cfg(*overrides):
     return load_config(SMALL, ["run.loops=4", 'pose.mark_spread="fixed"', *overrides])
 
 
-@pytest.fixture(scope="module")
-def sim_live(tmp_path_factory):
+def _live(tmp_path_factory, *extra):
     """The live command on the simulated experiment, with what map.npz held after every loop."""
     out = tmp_path_factory.mktemp("robot_live") / "out"
     seen = []
@@ -53,10 +52,22 @@ def sim_live(tmp_path_factory):
     replay = live.replay_loops
     mp.setattr(live, "replay_loops", lambda *a, **k: feeds.append(replay(*a, **k)) or feeds[-1])
     try:
-        assert live.main(["--config", SMALL, *SETS, "--out", str(out), "--forecast", "2"]) == 0
+        assert live.main(["--config", SMALL, *SETS, "--out", str(out), "--forecast", "2", *extra]) == 0
     finally:
         mp.undo()
     return out, seen, feeds[0]
+
+
+@pytest.fixture(scope="module")
+def sim_live(tmp_path_factory):
+    """The defaults: the forward beam model's messages, each loop aligned to the map."""
+    return _live(tmp_path_factory)
+
+
+@pytest.fixture(scope="module")
+def sim_live_counts(tmp_path_factory):
+    """The per-cell counts emission at the smoothed poses: the batch fit's first evidence, loop by loop."""
+    return _live(tmp_path_factory, "--no-align", "--set", 'emission.model="learned"')
 
 
 @pytest.fixture(scope="module")
@@ -88,8 +99,8 @@ def test_every_loop_writes_its_map_and_a_step_line(sim_live):
     torch.testing.assert_close(torch.from_numpy(seen[-1][1]["forecast_k2"]), expect, rtol=1e-12, atol=1e-12)
 
 
-def test_loops_and_evidence_are_the_batch_fits(sim_live, batch_run):
-    _, _, feed = sim_live
+def test_loops_and_evidence_are_the_batch_fits(sim_live_counts, batch_run):
+    _, _, feed = sim_live_counts
     cfg = _cfg()
     _, run = simulate(cfg)
     batch_loops, _ = split_loops(run.samples)
@@ -99,10 +110,11 @@ def test_loops_and_evidence_are_the_batch_fits(sim_live, batch_run):
         assert torch.equal(getattr(ev, name), batch_run[name]), name
 
 
-def test_final_map_agrees_with_a_batch_fit_of_the_same_evidence(sim_live):
-    out, _, feed = sim_live
+@pytest.mark.parametrize("which", ["sim_live", "sim_live_counts"])
+def test_final_map_agrees_with_a_batch_fit_of_the_same_evidence(which, request):
+    out, _, feed = request.getfixturevalue(which)
     cfg = _cfg()
-    emission, prior, solver = fit_components(cfg, emission="learned")
+    emission, prior, solver = fit_components(cfg, emission="paper" if feed.emission == "forward" else feed.emission)
     ev = feed.mapper.evidence()
     batch = fit_map(ev, ev.grid, emission=emission, prior=prior, solver=solver, dtype=torch.float64)
     final = DynamicMap.load(out / "map.npz")
@@ -274,3 +286,15 @@ def test_each_map_is_published_to_an_mcap_file(tmp_path):
     assert {"/torchmap/occupancy", "/torchmap/p_now", "/torchmap/class", "/torchmap/forecast_k1"} <= set(per_topic)
     stamps = per_topic["/torchmap/p_now"]
     assert len(stamps) == 4 and stamps == sorted(stamps)  # loops 2, 3, 4 and the final refit
+
+
+def test_the_defaults_align_and_use_the_forward_model(sim_live):
+    _, _, feed = sim_live
+    assert feed.emission == "forward" and feed.align
+    lines = [json.loads(x) for x in (sim_live[0] / "steps.jsonl").read_text().splitlines() if '"step"' in x]
+    assert [x["aligned"] for x in lines] == [False, False, True, True]  # from the first map on (two loops)
+    shifts = [x["shift"] for x in lines[2:]]
+    assert all(0.0 < v < 3.0 for v in shifts)  # [cm]: a correction, not a jump across the 3 cm cells
+    # the forward messages are per-step log-odds (no counts), finite, non-zero where the rays went
+    ev = feed.mapper.evidence()
+    assert ev.hits is None and torch.isfinite(ev.log_odds).all() and (ev.log_odds != 0).sum() > 300
