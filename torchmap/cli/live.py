@@ -10,8 +10,7 @@ written with ``--follow``, or a serial port with ``--port URL``, recorded to
 ``DIR/recording.tm1`` as it is mapped, raw bytes flushed to disk as they arrive); each loop is
 handed on when the mark that closes it is seen (torchmap.readers.loop_stream), smoothed,
 aligned to the current map (not with ``--no-align``) and turned into evidence
-(torchmap.sources.loop_feed), with the batch fit's emission model where it has an online form
-(the forward beam model by default, one mean-field pass sequence per loop). A step is a
+(torchmap.sources.loop_feed). A step is a
 loop. Inputs that are read as they grow (``--follow``, ``--port``) end after ``--idle``
 seconds without new bytes, or at ``run.loops`` loops. A simulated run also prints, at the end,
 the live map's precision / recall per class against the simulator's truth.
@@ -25,7 +24,7 @@ built from that step's scans only (:func:`torchmap.sources.lidar.step_grids`).
 For both, each step's evidence is first scored against the mapper's one-step prediction of it
 on the step's confident cells (|L| > ``heldout.threshold``: a held-out score, the step was not
 yet used), then fed to the mapper (emission "learned", or "paper" when ``emission.model`` says
-so; the forward beam model's messages for the robot path; the config's prior and solver). After each step, atomically:
+so, or ``--emission``; the config's prior and solver). After each step, atomically:
 
 * ``DIR/map.npz``: the DynamicMap (``DynamicMap.load`` reads it) plus ``p_now`` (H, W)
   P(occupied now | steps so far), ``forecast_k{K}`` (H, W) for each ``--forecast K``,
@@ -141,6 +140,10 @@ def _parser() -> argparse.ArgumentParser:
                    help="input.path is a recording still being written: read it as it grows")
     p.add_argument("--idle", metavar="S", type=float, default=30.0,
                    help="with --follow / --port: end after S seconds without new bytes (default 30)")
+    p.add_argument("--emission", choices=LIVE_EMISSIONS, default=None,
+                   help="the observation model: \"learned\" per-cell hit rates (default; \"paper\" when "
+                        "emission.model is), \"paper\" log-odds, or \"forward\" (robot inputs: the forward beam "
+                        "model, mean-field passes per loop)")
     p.add_argument("--no-align", dest="align", action="store_false",
                    help="robot inputs: build each loop's evidence at its smoothed poses, without aligning it to the "
                         "current map first (faster per loop; more false dynamics: docs/results.md \"Live map\")")
@@ -197,7 +200,9 @@ def _resolve_config(args: argparse.Namespace) -> Config:
         sources.validate(cfg)  # the recording need not exist yet
     else:
         sources.check(cfg)  # the source's keys, and the input exists and opens
-    fit_components(cfg, emission=live_emission(cfg))  # the prior and solver the refits use, checked now
+    if args.emission == "forward" and cfg.input.source in LIVE_SOURCES:
+        raise ConfigError("--emission forward: the forward beam model is offered online for a robot's loops only")
+    fit_components(cfg, emission="paper" if args.emission == "forward" else live_emission(cfg, args.emission))
     out = Path(cfg.run.out)
     for q in (out, *out.parents):
         if q.exists():
@@ -207,10 +212,14 @@ def _resolve_config(args: argparse.Namespace) -> Config:
     return cfg
 
 
-def live_emission(cfg: Config) -> str:
-    """The fit_map emission the live map fits: ``emission.model`` when it is one the online mapper
-    fits ("learned", "paper"), else "learned" (the forward beam model needs every step's rays at once)."""
-    return cfg.emission.model if cfg.emission.model in LIVE_EMISSIONS else "learned"
+def live_emission(cfg: Config, choice: str | None = None) -> str:
+    """The emission the live map fits: ``choice`` (``--emission``) when given, else "learned", or
+    "paper" when ``emission.model`` says so. The batch default, the forward beam model, has an
+    online form for a robot's loops only (``--emission forward``); measured online it gave more
+    false dynamics on the static world than the counts (docs/results.md "Live map")."""
+    if choice is not None:
+        return choice
+    return "paper" if cfg.emission.model == "paper" else "learned"
 
 
 @contextlib.contextmanager
@@ -332,7 +341,7 @@ def _finite(x):
 
 
 def replay(cfg: Config, *, forecasts=(), every: int = 1, refit_iter: int = 10, show: bool = False,
-           foxglove: dict | None = None,
+           foxglove: dict | None = None, emission: str | None = None,
            on_step: Callable[[int, OnlineMapper], None] | None = None, log: Callable[[str], None] = print) -> OnlineMapper:
     """Replay the config's lidar input step by step into an OnlineMapper, writing ``run.out`` after each.
 
@@ -343,6 +352,7 @@ def replay(cfg: Config, *, forecasts=(), every: int = 1, refit_iter: int = 10, s
         show: also draw the map in a matplotlib window (where a display exists)
         foxglove: keywords of :class:`torchmap.pipeline.foxglove.FoxglovePublisher` (``mcap_path``,
             ``port``): each step's layers published there too; None: not published
+        emission: "learned" or "paper" (:func:`live_emission`'s choice when None)
         on_step: called as ``on_step(step, mapper)`` after each step's files are written
             (step counts from 1; the final full refit is reported as step ``n_steps`` again)
         log: where the progress lines go
@@ -356,7 +366,7 @@ def replay(cfg: Config, *, forecasts=(), every: int = 1, refit_iter: int = 10, s
     scans, _, grid, range_info, _, _ = prepare_scans(cfg, lambda: LIVE_SOURCES[cfg.input.source](cfg),
                                                             prog=PROG)
     windows, step_info, model = step_plan(cfg, scans, max_range=range_info["modelling_range"], prog=PROG)
-    emission, prior, solver = fit_components(cfg, emission=live_emission(cfg))
+    emission, prior, solver = fit_components(cfg, emission=live_emission(cfg, emission))
     mapper = OnlineMapper(grid, emission=emission, prior=prior, solver=solver, refit_every=every,
                           refit_iter=refit_iter)
     outputs = _Outputs(out, forecasts, cfg.input.unit, show=show, log=log, grid=grid, foxglove=foxglove)
@@ -421,7 +431,7 @@ def _truth_scores(feed: LoopFeed, truth, cfg: Config) -> dict:
 
 def replay_loops(cfg: Config, *, forecasts=(), every: int = 1, refit_iter: int = 10, align: bool = True,
                  follow: bool = False, idle: float = 30.0, stop: threading.Event | None = None, show: bool = False,
-                 foxglove: dict | None = None,
+                 foxglove: dict | None = None, emission: str | None = None,
                  on_step: Callable[[int, OnlineMapper], None] | None = None,
                  log: Callable[[str], None] = print) -> LoopFeed:
     """Map a robot input loop by loop as its samples arrive, writing ``run.out`` after each loop.
@@ -429,6 +439,7 @@ def replay_loops(cfg: Config, *, forecasts=(), every: int = 1, refit_iter: int =
     Args:
         cfg: a resolved config with ``input.source`` in :data:`ROBOT_SOURCES`
         forecasts, every, refit_iter, show, foxglove, on_step, log: as :func:`replay`
+        emission: "learned", "paper" or "forward" (:func:`live_emission`'s choice when None)
         align: align each new loop to the current map (``align.range_sd``, coarse to fine, with the
             causal gauge of :class:`~torchmap.sources.loop_feed.LoopFeed`)
         follow: ``input.path`` is still being written: read it as it grows, until ``idle``
@@ -524,7 +535,7 @@ def main(argv: list[str] | None = None) -> int:
     if cfg.run.threads:  # 0 = torch's default
         torch.set_num_threads(cfg.run.threads)
     common = dict(forecasts=tuple(args.forecast), every=args.every, refit_iter=args.refit_iter, show=args.show,
-                  foxglove={"mcap_path": args.foxglove_mcap, "port": args.foxglove_port})
+                  foxglove={"mcap_path": args.foxglove_mcap, "port": args.foxglove_port}, emission=args.emission)
     recorder = None
     try:
         with sigint_guard():

@@ -137,6 +137,11 @@ class OnlineMapper:
         return self._map
 
     @property
+    def components(self) -> tuple:
+        """(emission, prior, solver): the fit_map components every refit uses (the emission resolved)."""
+        return self._resolved_emission(), self._prior, self._solver
+
+    @property
     def parameters_from(self) -> str:
         """Where the chains' parameters come from: ``"fit"`` (a refit), ``"warm_start"`` or ``"prior mean"``."""
         if self._map is None:

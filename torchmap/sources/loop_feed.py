@@ -34,7 +34,9 @@ from torchmap.config import Config
 from torchmap.evaluation.scores import log_loss
 from torchmap.inference.online import OnlineMapper
 from torchmap.pipeline.components import fit_components
+from torchmap.inference.fit import fit_map
 from torchmap.inference.forward_sweeps import ForwardSweeps
+from torchmap.model.posterior import step_posteriors
 from torchmap.poses.align import align_loops, remove_mean_correction
 from torchmap.sensing.forward_model import ray_messages, update_parameters
 from torchmap.sources.robot import LoopMapper
@@ -182,10 +184,38 @@ class LoopFeed:
         return init
 
     def finish(self) -> float:
-        """One full refit of the stored loops to the solver's tolerance; returns its seconds."""
+        """The end of the input: one full refit of the stored loops to the solver's tolerance; returns its seconds.
+
+        With the forward model, every stored loop's messages were computed with the beliefs of
+        their time (the first loops' with none). At the end, as the batch sweeps do, they are
+        computed again from the smoothed posteriors of the refitted map (``emission.forward_sweeps``
+        damped sweeps, each followed by a fit, at the poses the loops were mapped at), and the
+        chains are filtered again over the new messages.
+        """
         start = time.perf_counter()
         self.mapper.refit(max_iter=0)
+        if self.forward is not None and self.mapper.stored == len(self.loops):
+            self._sweep_again()
         return time.perf_counter() - start
+
+    def _sweep_again(self) -> None:
+        f, m, grid = self.forward, self.mapper, self.grid
+        stored = m.evidence()
+        f.occupancy = step_posteriors(m.map, stored, "smoothed").reshape(stored.T, -1)
+        f.log_odds = stored.log_odds
+        rays = self.loop_mapper.rays(self.loops, self.poses)
+
+        emission, prior, solver = m.components
+
+        def fit(evidence, *, warm, max_iter, **_):  # the sweeps' fit callback (no checkpoints here)
+            return fit_map(evidence, grid, emission=emission, prior=prior, solver=solver, dtype=m.dtype,
+                           warm_start=warm, max_iter=max_iter), False
+
+        dynmap, swept, _ = f(fit, stored, rays, warm=m.map)
+        again = OnlineMapper(grid, emission=emission, prior=prior, solver=solver, refit_every=None,
+                             refit_iter=m.refit_iter, warm_start=dynmap, dtype=m.dtype)
+        again.extend(swept)
+        self.mapper = again
 
 
 def format_step(info: dict, n: int | None, t_end: float | None = None) -> str:
