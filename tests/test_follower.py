@@ -7,6 +7,8 @@ import pytest
 import torch
 
 from torchmap.poses.follower import (
+    _design,
+    _initial_gains,
     fit_follower,
     follower_windows,
     mark_check,
@@ -72,6 +74,43 @@ def transient_fit():
     rng = np.random.default_rng(20240613)
     u, dt, truth = _windows(rng, 150, 12, **TRANSIENT)
     return _fit(u, dt, TRANSIENT["heading"]), truth
+
+
+def _at_offset(t: torch.Tensor, k: int) -> torch.Tensor:
+    """A copy of ``t`` whose data starts ``k`` elements into a fresh buffer (another alignment)."""
+    buf = torch.zeros(t.numel() + k, dtype=t.dtype)
+    buf[k:] = t.reshape(-1)
+    return buf[k:].view(t.shape)
+
+
+def test_initial_gains_are_the_least_squares_fit_and_the_same_bits_at_any_memory_layout():
+    rng = np.random.default_rng(5)
+    u, dt, _ = _windows(rng, 100, 13, **TRANSIENT)  # the paper run's 100 windows of 13 steps
+    omega, _, _ = _design(u, dt, W)
+    v = u.mean(-1)
+    gains = _initial_gains(omega, v, dt)
+    # oracle: numpy's least squares on the regression of the docstring, built here
+    om, vv, d = omega.numpy(), v.numpy(), dt.numpy()
+    turn = om * d
+    psi = np.cumsum(turn, axis=1) - turn
+    cols = [(vv * d * (psi + 0.5 * turn))[:, :-1], turn[:, :-1]]
+    dy = om[:, 1:] - om[:, :-1]
+    X = np.stack([(c - c.mean(1, keepdims=True)).ravel() for c in cols], axis=1)
+    want = np.linalg.lstsq(X, -(dy - dy.mean(1, keepdims=True)).ravel(), rcond=None)[0]
+    assert (want > 0).all()
+    torch.testing.assert_close(gains, torch.from_numpy(want), rtol=1e-9, atol=0.0)
+    # the same bits whatever the inputs' alignment and the heap around them (a process's
+    # memory layout is not reproducible; LAPACK's least squares rounded by it)
+    kept = []
+    for k in range(16):
+        kept.append(torch.empty(8 * k + 1, dtype=torch.uint8))
+        again = _initial_gains(_at_offset(omega, k % 8), _at_offset(v, (k + 3) % 8), _at_offset(dt, (k + 5) % 8))
+        assert torch.equal(again, gains), k
+    # a degenerate regression (a constant turn rate: the turn regressor is 0 after centring):
+    # the fallback, not a huge or signless solution
+    flat = _initial_gains(torch.full((4, 6), 0.3, dtype=torch.float64), torch.full((4, 6), 12.0, dtype=torch.float64),
+                          torch.full((4, 6), 0.05, dtype=torch.float64))
+    assert flat.tolist() == [1.0, 5.0]
 
 
 @pytest.mark.parametrize("sim_seed", [20240613, 11, 12])

@@ -282,10 +282,16 @@ def _initial_gains(omega, v, dt) -> torch.Tensor:
     x2 = turn[:, :-1]
     dy = omega[:, 1:] - omega[:, :-1]
     x1, x2, dy = (a - a.mean(1, keepdim=True) for a in (x1, x2, dy))
-    X = torch.stack([x1.reshape(-1), x2.reshape(-1)], 1)
-    sol = torch.linalg.lstsq(X, -dy.reshape(-1, 1)).solution[:, 0]
+    # Two regressors: the normal equations solved in closed form, from sums that round the same
+    # way in every process (LAPACK's pivoted-QR least squares, torch.linalg.lstsq on the CPU,
+    # rounds by the memory layout of its work buffers). Collinear regressors (a determinant
+    # below 1e-12 of its scale) give the fallback.
+    a11, a12, a22 = (x1 * x1).sum(), (x1 * x2).sum(), (x2 * x2).sum()
+    b1, b2 = -(x1 * dy).sum(), -(x2 * dy).sum()
+    det = a11 * a22 - a12 * a12
+    sol = torch.stack([a22 * b1 - a12 * b2, a11 * b2 - a12 * b1]) / det
     fallback = torch.tensor([1.0, 5.0], dtype=torch.float64)  # a look-ahead of about 5 units at 12 units/s
-    return torch.where(torch.isfinite(sol) & (sol > 0), sol, fallback)
+    return torch.where(torch.isfinite(sol) & (sol > 0) & (det > 1e-12 * a11 * a22), sol, fallback)
 
 
 def fit_follower(
