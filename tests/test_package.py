@@ -4,11 +4,13 @@ package (or the recorder) does not import torch, and the import graph has no cyc
 import ast
 import importlib
 import importlib.metadata
+import os
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 import torchmap
 
@@ -38,6 +40,39 @@ def test_importing_the_package_and_the_recorder_does_not_import_torch():
             "sys.exit('imported: ' + ', '.join(bad) if bad else 0)")
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert done.returncode == 0, done.stderr
+
+
+_LAYOUT_PROBE = """
+import hashlib, os, sys, torchmap, torch
+torch.set_num_threads(1)
+g = torch.Generator().manual_seed(0)
+M = torch.randn(300, 300, dtype=torch.float64, generator=g)
+A = torch.randn(100, 28, 13, dtype=torch.float64, generator=g)
+def at(t, k):  # a copy whose data starts k elements into a fresh buffer
+    buf = torch.zeros(t.numel() + k, dtype=t.dtype); buf[k:] = t.reshape(-1); return buf[k:].view(t.shape)
+bits = lambda t: hashlib.sha1(t.contiguous().numpy().tobytes()).hexdigest()
+mv = {bits(at(M, k) @ at(M[0], k)) for k in range(8)}
+bmm = {bits(at(A, k) @ at(A, k).transpose(1, 2)) for k in range(8)}
+print(os.environ.get("MKL_CBWR"), len(mv), len(bmm))
+"""
+
+
+def _probe(**env) -> list[str]:
+    base = {k: v for k, v in os.environ.items() if k != "MKL_CBWR"}
+    done = subprocess.run([sys.executable, "-c", _LAYOUT_PROBE], capture_output=True, text=True, timeout=120,
+                          env={**base, **env})
+    assert done.returncode == 0, done.stderr
+    return done.stdout.split()
+
+
+@pytest.mark.skipif(not torch.backends.mkl.is_available(), reason="torch is not built with Intel MKL")
+def test_importing_the_package_makes_mkl_products_independent_of_memory_alignment():
+    # A fresh process: MKL takes its reproducibility mode at its first call. Without it, the
+    # same matrix-vector and batched products of inputs at other alignments round differently.
+    mode, n_mv, n_bmm = _probe()
+    assert (n_mv, n_bmm) == ("1", "1")  # distinct results over 8 alignments
+    assert mode == "AUTO,STRICT"
+    assert _probe(MKL_CBWR="COMPATIBLE")[0] == "COMPATIBLE"  # the user's own setting is kept
 
 
 # --------------------------------------------------------------------------------------

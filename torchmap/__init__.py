@@ -10,7 +10,18 @@ The public names below are imported lazily, so that light command-line tools
 
 from __future__ import annotations
 
+import os
+
 from torchmap._lazy import lazy_exports
+
+# Reproducible BLAS: Intel MKL (torch's CPU BLAS and LAPACK) otherwise picks its code path by
+# the memory alignment of the buffers it is handed, so the same matrix-vector or batched
+# matrix product can round differently in two processes whose heaps are laid out differently
+# (a numpy-backed tensor is only 16-byte aligned), and a fit that starts a rounding apart ends
+# visibly apart. "AUTO,STRICT" keeps the CPU's fastest code path and makes it independent of
+# alignment. MKL reads the variable at its first call, so it is set here, before torch is
+# imported by any torchmap module; a value already set is kept.
+os.environ.setdefault("MKL_CBWR", "AUTO,STRICT")
 
 __version__ = "0.1.0"
 
