@@ -60,8 +60,14 @@ def _live(tmp_path_factory, *extra):
 
 @pytest.fixture(scope="module")
 def sim_live(tmp_path_factory):
-    """The defaults: the forward beam model's messages, each loop aligned to the map."""
+    """The defaults: the per-cell counts, each loop aligned to the map."""
     return _live(tmp_path_factory)
+
+
+@pytest.fixture(scope="module")
+def sim_live_forward(tmp_path_factory):
+    """The forward beam model's messages, loop by loop, swept again at the end."""
+    return _live(tmp_path_factory, "--emission", "forward")
 
 
 @pytest.fixture(scope="module")
@@ -110,7 +116,7 @@ def test_loops_and_evidence_are_the_batch_fits(sim_live_counts, batch_run):
         assert torch.equal(getattr(ev, name), batch_run[name]), name
 
 
-@pytest.mark.parametrize("which", ["sim_live", "sim_live_counts"])
+@pytest.mark.parametrize("which", ["sim_live", "sim_live_counts", "sim_live_forward"])
 def test_final_map_agrees_with_a_batch_fit_of_the_same_evidence(which, request):
     out, _, feed = request.getfixturevalue(which)
     cfg = _cfg()
@@ -121,7 +127,9 @@ def test_final_map_agrees_with_a_batch_fit_of_the_same_evidence(which, request):
     observed = batch.observed & final.observed
     assert int(observed.sum()) > 200
     agree = (batch.classify() == final.classify())[observed].to(torch.float64).mean()
-    assert float(agree) >= 0.98, float(agree)
+    # The forward path's final map is the end sweep's warm fit, the batch one a cold fit: the small
+    # config's 8 em iterations leave them further apart than two fits of the same start.
+    assert float(agree) >= (0.95 if feed.emission == "forward" else 0.98), float(agree)
 
 
 def _recording(tmp_path, bad_lines=0) -> tuple[Path, bytes]:
@@ -288,13 +296,18 @@ def test_each_map_is_published_to_an_mcap_file(tmp_path):
     assert len(stamps) == 4 and stamps == sorted(stamps)  # loops 2, 3, 4 and the final refit
 
 
-def test_the_defaults_align_and_use_the_forward_model(sim_live):
+def test_the_defaults_align_each_loop(sim_live):
     _, _, feed = sim_live
-    assert feed.emission == "forward" and feed.align
+    assert feed.emission == "learned" and feed.align
     lines = [json.loads(x) for x in (sim_live[0] / "steps.jsonl").read_text().splitlines() if '"step"' in x]
     assert [x["aligned"] for x in lines] == [False, False, True, True]  # from the first map on (two loops)
     shifts = [x["shift"] for x in lines[2:]]
     assert all(0.0 < v < 3.0 for v in shifts)  # [cm]: a correction, not a jump across the 3 cm cells
-    # the forward messages are per-step log-odds (no counts), finite, non-zero where the rays went
+
+
+def test_the_forward_messages_are_log_odds_swept_again_at_the_end(sim_live_forward):
+    _, _, feed = sim_live_forward
+    assert feed.emission == "forward" and len(feed.forward.history) == feed.forward.sweeps
+    # per-step log-odds (no counts), finite, non-zero where the rays went
     ev = feed.mapper.evidence()
     assert ev.hits is None and torch.isfinite(ev.log_odds).all() and (ev.log_odds != 0).sum() > 300

@@ -453,7 +453,7 @@ def replay_loops(cfg: Config, *, forecasts=(), every: int = 1, refit_iter: int =
     """
     out = Path(cfg.run.out)
     chunks, grid, world, truth, reader = _robot_chunks(cfg, follow=follow, idle=idle, stop=stop)
-    feed = LoopFeed(cfg, grid, world=world, emission=live_emission(cfg),
+    feed = LoopFeed(cfg, grid, world=world, emission=live_emission(cfg, emission),
                     align=align and bool(cfg.align.range_sd) and not cfg.pose.oracle_poses, every=every,
                     refit_iter=refit_iter, truth_poses=None if truth is None else truth.poses)
     stream = LoopStream(max_loops=cfg.run.loops)
