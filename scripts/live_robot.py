@@ -1,13 +1,13 @@
 """The live map of the simulated robot against the batch fit of the same run, per world.
 
-    python scripts/live_robot.py [--worlds paper hall ...] [--loops 100] [--align] [--out runs/live_robot]
+    python scripts/live_robot.py [--worlds paper hall ...] [--loops 100] [--no-align] [--emission E] [--out runs/live_robot]
 
 For each world (torchmap/configs/worlds/<name>.toml) this runs, in one process, on the default
 config (configs/paper.toml) with that world:
 
 * the live command's robot path (``torchmap.cli.live.replay_loops``: loops as their marks arrive,
-  smoothed poses, or aligned to the current map with ``--align``, a warm refit after every loop,
-  one full refit at the end), and
+  each aligned to the current map, or at its smoothed poses with ``--no-align``, a warm refit after
+  every loop, one full refit at the end), and
 * the batch run (``torchmap.pipeline.run.run``: the default forward beam model, three alignment
   rounds over all loops),
 
@@ -53,7 +53,7 @@ def run_world(name: str, args) -> dict:
     cfg_live = load_config(None, [*sets, f"run.out={json.dumps(str(out / 'live'))}"])
     torch.set_num_threads(cfg_live.run.threads or torch.get_num_threads())
     start = time.perf_counter()
-    feed = replay_loops(cfg_live, align=args.align, log=lambda line: None)
+    feed = replay_loops(cfg_live, align=args.align, emission=args.emission, log=lambda line: None)
     live_s = time.perf_counter() - start
     lines = [json.loads(x) for x in (out / "live" / "steps.jsonl").read_text().splitlines()]
     loops = [x for x in lines if "step" in x]
@@ -79,7 +79,7 @@ def run_world(name: str, args) -> dict:
     live_block = final["truth"]["identifiable"]
     batch_block = report["identifiable"]
     result = {
-        "world": name, "loops": len(loops), "align": bool(args.align),
+        "world": name, "loops": len(loops), "align": bool(args.align), "emission": feed.emission,
         "update_wall_s": {"median": statistics.median(x["seconds"] for x in later), "p90": _quantile([x["seconds"] for x in later], 0.9)},
         "update_cpu_s": {"median": statistics.median(x["cpu_s"] for x in later), "p90": _quantile([x["cpu_s"] for x in later], 0.9)},
         "live_total_s": live_s, "batch_total_s": batch_s,
@@ -116,7 +116,10 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--worlds", nargs="+", default=["paper"], help="world names in torchmap/configs/worlds")
     ap.add_argument("--loops", type=int, default=100)
-    ap.add_argument("--align", action="store_true", help="align each live loop to the current map")
+    ap.add_argument("--no-align", dest="align", action="store_false",
+                    help="keep each live loop at its smoothed poses (the live command's --no-align)")
+    ap.add_argument("--emission", choices=("learned", "paper", "forward"), default=None,
+                    help="the live map's emission (the live command's --emission; default learned)")
     ap.add_argument("--out", default="runs/live_robot")
     args = ap.parse_args(argv)
     missing = [w for w in args.worlds if not (WORLDS / f"{w}.toml").is_file()]

@@ -11,16 +11,20 @@ a live map gets them as the marks close them (torchmap.readers.loop_stream). For
 2. once a map exists, aligns the new loop's trajectory to the occupancy the mapper predicts
    for it (:meth:`OnlineMapper.predict_next`: the map of the loops before, one transition
    ahead), coarse to fine over ``align.range_sd`` as the batch rounds do, anchored at the
-   smoother's trajectory (``align.anchor_sd`` when set). The batch rounds' gauge (the mean
-   correction over all loops removed) needs every loop; without it the loops and the map can
-   drift together, which is why it is optional;
+   smoother's trajectory (``align.anchor_sd`` when set). With ``align.gauge = "mean"`` the batch
+   rounds' gauge is applied causally: the mean correction over the loops aligned so far (at each
+   fraction of the loop) is the drift the loops share with the map, and is removed from the new
+   loop. Without it each loop follows the map of the loops before and they drift together
+   (docs/results.md "Live map");
 3. builds the loop's evidence at those poses (:meth:`LoopMapper.evidence`), scores the
    mapper's one-step prediction of it on its confident cells (a held-out score: the loop was
    not used yet) and feeds it to the :class:`~torchmap.inference.online.OnlineMapper`
    (filter, and a warm refit on the schedule).
 
-The emission is a fit_map one (the "learned" hit rates, or "paper"): the forward beam model of
-the batch default needs the rays of every loop at once and is not offered online.
+The emission is the per-cell counts ("learned", the live command's default), the paper's
+log-odds, or the forward beam model ("forward"): its messages for the new loop from the map's
+prediction of it and then from the loop's filtered state, and at :meth:`LoopFeed.finish` once
+more for every loop from the final map, as the batch sweeps compute them.
 """
 
 from __future__ import annotations
@@ -60,10 +64,7 @@ class LoopFeed:
         emission: the fit_map emission name, one of :data:`LIVE_EMISSIONS` (the config's
             ``emission.model`` when that is one of them, else "learned")
         align: align each new loop to the map (``align.range_sd`` non-empty and no oracle poses;
-            None: when those hold). Measured on the paper world at 30 loops it hurts: each loop
-            follows the map of the loops before and they drift together (mean correction 1.2 cm
-            at loop 10, 2.3 cm at loop 30; occupied precision 0.50 against 0.84 without), so
-            the live command leaves it off unless asked
+            None: when those hold), with the causal gauge (step 2 of the module docstring)
         every: refit every this many loops; refit_iter: iteration cap of a warm refit
         threshold: |L| above which a cell of the new loop is scored (``heldout.threshold``)
         truth_poses: (N, 3) the simulator's true poses with ``pose.oracle_poses``, else None
