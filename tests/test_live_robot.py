@@ -311,3 +311,28 @@ def test_the_forward_messages_are_log_odds_swept_again_at_the_end(sim_live_forwa
     # per-step log-odds (no counts), finite, non-zero where the rays went
     ev = feed.mapper.evidence()
     assert ev.hits is None and torch.isfinite(ev.log_odds).all() and (ev.log_odds != 0).sum() > 300
+
+
+def test_show_without_a_display_says_so_and_with_one_draws_every_step(tmp_path, monkeypatch, capsys):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    monkeypatch.setattr(live.sys, "platform", "linux")
+    assert live.main(["--config", SMALL, *SETS, "--no-align", "--out", str(tmp_path / "a"), "--show"]) == 0
+    assert "--show: no display here" in capsys.readouterr().out
+    import matplotlib
+
+    matplotlib.use("Agg")  # a window's code path, drawn off screen
+    drawn = []
+    monkeypatch.setattr(live, "has_display", lambda: True)
+    draw = live._Window.draw
+
+    def spy(self, mapper, unit, *, steps, t_end):
+        draw(self, mapper, unit, steps=steps, t_end=t_end)
+        drawn.append((steps, len(self.fig.axes)))
+
+    monkeypatch.setattr(live._Window, "draw", spy)
+    assert live.main(["--config", SMALL, *SETS, "--no-align", "--out", str(tmp_path / "b"), "--show"]) == 0
+    assert [s for s, _ in drawn] == [2, 3, 4, 4] and all(n >= 2 for _, n in drawn)  # two panels (+ colour bars)
+    import matplotlib.pyplot as plt
+
+    plt.close("all")
