@@ -1,5 +1,5 @@
-"""``python -m torchmap.live``: the map kept up to date while a lidar log is replayed step by
-step (:mod:`torchmap.cli.live`)."""
+"""``python -m torchmap.live`` (or ``torchmap-live``): the map kept up to date while the data
+arrive, a robot's loops or a lidar log's steps (:mod:`torchmap.cli.live`)."""
 
 from __future__ import annotations
 
