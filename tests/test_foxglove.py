@@ -24,6 +24,7 @@ import pytest
 import torch
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 from mcap.reader import make_reader
+from websockets.exceptions import WebSocketException
 from websockets.sync.client import connect
 
 import torchmap.cli.live as live
@@ -185,7 +186,9 @@ def test_the_websocket_server_streams_the_grids_to_a_subscribed_client_and_stops
     finally:
         pub.close()
     assert pub.port is None
-    with pytest.raises(OSError):
+    # stopped: no handshake completes (the port refuses the connection, or a socket the server is
+    # still closing accepts it and hangs up without an HTTP response)
+    with pytest.raises((OSError, WebSocketException)):
         connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1"], open_timeout=5)
     # the MCAP beside it holds every step published
     assert len(_read_mcap(tmp_path / "both.mcap")[0]["/torchmap/p_now"]) == step - 1
