@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import torch
 
 from bench import coverage_pattern  # noqa: F401  (used below and re-exported)
+from torchmap.model.dynmap import DynamicMap
 from torchmap.model.grid import Grid
 
 
@@ -119,3 +120,23 @@ def make_reference_problem(
         grid=grid, log_odds=log_odds, true_logit_a11=logits[0].reshape(H, W), true_logit_a22=logits[1].reshape(H, W),
         states=states_t, coverage=cov, lengthscale=lengthscale, variance=variance, mean_a11=mean_a11, mean_a22=mean_a22,
     )
+
+
+def random_map(grid: Grid, seed: int, emission: dict | None = None) -> DynamicMap:
+    """A DynamicMap with random chains (a11, a22 in about (0.05, 0.99)) and rho."""
+    g = torch.Generator().manual_seed(seed)
+    H, W = grid.shape
+    l11 = -3.0 + 7.5 * torch.rand(H, W, generator=g, dtype=torch.float64)
+    l22 = -3.0 + 7.5 * torch.rand(H, W, generator=g, dtype=torch.float64)
+    rho = 0.05 + 0.9 * torch.rand(H, W, generator=g, dtype=torch.float64)
+    return DynamicMap(grid, l11, l22, rho, torch.zeros(2, H, W, dtype=torch.float64), torch.ones(H, W, dtype=torch.bool),
+                      meta={"emission": emission or {"name": "paper"}})
+
+
+def random_counts(T: int, H: int, W: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Random (T, H, W) hit and pass counts, about a third of the cell-steps unobserved."""
+    g = torch.Generator().manual_seed(seed)
+    seen = torch.rand(T, H, W, generator=g) < 0.67
+    hits = torch.randint(0, 3, (T, H, W), generator=g).to(torch.float64) * seen
+    passes = torch.randint(0, 5, (T, H, W), generator=g).to(torch.float64) * seen
+    return hits, passes

@@ -7,37 +7,16 @@ import math
 import pytest
 import torch
 
-from reference_problems import make_reference_problem
+from reference_problems import make_reference_problem, random_counts, random_map
 from torchmap.evaluation.online import predict_online
 from torchmap.evaluation.predictors import emission_log_odds, hmm_horizon_predictions, predict_hmm
-from torchmap.model.dynmap import DynamicMap
 from torchmap.model.evidence import Evidence
 from torchmap.model.grid import Grid
 
 
-def _random_map(grid: Grid, seed: int, emission: dict | None = None) -> DynamicMap:
-    """A DynamicMap with random chains (a11, a22 in about (0.05, 0.99)) and rho."""
-    g = torch.Generator().manual_seed(seed)
-    H, W = grid.shape
-    l11 = -3.0 + 7.5 * torch.rand(H, W, generator=g, dtype=torch.float64)
-    l22 = -3.0 + 7.5 * torch.rand(H, W, generator=g, dtype=torch.float64)
-    rho = 0.05 + 0.9 * torch.rand(H, W, generator=g, dtype=torch.float64)
-    return DynamicMap(grid, l11, l22, rho, torch.zeros(2, H, W, dtype=torch.float64), torch.ones(H, W, dtype=torch.bool),
-                      meta={"emission": emission or {"name": "paper"}})
-
-
-def _counts(T: int, H: int, W: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Random (T, H, W) hit and pass counts, about a third of the cell-steps unobserved."""
-    g = torch.Generator().manual_seed(seed)
-    seen = torch.rand(T, H, W, generator=g) < 0.67
-    hits = torch.randint(0, 3, (T, H, W), generator=g).to(torch.float64) * seen
-    passes = torch.randint(0, 5, (T, H, W), generator=g).to(torch.float64) * seen
-    return hits, passes
-
-
 def test_fixed_parameters_give_the_batch_protocols_predictions_paper_emission():
     p = make_reference_problem(H=9, W=11, T=20, seed=3)
-    dm = _random_map(p.grid, seed=4)
+    dm = random_map(p.grid, seed=4)
     out = predict_online(p.log_odds, grid=p.grid, horizons=3, emission="paper", refit_every=None, warm_start=dm)
     assert out["refit_steps"] == [] and len(out["step_seconds"]) == 20
     torch.testing.assert_close(out["p"][1], predict_hmm(p.log_odds, dm.logit_a11, dm.logit_a22, dm.rho),
@@ -50,10 +29,10 @@ def test_fixed_parameters_give_the_batch_protocols_predictions_paper_emission():
 def test_fixed_parameters_give_the_batch_protocols_predictions_learned_emission():
     grid = Grid((0.0, 0.0), 1.0, (7, 8))
     T = 15
-    hits, passes = _counts(T, 7, 8, seed=5)
+    hits, passes = random_counts(T, 7, 8, seed=5)
     ev = Evidence(grid, 2.0 * hits - 0.5 * passes, hits, passes)
     state = {"name": "learned", "q_occ": [0.7], "q_free": [0.05]}
-    dm = _random_map(grid, seed=6, emission=state)
+    dm = random_map(grid, seed=6, emission=state)
     out = predict_online(ev, horizons=2, emission="learned", refit_every=None, warm_start=dm)
     L_f = emission_log_odds(ev, state)  # the batch benchmark's filter input of a learned emission
     torch.testing.assert_close(out["p"][1], predict_hmm(L_f, dm.logit_a11, dm.logit_a22, dm.rho), rtol=0.0, atol=1e-10)
@@ -73,7 +52,7 @@ def test_without_refits_or_warm_start_the_prior_means_predict():
 def test_a_prediction_does_not_see_its_own_step_or_later_ones(emission):
     seed = 11
     p = make_reference_problem(H=6, W=6, T=8, seed=seed)
-    hits, passes = _counts(8, 6, 6, seed=seed + 1)
+    hits, passes = random_counts(8, 6, 6, seed=seed + 1)
     ev = Evidence(p.grid, p.log_odds, hits, passes)
     kw = dict(horizons=2, emission=emission, prior="dense", refit_every=1, refit_iter=5, fit_options=p.fit_kwargs())
     base = predict_online(ev, **kw)

@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from reference_problems import make_reference_problem
+from reference_problems import make_reference_problem, random_counts, random_map
 from torchmap.evaluation.predictors import predict_hmm
 from torchmap.inference.fit import fit_map
 from torchmap.inference.online import OnlineMapper
@@ -20,26 +20,6 @@ from torchmap.model.forecast import chain_forecast
 from torchmap.model.grid import Grid
 
 
-def _random_map(grid: Grid, seed: int, emission: dict | None = None) -> DynamicMap:
-    """A DynamicMap with random chains (a11, a22 in about (0.05, 0.99)) and rho."""
-    g = torch.Generator().manual_seed(seed)
-    H, W = grid.shape
-    l11 = -3.0 + 7.5 * torch.rand(H, W, generator=g, dtype=torch.float64)
-    l22 = -3.0 + 7.5 * torch.rand(H, W, generator=g, dtype=torch.float64)
-    rho = 0.05 + 0.9 * torch.rand(H, W, generator=g, dtype=torch.float64)
-    return DynamicMap(grid, l11, l22, rho, torch.zeros(2, H, W, dtype=torch.float64), torch.ones(H, W, dtype=torch.bool),
-                      meta={"emission": emission or {"name": "paper"}})
-
-
-def _counts(T: int, H: int, W: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Random (T, H, W) hit and pass counts, about a third of the cell-steps unobserved."""
-    g = torch.Generator().manual_seed(seed)
-    seen = torch.rand(T, H, W, generator=g) < 0.67
-    hits = torch.randint(0, 3, (T, H, W), generator=g).to(torch.float64) * seen
-    passes = torch.randint(0, 5, (T, H, W), generator=g).to(torch.float64) * seen
-    return hits, passes
-
-
 def _batch_filter(dynmap: DynamicMap, log_emission: torch.Tensor) -> torch.Tensor:
     """(T, H, W) log p(m_t = occ | y_0..y_t) by hmm.forward_filter over the whole sequence; log_emission (H, W, T, 2)."""
     log_A = hmm.log_transition_from_logits(dynmap.logit_a11, dynmap.logit_a22)
@@ -50,7 +30,7 @@ def _batch_filter(dynmap: DynamicMap, log_emission: torch.Tensor) -> torch.Tenso
 # --- (a) the filter, parameters fixed: the batch forward filter ----------------------------------
 def test_filter_with_fixed_parameters_is_the_batch_forward_filter_paper_emission():
     p = make_reference_problem(H=9, W=11, T=30, seed=3)
-    dm = _random_map(p.grid, seed=4)
+    dm = random_map(p.grid, seed=4)
     mapper = OnlineMapper(p.grid, emission="paper", refit_every=None, warm_start=dm)
     online = []
     for t in range(p.log_odds.shape[0]):
@@ -64,10 +44,10 @@ def test_filter_with_fixed_parameters_is_the_batch_forward_filter_paper_emission
 def test_filter_with_fixed_parameters_is_the_batch_forward_filter_learned_emission():
     grid = Grid((0.0, 0.0), 1.0, (7, 8))
     T = 25
-    hits, passes = _counts(T, 7, 8, seed=5)
+    hits, passes = random_counts(T, 7, 8, seed=5)
     log_odds = 2.0 * hits - 0.5 * passes
     q_occ, q_free = 0.7, 0.05
-    dm = _random_map(grid, seed=6, emission={"name": "learned", "q_occ": [q_occ], "q_free": [q_free]})
+    dm = random_map(grid, seed=6, emission={"name": "learned", "q_occ": [q_occ], "q_free": [q_free]})
     mapper = OnlineMapper(grid, emission="learned", refit_every=None, warm_start=dm)
     ev = Evidence(grid, log_odds, hits, passes)
     mapper.extend(ev)
@@ -109,7 +89,7 @@ def test_after_a_refit_the_filtered_state_is_the_batch_filter_of_the_new_paramet
 def test_after_a_refit_learned_rates_per_class_filter_as_the_batch_filter():
     grid = Grid((0.0, 0.0), 1.0, (8, 8))
     T = 12
-    hits, passes = _counts(T, 8, 8, seed=16)
+    hits, passes = random_counts(T, 8, 8, seed=16)
     ev = Evidence(grid, 2.0 * hits - 0.5 * passes, hits, passes)
     classes = (torch.arange(64) % 2).reshape(8, 8)  # two emission classes, a checkerboard of columns
     mapper = OnlineMapper(grid, emission=LearnedRates(classes=classes), refit_every=6, refit_iter=5)
@@ -191,7 +171,7 @@ def test_online_classes_agree_with_the_batch_fit_default_solver():
 # --- (c) forecasts --------------------------------------------------------------------------------
 def test_forecast_is_chain_forecast_of_the_filtered_state_and_tends_to_stationary():
     p = make_reference_problem(H=8, W=9, T=12, seed=9)
-    dm = _random_map(p.grid, seed=10)
+    dm = random_map(p.grid, seed=10)
     mapper = OnlineMapper(p.grid, emission="paper", refit_every=None, warm_start=dm)
     for t in range(12):
         mapper.update(p.log_odds[t])
@@ -207,7 +187,7 @@ def test_forecast_is_chain_forecast_of_the_filtered_state_and_tends_to_stationar
 # --- (d) the one-step prediction ------------------------------------------------------------------
 def test_predict_next_is_the_filters_one_step_prediction():
     p = make_reference_problem(H=9, W=10, T=20, seed=11)
-    dm = _random_map(p.grid, seed=12)
+    dm = random_map(p.grid, seed=12)
     mapper = OnlineMapper(p.grid, emission="paper", refit_every=None, warm_start=dm)
     online = []
     for t in range(20):
@@ -221,7 +201,7 @@ def test_predict_next_is_the_filters_one_step_prediction():
 def test_state_restore_round_trip_continues_identically(tmp_path):
     grid = Grid((0.0, 0.0), 1.0, (8, 9))
     T = 16
-    hits, passes = _counts(T, 8, 9, seed=13)
+    hits, passes = random_counts(T, 8, 9, seed=13)
     ev = Evidence(grid, 2.0 * hits - 0.5 * passes, hits, passes, meta={"source": "test"})
     a = OnlineMapper(grid, emission="learned", refit_every=3, refit_iter=4)
     a.extend(ev.steps(slice(0, 7)))
