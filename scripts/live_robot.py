@@ -29,10 +29,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from torchmap.cli.live import replay_loops
+from torchmap.cli.live import replay_loops, truth_scores
 from torchmap.config import load_config
 from torchmap.model.dynmap import DynamicMap
 from torchmap.pipeline.run import run as batch_run
+from torchmap.sources.sim import simulate
 
 ROOT = Path(__file__).resolve().parent.parent
 WORLDS = ROOT / "torchmap" / "configs" / "worlds"
@@ -68,12 +69,8 @@ def run_world(name: str, args) -> dict:
     # class agreement on the cells identifiable in the live run and observed by both
     live_map = feed.mapper.map
     batch_map = DynamicMap.load(out / "batch" / "map.npz")
-    from torchmap.evaluation.metrics import identifiable_cells
-    from torchmap.sources.sim import simulate
-
-    _, sim_run = simulate(cfg_live)
-    ev = feed.mapper.evidence()
-    ident = identifiable_cells(ev.seen, sim_run.truth.occupancy(feed.grid)[: ev.T].cpu(), sim_run.truth.labels(feed.grid).cpu())
+    _, sim_run = simulate(cfg_live)  # the same seed: the run the live map was fed
+    _, ident = truth_scores(feed, sim_run.truth, cfg_live)
     both = ident & live_map.observed & batch_map.observed
     agree = float((live_map.classify() == batch_map.classify())[both].to(torch.float64).mean())
     live_block = final["truth"]["identifiable"]

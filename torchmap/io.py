@@ -16,6 +16,7 @@ from __future__ import annotations
 import contextlib
 import io
 import json
+import math
 import os
 import tempfile
 import zipfile
@@ -24,7 +25,7 @@ from typing import Any, Iterator
 
 import numpy as np
 
-__all__ = ["atomic_write_bytes", "atomic_write_text", "atomic_write_json", "atomic_savez", "save_figure"]
+__all__ = ["atomic_write_bytes", "atomic_write_text", "atomic_write_json", "atomic_savez", "save_figure", "jsonable"]
 
 
 def _umask() -> int:
@@ -81,24 +82,30 @@ def atomic_write_text(path: str | os.PathLike, text: str, encoding: str = "utf-8
     return atomic_write_bytes(path, text.encode(encoding))
 
 
-def _jsonable(obj: Any) -> Any:
-    """Plain JSON types from numpy / torch scalars and arrays, tuples and paths."""
+def jsonable(obj: Any, *, finite: bool = False) -> Any:
+    """Plain JSON types from numpy / torch scalars and arrays, tuples and paths.
+
+    ``finite``: NaN and infinities become None (JSON's null: strict JSON, one line per record);
+    otherwise they stay floats, which ``json`` writes as its ``NaN`` / ``Infinity`` extensions.
+    """
     if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
+        return {str(k): jsonable(v, finite=finite) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
+        return [jsonable(v, finite=finite) for v in obj]
     if isinstance(obj, np.ndarray):
-        return _jsonable(obj.tolist())
+        return jsonable(obj.tolist(), finite=finite)
     if isinstance(obj, (np.bool_,)):
         return bool(obj)
     if isinstance(obj, np.integer):
         return int(obj)
     if isinstance(obj, np.floating):
-        return float(obj)
+        obj = float(obj)
     if isinstance(obj, os.PathLike):
         return os.fspath(obj)
     if hasattr(obj, "detach") and hasattr(obj, "tolist"):  # a torch tensor, without importing torch
-        return _jsonable(obj.detach().cpu().tolist())
+        return jsonable(obj.detach().cpu().tolist(), finite=finite)
+    if finite and isinstance(obj, float) and not math.isfinite(obj):
+        return None
     return obj
 
 
@@ -109,7 +116,7 @@ def atomic_write_json(path: str | os.PathLike, obj: Any, *, indent: int = 2) -> 
     ``json`` reads back; a value that is not JSON-able raises ValueError before any write.
     """
     try:
-        text = json.dumps(_jsonable(obj), indent=indent, sort_keys=False)
+        text = json.dumps(jsonable(obj), indent=indent, sort_keys=False)
     except TypeError as err:
         raise ValueError(f"obj must be JSON-able (numbers, strings, lists, dicts, arrays): {err}") from None
     return atomic_write_text(path, text + "\n")

@@ -42,6 +42,7 @@ from torchmap.config import Config, ConfigError, load_config
 from torchmap.io import atomic_write_bytes
 from torchmap.pipeline.interrupt import sigint_guard
 from torchmap.pipeline.components import fit_components
+from torchmap.pipeline.report import class_scores_line
 from torchmap.pipeline.run import run
 from torchmap.sources import InputError
 
@@ -204,12 +205,7 @@ def _summary(report: dict, out: str) -> str:
     ident = report.get("identifiable")
     name, per_class = ("identifiable", ident) if ident and ident.get("precision") else ("observed", block)
     if per_class.get("precision"):
-        names = (("free", "free"), ("occupied", "occupied"), ("low_dynamic", "low dyn."), ("high_dynamic", "high dyn."))
-        fmt = lambda v: "-" if v is None else f"{v:.3f}"  # noqa: E731
-        lines.append(f"{name} cells, precision / recall: " + ", ".join(
-            f"{label} {fmt(per_class['precision'].get(c))} / {fmt(per_class['recall'].get(c))}" for c, label in names)
-            + (f"; called dynamic {100 * per_class['dynamic_share']:.1f} %" if per_class.get("dynamic_share") is not None
-               else ""))
+        lines.append(class_scores_line(per_class, name))
     return "\n".join(lines)
 
 

@@ -78,13 +78,14 @@ from torchmap.config import Config, ConfigError, load_config
 from torchmap.evaluation.metrics import evaluate_map, identifiable_cells
 from torchmap.evaluation.scores import log_loss
 from torchmap.inference.online import OnlineMapper
-from torchmap.io import save_figure
+from torchmap.io import jsonable, save_figure
 from torchmap.model.thresholds import ClassThresholds
 from torchmap.pipeline.components import fit_components
 from torchmap.pipeline.export import export_ros
 from torchmap.pipeline.figures import plot_probability_map
-from torchmap.pipeline.foxglove import FoxglovePublisher, map_layers
+from torchmap.pipeline.foxglove import FoxglovePublisher, FoxgloveUnavailableError, map_layers, require_sdk
 from torchmap.pipeline.interrupt import check, sigint_guard
+from torchmap.pipeline.report import class_scores_line
 from torchmap.pipeline.run import save_map
 from torchmap.readers.follow import FollowError
 from torchmap.readers.loop_stream import LoopStream
@@ -98,7 +99,7 @@ from torchmap.sources.rosbag import read_scans as read_rosbag_scans
 from torchmap.sources.sample_chunks import RecordingChunks, simulated_chunks
 from torchmap.sources.telemetry import recording_warnings
 
-__all__ = ["main", "replay", "replay_loops", "LIVE_SOURCES", "ROBOT_SOURCES"]
+__all__ = ["main", "replay", "replay_loops", "truth_scores", "LIVE_SOURCES", "ROBOT_SOURCES"]
 
 PROG = "torchmap.live"
 
@@ -174,9 +175,9 @@ def _resolve_config(args: argparse.Namespace) -> Config:
         raise ConfigError(f"--foxglove-port must be a port number in 0..65535 (0: a free one), got {args.foxglove_port}")
     if args.foxglove_mcap is not None or args.foxglove_port is not None:
         try:
-            import foxglove  # noqa: F401  (the optional extra: checked before any work)
-        except ImportError:
-            raise ConfigError('--foxglove-mcap / --foxglove-port need the Foxglove SDK: pip install "torchmap[foxglove]"') from None
+            require_sdk()  # the optional extra: checked before any work
+        except FoxgloveUnavailableError as err:
+            raise ConfigError(f"--foxglove-mcap / --foxglove-port: {err}") from None
     if args.record is not None and args.port is None:
         raise ConfigError("--record is where --port records; give --port too")
     overrides = [*args.overrides, f"run.out={json.dumps(str(args.out))}"]
@@ -309,7 +310,7 @@ class _Outputs:
 
     def step(self, record: dict) -> None:
         """Append one step's JSON line, flushed (a crash keeps every finished step's line)."""
-        self.steps_log.write(json.dumps(_finite(record), allow_nan=False) + "\n")
+        self.steps_log.write(json.dumps(jsonable(record, finite=True), allow_nan=False) + "\n")
         self.steps_log.flush()
 
     def write(self, mapper: OnlineMapper, *, steps: int, t_end: float) -> None:
@@ -325,19 +326,6 @@ class _Outputs:
         self.steps_log.close()
         if self.publisher is not None:
             self.publisher.close()
-
-
-def _finite(x):
-    """``x`` with every non-finite float as None (JSON has no NaN) and tensors as numbers."""
-    if isinstance(x, dict):
-        return {str(k): _finite(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_finite(v) for v in x]
-    if isinstance(x, torch.Tensor):
-        return _finite(x.tolist())
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    return x
 
 
 def replay(cfg: Config, *, forecasts=(), every: int = 1, refit_iter: int = 10, show: bool = False,
@@ -419,14 +407,15 @@ def _robot_chunks(cfg: Config, *, follow: bool, idle: float, stop: threading.Eve
     return reader, robot.grid_for(cfg, None), None, None, reader
 
 
-def _truth_scores(feed: LoopFeed, truth, cfg: Config) -> dict:
-    """The live map's identifiable-cell confusion against the simulator's truth (report.json's block)."""
+def truth_scores(feed: LoopFeed, truth, cfg: Config) -> tuple[dict, torch.Tensor]:
+    """(the live map's confusion blocks against the simulator's truth, as report.json's, with
+    "identifiable"; the (H, W) bool identifiable cells of the live run's evidence)."""
     grid, dynmap, evidence = feed.grid, feed.mapper.map, feed.mapper.evidence()
     labels = truth.labels(grid).cpu()
     occupancy = truth.occupancy(grid).cpu()[: evidence.T]
     identifiable = identifiable_cells(evidence.seen, occupancy, labels)
     thresholds = ClassThresholds(**dataclasses.asdict(cfg.classify))
-    return evaluate_map(dynmap, labels, thresholds, identifiable=identifiable)
+    return evaluate_map(dynmap, labels, thresholds, identifiable=identifiable), identifiable
 
 
 def replay_loops(cfg: Config, *, forecasts=(), every: int = 1, refit_iter: int = 10, align: bool = True,
@@ -454,7 +443,7 @@ def replay_loops(cfg: Config, *, forecasts=(), every: int = 1, refit_iter: int =
     out = Path(cfg.run.out)
     chunks, grid, world, truth, reader = _robot_chunks(cfg, follow=follow, idle=idle, stop=stop)
     feed = LoopFeed(cfg, grid, world=world, emission=live_emission(cfg, emission),
-                    align=align and bool(cfg.align.range_sd) and not cfg.pose.oracle_poses, every=every,
+                    align=None if align else False, every=every,  # None: LoopFeed's rule (range_sd, no oracle poses)
                     refit_iter=refit_iter, truth_poses=None if truth is None else truth.poses)
     stream = LoopStream(max_loops=cfg.run.loops)
     outputs = _Outputs(out, forecasts, cfg.input.unit, show=show, log=log, grid=grid, foxglove=foxglove)
@@ -500,23 +489,14 @@ def replay_loops(cfg: Config, *, forecasts=(), every: int = 1, refit_iter: int =
         t_end = float(feed.loops[-1].samples.t[-1]) - (t0 or 0.0)
         outputs.write(feed.mapper, steps=n, t_end=t_end)
         if truth is not None:
-            scores = _truth_scores(feed, truth, cfg)
-            block = scores["identifiable"]
-            pr = ", ".join(f"{name.replace('_', ' ')} {_fmt(block['precision'].get(name))} / "
-                           f"{_fmt(block['recall'].get(name))}" for name in ("free", "occupied", "low_dynamic",
-                                                                              "high_dynamic"))
-            log(f"live map against the simulator's truth, identifiable cells, precision / recall: {pr}; "
-                f"called dynamic {100 * block['dynamic_share']:.1f} %")
+            scores, _ = truth_scores(feed, truth, cfg)
+            log(f"live map against the simulator's truth, {class_scores_line(scores['identifiable'], 'identifiable')}")
             outputs.step({"final": True, "truth": {k: scores[k] for k in ("identifiable", "observed")}})
         if on_step is not None:
             on_step(n, feed.mapper)
     finally:
         outputs.close()
     return feed
-
-
-def _fmt(x) -> str:
-    return "-" if x is None else f"{x:.3f}"
 
 
 def main(argv: list[str] | None = None) -> int:

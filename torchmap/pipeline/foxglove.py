@@ -38,7 +38,7 @@ import numpy as np
 from torchmap.model.grid import Grid
 from torchmap.pipeline.export import UNIT_TO_METRES
 
-__all__ = ["FoxglovePublisher", "FoxgloveUnavailableError", "map_layers", "INSTALL_HINT"]
+__all__ = ["FoxglovePublisher", "FoxgloveUnavailableError", "map_layers", "require_sdk", "INSTALL_HINT"]
 
 INSTALL_HINT = 'pip install "torchmap[foxglove]"'
 
@@ -60,6 +60,11 @@ def _sdk():
         raise FoxgloveUnavailableError(
             f"publishing to Foxglove needs the Foxglove SDK (foxglove-sdk): {INSTALL_HINT} ({err})") from err
     return foxglove, messages, GridChannel
+
+
+def require_sdk() -> None:
+    """Raise FoxgloveUnavailableError (saying how to install it) unless the SDK the publisher uses imports."""
+    _sdk()
 
 
 def _as_numpy(value) -> np.ndarray:

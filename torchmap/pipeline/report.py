@@ -18,7 +18,7 @@ from typing import Any
 from torchmap.evaluation.metrics import PAPER_ACCURACY_OBSERVED, PAPER_TABLE1, PAPER_TABLE3, TABLE3_KEYS, TRUTH_CLASSES
 from torchmap.io import atomic_write_json, atomic_write_text
 
-__all__ = ["write_report", "render_markdown"]
+__all__ = ["write_report", "render_markdown", "class_scores_line"]
 
 _BLOCKS = ("observed", "unobserved", "all", "identifiable", "identifiable_unmixed")  # the last two are optional
 
@@ -29,6 +29,17 @@ def _fmt(x: Any, digits: int = 3) -> str:
     if isinstance(x, float):
         return f"{x:.{digits}f}"
     return str(x)
+
+
+def class_scores_line(block: dict, name: str) -> str:
+    """``"<name> cells, precision / recall: free P / R, occupied ..., low dyn. ..., high dyn. ...;
+    called dynamic D %"``: a confusion block's (torchmap.evaluation.metrics.confusion) console line."""
+    labels = (("free", "free"), ("occupied", "occupied"), ("low_dynamic", "low dyn."), ("high_dynamic", "high dyn."))
+    line = f"{name} cells, precision / recall: " + ", ".join(
+        f"{label} {_fmt(block['precision'].get(c))} / {_fmt(block['recall'].get(c))}" for c, label in labels)
+    if block.get("dynamic_share") is not None:
+        line += f"; called dynamic {100 * block['dynamic_share']:.1f} %"
+    return line
 
 
 def _pct(x: float | None) -> str:

@@ -35,7 +35,7 @@ import os
 import torch
 
 from torchmap.readers.steps import timestamp_report
-from torchmap.sensing.beam import ScanLayout
+from torchmap.sensing.beam import READING_KEYS, ScanLayout  # READING_KEYS: re-exported, summed per log
 
 __all__ = [
     "READING_KEYS",
@@ -49,9 +49,6 @@ __all__ = [
 #: Kinds of skipped ``FLASER`` lines counted by :func:`read_carmen`.
 MALFORMED_KINDS = ("wrong_count", "non_numeric", "non_finite", "other_beam_count")
 
-
-# Reading counts reported by step_evidence.loop_log_odds (from BeamModel.readings), summed per log.
-READING_KEYS = ("readings", "valid", "hits", "no_return", "nan", "negative", "below_min")
 
 
 # Tokens after the ranges: x y theta odom_x odom_y odom_theta ipc_timestamp ipc_hostname logger_timestamp

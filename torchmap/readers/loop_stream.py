@@ -125,10 +125,9 @@ class LoopStream:
 
 
 def _concat(parts: list[RobotSamples]) -> RobotSamples:
-    """One RobotSamples of ``parts`` in order (the last part's meta: the header in force)."""
+    """One RobotSamples of ``parts`` in order, with the last part's meta (the header in force)."""
     if len(parts) == 1:
         return parts[0]
-    return RobotSamples(seq=np.concatenate([p.seq for p in parts]), t=np.concatenate([p.t for p in parts]),
-                        wheel_speed=np.concatenate([p.wheel_speed for p in parts]),
-                        ir_adc=np.concatenate([p.ir_adc for p in parts]), mark=np.concatenate([p.mark for p in parts]),
-                        meta=dict(parts[-1].meta))
+    merged = RobotSamples.concatenate(parts)
+    merged.meta = dict(parts[-1].meta)
+    return merged

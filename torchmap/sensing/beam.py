@@ -35,7 +35,11 @@ __all__ = [
     "sensor_poses",
     "ray_segments",
     "beam_segments",
+    "READING_KEYS",
 ]
+
+#: The keys of ``BeamReadings.counts`` (:meth:`BeamModel.readings`), which runs sum over steps.
+READING_KEYS = ("readings", "valid", "hits", "no_return", "nan", "negative", "below_min")
 
 
 # --------------------------------------------------------------------------------------

@@ -42,6 +42,7 @@ from torchmap.inference.fit import fit_map
 from torchmap.inference.forward_sweeps import ForwardSweeps
 from torchmap.model.posterior import step_posteriors
 from torchmap.poses.align import align_loops, remove_mean_correction
+from torchmap.sensing.beam import READING_KEYS
 from torchmap.sensing.forward_model import ray_messages, update_parameters
 from torchmap.sources.robot import LoopMapper
 
@@ -52,6 +53,10 @@ FOLLOWER_FIRST = 10
 #: The emission models a live map fits: the per-cell counts ("learned"), the inverse sensor
 #: model ("paper") and the forward beam model ("forward", one mean-field pass per loop).
 LIVE_EMISSIONS = ("forward", "learned", "paper")
+
+
+def _power_of_two(k: int) -> bool:
+    return k > 0 and k & (k - 1) == 0
 
 
 class LoopFeed:
@@ -111,8 +116,7 @@ class LoopFeed:
         lm, cfg = self.loop_mapper, self.cfg
         self.loops.append(loop)
         n = len(self.loops)
-        if n == 1 or (n >= FOLLOWER_FIRST and (n // FOLLOWER_FIRST) & (n // FOLLOWER_FIRST - 1) == 0
-                      and n % FOLLOWER_FIRST == 0):
+        if n == 1 or (n % FOLLOWER_FIRST == 0 and _power_of_two(n // FOLLOWER_FIRST)):
             # The follower's mark state from the loops so far (the fixed spreads below
             # FOLLOWER_FIRST loops), refitted at 10, 20, 40, ... loops: a new loop's detections
             # take the fitted population's state, which more loops only sharpen.
@@ -137,7 +141,7 @@ class LoopFeed:
         step_log_odds, hits, passes = ev.log_odds, ev.hits, ev.passes
         if self.forward is not None:
             step_log_odds, hits, passes = self._forward_log_odds(loop, poses, p_next), None, None
-        for k in ("readings", "valid", "hits", "no_return", "nan", "negative", "below_min"):
+        for k in READING_KEYS:
             self.counts[k] = self.counts.get(k, 0) + int(ev.stats.get(k, 0))
         t_evidence = time.perf_counter()
         confident = ev.log_odds.abs() > self.threshold

@@ -36,7 +36,7 @@ from torchmap.poses.markmodel import loop_mark_observations
 from torchmap.poses.motion import wrap_angle
 from torchmap.poses.smoother import predict_loop, smooth_loop_full, smooth_loops
 from torchmap.readers.loops import split_loops as split_at_marks
-from torchmap.sensing.beam import BeamModel, ScanLayout
+from torchmap.sensing.beam import READING_KEYS, BeamModel, ScanLayout
 from torchmap.sensing.forward_model import loop_rays
 from torchmap.sensing.irsensor import SharpIR, adc_u16_to_volts
 from torchmap.sensing.step_evidence import loop_evidence
@@ -401,7 +401,7 @@ def per_loop_grids(ctx: RunContext, grid, loops, mapper: LoopMapper, truth_poses
     for t in progress(range(done, T), T - done, "per-loop grids", cfg.run.progress):
         ev = mapper.evidence(loops[t], seed=cfg.run.seed * 100003 + t)
         arrays["log_odds"][t], arrays["hits"][t], arrays["passes"][t] = ev.log_odds.numpy(), ev.hits.numpy(), ev.passes.numpy()
-        for k in ("readings", "valid", "hits", "no_return", "nan", "negative", "below_min"):
+        for k in READING_KEYS:
             counts[k] = counts.get(k, 0) + int(ev.stats.get(k, 0))
         if (t + 1) % _CHECKPOINT_LOOPS_EVERY == 0 or t + 1 == T:
             # zlib level 1: the growing checkpoint is rewritten every 10 loops (level 6 took 1 s of the run)
