@@ -202,3 +202,29 @@ def test_the_vectorised_rollout_aligns_as_a_step_by_step_rollout(monkeypatch, an
     torch.testing.assert_close(stats["objective_after"], ref_stats["objective_after"], rtol=1e-12, atol=0.0)
     for p, q in zip(poses, ref_poses):
         torch.testing.assert_close(p, q, rtol=0.0, atol=1e-10)
+
+
+def test_bilinear_sample_matches_grid_sample_in_value_and_gradient():
+    # Oracle: torch's grid_sample (bilinear, zero padding, align_corners=False), one batch
+    # entry at a time; points inside, on the border band and outside every grid.
+    import torch.nn.functional as F
+    from torchmap.poses.align import bilinear_sample
+    gen = torch.Generator().manual_seed(3)
+    L, H, W, C, N = 3, 7, 9, 4, 300
+    field = torch.randn(L, C, H, W, dtype=F64, generator=gen)
+    batch = torch.randint(0, L, (N,), generator=gen)
+    fx = (torch.rand(N, dtype=F64, generator=gen) * (W + 3) - 2).requires_grad_(True)
+    fy = (torch.rand(N, dtype=F64, generator=gen) * (H + 3) - 2).requires_grad_(True)
+    out = bilinear_sample(field.permute(0, 2, 3, 1).contiguous(), batch, fx, fy)
+    ref = torch.zeros(N, C, dtype=F64)
+    gxn, gyn = (2.0 * fx + 1.0) / W - 1.0, (2.0 * fy + 1.0) / H - 1.0  # grid_sample's normalised coordinates
+    for b in range(L):
+        m = batch == b
+        pts = torch.stack([gxn[m], gyn[m]], dim=-1).reshape(1, 1, -1, 2)
+        ref[m] = F.grid_sample(field[b:b + 1], pts, mode="bilinear", padding_mode="zeros", align_corners=False)[0, :, 0].T
+    torch.testing.assert_close(out, ref, rtol=0.0, atol=1e-13)
+    weights = torch.randn(N, C, dtype=F64, generator=gen)
+    got = torch.autograd.grad((out * weights).sum(), [fx, fy])
+    want = torch.autograd.grad((ref * weights).sum(), [fx, fy])
+    for g, w in zip(got, want):
+        torch.testing.assert_close(g, w, rtol=0.0, atol=1e-12)

@@ -37,13 +37,12 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from torchmap.inference.lbfgs import LBFGS
 from torchmap.model.grid import Grid
 from torchmap.poses.motion import diff_drive_step, integrate_steps, step_increments, wrap_angle
 
-__all__ = ["LoopTrack", "align_loops", "remove_mean_correction"]
+__all__ = ["LoopTrack", "align_loops", "bilinear_sample", "remove_mean_correction"]
 
 
 @dataclass
@@ -199,16 +198,21 @@ def align_loops(
         w0 = torch.linalg.solve_triangular(R_root, noise0.reshape(-1, 3).T, upper=False).T.reshape(L, Kmax, 3)
     start0 = init[:, 0].clone()
 
-    # --- the map's surface field (per loop), sampled with grid_sample ------------------------
+    # --- the map's surface field (per loop), sampled at the hit readings only ----------------
     g = (occ - 0.5)[:, None]  # (L, 1, H, W)
     # central-difference gradient per world unit (one-sided at the borders)
     gx = torch.gradient(g, dim=3)[0] / grid.resolution
     gy = torch.gradient(g, dim=2)[0] / grid.resolution
-    field = torch.cat([g, gx, gy, kn[:, None]], dim=1)  # (L, 4, H, W)
+    field = torch.cat([g, gx, gy, kn[:, None]], dim=1).permute(0, 2, 3, 1).contiguous()  # (L, H, W, 4)
     x0, y0 = grid.origin
-    ext_x, ext_y = W * grid.resolution, H * grid.resolution
-    hit_f = hit.reshape(L, -1).to(f64)  # (L, Pmax*B)
-    n_hits = int(hit.sum())
+    # Only hit readings enter the likelihood: the readings' geometry is gathered for them once
+    # (about a quarter of all readings on the paper's track), not computed for every reading.
+    hit_loop, hit_pose, hit_beam = hit.nonzero(as_tuple=True)  # (N,) each
+    z_hit = z[hit_loop, hit_pose, hit_beam]
+    hit_row = hit_loop * (Kmax + 1) + hit_pose  # the reading's pose in the (L * (Kmax + 1), 3) trajectory
+    mount_x, mount_y = mounts[hit_beam, 0], mounts[hit_beam, 1]
+    beam_dir = mounts[hit_beam, 2] + angles[hit_beam]  # the beam's heading on the robot
+    n_hits = int(hit_loop.numel())
     s2 = float(range_sd) ** 2
 
     # The steps' increments do not depend on the poses: the rollout is running sums over steps.
@@ -219,20 +223,18 @@ def align_loops(
         return integrate_steps(start, chord, half, dphi, noise)  # (L, Kmax+1, 3)
 
     def surface_terms(traj):
-        pr = traj[:, :Pmax]  # (L, Pmax, 3) poses of the readings
-        c, s = torch.cos(pr[..., 2:3]), torch.sin(pr[..., 2:3])  # (L, Pmax, 1)
-        sx = pr[..., 0:1] + c * mounts[:, 0] - s * mounts[:, 1]  # (L, Pmax, B)
-        sy = pr[..., 1:2] + s * mounts[:, 0] + c * mounts[:, 1]
-        th = pr[..., 2:3] + mounts[:, 2] + angles
-        ex, ey = sx + z * torch.cos(th), sy + z * torch.sin(th)
-        gxn = 2.0 * (ex - x0) / ext_x - 1.0  # align_corners=False: cell centres at their centres
-        gyn = 2.0 * (ey - y0) / ext_y - 1.0
-        pts = torch.stack([gxn, gyn], dim=-1).reshape(L, 1, -1, 2)
-        val = F.grid_sample(field, pts, mode="bilinear", padding_mode="zeros", align_corners=False)[:, :, 0]  # (L, 4, N)
-        gv, gdx, gdy, kv = val[:, 0], val[:, 1], val[:, 2], val[:, 3]
+        pr = traj.reshape(-1, 3).index_select(0, hit_row)  # (N, 3) the pose of each hit reading
+        c, s = torch.cos(pr[:, 2]), torch.sin(pr[:, 2])
+        sx = pr[:, 0] + c * mount_x - s * mount_y
+        sy = pr[:, 1] + s * mount_x + c * mount_y
+        th = pr[:, 2] + beam_dir
+        ex, ey = sx + z_hit * torch.cos(th), sy + z_hit * torch.sin(th)
+        # cell-centre coordinates: cell (i, j) has its centre at (j, i)
+        val = bilinear_sample(field, hit_loop, (ex - x0) / grid.resolution - 0.5, (ey - y0) / grid.resolution - 0.5)
+        gv, gdx, gdy, kv = val.unbind(-1)
         d2 = gv * gv / (gdx * gdx + gdy * gdy + 1e-12)
         inlier = kv.clamp(0.0, 1.0) * torch.exp(-0.5 * d2 / s2)
-        return (torch.log(inlier + outlier) * hit_f).sum(), ((d2 < 4.0 * s2) & (hit_f > 0)).sum()
+        return torch.log(inlier + outlier).sum(), (d2 < 4.0 * s2).sum()
 
     def objective(x):
         start = start0 + x[: L * 3].reshape(L, 3)
@@ -276,6 +278,38 @@ def align_loops(
              "mean_shift": float(shift.mean()), "max_shift": float(shift.max()), "iterations": int(opt.state[x]["n_iter"])
              if x in opt.state else 0}
     return out, stats
+
+
+def bilinear_sample(field: torch.Tensor, batch: torch.Tensor, fx: torch.Tensor, fy: torch.Tensor) -> torch.Tensor:
+    """Bilinear interpolation of per-batch grids at scattered points, zero outside the grid.
+
+    The same values as ``torch.nn.functional.grid_sample(..., mode="bilinear",
+    padding_mode="zeros", align_corners=False)`` at the same points, for points that each
+    name their own batch entry (so batches need not hold equally many points), and
+    differentiable in ``fx``, ``fy`` and ``field``.
+
+    Args:
+        field: (L, H, W, C) grids, C channels per cell
+        batch: (N,) int64, the grid of each point, in [0, L)
+        fx, fy: (N,) column and row coordinates; cell (i, j) has its centre at (fx, fy) = (j, i)
+    Returns:
+        (N, C) the interpolated channels
+    """
+    L, H, W, C = field.shape
+    flat = field.reshape(L * H * W, C)
+    with torch.no_grad():
+        j0, i0 = torch.floor(fx), torch.floor(fy)
+    tx, ty = fx - j0, fy - i0  # the corners' weights follow the point (gradient); the corners do not
+    j0, i0 = j0.to(torch.int64), i0.to(torch.int64)
+    out = None
+    for di, wy in ((0, 1.0 - ty), (1, ty)):
+        for dj, wx in ((0, 1.0 - tx), (1, tx)):
+            i, j = i0 + di, j0 + dj
+            inside = (i >= 0) & (i < H) & (j >= 0) & (j < W)
+            idx = ((batch * H + i.clamp(0, H - 1)) * W + j.clamp(0, W - 1))
+            term = flat.index_select(0, idx) * (wy * wx * inside).unsqueeze(-1)
+            out = term if out is None else out + term
+    return out
 
 
 def remove_mean_correction(aligned: list[torch.Tensor], reference: list[torch.Tensor], *,
