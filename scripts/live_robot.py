@@ -1,20 +1,24 @@
 """The live map of the simulated robot against the batch fit of the same run, per world.
 
-    python scripts/live_robot.py [--worlds paper hall ...] [--loops 100] [--no-align] [--emission E] [--out runs/live_robot]
+    python scripts/live_robot.py [--worlds paper hall ...] [--loops 100] [--no-align] [--emission E]
+                                 [--finish batch|refit] [--out runs/live_robot]
 
 For each world (torchmap/configs/worlds/<name>.toml) this runs, in one process, on the default
 config (configs/paper.toml) with that world:
 
 * the live command's robot path (``torchmap.cli.live.replay_loops``: loops as their marks arrive,
   each aligned to the current map, or at its smoothed poses with ``--no-align``, a warm refit after
-  every loop, one full refit at the end), and
+  every loop; at the end every loop mapped again as the batch command maps them, or one full
+  refit with ``--finish refit``), and
 * the batch run (``torchmap.pipeline.run.run``: the default forward beam model, three alignment
   rounds over all loops),
 
 and prints per world: the update time per loop (wall and the process's CPU time, median and
-90th percentile over the loops after the 10th, or all of them on a shorter run), the final refit, precision / recall per class
-on the identifiable cells (live, batch), the share of identifiable cells called dynamic, and the
-share of identifiable cells on which the two maps give the same class. A Markdown table at the
+90th percentile over the loops after the 10th, or all of them on a shorter run), the end's
+time, precision / recall per class on the identifiable cells of the live map at its last loop
+(before the end), of the live command's final map (after the end) and of the batch map, the
+share of identifiable cells called dynamic, and the share of identifiable cells on which each
+live map and the batch map give the same class. A Markdown table at the
 end; everything in ``OUT/live_robot.json``.
 """
 
@@ -29,7 +33,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from torchmap.cli.live import replay_loops, truth_scores
+from torchmap.cli.live import map_scores, replay_loops
 from torchmap.config import load_config
 from torchmap.model.dynmap import DynamicMap
 from torchmap.pipeline.run import run as batch_run
@@ -54,36 +58,45 @@ def run_world(name: str, args) -> dict:
     cfg_live = load_config(None, [*sets, f"run.out={json.dumps(str(out / 'live'))}"])
     torch.set_num_threads(cfg_live.run.threads or torch.get_num_threads())
     start = time.perf_counter()
-    feed = replay_loops(cfg_live, align=args.align, emission=args.emission, log=lambda line: None)
+    maps = []  # (step, map, evidence) after every loop, and once more after the end
+
+    def keep(step, mapper):
+        maps.append((step, mapper.map, mapper.evidence()))
+
+    feed = replay_loops(cfg_live, align=args.align, emission=args.emission, finish=args.finish, on_step=keep,
+                        log=lambda line: None)
     live_s = time.perf_counter() - start
     lines = [json.loads(x) for x in (out / "live" / "steps.jsonl").read_text().splitlines()]
     loops = [x for x in lines if "step" in x]
-    final = [x for x in lines if x.get("final")][0]
     later = [x for x in loops if x["step"] > 10] or loops
+    end_s = live_s - sum(x["seconds"] for x in loops)  # the end of the input (and the per-loop file writes)
 
     cfg_batch = load_config(None, [*sets, f"run.out={json.dumps(str(out / 'batch'))}"])
     start = time.perf_counter()
     report = batch_run(cfg_batch)
     batch_s = time.perf_counter() - start
 
-    # class agreement on the cells identifiable in the live run and observed by both
-    live_map = feed.mapper.map
     batch_map = DynamicMap.load(out / "batch" / "map.npz")
     _, sim_run = simulate(cfg_live)  # the same seed: the run the live map was fed
-    _, ident = truth_scores(feed, sim_run.truth, cfg_live)
-    both = ident & live_map.observed & batch_map.observed
-    agree = float((live_map.classify() == batch_map.classify())[both].to(torch.float64).mean())
-    live_block = final["truth"]["identifiable"]
-    batch_block = report["identifiable"]
     result = {
         "world": name, "loops": len(loops), "align": bool(args.align), "emission": feed.emission,
+        "finish": args.finish,
         "update_wall_s": {"median": statistics.median(x["seconds"] for x in later), "p90": _quantile([x["seconds"] for x in later], 0.9)},
         "update_cpu_s": {"median": statistics.median(x["cpu_s"] for x in later), "p90": _quantile([x["cpu_s"] for x in later], 0.9)},
-        "live_total_s": live_s, "batch_total_s": batch_s,
-        "live": {"pr": _pr(live_block), "dynamic_share": live_block["dynamic_share"], "accuracy": live_block["accuracy"]},
-        "batch": {"pr": _pr(batch_block), "dynamic_share": batch_block["dynamic_share"], "accuracy": batch_block["accuracy"]},
-        "agreement_identifiable": agree, "agreement_cells": int(both.sum()),
+        "live_total_s": live_s, "end_s": end_s, "batch_total_s": batch_s,
+        "batch": {"pr": _pr(report["identifiable"]), "dynamic_share": report["identifiable"]["dynamic_share"],
+                  "accuracy": report["identifiable"]["accuracy"]},
     }
+    # the live map at its last loop, and after the end; class agreement with the batch map on the
+    # cells identifiable from that map's evidence and observed by both
+    for kind, (_, live_map, evidence) in (("last_loop", maps[-2]), ("final", maps[-1])):
+        scores, ident = map_scores(live_map, evidence, sim_run.truth, cfg_live)
+        both = ident & live_map.observed & batch_map.observed
+        block = scores["identifiable"]
+        result[kind] = {"pr": _pr(block), "dynamic_share": block["dynamic_share"], "accuracy": block["accuracy"],
+                        "agreement_identifiable": float((live_map.classify() == batch_map.classify())[both]
+                                                        .to(torch.float64).mean()),
+                        "agreement_cells": int(both.sum())}
     print(json.dumps(result), flush=True)
     return result
 
@@ -95,16 +108,17 @@ def _cell(pr) -> str:
 
 
 def markdown(results: list[dict]) -> str:
-    head = ("| world | map | free | occupied | low dyn. | high dyn. | called dyn. | update / loop (CPU) | agree |\n"
+    head = ("| world | map | free | occupied | low dyn. | high dyn. | called dyn. | time | agree |\n"
             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     rows = []
     for r in results:
-        for kind in ("live", "batch"):
+        for kind, label in (("last_loop", "live, last loop"), ("final", f"live, after the end ({r['finish']})"),
+                            ("batch", "batch")):
             m = r[kind]
-            t = (f"{r['update_wall_s']['median']:.2f} s ({r['update_cpu_s']['median']:.2f} s)" if kind == "live"
-                 else f"batch {r['batch_total_s']:.0f} s")
-            agree = f"{100 * r['agreement_identifiable']:.1f} %" if kind == "live" else ""
-            rows.append(f"| {r['world']} | {kind} | " + " | ".join(_cell(m["pr"][c]) for c in CLASSES)
+            t = {"last_loop": f"{r['update_wall_s']['median']:.2f} s / loop ({r['update_cpu_s']['median']:.2f} s CPU)",
+                 "final": f"end {r['end_s']:.0f} s", "batch": f"{r['batch_total_s']:.0f} s"}[kind]
+            agree = f"{100 * m['agreement_identifiable']:.1f} %" if kind != "batch" else ""
+            rows.append(f"| {r['world']} | {label} | " + " | ".join(_cell(m["pr"][c]) for c in CLASSES)
                         + f" | {100 * m['dynamic_share']:.1f} % | {t} | {agree} |")
     return head + "\n" + "\n".join(rows)
 
@@ -117,6 +131,8 @@ def main(argv=None) -> int:
                     help="keep each live loop at its smoothed poses (the live command's --no-align)")
     ap.add_argument("--emission", choices=("learned", "paper", "forward"), default=None,
                     help="the live map's emission (the live command's --emission; default learned)")
+    ap.add_argument("--finish", choices=("batch", "refit"), default="batch",
+                    help="the end of the live input (the live command's --finish; default batch)")
     ap.add_argument("--out", default="runs/live_robot")
     args = ap.parse_args(argv)
     missing = [w for w in args.worlds if not (WORLDS / f"{w}.toml").is_file()]

@@ -60,20 +60,26 @@ def _live(tmp_path_factory, *extra):
 
 @pytest.fixture(scope="module")
 def sim_live(tmp_path_factory):
-    """The defaults: the per-cell counts, each loop aligned to the map."""
+    """The defaults loop by loop (the per-cell counts, each loop aligned to the map), a refit at the end."""
+    return _live(tmp_path_factory, "--finish", "refit")
+
+
+@pytest.fixture(scope="module")
+def sim_live_batch(tmp_path_factory):
+    """The defaults, the end included: every loop mapped again as the batch command maps them."""
     return _live(tmp_path_factory)
 
 
 @pytest.fixture(scope="module")
 def sim_live_forward(tmp_path_factory):
     """The forward beam model's messages, loop by loop, swept again at the end."""
-    return _live(tmp_path_factory, "--emission", "forward")
+    return _live(tmp_path_factory, "--emission", "forward", "--finish", "refit")
 
 
 @pytest.fixture(scope="module")
 def sim_live_counts(tmp_path_factory):
     """The per-cell counts emission at the smoothed poses: the batch fit's first evidence, loop by loop."""
-    return _live(tmp_path_factory, "--no-align", "--set", 'emission.model="learned"')
+    return _live(tmp_path_factory, "--no-align", "--set", 'emission.model="learned"', "--finish", "refit")
 
 
 @pytest.fixture(scope="module")
@@ -84,7 +90,8 @@ def batch_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("robot_batch") / "out"
     assert fit_main(["--config", SMALL, *SETS, "--out", str(out), "--quiet"]) == 0
     with np.load(out / "checkpoint" / "grids.npz", allow_pickle=False) as z:
-        return {k: torch.from_numpy(z[k]) for k in ("log_odds", "hits", "passes")}
+        grids = {k: torch.from_numpy(z[k]) for k in ("log_odds", "hits", "passes")}
+    return {**grids, "out": out}
 
 
 def test_every_loop_writes_its_map_and_a_step_line(sim_live):
@@ -114,6 +121,27 @@ def test_loops_and_evidence_are_the_batch_fits(sim_live_counts, batch_run):
     ev = feed.mapper.evidence()
     for name in ("log_odds", "hits", "passes"):
         assert torch.equal(getattr(ev, name), batch_run[name]), name
+
+
+def test_the_end_maps_every_loop_as_the_batch_command_does(sim_live_batch, batch_run):
+    # Oracle: python -m torchmap.fit on the same run. The end of the live input runs the batch's
+    # stages on the loops the live map took (the follower on all of them, the smoother, the
+    # alignment rounds, the forward sweeps): the same map, layer for layer.
+    out, seen, feed = sim_live_batch
+    assert [s for s, _ in seen] == [2, 3, 4, 4]
+    live_map, batch_map = DynamicMap.load(out / "map.npz"), DynamicMap.load(batch_run["out"] / "map.npz")
+    for name in ("logit_a11", "logit_a22", "rho"):
+        torch.testing.assert_close(getattr(live_map, name), getattr(batch_map, name), rtol=0.0, atol=1e-9, msg=name)
+    assert torch.equal(live_map.classify(), batch_map.classify())
+    assert feed.mapper.stored == 4 and feed.mapper.parameters_from == "warm_start"
+    # p_now: the chains filtered over the batch map's evidence with its parameters; at the last
+    # step the filtered state is the smoothed one, which forward-backward gives (another code path)
+    from torchmap.model.posterior import step_posteriors
+    final = seen[-1][1]
+    assert not np.array_equal(final["p_now"], seen[-2][1]["p_now"])
+    smoothed = step_posteriors(live_map, feed.mapper.evidence(), "smoothed")[-1]
+    observed = live_map.observed
+    torch.testing.assert_close(torch.from_numpy(final["p_now"])[observed], smoothed[observed], rtol=0.0, atol=1e-9)
 
 
 @pytest.mark.parametrize("which", ["sim_live", "sim_live_counts", "sim_live_forward"])
@@ -156,14 +184,21 @@ def _arrays(out):
         return {k: z[k] for k in z.files}
 
 
+def _untimed(x):
+    """A JSON value without its "timings" entries (at any depth): wall clocks differ run to run."""
+    if isinstance(x, dict):
+        return {k: _untimed(v) for k, v in x.items() if k != "timings"}
+    if isinstance(x, list):
+        return [_untimed(v) for v in x]
+    return x
+
+
 def _same_maps(a, b):
     """Every layer bit for bit; the fit's meta apart from its timings."""
     assert sorted(a) == sorted(b)
     for k in a:
         if k == "meta":
-            ma, mb = json.loads(str(a[k])), json.loads(str(b[k]))
-            ma.pop("timings"), mb.pop("timings")
-            assert ma == mb
+            assert _untimed(json.loads(str(a[k]))) == _untimed(json.loads(str(b[k])))
         else:
             np.testing.assert_array_equal(a[k], b[k], err_msg=k)
 
@@ -336,3 +371,21 @@ def test_show_without_a_display_says_so_and_with_one_draws_every_step(tmp_path, 
     import matplotlib.pyplot as plt
 
     plt.close("all")
+
+
+def test_the_live_robot_script_scores_the_live_and_the_batch_maps(tmp_path, capsys):
+    # scripts/live_robot.py on three loops of the paper world: the live map at its last loop,
+    # after the end (the batch's stages again: the batch map's classes everywhere) and the batch.
+    import importlib.util
+    path = Path(__file__).resolve().parent.parent / "scripts" / "live_robot.py"
+    spec = importlib.util.spec_from_file_location("live_robot_script", path)
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    assert script.main(["--worlds", "paper", "--loops", "3", "--out", str(tmp_path)]) == 0
+    (result,) = json.loads((tmp_path / "live_robot.json").read_text())
+    assert result["loops"] == 3 and result["finish"] == "batch"
+    assert result["final"]["agreement_identifiable"] == 1.0 and result["final"]["agreement_cells"] > 1000
+    assert result["final"]["pr"] == result["batch"]["pr"]
+    assert 0.5 < result["last_loop"]["agreement_identifiable"] <= 1.0
+    assert result["end_s"] > 0 and result["update_cpu_s"]["median"] > 0
+    assert "| paper | live, after the end (batch) |" in capsys.readouterr().out

@@ -37,7 +37,10 @@ so, or ``--emission``; the config's prior and solver). After each step, atomical
   appended and flushed as each step ends.
 
 The first step has no map yet (a fit needs two steps): it prints its line and writes no map.
-At the end of the input one full refit (to the solver's tolerance) gives the final map.
+At the end of the input, a robot's loops are mapped again as ``python -m torchmap.fit`` maps
+them (``--finish batch``, the default: :func:`consolidate`), so the final map is the batch
+map of the same loops; ``--finish refit``, and every lidar input, end with one full refit of
+the live evidence (to the solver's tolerance) instead.
 Each step prints one line: step, time, seconds of the update, the held-out log-loss [nats]
 ("-" for a step with no confident cell) and the number of cells it was scored on.
 
@@ -86,7 +89,7 @@ from torchmap.pipeline.figures import plot_probability_map
 from torchmap.pipeline.foxglove import FoxglovePublisher, FoxgloveUnavailableError, map_layers, require_sdk
 from torchmap.pipeline.interrupt import check, sigint_guard
 from torchmap.pipeline.report import class_scores_line
-from torchmap.pipeline.run import save_map
+from torchmap.pipeline.run import fit_source, save_map, start_run
 from torchmap.readers.follow import FollowError
 from torchmap.readers.loop_stream import LoopStream
 from torchmap.readers.record import RecorderError, RecorderThread
@@ -109,6 +112,8 @@ LIVE_SOURCES = {"carmen": read_carmen_scans, "rosbag": read_rosbag_scans}
 ROBOT_SOURCES = ("sim", "telemetry")
 #: Seconds of simulated samples per chunk handed to the loop stream (as a link would deliver them).
 SIM_CHUNK_S = 1.0
+#: what a robot input's end does (``--finish``): the batch's mapping of every loop, or a refit
+FINISHES = ("batch", "refit")
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -148,6 +153,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--no-align", dest="align", action="store_false",
                    help="robot inputs: build each loop's evidence at its smoothed poses, without aligning it to the "
                         "current map first (faster per loop; more false dynamics: docs/results.md \"Live map\")")
+    p.add_argument("--finish", choices=FINISHES, default="batch",
+                   help="robot inputs, at the end of the input: \"batch\" (default) maps every loop again as "
+                        "python -m torchmap.fit does (the follower fitted on all loops, every loop smoothed, the "
+                        "alignment rounds, the config's emission; checkpoints in DIR/checkpoint), or \"refit\": "
+                        "one full refit of the live evidence (faster, the live map's classes)")
     p.add_argument("--foxglove-mcap", metavar="FILE", default=None,
                    help="also write the map's layers after every step to this MCAP file, one foxglove.Grid topic per "
                         "layer (pip install \"torchmap[foxglove]\")")
@@ -410,7 +420,13 @@ def _robot_chunks(cfg: Config, *, follow: bool, idle: float, stop: threading.Eve
 def truth_scores(feed: LoopFeed, truth, cfg: Config) -> tuple[dict, torch.Tensor]:
     """(the live map's confusion blocks against the simulator's truth, as report.json's, with
     "identifiable"; the (H, W) bool identifiable cells of the live run's evidence)."""
-    grid, dynmap, evidence = feed.grid, feed.mapper.map, feed.mapper.evidence()
+    return map_scores(feed.mapper.map, feed.mapper.evidence(), truth, cfg)
+
+
+def map_scores(dynmap, evidence, truth, cfg: Config) -> tuple[dict, torch.Tensor]:
+    """(``dynmap``'s confusion blocks against the simulator's truth, with "identifiable"; the
+    (H, W) bool cells identifiable from ``evidence``, the steps the map was fed)."""
+    grid = evidence.grid
     labels = truth.labels(grid).cpu()
     occupancy = truth.occupancy(grid).cpu()[: evidence.T]
     identifiable = identifiable_cells(evidence.seen, occupancy, labels)
@@ -418,9 +434,35 @@ def truth_scores(feed: LoopFeed, truth, cfg: Config) -> tuple[dict, torch.Tensor
     return evaluate_map(dynmap, labels, thresholds, identifiable=identifiable), identifiable
 
 
+def consolidate(cfg: Config, feed: LoopFeed, *, world=None, truth=None) -> dict:
+    """The end of a robot input: every loop fed mapped again as ``python -m torchmap.fit`` maps them.
+
+    A loop mapped live had only the loops before it: the follower fitted on the first loops,
+    its poses aligned to the map of its time, its evidence fitted with the live emission. At
+    the end all of them are there, so the batch's stages run once on the same loops (the
+    follower fitted on all of them, every loop smoothed, the alignment rounds against
+    leave-one-out maps, the config's emission with its sweeps; :func:`torchmap.pipeline.run.fit_source`),
+    checkpointed in ``run.out/checkpoint``, and the feed serves that map from then on
+    (:meth:`~torchmap.sources.loop_feed.LoopFeed.adopt`).
+
+    Args:
+        cfg: the live run's config
+        feed: the LoopFeed after its last loop (at least two loops)
+        world, truth: the simulated world and its SimTruth (the alignment's pose errors), or None
+    Returns:
+        ``{"seconds": wall [s], "align": one stats dict per alignment round}``
+    """
+    start = time.perf_counter()
+    ctx = start_run(cfg)
+    source = robot.loops_run(ctx, feed.grid, feed.loops, None, world=world, truth=truth)
+    evidence, dynmap, _, stats = fit_source(ctx, source)
+    feed.adopt(dynmap, evidence, None)
+    return {"seconds": time.perf_counter() - start, "align": stats}
+
+
 def replay_loops(cfg: Config, *, forecasts=(), every: int = 1, refit_iter: int = 10, align: bool = True,
                  follow: bool = False, idle: float = 30.0, stop: threading.Event | None = None, show: bool = False,
-                 foxglove: dict | None = None, emission: str | None = None,
+                 foxglove: dict | None = None, emission: str | None = None, finish: str = "batch",
                  on_step: Callable[[int, OnlineMapper], None] | None = None,
                  log: Callable[[str], None] = print) -> LoopFeed:
     """Map a robot input loop by loop as its samples arrive, writing ``run.out`` after each loop.
@@ -434,8 +476,11 @@ def replay_loops(cfg: Config, *, forecasts=(), every: int = 1, refit_iter: int =
         follow: ``input.path`` is still being written: read it as it grows, until ``idle``
             seconds [s] pass without new bytes (or ``stop`` is set)
         stop: set it to end the input after the current read (the ``--port`` recorder's end)
+        finish: the end of the input: "batch" (:func:`consolidate`: every loop mapped again as
+            the batch command maps them) or "refit" (:meth:`LoopFeed.finish`: one full refit of
+            the live evidence); ``on_step`` is called once more after it
     Returns:
-        the LoopFeed after the final full refit (its ``mapper``, ``loops`` and ``poses``)
+        the LoopFeed after the end (its ``mapper``, ``loops`` and ``poses``)
     Raises:
         InputError: an unreadable recording, fewer than two loops.
         KeyboardInterrupt: Ctrl-C (the files on disk are those of the last finished loop).
@@ -483,8 +528,15 @@ def replay_loops(cfg: Config, *, forecasts=(), every: int = 1, refit_iter: int =
         if len(feed.loops) < 2:
             raise InputError(f"only {len(feed.loops)} complete loop(s) between marks arrived; a map needs at least 2")
         check()
-        seconds = feed.finish()  # the end of the input: one full refit to the solver's tolerance
-        log(f"final fit on {feed.mapper.stored} loops  {seconds:7.3f} s")
+        if finish not in FINISHES:
+            raise ValueError(f"finish must be one of {FINISHES}, got {finish!r}")
+        if finish == "batch":
+            log(f"{PROG}: end of input: mapping the {len(feed.loops)} loops again as torchmap.fit does")
+            seconds = consolidate(cfg, feed, world=world, truth=truth)["seconds"]
+            log(f"batch map of {feed.mapper.stored} loops  {seconds:7.3f} s")
+        else:
+            seconds = feed.finish()  # one full refit to the solver's tolerance
+            log(f"final fit on {feed.mapper.stored} loops  {seconds:7.3f} s")
         n = len(feed.loops)
         t_end = float(feed.loops[-1].samples.t[-1]) - (t0 or 0.0)
         outputs.write(feed.mapper, steps=n, t_end=t_end)
@@ -526,7 +578,7 @@ def main(argv: list[str] | None = None) -> int:
                     Path(cfg.input.path).parent.mkdir(parents=True, exist_ok=True)
                     recorder = RecorderThread(args.port, cfg.input.path, baudrate=args.baud).start()
                 replay_loops(cfg, **common, align=args.align, follow=args.follow or args.port is not None,
-                             idle=args.idle)
+                             idle=args.idle, finish=args.finish)
     except (ConfigError, InputError, RecorderError) as err:
         kind = {ConfigError: "config error", InputError: "input error"}.get(type(err), "port error")
         print(f"{PROG}: {kind}: {err}", file=sys.stderr)

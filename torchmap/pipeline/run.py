@@ -298,6 +298,38 @@ def _figures(out: Path, source: SourceRun, dynmap, ev: dict, heldout: dict | Non
 # --------------------------------------------------------------------------------------
 # The run
 # --------------------------------------------------------------------------------------
+def fit_source(ctx: RunContext, source: SourceRun) -> tuple:
+    """The batch fit of one source's evidence: its refinement (the alignment rounds of a
+    robot's loops) when it gives one, the forward beam model's sweeps over its rays, or one fit.
+
+    Args:
+        ctx: the run (config, checkpoint folder, fingerprint, resume, stage clock)
+        source: what the source produced
+    Returns:
+        (the evidence the final map was fitted on, the DynamicMap, whether the final fit resumed
+        from its checkpoint, one stats dict per refinement round)
+    """
+    cfg, grid = ctx.cfg, source.grid
+    prior = None if source.map_variance else lean_prior(fit_components(cfg)[1], source.evidence.log_odds, grid)
+    fit = functools.partial(fit_with_checkpoints, ctx, prior=prior)
+    if source.refine is not None:
+        refined = source.refine(ctx, source.evidence, fit)
+        return refined.evidence, refined.dynmap, refined.resumed, refined.stats
+    if cfg.emission.model == "forward" and source.rays is not None:
+        sweeps = ForwardSweeps.from_config(cfg.emission, grid)
+        dynmap, evidence, fit_resumed = sweeps(fit, source.evidence, source.rays)
+        return evidence, dynmap, fit_resumed, []
+    emission_note = None
+    if cfg.emission.model == "forward":
+        emission_note = (f'emission.model = "forward" needs the readings as rays, which input.source = '
+                         f'"{cfg.input.source}" does not give: fitted with "learned" (per-cell hit and pass counts)')
+        print(f"torchmap.fit: {emission_note}", file=sys.stderr)
+    dynmap, fit_resumed = fit(source.evidence, emission="learned" if emission_note else None)
+    if emission_note:
+        dynmap.meta["emission_note"] = emission_note
+    return source.evidence, dynmap, fit_resumed, []
+
+
 def run_source(ctx: RunContext, source: SourceRun) -> dict:
     """Fit, evaluate and write one source's run; the same code for every source.
 
@@ -311,25 +343,7 @@ def run_source(ctx: RunContext, source: SourceRun) -> dict:
     grid = source.grid
 
     # --- fit (+ the source's refinement) ---------------------------------------------------
-    prior = None if source.map_variance else lean_prior(fit_components(cfg)[1], source.evidence.log_odds, grid)
-    fit = functools.partial(fit_with_checkpoints, ctx, prior=prior)
-    if source.refine is not None:
-        refined = source.refine(ctx, source.evidence, fit)
-        evidence, dynmap, fit_resumed, refine_stats = refined.evidence, refined.dynmap, refined.resumed, refined.stats
-    elif cfg.emission.model == "forward" and source.rays is not None:
-        sweeps = ForwardSweeps.from_config(cfg.emission, grid)
-        dynmap, evidence, fit_resumed = sweeps(fit, source.evidence, source.rays)
-        refine_stats = []
-    else:
-        evidence, refine_stats = source.evidence, []
-        emission_note = None
-        if cfg.emission.model == "forward":
-            emission_note = (f'emission.model = "forward" needs the readings as rays, which input.source = '
-                             f'"{cfg.input.source}" does not give: fitted with "learned" (per-cell hit and pass counts)')
-            print(f"torchmap.fit: {emission_note}", file=sys.stderr)
-        dynmap, fit_resumed = fit(evidence, emission="learned" if emission_note else None)
-        if emission_note:
-            dynmap.meta["emission_note"] = emission_note
+    evidence, dynmap, fit_resumed, refine_stats = fit_source(ctx, source)
     lap("fit")
 
     # --- classify + evaluate -----------------------------------------------------------------

@@ -203,6 +203,28 @@ class LoopFeed:
             self._sweep_again()
         return time.perf_counter() - start
 
+    def adopt(self, dynmap, evidence, emission: str | None) -> None:
+        """Serve another map of the same loops from now on: the end-of-input consolidation's.
+
+        The chains are filtered again over ``evidence`` with ``dynmap``'s parameters, so
+        ``p_now`` and the forecasts come from the new map; no refit.
+
+        Args:
+            dynmap: a DynamicMap on this feed's grid (the batch fit of every loop fed)
+            evidence: the (T, H, W) Evidence it was fitted on, T = the loops fed
+            emission: the emission ``dynmap`` was fitted with; None = the config's ("forward":
+                its messages are fitted as fixed log-odds, "paper")
+        """
+        if evidence.T != len(self.loops):
+            raise ValueError(f"evidence must hold the {len(self.loops)} loops fed, got {evidence.T} steps")
+        model = self.cfg.emission.model if emission is None else emission
+        emission_, prior, solver = fit_components(self.cfg, emission="paper" if model == "forward" else model)
+        m = self.mapper
+        again = OnlineMapper(self.grid, emission=emission_, prior=prior, solver=solver, refit_every=None,
+                             refit_iter=m.refit_iter, warm_start=dynmap, dtype=m.dtype)
+        again.extend(evidence)
+        self.mapper = again
+
     def _sweep_again(self) -> None:
         f, m, grid = self.forward, self.mapper, self.grid
         stored = m.evidence()

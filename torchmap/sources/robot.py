@@ -421,7 +421,8 @@ def loops_run(ctx: RunContext, grid, loops, loop_report, *, world=None, truth=No
         ctx: the run
         grid: the Grid
         loops: at least two loops (torchmap.readers.loops.Loop), one step each
-        loop_report: the splitter's report (its ``summary`` goes to report.json "loop_report")
+        loop_report: the splitter's report (its ``summary`` goes to report.json "loop_report"), or
+            None (loops cut elsewhere, e.g. by the live command's LoopStream)
         world: the simulated world, or None for a recording
         truth: the simulator's SimTruth, or None
         report: the source's own top-level report entries (a recording's "telemetry_counts")
@@ -455,7 +456,7 @@ def loops_run(ctx: RunContext, grid, loops, loop_report, *, world=None, truth=No
                           world=world)
     return SourceRun(
         evidence=evidence,
-        report={**(report or {}), "loop_report": loop_report.summary},
+        report={**(report or {}), **({} if loop_report is None else {"loop_report": loop_report.summary})},
         extra={"reading_counts": reading_counts, "loops_resumed_from_checkpoint": loops_resumed},
         truth=sim_truth,
         poses=poses,
