@@ -301,6 +301,22 @@ def test_corridor_noise_is_learned_and_short_hits_go_to_the_wall():
     assert int(labels[9]) == FREE and int(labels[10]) == OCCUPIED
 
 
+def test_only_the_last_sweep_fit_takes_the_full_cap_and_the_variance():
+    grid, rays, _ = corridor(13, T=8, sd=0.3)
+    calls = []
+
+    def fit(evidence, **kw):
+        calls.append({k: kw[k] for k in ("max_iter", "predict_variance", "emission")})
+        return plain_fit(evidence, **kw)
+
+    sweeps = ForwardSweeps(grid, ForwardParams(sigma=0.6, eps=0.01), sweeps=3, damping=1.0)
+    sweeps(fit, counts_evidence(grid, rays, 8), rays, max_iter=40, inner_max_iter=7)
+    # the counts fit that gives the first beliefs, then one fit per sweep
+    assert [c["max_iter"] for c in calls] == [40, 7, 7, 40]
+    assert [c["predict_variance"] for c in calls] == [False, False, False, True]
+    assert [c["emission"] for c in calls] == ["learned", "paper", "paper", "paper"]
+
+
 def test_corridor_junk_share_is_learned():
     seed, T = 12, 20
     grid, rays, r = corridor(seed, T=T, sd=0.3, junk=0.05)

@@ -89,7 +89,7 @@ class ForwardSweeps:
 
     def __call__(self, fit: Callable[..., tuple], evidence: Evidence, rays: Rays, *, warm=None,
                  state_name: str = "fit_state.pt", max_iter: int | None = None, label: str = "fit",
-                 predict_variance: bool = True):
+                 predict_variance: bool = True, inner_max_iter: int | None = None):
         """Sweep, fit, sweep, fit, ... at one set of rays (one round of poses).
 
         Args:
@@ -100,6 +100,8 @@ class ForwardSweeps:
             warm, state_name, max_iter, label: as the fit's
             predict_variance: the last fit's predictive variance of unobserved cells (as the
                 fit's); the fits before it are read for their logits and rho only, never with it
+            inner_max_iter: iteration cap of the fits before the last (their maps give the next
+                sweep's beliefs only); None = ``max_iter``
         Returns:
             (DynamicMap, the Evidence it was fitted on (log-odds = the last messages), whether
             the last fit resumed from a checkpoint)
@@ -129,9 +131,11 @@ class ForwardSweeps:
             self.log_odds = L
             soft = Evidence(grid, L, meta=dict(evidence.meta, emission="forward"))
             t1 = time.perf_counter()
-            dm, resumed = fit(soft, state_name=state_name.replace(".pt", f"_sweep{k}.pt"), warm=dm, max_iter=max_iter,
+            last = k == self.sweeps - 1
+            cap = max_iter if last or inner_max_iter is None else inner_max_iter
+            dm, resumed = fit(soft, state_name=state_name.replace(".pt", f"_sweep{k}.pt"), warm=dm, max_iter=cap,
                               label=f"{label}, sweep {k + 1}/{self.sweeps}", emission="paper",
-                              predict_variance=predict_variance and k == self.sweeps - 1)
+                              predict_variance=predict_variance and last)
             self.occupancy = step_posteriors(dm, soft, "smoothed").reshape(T, H * W)
             st = msg.stats
             self.history.append({

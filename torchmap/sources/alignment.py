@@ -127,5 +127,8 @@ class AlignRounds:
             evidence = rebuild(r)
             rays = mapper.rays(loops, poses) if sweeps is not None else None
             lap(f"evidence_round{r}")
-        dynmap, fitted, resumed = refit(evidence, warm=dynmap)
+        # the final fit; with the forward model its sweeps before the last are fitted as the
+        # rounds' fits are (align.fit_max_iter): their maps give the next sweep's beliefs only
+        dynmap, fitted, resumed = (refit(evidence, warm=dynmap) if sweeps is None else
+                                   sweeps(fit, evidence, rays, warm=dynmap, inner_max_iter=a.fit_max_iter))
         return Refined(evidence=fitted, dynmap=dynmap, resumed=resumed, stats=stats)
