@@ -226,6 +226,11 @@ class AlignConfig:
     gauge: str = "mean"
     max_iter: int = 100  # LBFGS iterations of the alignment per round (ours)
     fit_max_iter: int = 50  # LBFGS iterations of the map fits between rounds (ours; the last fit uses fit.*)
+    # The live command aligns each new loop alone, over the same rounds, with this many LBFGS
+    # iterations per round: the three rounds then cost about one batch round (a loop's update
+    # within 2 s of CPU). Measured on the paper and static worlds, 34 a round gave the same live
+    # map quality as 100 (docs/results.md "Live map").
+    live_max_iter: int = 34  # (ours)
     pose_points: str = "mean"  # beam mixture at the refined poses (ours: "mean"; see pose.pose_points)
 
 
@@ -610,6 +615,7 @@ def validate(cfg: Config) -> Config:
     need(al.max_iter >= 1, "align.max_iter", "an integer >= 1")
     need(al.gauge in ("mean", "none"), "align.gauge", '"mean" (hold the loops\' mean correction at 0) or "none"')
     need(al.fit_max_iter >= 1, "align.fit_max_iter", "an integer >= 1")
+    need(al.live_max_iter >= 1, "align.live_max_iter", "an integer >= 1")
     need(al.pose_points in ("merwe1", "mean") or (al.pose_points.isdigit() and int(al.pose_points) >= 1),
          "align.pose_points", '"merwe1", "mean" or a positive sample count')
     need(em.model == "paper" or cfg.fit.solver != "paper", "emission.model", '"paper" when fit.solver is "paper"')

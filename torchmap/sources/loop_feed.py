@@ -10,7 +10,8 @@ a live map gets them as the marks close them (torchmap.readers.loop_stream). For
    the unscented loop-closure smoother, closed at its two marks;
 2. once a map exists, aligns the new loop's trajectory to the occupancy the mapper predicts
    for it (:meth:`OnlineMapper.predict_next`: the map of the loops before, one transition
-   ahead), coarse to fine over ``align.range_sd`` as the batch rounds do, anchored at the
+   ahead), coarse to fine over ``align.range_sd`` as the batch rounds do (at most
+   ``align.live_max_iter`` LBFGS iterations a round), anchored at the
    smoother's trajectory (``align.anchor_sd`` when set). With ``align.gauge = "mean"`` the batch
    rounds' gauge is applied causally: the mean correction over the loops aligned so far (at each
    fraction of the loop) is the drift the loops share with the map, and is removed from the new
@@ -184,7 +185,7 @@ class LoopFeed:
                                      lm.layout.beam_angles, lm.layout.mounts, motion_noise=lm.kw["motion_noise"],
                                      wheel_base=cfg.robot.wheel_base, mark_offset=lm.kw["mark_offset"],
                                      offset_frame=cfg.pose.offset_frame, range_sd=range_sd, outlier=a.outlier,
-                                     max_iter=a.max_iter, anchor_sd=a.anchor_sd if a.anchor_sd > 0 else None)
+                                     max_iter=a.live_max_iter, anchor_sd=a.anchor_sd if a.anchor_sd > 0 else None)
             init = aligned[0]
         return init
 
