@@ -307,8 +307,10 @@ def plot_convergence(ax, values, *, name: str = "objective"):
     if v.size > 1:
         ax2 = ax.twinx()
         change = np.abs(np.diff(v)) / np.maximum(np.abs(v[:-1]), 1e-300)
-        lines += ax2.semilogy(np.arange(1, v.size), np.maximum(change, 1e-300), color="tab:orange",
-                              label="relative change")
+        # An iteration that did not move F (e.g. a rate update's restart) has no point on a log
+        # axis; drawn at a floor it would stretch the axis over hundreds of decades.
+        change = np.where(change > 0, change, np.nan)
+        lines += ax2.semilogy(np.arange(1, v.size), change, color="tab:orange", label="relative change")
         ax2.set_ylabel("relative change")
     ax.set_title("Convergence")
     # Below the axes: inside, "best" sees only this axes' curve, not the twin's, and covered it.
