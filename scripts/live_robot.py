@@ -69,7 +69,9 @@ def run_world(name: str, args) -> dict:
     lines = [json.loads(x) for x in (out / "live" / "steps.jsonl").read_text().splitlines()]
     loops = [x for x in lines if "step" in x]
     later = [x for x in loops if x["step"] > 10] or loops
-    end_s = live_s - sum(x["seconds"] for x in loops)  # the end of the input (and the per-loop file writes)
+    end_s = [x for x in lines if x.get("final")][0]["end_s"]  # the end of the input
+    # what the loops' updates and the end leave: each loop's files (map.npz, the ROS pair, live.png)
+    write_s = (live_s - end_s - sum(x["seconds"] for x in loops)) / max(len(loops), 1)
 
     cfg_batch = load_config(None, [*sets, f"run.out={json.dumps(str(out / 'batch'))}"])
     start = time.perf_counter()
@@ -83,7 +85,7 @@ def run_world(name: str, args) -> dict:
         "finish": args.finish,
         "update_wall_s": {"median": statistics.median(x["seconds"] for x in later), "p90": _quantile([x["seconds"] for x in later], 0.9)},
         "update_cpu_s": {"median": statistics.median(x["cpu_s"] for x in later), "p90": _quantile([x["cpu_s"] for x in later], 0.9)},
-        "live_total_s": live_s, "end_s": end_s, "batch_total_s": batch_s,
+        "live_total_s": live_s, "end_s": end_s, "write_per_loop_s": write_s, "batch_total_s": batch_s,
         "batch": {"pr": _pr(report["identifiable"]), "dynamic_share": report["identifiable"]["dynamic_share"],
                   "accuracy": report["identifiable"]["accuracy"]},
     }
@@ -115,7 +117,8 @@ def markdown(results: list[dict]) -> str:
         for kind, label in (("last_loop", "live, last loop"), ("final", f"live, after the end ({r['finish']})"),
                             ("batch", "batch")):
             m = r[kind]
-            t = {"last_loop": f"{r['update_wall_s']['median']:.2f} s / loop ({r['update_cpu_s']['median']:.2f} s CPU)",
+            t = {"last_loop": f"{r['update_wall_s']['median']:.2f} s / loop ({r['update_cpu_s']['median']:.2f} s CPU)"
+                              f" + {r['write_per_loop_s']:.2f} s files",
                  "final": f"end {r['end_s']:.0f} s", "batch": f"{r['batch_total_s']:.0f} s"}[kind]
             agree = f"{100 * m['agreement_identifiable']:.1f} %" if kind != "batch" else ""
             rows.append(f"| {r['world']} | {label} | " + " | ".join(_cell(m["pr"][c]) for c in CLASSES)

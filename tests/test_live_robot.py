@@ -270,7 +270,9 @@ def test_the_simulated_robot_on_a_pseudo_terminal_is_mapped_as_it_drives(tmp_pat
     sent, _ = read_recording_bytes(encode_samples(run.samples))
     assert recorded.equals(sent) and counts["bad_checksum"] == 0
     steps = [json.loads(x) for x in (out / "steps.jsonl").read_text().splitlines()]
-    assert [x["step"] for x in steps] == [1, 2, 3, 4]
+    assert [x.get("step") for x in steps] == [1, 2, 3, 4, None]
+    assert steps[-1]["final"] and steps[-1]["finish"] == "batch" and steps[-1]["loops"] == 4
+    assert steps[-1]["end_s"] > 0 and "truth" not in steps[-1]  # a recording has no truth
     # the map of the port equals the replay of what it recorded
     assert live.main(_telemetry_args(out / "recording.tm1", tmp_path / "replay")) == 0
     _same_maps(_arrays(out), _arrays(tmp_path / "replay"))

@@ -34,7 +34,8 @@ so, or ``--emission``; the config's prior and solver). After each step, atomical
 * ``DIR/live.png``: the stationary occupancy and ``p_now``, axes in the input's unit (and, with
   ``--show`` where a display exists, the same two panels in a window, redrawn each step);
 * ``DIR/steps.jsonl``: one JSON line per step (its times, the held-out log-loss, refit or not),
-  appended and flushed as each step ends.
+  appended and flushed as each step ends; a robot input's last line says how it ended
+  (``final``, ``finish``, ``end_s`` [s], ``loops``, and a simulated run's ``truth`` scores).
 
 The first step has no map yet (a fit needs two steps): it prints its line and writes no map.
 At the end of the input, a robot's loops are mapped again as ``python -m torchmap.fit`` maps
@@ -540,10 +541,13 @@ def replay_loops(cfg: Config, *, forecasts=(), every: int = 1, refit_iter: int =
         n = len(feed.loops)
         t_end = float(feed.loops[-1].samples.t[-1]) - (t0 or 0.0)
         outputs.write(feed.mapper, steps=n, t_end=t_end)
+        final = {"final": True, "finish": finish, "end_s": seconds, "loops": n}
         if truth is not None:
             scores, _ = truth_scores(feed, truth, cfg)
-            log(f"live map against the simulator's truth, {class_scores_line(scores['identifiable'], 'identifiable')}")
-            outputs.step({"final": True, "truth": {k: scores[k] for k in ("identifiable", "observed")}})
+            log(f"{'final' if finish == 'batch' else 'live'} map against the simulator's truth, "
+                f"{class_scores_line(scores['identifiable'], 'identifiable')}")
+            final["truth"] = {k: scores[k] for k in ("identifiable", "observed")}
+        outputs.step(final)
         if on_step is not None:
             on_step(n, feed.mapper)
     finally:
