@@ -475,3 +475,28 @@ def test_solver_objects_check_their_settings_and_hooks():
     pr = make_reference_problem(4, 4, T=6, seed=1)
     m = fit_map(pr.log_odds, pr.grid, solver=IndependentSolver(max_iter=3), prior="fft")
     assert m.meta["prior"] is None and m.meta["solver"] == "independent"
+
+
+def test_a_warm_start_of_the_same_prior_starts_from_its_own_whitened_parameters(monkeypatch):
+    # The warm map carries the solver's whitened parameters: a refit with the same FFT prior
+    # starts exactly where the first fit stopped (its first objective is the first fit's last),
+    # with no conjugate-gradient whitening; a map without them, or another prior, is whitened.
+    import dataclasses
+    from torchmap.prior.fft import FFTGRFPrior
+
+    pr = make_reference_problem(10, 12, T=15, seed=5)
+    kw = dict(solver="map", prior="fft", emission="paper", **pr.fit_kwargs())
+    first = fit_map(pr.log_odds, pr.grid, max_iter=20, **kw)
+    assert first.whitened is not None and first.whitened.shape[0] == 2
+    solves = []
+    whiten = FFTGRFPrior._whiten_solve
+    monkeypatch.setattr(FFTGRFPrior, "_whiten_solve", lambda self, *a, **k: solves.append(1) or whiten(self, *a, **k))
+    again = fit_map(pr.log_odds, pr.grid, max_iter=3, warm_start=first, **kw)
+    assert not solves
+    f_end, f_start = first.history["map"]["history"][-1], again.history["map"]["history"][0]
+    assert f_start == pytest.approx(f_end, rel=1e-12, abs=0.0)
+    fit_map(pr.log_odds, pr.grid, max_iter=3, warm_start=dataclasses.replace(first, whitened=None), **kw)
+    assert len(solves) == 1
+    other = {**kw, "lengthscale": 2.0 * kw["lengthscale"]}
+    fit_map(pr.log_odds, pr.grid, max_iter=3, warm_start=first, **other)
+    assert len(solves) == 2

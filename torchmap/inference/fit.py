@@ -350,4 +350,5 @@ def fit_map(
         history=sol.history,
         meta=meta,
         state_counts=state_counts.reshape(len(STATE_COUNT_LAYERS), H, W),
+        whitened=sol.extra.get("w"),
     )

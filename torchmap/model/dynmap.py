@@ -250,6 +250,10 @@ class DynamicMap:
             solver traces.
         meta: JSON-able dict: solver, kernel ``{"name": "ou", "lengthscale", "variance"}``, prior
             mean logits ``mean_logit_a11`` / ``mean_logit_a22``, iterations, timings [s], ...
+        whitened: (2, M) or None: the GRF solver's whitened parameters at the end of the fit
+            (in memory only: not saved, not compared). A fit warm-started from this map with the
+            same prior starts from them instead of whitening its logits again (a conjugate-
+            gradient solve, the most of a short warm refit's time on a large grid).
     """
 
     grid: Grid
@@ -261,6 +265,7 @@ class DynamicMap:
     history: dict = field(default_factory=dict)
     meta: dict = field(default_factory=dict)
     state_counts: torch.Tensor | None = None
+    whitened: torch.Tensor | None = field(default=None, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         if not isinstance(self.grid, Grid):

@@ -266,13 +266,27 @@ def field_logits(p: Problem, w: torch.Tensor) -> torch.Tensor:
     return p.mean_logit[:, None] + p.prior.to_logit(w)
 
 
+#: A warm start's own whitened parameters are reused when they reproduce its logits to this
+#: (absolute, in logit units): the same prior and prior mean as the fit that made them.
+WARM_WHITENED_ATOL = 1e-9
+
+
 def initial_w(p: Problem) -> torch.Tensor:
+    """(2, prior.n) whitened starting parameters: the prior mean's (or ``init_a``'s), or a warm
+    start's: its own whitened parameters when it carries them for this prior
+    (``DynamicMap.whitened``, checked to reproduce its logits), else its logits whitened."""
     n_points = p.prior.cells.shape[0]
     target = torch.full((2, n_points), p.init_logit, dtype=p.dtype, device=p.device) - p.mean_logit[:, None]
     if p.warm is not None:
         cells = torch.as_tensor(p.prior.cells, device=p.device)
         warm = torch.stack([p.warm.logit_a11.reshape(-1), p.warm.logit_a22.reshape(-1)]).to(p.device, p.dtype)
         target = warm[:, cells] - p.mean_logit[:, None]
+        own = getattr(p.warm, "whitened", None)
+        if own is not None and tuple(own.shape) == (2, p.prior.n):
+            own = own.detach().to(p.device, p.dtype)
+            with torch.no_grad():
+                if bool(torch.allclose(p.prior.to_logit(own), target, rtol=0.0, atol=WARM_WHITENED_ATOL)):
+                    return own.clone()
     whiten = getattr(p.prior, "whiten", None)
     if whiten is None:
         return torch.zeros(2, p.prior.n, dtype=p.dtype, device=p.device)
