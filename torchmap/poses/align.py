@@ -32,7 +32,6 @@ of the heading changes and noise, the positions running sums of the rotated incr
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
