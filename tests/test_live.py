@@ -20,7 +20,7 @@ import torchmap.cli.live as live
 from torchmap.config import load_config
 from torchmap.inference.fit import fit_map
 from torchmap.inference.online import OnlineMapper
-from torchmap.model.dynmap import DynamicMap
+from torchmap.model.dynmap import UNKNOWN, DynamicMap
 from torchmap.model.forecast import chain_forecast
 from torchmap.pipeline.components import fit_components
 from torchmap.readers.carmen import read_carmen
@@ -91,6 +91,18 @@ def test_every_step_writes_a_loadable_map(live_run):
     for name in ("map.npz", "map.pgm", "map.yaml", "live.png"):
         assert (out / name).is_file(), name
     assert not list(out.glob("*.tmp*"))
+
+
+def test_the_steps_leave_the_variance_to_the_final_refit(live_run):
+    # the steps' refits skip the predictive variance of never-observed cells (NaN: "unknown";
+    # tests/test_online.py checks the FFT prior's case); the final refit computes it
+    _, seen = live_run
+    for _, dm, _ in seen[:-1]:
+        missing = torch.isnan(dm.logit_variance).any(dim=0)
+        assert not bool((missing & dm.observed).any())
+        assert bool((dm.classify()[missing] == UNKNOWN).all())
+    final = seen[-1][1]
+    assert bool(torch.isfinite(final.logit_variance).all())
 
 
 def test_final_map_agrees_with_the_api_and_a_batch_fit(live_run, sim_log):

@@ -156,6 +156,28 @@ def test_final_full_refit_is_the_batch_fit():
     torch.testing.assert_close(final.rho, batch.rho, rtol=0.0, atol=1e-6)
 
 
+def test_refits_may_leave_the_variance_to_a_later_refit():
+    # fit_options predict_variance=False: the FFT prior's never-observed cells keep a NaN
+    # variance ("unknown"); refit(predict_variance=True) computes it, the logits unchanged
+    p = make_reference_problem(H=14, W=16, T=12, seed=3)
+    L = p.log_odds.clone()
+    L[:, :, :4] = 0.0  # four columns never observed
+    kw = dict(emission="paper", prior="fft", solver=MapSolver(max_iter=5), refit_every=4, refit_iter=5)
+    mapper = OnlineMapper(p.grid, fit_options={**p.fit_kwargs(), "predict_variance": False}, **kw)
+    for t in range(12):
+        mapper.update(L[t])
+    unseen = ~mapper.map.observed
+    assert bool(unseen[:, :4].all()) and bool(torch.isnan(mapper.map.logit_variance[:, unseen]).all())
+    before = mapper.map
+    after = mapper.refit(0, warm=False, predict_variance=True)
+    assert bool(torch.isfinite(after.logit_variance).all()) and bool((after.logit_variance[:, unseen] > 0).all())
+    again = OnlineMapper(p.grid, fit_options=p.fit_kwargs(), **kw)
+    for t in range(12):
+        again.update(L[t])
+    torch.testing.assert_close(again.map.logit_a11, before.logit_a11, rtol=0.0, atol=0.0)
+    assert bool(torch.isfinite(again.map.logit_variance).all())
+
+
 def test_online_classes_agree_with_the_batch_fit_default_solver():
     p = make_reference_problem(H=14, W=14, T=50, seed=2)
     mapper = OnlineMapper(p.grid, emission="paper", refit_every=10, refit_iter=10, fit_options=p.fit_kwargs())

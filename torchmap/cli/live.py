@@ -41,7 +41,9 @@ The first step has no map yet (a fit needs two steps): it prints its line and wr
 At the end of the input, a robot's loops are mapped again as ``python -m torchmap.fit`` maps
 them (``--finish batch``, the default: :func:`consolidate`), so the final map is the batch
 map of the same loops; ``--finish refit``, and every lidar input, end with one full refit of
-the live evidence (to the solver's tolerance) instead.
+the live evidence (to the solver's tolerance) instead. During a lidar replay the steps' refits
+leave the never-observed cells' predictive variance NaN, so they are "unknown" until that final
+refit (on the shared logs' grids the variance was two thirds of a step).
 Each step prints one line: step, time, seconds of the update, the held-out log-loss [nats]
 ("-" for a step with no confident cell) and the number of cells it was scored on.
 
@@ -366,8 +368,10 @@ def replay(cfg: Config, *, forecasts=(), every: int = 1, refit_iter: int = 10, s
                                                             prog=PROG)
     windows, step_info, model = step_plan(cfg, scans, max_range=range_info["modelling_range"], prog=PROG)
     emission, prior, solver = fit_components(cfg, emission=live_emission(cfg, emission))
+    # The steps' refits leave the never-observed cells' predictive variance NaN ("unknown"
+    # until the final refit): on the shared logs' grids it was two thirds of a step.
     mapper = OnlineMapper(grid, emission=emission, prior=prior, solver=solver, refit_every=every,
-                          refit_iter=refit_iter)
+                          refit_iter=refit_iter, fit_options={"predict_variance": False})
     outputs = _Outputs(out, forecasts, cfg.input.unit, show=show, log=log, grid=grid, foxglove=foxglove)
     n, threshold = len(windows), cfg.heldout.threshold
     t0 = float(scans.t[0]) if scans.n_scans else 0.0
@@ -397,7 +401,7 @@ def replay(cfg: Config, *, forecasts=(), every: int = 1, refit_iter: int = 10, s
                 on_step(k + 1, mapper)
         check()
         start = time.perf_counter()
-        mapper.refit(max_iter=0)  # the end of the input: one full refit to the solver's tolerance
+        mapper.refit(max_iter=0, predict_variance=True)  # the end of the input: one full refit to the solver's tolerance
         log(f"final fit on {mapper.stored} steps  {time.perf_counter() - start:7.3f} s")
         outputs.write(mapper, steps=n, t_end=t_end)
         if on_step is not None:

@@ -55,7 +55,8 @@ __all__ = ["OnlineMapper", "ONLINE_STATE_FORMAT"]
 ONLINE_STATE_FORMAT = 1
 
 #: fit_map keywords that ``fit_options`` may set (the others are the mapper's own).
-_FIT_OPTIONS = ("lengthscale", "variance", "mean_a11", "mean_a22", "init_a", "tol", "options", "emission_options")
+_FIT_OPTIONS = ("lengthscale", "variance", "mean_a11", "mean_a22", "init_a", "tol", "options", "emission_options",
+                "predict_variance")
 
 
 def _count(name: str, value, least: int, *, none: bool = False) -> int | None:
@@ -85,7 +86,9 @@ class OnlineMapper:
             refit, and which that refit starts from (None: the prior's mean parameters)
         fit_options: further fit_map keywords applied to every refit: ``lengthscale``,
             ``variance``, ``mean_a11``, ``mean_a22``, ``init_a``, ``tol``, ``options``,
-            ``emission_options``
+            ``emission_options``, ``predict_variance`` (False: the never-observed cells'
+            predictive variance is left NaN, so they are "unknown"; on a lidar-sized grid it is
+            most of a short refit's time)
         dtype: precision of the filter and the fits (float64 default)
     Raises:
         ValueError: a bad argument, naming it.
@@ -341,7 +344,8 @@ class OnlineMapper:
         st = lambda xs: None if xs is None else torch.stack(xs)  # noqa: E731
         return Evidence(self.grid, st(self._log_odds), st(self._hits), st(self._passes), dict(self._meta))
 
-    def refit(self, max_iter: int | None = None, *, warm: bool = True) -> DynamicMap:
+    def refit(self, max_iter: int | None = None, *, warm: bool = True,
+              predict_variance: bool | None = None) -> DynamicMap:
         """Refit the parameters on the stored steps, then filter them again with the new parameters.
 
         A solver with an ``emission_every`` option (the map solver: LBFGS iterations between
@@ -353,6 +357,8 @@ class OnlineMapper:
             max_iter: the solver's iteration cap (None: ``refit_iter``; 0: the solver's own,
                 a full fit to its tolerance)
             warm: start from the current map (when the solver takes ``warm_start``)
+            predict_variance: this refit's ``fit_map(predict_variance=)``; None = ``fit_options``'
+                (default True)
         Returns:
             the new DynamicMap (also :attr:`map`)
         Raises:
@@ -365,6 +371,8 @@ class OnlineMapper:
             raise ValueError(f"max_iter must be >= 0 or None, got {max_iter!r}")
         in_specs = ("lengthscale", "variance", "mean_a11", "mean_a22", "emission_options")  # applied at __init__
         kw = {k: v for k, v in self.fit_options.items() if k not in in_specs}
+        if predict_variance is not None:
+            kw["predict_variance"] = bool(predict_variance)
         warm_map = self._map if (warm and self._solver.resumable) else None
         solver = self._solver
         every = solver.options().get("emission_every")
