@@ -489,7 +489,10 @@ def replay_loops(cfg: Config, *, forecasts=(), every: int = 1, refit_iter: int =
     Raises:
         InputError: an unreadable recording, fewer than two loops.
         KeyboardInterrupt: Ctrl-C (the files on disk are those of the last finished loop).
+        ValueError: an unknown ``finish`` (before any input is read).
     """
+    if finish not in FINISHES:
+        raise ValueError(f"finish must be one of {FINISHES}, got {finish!r}")
     out = Path(cfg.run.out)
     chunks, grid, world, truth, reader = _robot_chunks(cfg, follow=follow, idle=idle, stop=stop)
     feed = LoopFeed(cfg, grid, world=world, emission=live_emission(cfg, emission),
@@ -533,8 +536,6 @@ def replay_loops(cfg: Config, *, forecasts=(), every: int = 1, refit_iter: int =
         if len(feed.loops) < 2:
             raise InputError(f"only {len(feed.loops)} complete loop(s) between marks arrived; a map needs at least 2")
         check()
-        if finish not in FINISHES:
-            raise ValueError(f"finish must be one of {FINISHES}, got {finish!r}")
         if finish == "batch":
             log(f"{PROG}: end of input: mapping the {len(feed.loops)} loops again as torchmap.fit does")
             seconds = consolidate(cfg, feed, world=world, truth=truth)["seconds"]

@@ -72,12 +72,13 @@ class AlignRounds:
         sweeps = ForwardSweeps.from_config(cfg.emission, grid) if cfg.emission.model == "forward" else None
         rays = mapper.rays(loops) if sweeps is not None else None
 
-        def refit(ev, **kw):
-            """(map, the evidence it was fitted on, resumed)."""
+        def refit(ev, inner_max_iter=None, **kw):
+            """(map, the evidence it was fitted on, resumed); ``inner_max_iter`` caps the sweeps'
+            fits before the last (the forward model only)."""
             if sweeps is None:
                 dm, resumed = fit(ev, **kw)
                 return dm, ev, resumed
-            return sweeps(fit, ev, rays, **kw)
+            return sweeps(fit, ev, rays, inner_max_iter=inner_max_iter, **kw)
 
         def rebuild(r):
             parts = [mapper.evidence(loop, seed=cfg.run.seed * 100003 + t, poses=p) for t, (loop, p) in enumerate(zip(loops, poses))]
@@ -129,6 +130,5 @@ class AlignRounds:
             lap(f"evidence_round{r}")
         # the final fit; with the forward model its sweeps before the last are fitted as the
         # rounds' fits are (align.fit_max_iter): their maps give the next sweep's beliefs only
-        dynmap, fitted, resumed = (refit(evidence, warm=dynmap) if sweeps is None else
-                                   sweeps(fit, evidence, rays, warm=dynmap, inner_max_iter=a.fit_max_iter))
+        dynmap, fitted, resumed = refit(evidence, warm=dynmap, inner_max_iter=a.fit_max_iter)
         return Refined(evidence=fitted, dynmap=dynmap, resumed=resumed, stats=stats)

@@ -219,10 +219,14 @@ class LoopFeed:
         if evidence.T != len(self.loops):
             raise ValueError(f"evidence must hold the {len(self.loops)} loops fed, got {evidence.T} steps")
         model = self.cfg.emission.model if emission is None else emission
-        emission_, prior, solver = fit_components(self.cfg, emission="paper" if model == "forward" else model)
-        m = self.mapper
-        again = OnlineMapper(self.grid, emission=emission_, prior=prior, solver=solver, refit_every=None,
-                             refit_iter=m.refit_iter, warm_start=dynmap, dtype=m.dtype)
+        self._serve(dynmap, evidence, fit_components(self.cfg, emission="paper" if model == "forward" else model))
+
+    def _serve(self, dynmap, evidence, components: tuple) -> None:
+        """A new OnlineMapper (``components``: emission, prior, solver) with ``dynmap``'s
+        parameters, its chains filtered over ``evidence``, in place of the current one."""
+        emission, prior, solver = components
+        again = OnlineMapper(self.grid, emission=emission, prior=prior, solver=solver, refit_every=None,
+                             refit_iter=self.mapper.refit_iter, warm_start=dynmap, dtype=self.mapper.dtype)
         again.extend(evidence)
         self.mapper = again
 
@@ -240,10 +244,7 @@ class LoopFeed:
                            warm_start=warm, max_iter=max_iter), False
 
         dynmap, swept, _ = f(fit, stored, rays, warm=m.map)
-        again = OnlineMapper(grid, emission=emission, prior=prior, solver=solver, refit_every=None,
-                             refit_iter=m.refit_iter, warm_start=dynmap, dtype=m.dtype)
-        again.extend(swept)
-        self.mapper = again
+        self._serve(dynmap, swept, m.components)
 
 
 def format_step(info: dict, n: int | None, t_end: float | None = None) -> str:
