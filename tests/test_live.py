@@ -20,6 +20,7 @@ import torchmap.cli.live as live
 from torchmap.config import load_config
 from torchmap.inference.fit import fit_map
 from torchmap.inference.online import OnlineMapper
+from live_outputs import record_written_maps
 from torchmap.model.dynmap import UNKNOWN, DynamicMap
 from torchmap.model.forecast import chain_forecast
 from torchmap.pipeline.components import fit_components
@@ -52,16 +53,8 @@ def _args(log: Path, out: Path, *extra: str) -> list[str]:
 def live_run(sim_log, tmp_path_factory):
     """The command's run, with what map.npz held after every step."""
     out = tmp_path_factory.mktemp("live_run") / "out"
-    seen = []
-    write = live._write_outputs
-
-    def spy(out_dir, mapper, forecasts, unit, *, steps, t_end):
-        write(out_dir, mapper, forecasts, unit, steps=steps, t_end=t_end)
-        with np.load(out_dir / "map.npz", allow_pickle=False) as z:
-            seen.append((steps, DynamicMap.load(out_dir / "map.npz"), {k: z[k] for k in z.files}))
-
     mp = pytest.MonkeyPatch()
-    mp.setattr(live, "_write_outputs", spy)
+    seen = record_written_maps(mp)
     try:
         assert live.main(_args(sim_log, out)) == 0
     finally:

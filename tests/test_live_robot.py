@@ -18,6 +18,7 @@ import pytest
 import torch
 
 import torchmap.cli.live as live
+from live_outputs import record_written_maps
 from torchmap.config import load_config
 from torchmap.inference.fit import fit_map
 from torchmap.model.dynmap import DynamicMap
@@ -36,18 +37,11 @@ def _cfg(*overrides):
 
 
 def _live(tmp_path_factory, *extra):
-    """The live command on the simulated experiment, with what map.npz held after every loop."""
+    """The live command on the simulated experiment, with what map.npz held after every loop
+    (``(steps, DynamicMap, arrays)`` each)."""
     out = tmp_path_factory.mktemp("robot_live") / "out"
-    seen = []
-    write = live._write_outputs
-
-    def spy(out_dir, mapper, forecasts, unit, *, steps, t_end):
-        write(out_dir, mapper, forecasts, unit, steps=steps, t_end=t_end)
-        with np.load(out_dir / "map.npz", allow_pickle=False) as z:
-            seen.append((steps, {k: z[k] for k in z.files}))
-
     mp = pytest.MonkeyPatch()
-    mp.setattr(live, "_write_outputs", spy)
+    seen = record_written_maps(mp)
     feeds = []
     replay = live.replay_loops
     mp.setattr(live, "replay_loops", lambda *a, **k: feeds.append(replay(*a, **k)) or feeds[-1])
@@ -96,8 +90,8 @@ def batch_run(tmp_path_factory):
 
 def test_every_loop_writes_its_map_and_a_step_line(sim_live):
     out, seen, feed = sim_live
-    assert [s for s, _ in seen] == [2, 3, 4, 4]  # loop 1 has no map yet; the final refit rewrites loop 4
-    for steps, z in seen:
+    assert [s for s, _, _ in seen] == [2, 3, 4, 4]  # loop 1 has no map yet; the final refit rewrites loop 4
+    for steps, _, z in seen:
         assert int(z["steps"]) == steps and z["p_now"].shape == (24, 30)
         assert np.all((z["p_now"] >= 0) & (z["p_now"] <= 1))
     lines = [json.loads(x) for x in (out / "steps.jsonl").read_text().splitlines()]
@@ -108,8 +102,8 @@ def test_every_loop_writes_its_map_and_a_step_line(sim_live):
     assert block["recall"]["free"] > 0.8 and block["recall"]["occupied"] > 0.5
     assert (out / "map.yaml").is_file() and (out / "live.png").is_file()
     dm = DynamicMap.load(out / "map.npz")
-    expect = chain_forecast(torch.from_numpy(seen[-1][1]["p_now"]), dm.a11, dm.a22, 2)
-    torch.testing.assert_close(torch.from_numpy(seen[-1][1]["forecast_k2"]), expect, rtol=1e-12, atol=1e-12)
+    expect = chain_forecast(torch.from_numpy(seen[-1][2]["p_now"]), dm.a11, dm.a22, 2)
+    torch.testing.assert_close(torch.from_numpy(seen[-1][2]["forecast_k2"]), expect, rtol=1e-12, atol=1e-12)
 
 
 def test_loops_and_evidence_are_the_batch_fits(sim_live_counts, batch_run):
@@ -128,7 +122,7 @@ def test_the_end_maps_every_loop_as_the_batch_command_does(sim_live_batch, batch
     # stages on the loops the live map took (the follower on all of them, the smoother, the
     # alignment rounds, the forward sweeps): the same map, layer for layer.
     out, seen, feed = sim_live_batch
-    assert [s for s, _ in seen] == [2, 3, 4, 4]
+    assert [s for s, _, _ in seen] == [2, 3, 4, 4]
     live_map, batch_map = DynamicMap.load(out / "map.npz"), DynamicMap.load(batch_run["out"] / "map.npz")
     for name in ("logit_a11", "logit_a22", "rho"):
         torch.testing.assert_close(getattr(live_map, name), getattr(batch_map, name), rtol=0.0, atol=1e-9, msg=name)
@@ -137,8 +131,8 @@ def test_the_end_maps_every_loop_as_the_batch_command_does(sim_live_batch, batch
     # p_now: the chains filtered over the batch map's evidence with its parameters; at the last
     # step the filtered state is the smoothed one, which forward-backward gives (another code path)
     from torchmap.model.posterior import step_posteriors
-    final = seen[-1][1]
-    assert not np.array_equal(final["p_now"], seen[-2][1]["p_now"])
+    final = seen[-1][2]
+    assert not np.array_equal(final["p_now"], seen[-2][2]["p_now"])
     smoothed = step_posteriors(live_map, feed.mapper.evidence(), "smoothed")[-1]
     observed = live_map.observed
     torch.testing.assert_close(torch.from_numpy(final["p_now"])[observed], smoothed[observed], rtol=0.0, atol=1e-9)
@@ -391,3 +385,12 @@ def test_the_live_robot_script_scores_the_live_and_the_batch_maps(tmp_path, caps
     assert 0.5 < result["last_loop"]["agreement_identifiable"] <= 1.0
     assert result["end_s"] > 0 and result["update_cpu_s"]["median"] > 0
     assert "| paper | live, after the end (batch) |" in capsys.readouterr().out
+
+
+def test_an_unknown_finish_is_refused_before_any_input_is_read(tmp_path, monkeypatch):
+    def no_input(*a, **k):
+        raise AssertionError("the input was opened")
+
+    monkeypatch.setattr(live, "_robot_chunks", no_input)
+    with pytest.raises(ValueError, match="finish"):
+        live.replay_loops(_cfg(f"run.out={json.dumps(str(tmp_path / 'o'))}"), finish="later")
