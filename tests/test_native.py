@@ -85,6 +85,47 @@ def test_float32_kernel_against_the_float64_kernel(seed, N, T):
     assert float((gam.double() - g64).abs().max()) < err_torch
 
 
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("T", [1, 2, 15, 16, 17, 33, 400])
+def test_renormalising_every_k_steps_matches_the_log_space_recursions(dtype, T):
+    """A block renormalises its messages every K steps, K from its smallest transition
+    probability. Blocks of 16 cells share one transition scale here, from a fair coin (the
+    longest K) to near-deterministic chains (|logit| 300: every step; exactly 0 for one block),
+    and T runs across the 8- and 16-step tiles of the transposed reads and their tails. The
+    reference is the float64 log-space torch recursion; float32 against it within the float32
+    pass's own round-off (the float32 test above)."""
+    g = torch.Generator().manual_seed(31)
+    scales = [0.0, 0.5, 2.0, 5.0, 10.0, 30.0, 300.0]
+    N = 16 * (len(scales) + 1)
+    L = torch.randn(N, T, generator=g, dtype=torch.float64) * 3.0
+    L[torch.rand(N, T, generator=g, dtype=torch.float64) < 0.3] = 0.0
+    # |L| up to ~1000, but not in the last two blocks, whose transitions are 0 (or exp(-300), 0 in
+    # float32): there a strong free reading after a certain occupied one would make a path of
+    # probability 0 in the ratios (exp(-1000) underflows), which the log-space recursion keeps
+    L[: -32 : 5] *= 40.0
+    le = hmm.log_emission_from_log_odds(L)
+    s = torch.tensor(scales + [0.0], dtype=torch.float64).repeat_interleave(16)
+    sign = torch.where(torch.rand(N, 2, generator=g, dtype=torch.float64) < 0.5, -1.0, 1.0).double()
+    la = hmm.log_transition_from_logits(s * sign[:, 0], s * sign[:, 1])
+    la[-16:, 0, 1] = -math.inf  # the last block: occupied never frees (a zero transition)
+    la[-16:, 0, 0] = 0.0
+    li = torch.log(torch.full((N, 2), 0.5, dtype=torch.float64))
+    ref = hmm._forward_backward(le, la, li, True)
+    gam, xi, ll = native.forward_backward(le.to(dtype), la.to(dtype), li.to(dtype), True)
+    if dtype == torch.float64:
+        torch.testing.assert_close(gam, ref[0][..., 0], rtol=0.0, atol=1e-11)
+        torch.testing.assert_close(xi, ref[1], rtol=1e-9, atol=1e-11)
+        torch.testing.assert_close(ll, ref[2], rtol=1e-12, atol=1e-8)
+    else:
+        g64, x64, l64 = native.forward_backward(le.to(dtype).double(), la.to(dtype).double(),
+                                                li.to(dtype).double(), True)
+        torch.testing.assert_close(gam.double(), g64, rtol=0.0, atol=3e-6)
+        torch.testing.assert_close(xi.double(), x64, rtol=3e-6, atol=3e-6)
+        torch.testing.assert_close(ll.double(), l64, rtol=1e-6, atol=1e-5)
+    fb = hmm.forward_backward(hmm.scale_emission(le.to(dtype)), la.to(dtype), li.to(dtype))  # the ratio path
+    torch.testing.assert_close(fb.gamma[..., 0], gam, rtol=0.0, atol=1e-11 if dtype == torch.float64 else 3e-6)
+
+
 def test_float32_kernel_against_enumeration_of_all_paths():
     seed = 4
     le, la, li = _problem(seed, 5, 6, torch.float32)  # five cells: a padded block of 16

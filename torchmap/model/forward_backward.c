@@ -42,14 +42,16 @@ static int tm_level(void) { return 0; }
 /*   read once and nothing but the outputs is written.                                         */
 /* The recursions run in probability space, W cells side by side in one 64-byte vector (8      */
 /* float64 or 16 float32 lanes; AVX-512, or two AVX2 halves, picked at run time):              */
-/* - float64: messages are not normalised per step but multiplied by 2^300 when they fall      */
-/*   below 2^-300 (exact; counted for the likelihood);                                         */
-/* - float32: after every step the messages are multiplied by the power of two that brings     */
-/*   their sum into [1, 2) (exact, integer operations on the exponent; counted), since float32 */
-/*   has no room for a 2^300 margin;                                                           */
+/* - messages are not normalised by a division: every K steps (see tm_every: every step when   */
+/*   transitions are extreme, up to 256 steps in float64) they are multiplied by the power of  */
+/*   two that brings their sum into [1, 2) (exact, integer operations on the exponent; counted */
+/*   for the likelihood), so the check is off the recursion's critical path;                   */
 /* - each step's xi terms are normalised by their own sum (p(y) times that step's scale        */
-/*   factors, so no scale needs to be remembered); the xi sums, the log-likelihood and the     */
-/*   log_scale accumulate in float64 in both precisions.                                       */
+/*   factors, so no scale needs to be remembered); the log-likelihood and the log_scale        */
+/*   accumulate in float64 in both precisions, and so do the xi sums (float32: over chunks of  */
+/*   TM_CHUNK steps summed in float32).                                                        */
+/* - the input is read row by row (each cell's steps are contiguous), W values of W rows at a  */
+/*   time transposed in registers, and the next block's rows are prefetched meanwhile.         */
 /* ll includes the log_scale of pairs; for ratio inputs the caller adds it.                    */
 /* Two lane sets: 64-byte vectors (8 float64 / 16 float32 lanes) for AVX-512, 32-byte ones    */
 /* (4 / 8 lanes) for AVX2 and the baseline, whose 16 registers the wide set would overflow.    */
@@ -62,9 +64,8 @@ typedef int32_t tm_i16 __attribute__((vector_size(64)));
 typedef double tm_d4 __attribute__((vector_size(32)));
 typedef int64_t tm_l4 __attribute__((vector_size(32)));
 typedef float tm_f8 __attribute__((vector_size(32)));
+typedef float tm_f4 __attribute__((vector_size(16)));
 typedef int32_t tm_i8 __attribute__((vector_size(32)));
-#define TM_TINY 0x1p-300
-#define TM_LIFT 0x1p300
 #define TM_LN2 0.69314718055994530942
 #define TM_B4(c) {c, c, c, c}
 #define TM_B8(c) {c, c, c, c, c, c, c, c}
@@ -117,162 +118,337 @@ typedef int32_t tm_i8 __attribute__((vector_size(32)));
 #define TM_Q(V, VI, SH, MAXI, ONE, R, Q0, Q1) do { const VI b_ = (VI)(R); const VI m_ = b_ >> SH;    \
     const V a_ = (V)(b_ & (MAXI)); Q0 = TM_SEL(V, VI, m_, a_, ONE); Q1 = TM_SEL(V, VI, m_, ONE, a_); } while (0)
 
-/* One block of W cells: cells n0 .. n0 + W - 1 of the input. PAIRS: 1 = log-emission pairs,    */
-/* 0 = ratios. full: 0 = gamma_occ at t = 0 (gam (N,)), 1 = gamma_occ (N, T), 2 = both states  */
-/* (N, T, 2). buf: 3 T vectors (forward messages and, for pairs, the ratios). Returns the      */
-/* number of NaN ratios (pairs: NaN input, or both states -inf).                               */
-#define FB64_BLOCK(NAME, PAIRS, E, S, ATTR)                                                       \
-ATTR static int64_t NAME(const E* in, const S* lA, const S* lp, S* gam, S* xi, S* ll,            \
-                         int64_t n0, int64_t T, int full, tm_d8* buf) {                          \
-  enum { W = WD };                                                                                \
-  VD *a0 = (VD*)buf, *a1 = a0 + T, *rr = a0 + 2 * T;                                                \
-  const E* row[W];                                                                               \
-  for (int k = 0; k < W; ++k) row[k] = in + (n0 + k) * T * (PAIRS ? 2 : 1);                      \
-  const VD one = BD(1.0), tiny = BD(TM_TINY), lift = BD(TM_LIFT);                             \
-  const VL maxi = BL(INT64_MAX);                                                              \
-  VD A00, A01, A10, A11, x0, x1, q0, q1, r, ls = BD(0.0);                                     \
-  VL bad = BL(0), cnt = BL(0);                                                                \
-  for (int k = 0; k < W; ++k) {                                                                  \
-    const int64_t n = n0 + k;                                                                    \
-    A00[k] = exp((double)lA[n * 4]); A01[k] = exp((double)lA[n * 4 + 1]);                        \
-    A10[k] = exp((double)lA[n * 4 + 2]); A11[k] = exp((double)lA[n * 4 + 3]);                    \
-    x0[k] = exp((double)lp[n * 2]); x1[k] = exp((double)lp[n * 2 + 1]);                          \
-  }                                                                                              \
-  for (int64_t t = 0;; ) {                                                                       \
-    if (PAIRS) {                                                                                 \
-      const VD e0 = GD(row, 2 * t), e1 = GD(row, 2 * t + 1), d = e0 - e1;                     \
-      ls += TM_SEL(VD, VL, e0 >= e1, e0, e1);                                              \
-      bad -= (d != d);                                                                           \
-      const VL sg = (VL)d & ~maxi;                                                         \
-      r = (VD)((VL)TM_EXPN_D((VD)((VL)d | ~maxi)) | sg);                             \
-      rr[t] = r;                                                                                 \
-    } else r = (VD)GD(row, t);                                                                \
-    TM_Q(VD, VL, 63, maxi, one, r, q0, q1);                                                \
-    if (t == 0) { x0 *= q0; x1 *= q1; }                                                          \
-    else {                                                                                       \
-      const VD y0 = (x0 * A00 + x1 * A10) * q0, y1 = (x0 * A01 + x1 * A11) * q1;              \
-      x0 = y0; x1 = y1;                                                                          \
-    }                                                                                            \
-    const VL low = (x0 + x1) < tiny;                                                          \
-    const VD f = TM_SEL(VD, VL, low, lift, one);                                        \
-    cnt -= low; x0 *= f; x1 *= f;                                                                \
-    a0[t] = x0; a1[t] = x1;                                                                      \
-    if (++t == T) break;                                                                         \
-  }                                                                                              \
-  int64_t nbad = 0;                                                                              \
-  for (int k = 0; k < W; ++k) {                                                                  \
-    nbad += bad[k];                                                                              \
-    const double v = log(x0[k] + x1[k]) - (double)cnt[k] * (300.0 * TM_LN2);                     \
-    ll[n0 + k] = (S)(PAIRS ? v + ls[k] : v);                                                     \
-  }                                                                                              \
-  VD b0 = one, b1 = one, X00 = BD(0.0), X01 = X00, X10 = X00, X11 = X00;                      \
-  for (int64_t t = T - 1; t >= 1; --t) {                                                         \
-    if (full) {                                                                                  \
-      const VD g0 = a0[t] * b0, g = g0 / (g0 + a1[t] * b1);                                   \
-      if (full == 2) for (int k = 0; k < W; ++k) {                                               \
-        gam[((n0 + k) * T + t) * 2] = (S)g[k]; gam[((n0 + k) * T + t) * 2 + 1] = (S)(1.0 - g[k]); } \
-      else for (int k = 0; k < W; ++k) gam[(n0 + k) * T + t] = (S)g[k];                          \
-    }                                                                                            \
-    r = PAIRS ? rr[t] : (VD)GD(row, t);                                                       \
-    TM_Q(VD, VL, 63, maxi, one, r, q0, q1);                                                \
-    const VD u0 = q0 * b0, u1 = q1 * b1, f0 = a0[t - 1], f1 = a1[t - 1];                      \
-    const VD t00 = f0 * A00 * u0, t01 = f0 * A01 * u1, t10 = f1 * A10 * u0, t11 = f1 * A11 * u1; \
-    const VD iz = one / ((t00 + t01) + (t10 + t11));                                          \
-    X00 += t00 * iz; X01 += t01 * iz; X10 += t10 * iz; X11 += t11 * iz;                          \
-    const VD c0 = A00 * u0 + A01 * u1, c1 = A10 * u0 + A11 * u1;                              \
-    const VD f = TM_SEL(VD, VL, TM_SEL(VD, VL, c0 > c1, c0, c1) < tiny, lift, one); \
-    b0 = c0 * f; b1 = c1 * f;                                                                    \
-  }                                                                                              \
-  const VD g0 = a0[0] * b0, g = g0 / (g0 + a1[0] * b1);                                       \
-  for (int k = 0; k < W; ++k) {                                                                  \
-    const int64_t n = n0 + k;                                                                    \
-    if (full == 2) { gam[n * T * 2] = (S)g[k]; gam[n * T * 2 + 1] = (S)(1.0 - g[k]); }           \
-    else gam[full ? n * T : n] = (S)g[k];                                                        \
-    xi[n * 4] = (S)X00[k]; xi[n * 4 + 1] = (S)X01[k]; xi[n * 4 + 2] = (S)X10[k]; xi[n * 4 + 3] = (S)X11[k]; \
-  }                                                                                              \
-  return nbad;                                                                                   \
+/* Two-vector shuffles with constant lane indices (index >= lanes: from the second vector).    */
+#if defined(__clang__) || (defined(__GNUC__) && __GNUC__ >= 12)
+#define TM_SHUF(a, b, MT, ...) __builtin_shufflevector(a, b, __VA_ARGS__)
+#else
+#define TM_SHUF(a, b, MT, ...) __builtin_shuffle(a, b, (MT){__VA_ARGS__})
+#endif
+/* In-place transposes of a square tile v[W] of W-lane vectors (log2 W rounds of block swaps). */
+#define TM_TR4(V, MT, v) do { \
+    { const V a_ = (v)[0], b_ = (v)[1]; (v)[0] = TM_SHUF(a_, b_, MT, 0, 4, 2, 6); (v)[1] = TM_SHUF(a_, b_, MT, 1, 5, 3, 7); } \
+    { const V a_ = (v)[2], b_ = (v)[3]; (v)[2] = TM_SHUF(a_, b_, MT, 0, 4, 2, 6); (v)[3] = TM_SHUF(a_, b_, MT, 1, 5, 3, 7); } \
+    { const V a_ = (v)[0], b_ = (v)[2]; (v)[0] = TM_SHUF(a_, b_, MT, 0, 1, 4, 5); (v)[2] = TM_SHUF(a_, b_, MT, 2, 3, 6, 7); } \
+    { const V a_ = (v)[1], b_ = (v)[3]; (v)[1] = TM_SHUF(a_, b_, MT, 0, 1, 4, 5); (v)[3] = TM_SHUF(a_, b_, MT, 2, 3, 6, 7); } \
+  } while (0)
+#define TM_TR8(V, MT, v) do { \
+    { const V a_ = (v)[0], b_ = (v)[1]; (v)[0] = TM_SHUF(a_, b_, MT, 0, 8, 2, 10, 4, 12, 6, 14); (v)[1] = TM_SHUF(a_, b_, MT, 1, 9, 3, 11, 5, 13, 7, 15); } \
+    { const V a_ = (v)[2], b_ = (v)[3]; (v)[2] = TM_SHUF(a_, b_, MT, 0, 8, 2, 10, 4, 12, 6, 14); (v)[3] = TM_SHUF(a_, b_, MT, 1, 9, 3, 11, 5, 13, 7, 15); } \
+    { const V a_ = (v)[4], b_ = (v)[5]; (v)[4] = TM_SHUF(a_, b_, MT, 0, 8, 2, 10, 4, 12, 6, 14); (v)[5] = TM_SHUF(a_, b_, MT, 1, 9, 3, 11, 5, 13, 7, 15); } \
+    { const V a_ = (v)[6], b_ = (v)[7]; (v)[6] = TM_SHUF(a_, b_, MT, 0, 8, 2, 10, 4, 12, 6, 14); (v)[7] = TM_SHUF(a_, b_, MT, 1, 9, 3, 11, 5, 13, 7, 15); } \
+    { const V a_ = (v)[0], b_ = (v)[2]; (v)[0] = TM_SHUF(a_, b_, MT, 0, 1, 8, 9, 4, 5, 12, 13); (v)[2] = TM_SHUF(a_, b_, MT, 2, 3, 10, 11, 6, 7, 14, 15); } \
+    { const V a_ = (v)[1], b_ = (v)[3]; (v)[1] = TM_SHUF(a_, b_, MT, 0, 1, 8, 9, 4, 5, 12, 13); (v)[3] = TM_SHUF(a_, b_, MT, 2, 3, 10, 11, 6, 7, 14, 15); } \
+    { const V a_ = (v)[4], b_ = (v)[6]; (v)[4] = TM_SHUF(a_, b_, MT, 0, 1, 8, 9, 4, 5, 12, 13); (v)[6] = TM_SHUF(a_, b_, MT, 2, 3, 10, 11, 6, 7, 14, 15); } \
+    { const V a_ = (v)[5], b_ = (v)[7]; (v)[5] = TM_SHUF(a_, b_, MT, 0, 1, 8, 9, 4, 5, 12, 13); (v)[7] = TM_SHUF(a_, b_, MT, 2, 3, 10, 11, 6, 7, 14, 15); } \
+    { const V a_ = (v)[0], b_ = (v)[4]; (v)[0] = TM_SHUF(a_, b_, MT, 0, 1, 2, 3, 8, 9, 10, 11); (v)[4] = TM_SHUF(a_, b_, MT, 4, 5, 6, 7, 12, 13, 14, 15); } \
+    { const V a_ = (v)[1], b_ = (v)[5]; (v)[1] = TM_SHUF(a_, b_, MT, 0, 1, 2, 3, 8, 9, 10, 11); (v)[5] = TM_SHUF(a_, b_, MT, 4, 5, 6, 7, 12, 13, 14, 15); } \
+    { const V a_ = (v)[2], b_ = (v)[6]; (v)[2] = TM_SHUF(a_, b_, MT, 0, 1, 2, 3, 8, 9, 10, 11); (v)[6] = TM_SHUF(a_, b_, MT, 4, 5, 6, 7, 12, 13, 14, 15); } \
+    { const V a_ = (v)[3], b_ = (v)[7]; (v)[3] = TM_SHUF(a_, b_, MT, 0, 1, 2, 3, 8, 9, 10, 11); (v)[7] = TM_SHUF(a_, b_, MT, 4, 5, 6, 7, 12, 13, 14, 15); } \
+  } while (0)
+#define TM_TR16(V, MT, v) do { \
+    { const V a_ = (v)[0], b_ = (v)[1]; (v)[0] = TM_SHUF(a_, b_, MT, 0, 16, 2, 18, 4, 20, 6, 22, 8, 24, 10, 26, 12, 28, 14, 30); (v)[1] = TM_SHUF(a_, b_, MT, 1, 17, 3, 19, 5, 21, 7, 23, 9, 25, 11, 27, 13, 29, 15, 31); } \
+    { const V a_ = (v)[2], b_ = (v)[3]; (v)[2] = TM_SHUF(a_, b_, MT, 0, 16, 2, 18, 4, 20, 6, 22, 8, 24, 10, 26, 12, 28, 14, 30); (v)[3] = TM_SHUF(a_, b_, MT, 1, 17, 3, 19, 5, 21, 7, 23, 9, 25, 11, 27, 13, 29, 15, 31); } \
+    { const V a_ = (v)[4], b_ = (v)[5]; (v)[4] = TM_SHUF(a_, b_, MT, 0, 16, 2, 18, 4, 20, 6, 22, 8, 24, 10, 26, 12, 28, 14, 30); (v)[5] = TM_SHUF(a_, b_, MT, 1, 17, 3, 19, 5, 21, 7, 23, 9, 25, 11, 27, 13, 29, 15, 31); } \
+    { const V a_ = (v)[6], b_ = (v)[7]; (v)[6] = TM_SHUF(a_, b_, MT, 0, 16, 2, 18, 4, 20, 6, 22, 8, 24, 10, 26, 12, 28, 14, 30); (v)[7] = TM_SHUF(a_, b_, MT, 1, 17, 3, 19, 5, 21, 7, 23, 9, 25, 11, 27, 13, 29, 15, 31); } \
+    { const V a_ = (v)[8], b_ = (v)[9]; (v)[8] = TM_SHUF(a_, b_, MT, 0, 16, 2, 18, 4, 20, 6, 22, 8, 24, 10, 26, 12, 28, 14, 30); (v)[9] = TM_SHUF(a_, b_, MT, 1, 17, 3, 19, 5, 21, 7, 23, 9, 25, 11, 27, 13, 29, 15, 31); } \
+    { const V a_ = (v)[10], b_ = (v)[11]; (v)[10] = TM_SHUF(a_, b_, MT, 0, 16, 2, 18, 4, 20, 6, 22, 8, 24, 10, 26, 12, 28, 14, 30); (v)[11] = TM_SHUF(a_, b_, MT, 1, 17, 3, 19, 5, 21, 7, 23, 9, 25, 11, 27, 13, 29, 15, 31); } \
+    { const V a_ = (v)[12], b_ = (v)[13]; (v)[12] = TM_SHUF(a_, b_, MT, 0, 16, 2, 18, 4, 20, 6, 22, 8, 24, 10, 26, 12, 28, 14, 30); (v)[13] = TM_SHUF(a_, b_, MT, 1, 17, 3, 19, 5, 21, 7, 23, 9, 25, 11, 27, 13, 29, 15, 31); } \
+    { const V a_ = (v)[14], b_ = (v)[15]; (v)[14] = TM_SHUF(a_, b_, MT, 0, 16, 2, 18, 4, 20, 6, 22, 8, 24, 10, 26, 12, 28, 14, 30); (v)[15] = TM_SHUF(a_, b_, MT, 1, 17, 3, 19, 5, 21, 7, 23, 9, 25, 11, 27, 13, 29, 15, 31); } \
+    { const V a_ = (v)[0], b_ = (v)[2]; (v)[0] = TM_SHUF(a_, b_, MT, 0, 1, 16, 17, 4, 5, 20, 21, 8, 9, 24, 25, 12, 13, 28, 29); (v)[2] = TM_SHUF(a_, b_, MT, 2, 3, 18, 19, 6, 7, 22, 23, 10, 11, 26, 27, 14, 15, 30, 31); } \
+    { const V a_ = (v)[1], b_ = (v)[3]; (v)[1] = TM_SHUF(a_, b_, MT, 0, 1, 16, 17, 4, 5, 20, 21, 8, 9, 24, 25, 12, 13, 28, 29); (v)[3] = TM_SHUF(a_, b_, MT, 2, 3, 18, 19, 6, 7, 22, 23, 10, 11, 26, 27, 14, 15, 30, 31); } \
+    { const V a_ = (v)[4], b_ = (v)[6]; (v)[4] = TM_SHUF(a_, b_, MT, 0, 1, 16, 17, 4, 5, 20, 21, 8, 9, 24, 25, 12, 13, 28, 29); (v)[6] = TM_SHUF(a_, b_, MT, 2, 3, 18, 19, 6, 7, 22, 23, 10, 11, 26, 27, 14, 15, 30, 31); } \
+    { const V a_ = (v)[5], b_ = (v)[7]; (v)[5] = TM_SHUF(a_, b_, MT, 0, 1, 16, 17, 4, 5, 20, 21, 8, 9, 24, 25, 12, 13, 28, 29); (v)[7] = TM_SHUF(a_, b_, MT, 2, 3, 18, 19, 6, 7, 22, 23, 10, 11, 26, 27, 14, 15, 30, 31); } \
+    { const V a_ = (v)[8], b_ = (v)[10]; (v)[8] = TM_SHUF(a_, b_, MT, 0, 1, 16, 17, 4, 5, 20, 21, 8, 9, 24, 25, 12, 13, 28, 29); (v)[10] = TM_SHUF(a_, b_, MT, 2, 3, 18, 19, 6, 7, 22, 23, 10, 11, 26, 27, 14, 15, 30, 31); } \
+    { const V a_ = (v)[9], b_ = (v)[11]; (v)[9] = TM_SHUF(a_, b_, MT, 0, 1, 16, 17, 4, 5, 20, 21, 8, 9, 24, 25, 12, 13, 28, 29); (v)[11] = TM_SHUF(a_, b_, MT, 2, 3, 18, 19, 6, 7, 22, 23, 10, 11, 26, 27, 14, 15, 30, 31); } \
+    { const V a_ = (v)[12], b_ = (v)[14]; (v)[12] = TM_SHUF(a_, b_, MT, 0, 1, 16, 17, 4, 5, 20, 21, 8, 9, 24, 25, 12, 13, 28, 29); (v)[14] = TM_SHUF(a_, b_, MT, 2, 3, 18, 19, 6, 7, 22, 23, 10, 11, 26, 27, 14, 15, 30, 31); } \
+    { const V a_ = (v)[13], b_ = (v)[15]; (v)[13] = TM_SHUF(a_, b_, MT, 0, 1, 16, 17, 4, 5, 20, 21, 8, 9, 24, 25, 12, 13, 28, 29); (v)[15] = TM_SHUF(a_, b_, MT, 2, 3, 18, 19, 6, 7, 22, 23, 10, 11, 26, 27, 14, 15, 30, 31); } \
+    { const V a_ = (v)[0], b_ = (v)[4]; (v)[0] = TM_SHUF(a_, b_, MT, 0, 1, 2, 3, 16, 17, 18, 19, 8, 9, 10, 11, 24, 25, 26, 27); (v)[4] = TM_SHUF(a_, b_, MT, 4, 5, 6, 7, 20, 21, 22, 23, 12, 13, 14, 15, 28, 29, 30, 31); } \
+    { const V a_ = (v)[1], b_ = (v)[5]; (v)[1] = TM_SHUF(a_, b_, MT, 0, 1, 2, 3, 16, 17, 18, 19, 8, 9, 10, 11, 24, 25, 26, 27); (v)[5] = TM_SHUF(a_, b_, MT, 4, 5, 6, 7, 20, 21, 22, 23, 12, 13, 14, 15, 28, 29, 30, 31); } \
+    { const V a_ = (v)[2], b_ = (v)[6]; (v)[2] = TM_SHUF(a_, b_, MT, 0, 1, 2, 3, 16, 17, 18, 19, 8, 9, 10, 11, 24, 25, 26, 27); (v)[6] = TM_SHUF(a_, b_, MT, 4, 5, 6, 7, 20, 21, 22, 23, 12, 13, 14, 15, 28, 29, 30, 31); } \
+    { const V a_ = (v)[3], b_ = (v)[7]; (v)[3] = TM_SHUF(a_, b_, MT, 0, 1, 2, 3, 16, 17, 18, 19, 8, 9, 10, 11, 24, 25, 26, 27); (v)[7] = TM_SHUF(a_, b_, MT, 4, 5, 6, 7, 20, 21, 22, 23, 12, 13, 14, 15, 28, 29, 30, 31); } \
+    { const V a_ = (v)[8], b_ = (v)[12]; (v)[8] = TM_SHUF(a_, b_, MT, 0, 1, 2, 3, 16, 17, 18, 19, 8, 9, 10, 11, 24, 25, 26, 27); (v)[12] = TM_SHUF(a_, b_, MT, 4, 5, 6, 7, 20, 21, 22, 23, 12, 13, 14, 15, 28, 29, 30, 31); } \
+    { const V a_ = (v)[9], b_ = (v)[13]; (v)[9] = TM_SHUF(a_, b_, MT, 0, 1, 2, 3, 16, 17, 18, 19, 8, 9, 10, 11, 24, 25, 26, 27); (v)[13] = TM_SHUF(a_, b_, MT, 4, 5, 6, 7, 20, 21, 22, 23, 12, 13, 14, 15, 28, 29, 30, 31); } \
+    { const V a_ = (v)[10], b_ = (v)[14]; (v)[10] = TM_SHUF(a_, b_, MT, 0, 1, 2, 3, 16, 17, 18, 19, 8, 9, 10, 11, 24, 25, 26, 27); (v)[14] = TM_SHUF(a_, b_, MT, 4, 5, 6, 7, 20, 21, 22, 23, 12, 13, 14, 15, 28, 29, 30, 31); } \
+    { const V a_ = (v)[11], b_ = (v)[15]; (v)[11] = TM_SHUF(a_, b_, MT, 0, 1, 2, 3, 16, 17, 18, 19, 8, 9, 10, 11, 24, 25, 26, 27); (v)[15] = TM_SHUF(a_, b_, MT, 4, 5, 6, 7, 20, 21, 22, 23, 12, 13, 14, 15, 28, 29, 30, 31); } \
+    { const V a_ = (v)[0], b_ = (v)[8]; (v)[0] = TM_SHUF(a_, b_, MT, 0, 1, 2, 3, 4, 5, 6, 7, 16, 17, 18, 19, 20, 21, 22, 23); (v)[8] = TM_SHUF(a_, b_, MT, 8, 9, 10, 11, 12, 13, 14, 15, 24, 25, 26, 27, 28, 29, 30, 31); } \
+    { const V a_ = (v)[1], b_ = (v)[9]; (v)[1] = TM_SHUF(a_, b_, MT, 0, 1, 2, 3, 4, 5, 6, 7, 16, 17, 18, 19, 20, 21, 22, 23); (v)[9] = TM_SHUF(a_, b_, MT, 8, 9, 10, 11, 12, 13, 14, 15, 24, 25, 26, 27, 28, 29, 30, 31); } \
+    { const V a_ = (v)[2], b_ = (v)[10]; (v)[2] = TM_SHUF(a_, b_, MT, 0, 1, 2, 3, 4, 5, 6, 7, 16, 17, 18, 19, 20, 21, 22, 23); (v)[10] = TM_SHUF(a_, b_, MT, 8, 9, 10, 11, 12, 13, 14, 15, 24, 25, 26, 27, 28, 29, 30, 31); } \
+    { const V a_ = (v)[3], b_ = (v)[11]; (v)[3] = TM_SHUF(a_, b_, MT, 0, 1, 2, 3, 4, 5, 6, 7, 16, 17, 18, 19, 20, 21, 22, 23); (v)[11] = TM_SHUF(a_, b_, MT, 8, 9, 10, 11, 12, 13, 14, 15, 24, 25, 26, 27, 28, 29, 30, 31); } \
+    { const V a_ = (v)[4], b_ = (v)[12]; (v)[4] = TM_SHUF(a_, b_, MT, 0, 1, 2, 3, 4, 5, 6, 7, 16, 17, 18, 19, 20, 21, 22, 23); (v)[12] = TM_SHUF(a_, b_, MT, 8, 9, 10, 11, 12, 13, 14, 15, 24, 25, 26, 27, 28, 29, 30, 31); } \
+    { const V a_ = (v)[5], b_ = (v)[13]; (v)[5] = TM_SHUF(a_, b_, MT, 0, 1, 2, 3, 4, 5, 6, 7, 16, 17, 18, 19, 20, 21, 22, 23); (v)[13] = TM_SHUF(a_, b_, MT, 8, 9, 10, 11, 12, 13, 14, 15, 24, 25, 26, 27, 28, 29, 30, 31); } \
+    { const V a_ = (v)[6], b_ = (v)[14]; (v)[6] = TM_SHUF(a_, b_, MT, 0, 1, 2, 3, 4, 5, 6, 7, 16, 17, 18, 19, 20, 21, 22, 23); (v)[14] = TM_SHUF(a_, b_, MT, 8, 9, 10, 11, 12, 13, 14, 15, 24, 25, 26, 27, 28, 29, 30, 31); } \
+    { const V a_ = (v)[7], b_ = (v)[15]; (v)[7] = TM_SHUF(a_, b_, MT, 0, 1, 2, 3, 4, 5, 6, 7, 16, 17, 18, 19, 20, 21, 22, 23); (v)[15] = TM_SHUF(a_, b_, MT, 8, 9, 10, 11, 12, 13, 14, 15, 24, 25, 26, 27, 28, 29, 30, 31); } \
+  } while (0)
+
+/* The even / odd lanes of the concatenation of a and b (pairs (e0, e1) split by state). */
+#define TM_EVEN4(a, b, MT) TM_SHUF(a, b, MT, 0, 2, 4, 6)
+#define TM_ODD4(a, b, MT) TM_SHUF(a, b, MT, 1, 3, 5, 7)
+#define TM_EVEN8(a, b, MT) TM_SHUF(a, b, MT, 0, 2, 4, 6, 8, 10, 12, 14)
+#define TM_ODD8(a, b, MT) TM_SHUF(a, b, MT, 1, 3, 5, 7, 9, 11, 13, 15)
+#define TM_EVEN16(a, b, MT) TM_SHUF(a, b, MT, 0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30)
+#define TM_ODD16(a, b, MT) TM_SHUF(a, b, MT, 1, 3, 5, 7, 9, 11, 13, 15, 17, 19, 21, 23, 25, 27, 29, 31)
+/* One step of log-emission pairs (E0, E1: W cells) to the signed ratio R, adding to the      */
+/* block's log_scale (ls) and NaN count (bad).                                                */
+#define TM_PAIR_D(E0, E1, R) do { const VD e0p_ = (E0), e1p_ = (E1), d_ = e0p_ - e1p_; \
+    ls += TM_SEL(VD, VL, e0p_ >= e1p_, e0p_, e1p_); bad -= (d_ != d_); \
+    const VL sg_ = (VL)d_ & ~maxi; R = (VD)((VL)TM_EXPN_D((VD)((VL)d_ | ~maxi)) | sg_); } while (0)
+/* float32: the log_scale in two float64 halves (lsl, lsh) */
+#define TM_PAIR_F(E0, E1, R) do { const VF e0p_ = (E0), e1p_ = (E1), d_ = e0p_ - e1p_; \
+    TM_ADD_HALVES(TM_SEL(VF, VI, e0p_ >= e1p_, e0p_, e1p_), lsl, lsh); bad -= (d_ != d_); \
+    const VI sg_ = (VI)d_ & ~maxi; R = (VF)((VI)TM_EXPN_F((VF)((VI)d_ | ~maxi)) | sg_); } while (0)
+/* LO += float64 of the lower half of the float32 vector V, HI += of its upper half */
+#define TM_ADD_HALVES(V, LO, HI) do { const VF v_ = (V); HF h_[2]; memcpy(h_, &v_, sizeof h_); \
+    LO += __builtin_convertvector(h_[0], VD); HI += __builtin_convertvector(h_[1], VD); } while (0)
+
+/* How often a block renormalises its messages: every K steps instead of every step, so that   */
+/* the check is off the recursion's critical path most of the time. One step shrinks the sum of */
+/* the forward messages by at most amin, the smallest transition probability of the block      */
+/* (the state whose ratio is 1 keeps sum_i x_i A_ij >= amin sum x), and the larger backward     */
+/* message by at most amin^2 (b_min / b_max >= amin after any step). K is chosen so that        */
+/* BUDGET bits of shrinkage at most separate two checks: a forward times a backward message,   */
+/* times amin^2, then stays far above the smallest normal number (float64 budget 300 bits,     */
+/* float32 30). Messages are brought back into [1, 2) at a check by a power of two (exact).    */
+/* A block with amin = 0 or below 2^-BUDGET/2 checks every step.                               */
+static inline int64_t tm_every(double amin, int per_step, double budget) {
+  if (!(amin > 0.0)) return 1;
+  const double bits = per_step * (1.0 - log2(amin)); /* one bit of margin for round-off */
+  const double k = budget / bits;
+  return k < 1.0 ? 1 : (k > 256.0 ? 256 : (int64_t)k);
 }
 
-/* The same in float32 arithmetic, W = 16 lanes; float64 sums (xi, log_scale, likelihood).    */
-#define FB32_BLOCK(NAME, PAIRS, E, S, ATTR)                                                       \
-ATTR static int64_t NAME(const E* in, const S* lA, const S* lp, S* gam, S* xi, S* ll,            \
-                         int64_t n0, int64_t T, int full, tm_d8* buf) {                          \
-  enum { W = WF };                                                                               \
-  TM_FTZ_ON                                                                                      \
-  VF *a0 = (VF*)buf, *a1 = a0 + T, *rr = a0 + 2 * T;                                     \
-  const E* row[W];                                                                               \
-  for (int k = 0; k < W; ++k) row[k] = in + (n0 + k) * T * (PAIRS ? 2 : 1);                      \
-  const VF one = BF(1.0f);                                                                  \
-  const VI maxi = BI(INT32_MAX), ebits = BI(0xff);                                         \
-  VF A00, A01, A10, A11, x0, x1, q0, q1, r;                                                  \
-  VI bad = BI(0), cnt = BI(0);                                                             \
-  double ls[W], X00[W], X01[W], X10[W], X11[W];                                                  \
-  for (int k = 0; k < W; ++k) {                                                                  \
-    const int64_t n = n0 + k;                                                                    \
-    A00[k] = (float)exp((double)lA[n * 4]); A01[k] = (float)exp((double)lA[n * 4 + 1]);          \
-    A10[k] = (float)exp((double)lA[n * 4 + 2]); A11[k] = (float)exp((double)lA[n * 4 + 3]);      \
-    x0[k] = (float)exp((double)lp[n * 2]); x1[k] = (float)exp((double)lp[n * 2 + 1]);            \
-    ls[k] = 0.0; X00[k] = 0.0; X01[k] = 0.0; X10[k] = 0.0; X11[k] = 0.0;                         \
-  }                                                                                              \
-  for (int64_t t = 0;; ) {                                                                       \
-    if (PAIRS) {                                                                                 \
-      const VF e0 = GF(row, 2 * t), e1 = GF(row, 2 * t + 1), d = e0 - e1;                  \
-      const VF top = TM_SEL(VF, VI, e0 >= e1, e0, e1);                               \
-      for (int k = 0; k < W; ++k) ls[k] += (double)top[k];                                       \
-      bad -= (d != d);                                                                           \
-      const VI sg = (VI)d & ~maxi;                                                       \
-      r = (VF)((VI)TM_EXPN_F((VF)((VI)d | ~maxi)) | sg);                         \
-      rr[t] = r;                                                                                 \
-    } else { const VF v_ = GF(row, t); r = v_; }                                            \
-    TM_Q(VF, VI, 31, maxi, one, r, q0, q1);                                              \
-    if (t == 0) { x0 *= q0; x1 *= q1; }                                                          \
-    else {                                                                                       \
-      const VF y0 = (x0 * A00 + x1 * A10) * q0, y1 = (x0 * A01 + x1 * A11) * q1;             \
-      x0 = y0; x1 = y1;                                                                          \
-    }                                                                                            \
-    /* times 2^(127 - e), e = the biased exponent of the sum: the sum lands in [1, 2) */         \
-    const VI e = ((VI)(x0 + x1) >> 23) & ebits;                                          \
-    const VF f = (VF)((BI(254) - e) << 23);                                             \
-    cnt += e - BI(127); x0 *= f; x1 *= f;                                                       \
-    a0[t] = x0; a1[t] = x1;                                                                      \
-    if (++t == T) break;                                                                         \
-  }                                                                                              \
-  int64_t nbad = 0;                                                                              \
-  for (int k = 0; k < W; ++k) {                                                                  \
-    nbad += bad[k];                                                                              \
-    const double v = log((double)x0[k] + (double)x1[k]) + (double)cnt[k] * TM_LN2;               \
-    ll[n0 + k] = (S)(PAIRS ? v + ls[k] : v);                                                     \
-  }                                                                                              \
-  VF b0 = one, b1 = one;                                                                     \
-  for (int64_t t = T - 1; t >= 1; --t) {                                                         \
-    if (full) {                                                                                  \
-      const VF g0 = a0[t] * b0, g = g0 / (g0 + a1[t] * b1);                                  \
-      if (full == 2) for (int k = 0; k < W; ++k) {                                               \
-        gam[((n0 + k) * T + t) * 2] = (S)g[k]; gam[((n0 + k) * T + t) * 2 + 1] = (S)(1.0f - g[k]); } \
-      else for (int k = 0; k < W; ++k) gam[(n0 + k) * T + t] = (S)g[k];                          \
-    }                                                                                            \
-    if (PAIRS) r = rr[t]; else { const VF v_ = GF(row, t); r = v_; }                        \
-    TM_Q(VF, VI, 31, maxi, one, r, q0, q1);                                              \
-    const VF u0 = q0 * b0, u1 = q1 * b1, f0 = a0[t - 1], f1 = a1[t - 1];                     \
-    const VF t00 = f0 * A00 * u0, t01 = f0 * A01 * u1, t10 = f1 * A10 * u0, t11 = f1 * A11 * u1; \
-    const VF iz = one / ((t00 + t01) + (t10 + t11));                                         \
-    const VF w00 = t00 * iz, w01 = t01 * iz, w10 = t10 * iz, w11 = t11 * iz;                 \
-    for (int k = 0; k < W; ++k) {                                                                \
-      X00[k] += (double)w00[k]; X01[k] += (double)w01[k]; X10[k] += (double)w10[k]; X11[k] += (double)w11[k]; } \
-    const VF c0 = A00 * u0 + A01 * u1, c1 = A10 * u0 + A11 * u1;                             \
-    const VI e = ((VI)(c0 + c1) >> 23) & ebits;                                          \
-    const VF f = (VF)((BI(254) - e) << 23);                                             \
-    b0 = c0 * f; b1 = c1 * f;                                                                    \
-  }                                                                                              \
-  const VF g0 = a0[0] * b0, g = g0 / (g0 + a1[0] * b1);                                      \
-  for (int k = 0; k < W; ++k) {                                                                  \
-    const int64_t n = n0 + k;                                                                    \
-    if (full == 2) { gam[n * T * 2] = (S)g[k]; gam[n * T * 2 + 1] = (S)(1.0f - g[k]); }          \
-    else gam[full ? n * T : n] = (S)g[k];                                                        \
+/* One block of W cells: cells n0 .. n0 + W - 1 of the input. PAIRS: 1 = log-emission pairs,    */
+/* 0 = ratios. full: 0 = gamma_occ at t = 0 (gam (N,)), 1 = gamma_occ (N, T), 2 = both states  */
+/* (N, T, 2). buf: 3 T vectors (forward messages and the ratios, step-major). Returns the     */
+/* number of NaN ratios (pairs: NaN input, or both states -inf).                               */
+/* The input's rows are read W steps of a cell at a time (pairs: split by state and turned    */
+/* into ratios along the row) and transposed in registers, so each step's W cells come from   */
+/* one vector load; the last steps that do not fill a tile, and inputs of another width than  */
+/* the lanes, are gathered one value at a time.                                                */
+#define FB64_BLOCK(NAME, PAIRS, E, S, ATTR) \
+ATTR static int64_t NAME(const E* in, const S* lA, const S* lp, S* gam, S* xi, S* ll, \
+                         int64_t n0, int64_t T, int full, void* buf) { \
+  enum { W = WD }; \
+  VD *a0 = (VD*)buf, *a1 = a0 + T, *rr = a0 + 2 * T; \
+  const E* row[W]; \
+  for (int k = 0; k < W; ++k) row[k] = in + (n0 + k) * T * (PAIRS ? 2 : 1); \
+  const VD one = BD(1.0); \
+  const VL maxi = BL(INT64_MAX), ebits = BL(0x7ff); \
+  VD A00, A01, A10, A11, x0, x1, q0, q1, r, ls = BD(0.0); \
+  VL bad = BL(0), cnt = BL(0); \
+  double amin = 1.0; \
+  for (int k = 0; k < W; ++k) { \
+    const int64_t n = n0 + k; \
+    A00[k] = exp((double)lA[n * 4]); A01[k] = exp((double)lA[n * 4 + 1]); \
+    A10[k] = exp((double)lA[n * 4 + 2]); A11[k] = exp((double)lA[n * 4 + 3]); \
+    x0[k] = exp((double)lp[n * 2]); x1[k] = exp((double)lp[n * 2 + 1]); \
+    amin = fmin(amin, fmin(fmin(A00[k], A01[k]), fmin(A10[k], A11[k]))); \
+  } \
+  const int64_t kf = tm_every(amin, 1, 300.0), kb = tm_every(amin, 2, 300.0); \
+  /* the ratios, step-major: rr[t] holds step t of the W cells */ \
+  int64_t t = 0; \
+  VD lsr[W]; /* pairs: the log_scale of each cell, summed along its row W steps at a time */ \
+  for (int k = 0; k < W; ++k) lsr[k] = BD(0.0); \
+  if (sizeof(E) == sizeof(double)) { \
+    for (; t + W <= T; t += W) { \
+      VD v[W]; \
+      for (int k = 0; k < W; ++k) { \
+        if (PAIRS) { /* W steps of cell k: the ratios along the row, then transposed */ \
+          VD lo, hi; memcpy(&lo, row[k] + 2 * t, sizeof(VD)); memcpy(&hi, row[k] + 2 * t + W, sizeof(VD)); \
+          const VD e0 = EVD(lo, hi, VL), e1 = ODD(lo, hi, VL), d = e0 - e1; \
+          lsr[k] += TM_SEL(VD, VL, e0 >= e1, e0, e1); bad -= (d != d); \
+          const VL sg = (VL)d & ~maxi; v[k] = (VD)((VL)TM_EXPN_D((VD)((VL)d | ~maxi)) | sg); \
+        } else memcpy(&v[k], row[k] + t, sizeof(VD)); \
+      } \
+      TRD(VD, VL, v); \
+      for (int j = 0; j < W; ++j) rr[t + j] = v[j]; \
+    } \
+  } \
+  for (; t < T; ++t) { \
+    if (PAIRS) { const VD e0_ = GD(row, 2 * t), e1_ = GD(row, 2 * t + 1); TM_PAIR_D(e0_, e1_, r); rr[t] = r; } \
+    else rr[t] = (VD)GD(row, t); \
+  } \
+  int64_t left = kf; \
+  /* the next block's rows (contiguous) are fetched into cache while this one runs */ \
+  const uintptr_t pf_ = (uintptr_t)in + (uintptr_t)((n0 + W) * T * (PAIRS ? 2 : 1) * (int64_t)sizeof(E)); \
+  const int64_t pf_lines_ = (int64_t)(W * T * (PAIRS ? 2 : 1) * sizeof(E) / 64), pf_step_ = (pf_lines_ + T - 1) / T; \
+  for (t = 0;; ) { \
+    for (int64_t j_ = 0; j_ < pf_step_; ++j_) __builtin_prefetch((const void*)(pf_ + 64 * (t * pf_step_ + j_))); \
+    TM_Q(VD, VL, 63, maxi, one, rr[t], q0, q1); \
+    if (t == 0) { x0 *= q0; x1 *= q1; } \
+    else { \
+      const VD y0 = (x0 * A00 + x1 * A10) * q0, y1 = (x0 * A01 + x1 * A11) * q1; \
+      x0 = y0; x1 = y1; \
+    } \
+    if (--left == 0) { \
+      left = kf; \
+      /* times 2^(1023 - e), e = the biased exponent of the sum: the sum lands in [1, 2) */ \
+      const VL e = ((VL)(x0 + x1) >> 52) & ebits; \
+      const VD f = (VD)((BL(2046) - e) << 52); \
+      cnt += e - BL(1023); x0 *= f; x1 *= f; \
+    } \
+    a0[t] = x0; a1[t] = x1; \
+    if (++t == T) break; \
+  } \
+  int64_t nbad = 0; \
+  for (int k = 0; k < W; ++k) { \
+    nbad += bad[k]; \
+    const double v = log(x0[k] + x1[k]) + (double)cnt[k] * TM_LN2; \
+    double lk = ls[k]; \
+    for (int j = 0; j < W; ++j) lk += lsr[k][j]; \
+    ll[n0 + k] = (S)(PAIRS ? v + lk : v); \
+  } \
+  VD b0 = one, b1 = one, X00 = BD(0.0), X01 = X00, X10 = X00, X11 = X00; \
+  left = kb; \
+  for (t = T - 1; t >= 1; --t) { \
+    if (full) { \
+      const VD g0 = a0[t] * b0, g = g0 / (g0 + a1[t] * b1); \
+      if (full == 2) for (int k = 0; k < W; ++k) { \
+        gam[((n0 + k) * T + t) * 2] = (S)g[k]; gam[((n0 + k) * T + t) * 2 + 1] = (S)(1.0 - g[k]); } \
+      else for (int k = 0; k < W; ++k) gam[(n0 + k) * T + t] = (S)g[k]; \
+    } \
+    TM_Q(VD, VL, 63, maxi, one, rr[t], q0, q1); \
+    const VD u0 = q0 * b0, u1 = q1 * b1, f0 = a0[t - 1], f1 = a1[t - 1]; \
+    const VD t00 = f0 * A00 * u0, t01 = f0 * A01 * u1, t10 = f1 * A10 * u0, t11 = f1 * A11 * u1; \
+    const VD iz = one / ((t00 + t01) + (t10 + t11)); \
+    X00 += t00 * iz; X01 += t01 * iz; X10 += t10 * iz; X11 += t11 * iz; \
+    b0 = A00 * u0 + A01 * u1; b1 = A10 * u0 + A11 * u1; \
+    if (--left == 0) { \
+      left = kb; \
+      const VL e = ((VL)(b0 + b1) >> 52) & ebits; \
+      const VD f = (VD)((BL(2046) - e) << 52); \
+      b0 *= f; b1 *= f; \
+    } \
+  } \
+  const VD g0 = a0[0] * b0, g = g0 / (g0 + a1[0] * b1); \
+  for (int k = 0; k < W; ++k) { \
+    const int64_t n = n0 + k; \
+    if (full == 2) { gam[n * T * 2] = (S)g[k]; gam[n * T * 2 + 1] = (S)(1.0 - g[k]); } \
+    else gam[full ? n * T : n] = (S)g[k]; \
     xi[n * 4] = (S)X00[k]; xi[n * 4 + 1] = (S)X01[k]; xi[n * 4 + 2] = (S)X10[k]; xi[n * 4 + 3] = (S)X11[k]; \
-  }                                                                                              \
-  TM_FTZ_OFF                                                                                     \
-  return nbad;                                                                                   \
+  } \
+  return nbad; \
+}
+
+/* The same in float32 arithmetic (W = 16 or 8 lanes); the xi sums, the log_scale and the      */
+/* likelihood accumulate in float64, in two half-width float64 vectors each.                   */
+/* float32 xi terms are summed in float32 over this many steps at a time (error <= 8 ulp of the
+   chunk's sum), then in float64 */
+#define TM_CHUNK 8
+#define FB32_BLOCK(NAME, PAIRS, E, S, ATTR) \
+ATTR static int64_t NAME(const E* in, const S* lA, const S* lp, S* gam, S* xi, S* ll, \
+                         int64_t n0, int64_t T, int full, void* buf) { \
+  enum { W = WF, H = WF / 2 }; \
+  TM_FTZ_ON \
+  VF *a0 = (VF*)buf, *a1 = a0 + T, *rr = a0 + 2 * T; \
+  const E* row[W]; \
+  for (int k = 0; k < W; ++k) row[k] = in + (n0 + k) * T * (PAIRS ? 2 : 1); \
+  const VF one = BF(1.0f); \
+  const VI maxi = BI(INT32_MAX), ebits = BI(0xff); \
+  VF A00, A01, A10, A11, x0, x1, q0, q1, r; \
+  VI bad = BI(0), cnt = BI(0); \
+  VD lsl = BD(0.0), lsh = lsl, X00l = lsl, X00h = lsl, X01l = lsl, X01h = lsl, X10l = lsl, X10h = lsl, X11l = lsl, X11h = lsl; \
+  double amin = 1.0; \
+  for (int k = 0; k < W; ++k) { \
+    const int64_t n = n0 + k; \
+    A00[k] = (float)exp((double)lA[n * 4]); A01[k] = (float)exp((double)lA[n * 4 + 1]); \
+    A10[k] = (float)exp((double)lA[n * 4 + 2]); A11[k] = (float)exp((double)lA[n * 4 + 3]); \
+    x0[k] = (float)exp((double)lp[n * 2]); x1[k] = (float)exp((double)lp[n * 2 + 1]); \
+    amin = fmin(amin, fmin(fmin((double)A00[k], (double)A01[k]), fmin((double)A10[k], (double)A11[k]))); \
+  } \
+  const int64_t kf = tm_every(amin, 1, 30.0), kb = tm_every(amin, 2, 30.0); \
+  int64_t t = 0; \
+  VD lsr[W]; /* pairs: the log_scale of each cell, summed along its row in float64 */ \
+  for (int k = 0; k < W; ++k) lsr[k] = BD(0.0); \
+  if (sizeof(E) == sizeof(float)) { \
+    for (; t + W <= T; t += W) { \
+      VF v[W]; \
+      for (int k = 0; k < W; ++k) { \
+        if (PAIRS) { \
+          VF lo, hi; memcpy(&lo, row[k] + 2 * t, sizeof(VF)); memcpy(&hi, row[k] + 2 * t + W, sizeof(VF)); \
+          const VF e0 = EVF(lo, hi, VI), e1 = ODF(lo, hi, VI), d = e0 - e1; \
+          VD tl_ = BD(0.0), th_ = tl_; TM_ADD_HALVES(TM_SEL(VF, VI, e0 >= e1, e0, e1), tl_, th_); lsr[k] += tl_ + th_; \
+          bad -= (d != d); \
+          const VI sg = (VI)d & ~maxi; v[k] = (VF)((VI)TM_EXPN_F((VF)((VI)d | ~maxi)) | sg); \
+        } else memcpy(&v[k], row[k] + t, sizeof(VF)); \
+      } \
+      TRF(VF, VI, v); \
+      for (int j = 0; j < W; ++j) rr[t + j] = v[j]; \
+    } \
+  } \
+  for (; t < T; ++t) { \
+    if (PAIRS) { const VF e0_ = GF(row, 2 * t), e1_ = GF(row, 2 * t + 1); TM_PAIR_F(e0_, e1_, r); rr[t] = r; } \
+    else { const VF v_ = GF(row, t); rr[t] = v_; } \
+  } \
+  int64_t left = kf; \
+  /* the next block's rows (contiguous) are fetched into cache while this one runs */ \
+  const uintptr_t pf_ = (uintptr_t)in + (uintptr_t)((n0 + W) * T * (PAIRS ? 2 : 1) * (int64_t)sizeof(E)); \
+  const int64_t pf_lines_ = (int64_t)(W * T * (PAIRS ? 2 : 1) * sizeof(E) / 64), pf_step_ = (pf_lines_ + T - 1) / T; \
+  for (t = 0;; ) { \
+    for (int64_t j_ = 0; j_ < pf_step_; ++j_) __builtin_prefetch((const void*)(pf_ + 64 * (t * pf_step_ + j_))); \
+    TM_Q(VF, VI, 31, maxi, one, rr[t], q0, q1); \
+    if (t == 0) { x0 *= q0; x1 *= q1; } \
+    else { \
+      const VF y0 = (x0 * A00 + x1 * A10) * q0, y1 = (x0 * A01 + x1 * A11) * q1; \
+      x0 = y0; x1 = y1; \
+    } \
+    if (--left == 0) { \
+      left = kf; \
+      /* times 2^(127 - e), e = the biased exponent of the sum: the sum lands in [1, 2) */ \
+      const VI e = ((VI)(x0 + x1) >> 23) & ebits; \
+      const VF f = (VF)((BI(254) - e) << 23); \
+      cnt += e - BI(127); x0 *= f; x1 *= f; \
+    } \
+    a0[t] = x0; a1[t] = x1; \
+    if (++t == T) break; \
+  } \
+  int64_t nbad = 0; \
+  for (int k = 0; k < W; ++k) { \
+    nbad += bad[k]; \
+    const double v = log((double)x0[k] + (double)x1[k]) + (double)cnt[k] * TM_LN2; \
+    double lk = k < H ? lsl[k] : lsh[k - H]; \
+    for (int j = 0; j < H; ++j) lk += lsr[k][j]; \
+    ll[n0 + k] = (S)(PAIRS ? v + lk : v); \
+  } \
+  VF b0 = one, b1 = one, Y00 = BF(0.0f), Y01 = Y00, Y10 = Y00, Y11 = Y00; \
+  left = kb; \
+  int chunk = TM_CHUNK; \
+  for (t = T - 1; t >= 1; --t) { \
+    if (full) { \
+      const VF g0 = a0[t] * b0, g = g0 / (g0 + a1[t] * b1); \
+      if (full == 2) for (int k = 0; k < W; ++k) { \
+        gam[((n0 + k) * T + t) * 2] = (S)g[k]; gam[((n0 + k) * T + t) * 2 + 1] = (S)(1.0f - g[k]); } \
+      else for (int k = 0; k < W; ++k) gam[(n0 + k) * T + t] = (S)g[k]; \
+    } \
+    TM_Q(VF, VI, 31, maxi, one, rr[t], q0, q1); \
+    const VF u0 = q0 * b0, u1 = q1 * b1, f0 = a0[t - 1], f1 = a1[t - 1]; \
+    const VF t00 = f0 * A00 * u0, t01 = f0 * A01 * u1, t10 = f1 * A10 * u0, t11 = f1 * A11 * u1; \
+    const VF iz = one / ((t00 + t01) + (t10 + t11)); \
+    /* xi terms summed in float32 over CHUNK steps, those sums in float64 */ \
+    Y00 += t00 * iz; Y01 += t01 * iz; Y10 += t10 * iz; Y11 += t11 * iz; \
+    if (--chunk == 0 || t == 1) { \
+      chunk = TM_CHUNK; \
+      TM_ADD_HALVES(Y00, X00l, X00h); TM_ADD_HALVES(Y01, X01l, X01h); \
+      TM_ADD_HALVES(Y10, X10l, X10h); TM_ADD_HALVES(Y11, X11l, X11h); \
+      Y00 = BF(0.0f); Y01 = Y00; Y10 = Y00; Y11 = Y00; \
+    } \
+    b0 = A00 * u0 + A01 * u1; b1 = A10 * u0 + A11 * u1; \
+    if (--left == 0) { \
+      left = kb; \
+      const VI e = ((VI)(b0 + b1) >> 23) & ebits; \
+      const VF f = (VF)((BI(254) - e) << 23); \
+      b0 *= f; b1 *= f; \
+    } \
+  } \
+  const VF g0 = a0[0] * b0, g = g0 / (g0 + a1[0] * b1); \
+  for (int k = 0; k < W; ++k) { \
+    const int64_t n = n0 + k; \
+    if (full == 2) { gam[n * T * 2] = (S)g[k]; gam[n * T * 2 + 1] = (S)(1.0f - g[k]); } \
+    else gam[full ? n * T : n] = (S)g[k]; \
+    xi[n * 4] = (S)(k < H ? X00l[k] : X00h[k - H]); xi[n * 4 + 1] = (S)(k < H ? X01l[k] : X01h[k - H]); \
+    xi[n * 4 + 2] = (S)(k < H ? X10l[k] : X10h[k - H]); xi[n * 4 + 3] = (S)(k < H ? X11l[k] : X11h[k - H]); \
+  } \
+  TM_FTZ_OFF \
+  return nbad; \
 }
 
 /* The exported pass: blocks of W cells over OpenMP threads (W = WIDE lanes with AVX-512,     */
@@ -366,6 +542,13 @@ FB32_BLOCK(torchmap_fb_r32_s32##SUFFIX, 0, float, float, ATTR)
 #define BL(c) ((VL)TM_B8(c))
 #define GD TM_G8
 #define WD 8
+#define TRD TM_TR8
+#define EVD TM_EVEN8
+#define ODD TM_ODD8
+#define EVF TM_EVEN16
+#define ODF TM_ODD16
+#define TRF TM_TR16
+#define HF tm_f8
 #define VF tm_f16
 #define VI tm_i16
 #define BF(c) ((VF)TM_B16(c))
@@ -379,6 +562,13 @@ TM_BLOCKS(_b2, TM_AVX512)
 #undef BL
 #undef GD
 #undef WD
+#undef TRD
+#undef EVD
+#undef ODD
+#undef EVF
+#undef ODF
+#undef TRF
+#undef HF
 #undef VF
 #undef VI
 #undef BF
@@ -391,6 +581,13 @@ TM_BLOCKS(_b2, TM_AVX512)
 #define BL(c) ((VL)TM_B4(c))
 #define GD TM_G4
 #define WD 4
+#define TRD TM_TR4
+#define EVD TM_EVEN4
+#define ODD TM_ODD4
+#define EVF TM_EVEN8
+#define ODF TM_ODD8
+#define TRF TM_TR8
+#define HF tm_f4
 #define VF tm_f8
 #define VI tm_i8
 #define BF(c) ((VF)TM_B8(c))
