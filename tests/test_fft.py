@@ -130,6 +130,10 @@ def test_to_logit_batch_mean_and_autograd():
     A = _embedding_matrix(FFTGRFPrior(grid, kernel, 0.0, pad=1))
     torch.testing.assert_close(out, mean + w @ A.T, rtol=1e-12, atol=1e-12)
     assert torch.autograd.gradcheck(lambda v: prior.to_logit(v).sin().sum(), (w[:1, :1].detach().requires_grad_(),))
+    # the backward is the operator's adjoint, A^T g, in closed form (the dense embedding matrix)
+    g = torch.randn(5, 2, 12, dtype=DT)
+    (grad,) = torch.autograd.grad(out, w, g)
+    torch.testing.assert_close(grad, g @ A, rtol=1e-12, atol=1e-12)
 
 
 def _data_term(logit, xi11, xi12):
@@ -239,6 +243,30 @@ def test_cov_matvec_and_conjugate_gradient():
     res = conjugate_gradient(fft.cov_matvec, b, tol=1e-12)
     assert bool(res.converged.all())
     torch.testing.assert_close(res.solution, torch.linalg.solve(K, b.T).T, rtol=0.0, atol=1e-8)
+
+
+def test_preconditioned_conjugate_gradient_against_a_dense_solve():
+    """CG preconditioned with the torus inverse (restrict C^-1 embed) solves K u = b as plain CG
+    does, in a fraction of the products with K (the whitening of every cold start)."""
+    gen = torch.Generator().manual_seed(4)
+    grid = Grid((0.0, 0.0), 1.0, (24, 31))
+    kernel = OUKernel(3.0, 25.0)
+    fft = FFTGRFPrior(grid, kernel, 0.0)
+    K = kernel(grid.centers(), grid.centers())
+    b = torch.randn(3, grid.n_cells, generator=gen, dtype=DT)
+    b[1] = 2.0  # a constant field: the cold start
+    b[2] = 0.0  # a zero right-hand side must stay finite
+    exact = torch.linalg.solve(K, b.T).T
+    plain = conjugate_gradient(fft.cov_matvec, b, tol=1e-11)
+    pre = conjugate_gradient(fft.cov_matvec, b, tol=1e-11, precondition=fft.inverse_matvec_approx)
+    assert bool(plain.converged.all()) and bool(pre.converged.all())
+    for res in (plain, pre):
+        torch.testing.assert_close(res.solution, exact, rtol=0.0, atol=1e-6 * float(exact.abs().max()))
+    assert pre.iterations * 3 < plain.iterations, (pre.iterations, plain.iterations)
+    # the minimum-norm whitening it serves: A w = l exactly, |w|^2 = l^T K^-1 l
+    w = fft.whiten(b)
+    torch.testing.assert_close(fft.to_logit(w), b, rtol=0.0, atol=1e-9)
+    torch.testing.assert_close((w * w).sum(-1), (b * exact).sum(-1), rtol=1e-8, atol=1e-12)
 
 
 def test_make_prior_kinds():

@@ -6,21 +6,26 @@ at tens of times the cost of reading its input once. Here the chains run in one 
 time, one 64-byte vector of cells at a time (8 float64 or 16 float32 lanes), with the forward
 messages in a per-thread buffer:
 
+- each cell's steps are contiguous in memory: a block reads W steps of each of its W cells as
+  one vector per cell and transposes the W x W tile in registers (so a step's W cells come
+  from one load), and prefetches the next block's rows while it runs;
 - log-emission pairs (:func:`forward_backward`) are read once: each step's signed likelihood
-  ratio (``hmm.ScaledEmission``) and the per-cell log scale are formed in registers (a
-  vectorised ``exp``, within 2 ulp), W steps of W cells at a time, transposed in registers;
-  scaled emissions (:func:`forward_backward_scaled`) are read as they are;
-- the recursions are in probability space without per-step normalisation by a division:
-  float64 messages are multiplied by 2^300 when they fall below 2^-300, float32 messages by
-  the power of two that brings their sum into [1, 2) at every step (both exact, counted for
-  the log-likelihood); each step's four xi terms are normalised by their own sum, which is
-  p(y) times that step's scale factors. No ``exp``, ``log`` or data-dependent branch sits on
-  a chain. This is the same quantity as the log-space recursions, to round-off;
+  ratio (``hmm.ScaledEmission``) and the per-cell log scale are formed along the cell's row
+  (a vectorised ``exp``, within 2 ulp) before the transpose; scaled emissions
+  (:func:`forward_backward_scaled`) are read as they are;
+- the recursions are in probability space without per-step normalisation by a division: every
+  K steps the messages are multiplied by the power of two that brings their sum into [1, 2)
+  (exact, counted for the log-likelihood), K chosen per block from its smallest transition
+  probability so that the messages cannot shrink by more than 2^-300 (float32: 2^-30) in
+  between (every step for near-deterministic chains); each step's four xi terms are
+  normalised by their own sum, which is p(y) times that step's scale factors. No ``exp``,
+  ``log``, division or data-dependent branch sits on a chain. This is the same quantity as
+  the log-space recursions, to round-off;
 - arithmetic is in the precision of the input (log-emission pairs) or of the transition
   matrices (scaled emissions): float32 passes keep float32 ratios and messages and sum the xi
-  terms, the log scale and the log-likelihood in float64 (measured against the float64 pass:
-  gamma within 5e-7, xi and the log-likelihood within 1e-6 relative; ``tests/test_native.py``),
-  and read half the bytes;
+  terms (in float32 over 8 steps at a time, then in float64), the log scale and the
+  log-likelihood in float64 (measured against the float64 pass: gamma within 5e-7, xi and the
+  log-likelihood within 1e-6 relative; ``tests/test_native.py``), and read half the bytes;
 - AVX-512 or AVX2 + FMA code where the CPU has it, picked at run time (the baseline SSE2
   code otherwise); cells are split over OpenMP threads (``torch.get_num_threads()`` of them).
 
