@@ -366,3 +366,38 @@ def test_the_kernel_is_built_from_its_package_file_and_cached_by_its_text(tmp_pa
     assert native._build() is not None
     assert sorted(p.name for p in tmp_path.glob("*.so")) == sorted(
         {native._library_path(changed).name, native._library_path(source).name})
+
+
+@pytest.mark.parametrize("level", [0, 1])
+def test_the_avx2_and_baseline_blocks_match_the_kernel_in_use(tmp_path, level):
+    """The kernel picks AVX-512, AVX2 + FMA or the baseline code at run time, so a test machine
+    runs only one of them. The others, built with the level fixed (``-DTM_LEVEL``), against the
+    loaded kernel on cells and steps that leave partial blocks and partial tiles: float64
+    within round-off (the baseline has no fused multiply-add), float32 within its own."""
+    import ctypes
+    import shutil
+    import subprocess
+
+    cc = shutil.which("cc") or shutil.which("gcc")
+    if cc is None:
+        pytest.skip("no C compiler")
+    src = tmp_path / "fb.c"
+    src.write_text(native._source())
+    lib_path = tmp_path / f"fb{level}.so"
+    subprocess.run([cc, "-O3", "-fopenmp", "-fPIC", "-shared", "-std=gnu11", f"-DTM_LEVEL={level}", str(src), "-o",
+                    str(lib_path), "-lm"], check=True, capture_output=True, timeout=120)
+    lib = ctypes.CDLL(str(lib_path))
+    for dtype, tol in ((torch.float64, 1e-12), (torch.float32, 3e-6)):
+        le, la, li = _problem(41, 37, 29, dtype)
+        ref = native.forward_backward(le, la, li, True, both_states=True)
+        N, T = le.shape[:2]
+        gam = torch.empty(N, T, 2, dtype=dtype)
+        xi = torch.empty(N, 2, 2, dtype=dtype)
+        ll = torch.empty(N, dtype=dtype)
+        fn = getattr(lib, "torchmap_fb_pairs_f64" if dtype == torch.float64 else "torchmap_fb_pairs_f32")
+        fn.restype = ctypes.c_int64
+        ptr = [ctypes.c_void_p(t.data_ptr()) for t in (le.contiguous(), la.contiguous(), li.contiguous(), gam, xi, ll)]
+        assert fn(*ptr, ctypes.c_int64(N), ctypes.c_int64(T), ctypes.c_int(2), ctypes.c_int(1)) == 0
+        torch.testing.assert_close(gam, ref[0], rtol=0.0, atol=tol, msg=f"level {level} {dtype}")
+        torch.testing.assert_close(xi, ref[1], rtol=tol, atol=tol, msg=f"level {level} {dtype}")
+        torch.testing.assert_close(ll, ref[2], rtol=tol, atol=tol * 10, msg=f"level {level} {dtype}")
