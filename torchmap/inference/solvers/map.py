@@ -202,12 +202,15 @@ def solve_map(p: Problem) -> Solution:
     def closure():
         xd = x.detach()
         if cache and torch.equal(xd, cache["x"]):
-            x.grad = cache["grad"].clone()
+            # The cached gradient itself, not a copy: nothing writes to a parameter's .grad
+            # in place (LBFGS reads it through a concatenated copy, and every evaluation
+            # starts from zero_grad(), which drops it, so backward makes a new tensor).
+            x.grad = cache["grad"]
             return cache["loss"]
         opt.zero_grad()
         loss = -objective(x)
         loss.backward()
-        cache.update(x=xd.clone(), loss=loss.detach(), grad=x.grad.detach().clone())
+        cache.update(x=xd.clone(), loss=loss.detach(), grad=x.grad.detach())
         return loss
 
     def current() -> tuple[float, float]:
