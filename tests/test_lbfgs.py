@@ -45,6 +45,38 @@ def test_same_iterates_and_state_as_torch(kw):
     assert float(_rosenbrock(ours[0])) < float(_rosenbrock(x0))
 
 
+def test_same_iterates_when_the_closure_hands_back_a_cached_gradient():
+    """The map solver's closure sets .grad to a cached tensor on a repeated point; the flat
+    gradient is a view of .grad (no copy), so the iterates must not depend on that sharing."""
+    x0 = torch.linspace(-1.5, 1.2, 12, dtype=torch.float64)
+    kw = dict(max_iter=1, max_eval=30, history_size=30, line_search_fn="strong_wolfe", tolerance_grad=1e-12,
+              tolerance_change=1e-15)
+    out = []
+    for make in (lambda x: LBFGS(x, **kw), lambda x: torch.optim.LBFGS([x], **kw)):
+        x = x0.clone().requires_grad_(True)
+        opt = make(x)
+        cache = {}
+
+        def closure():
+            if cache and torch.equal(x.detach(), cache["x"]):
+                x.grad = cache["grad"]
+                return cache["loss"]
+            opt.zero_grad()
+            f = _rosenbrock(x)
+            f.backward()
+            cache.update(x=x.detach().clone(), loss=f.detach(), grad=x.grad)
+            return f
+
+        for _ in range(8):
+            opt.step(closure)
+            closure()  # the solver's monitor reads F and the gradient at the new point
+        out.append(x.detach().clone())
+    torch.testing.assert_close(out[0], out[1], rtol=0.0, atol=0.0)
+    x = torch.ones(4, dtype=torch.float64, requires_grad=True)
+    (x * x).sum().backward()
+    assert LBFGS(x)._gather_flat_grad().data_ptr() == x.grad.data_ptr()  # a view, not a copy
+
+
 def test_zero_grad_and_bad_arguments():
     x = torch.ones(3, dtype=torch.float64, requires_grad=True)
     opt = LBFGS(x)

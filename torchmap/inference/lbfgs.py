@@ -5,8 +5,10 @@ line search, operation for operation, so the same iterates to the last bit) on a
 parameter tensor. What it leaves out is ``Optimizer.__init__`` and ``Optimizer.zero_grad``:
 they are wrapped in ``torch._disable_dynamo``, whose first call imports ``torch._dynamo``
 (1.75 s of CPU time on this project's machine, once per process), and a parameter-group,
-hook and profiler machinery that one tensor does not need. Every LBFGS in torchmap (the map solver, the em M-step, the pose
-alignment, the follower fit) is this one.
+hook and profiler machinery that one tensor does not need, and the copy by which torch
+concatenates the gradients of its parameters (one tensor's gradient is its own flat view).
+Every LBFGS in torchmap (the map solver, the em M-step, the pose alignment, the follower fit)
+is this one.
 """
 
 from __future__ import annotations
@@ -51,6 +53,17 @@ class LBFGS(torch.optim.LBFGS):
         # read by Optimizer.profile_hook_step when torch has wrapped LBFGS.step with it
         self._optimizer_step_pre_hooks = OrderedDict()
         self._optimizer_step_post_hooks = OrderedDict()
+
+    def _gather_flat_grad(self) -> torch.Tensor:
+        """The gradient as a flat view, not torch's concatenated copy: with one parameter the
+        values are the same; torch's step only reads it and clones what it keeps (the line
+        search's brackets, ``prev_flat_grad``), and every closure in torchmap drops the old
+        gradient (``zero_grad()``) before ``backward`` makes a new one."""
+        p = self._params[0]
+        g = p.grad
+        if g is None or g.is_sparse or torch.is_complex(g) or not g.is_contiguous():
+            return super()._gather_flat_grad()
+        return g.view(-1)
 
     def zero_grad(self, set_to_none: bool = True) -> None:
         """Drop the parameter's gradient (``set_to_none=False``: zero it in place)."""
