@@ -179,7 +179,9 @@ def solve_map(p: Problem) -> Solution:
 
     def parts(x_):
         w_ = x_[: 2 * n_w].reshape(2, n_w)
-        l_ = field_logits(p, w_)[:, p.obs_pos]
+        # index_select, not [:, obs_pos]: the same values, and a backward that is a plain
+        # index_add (advanced indexing's backward is an accumulating index_put, slower at 10^6)
+        l_ = torch.index_select(field_logits(p, w_), 1, p.obs_pos)
         return w_, l_, x_[2 * n_w :]
 
     def objective(x_):
