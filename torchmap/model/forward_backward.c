@@ -40,8 +40,8 @@ static int tm_level(void) { return 0; }
 /*   r = +-exp(-|e0 - e1|) with the sign of e0 - e1 (-0 keeps an impossible occupied state),   */
 /*   log_scale = sum_t max(e0, e1), both in registers (a vectorised exp), so the pairs are     */
 /*   read once and nothing but the outputs is written.                                         */
-/* The recursions run in probability space, W cells side by side in one 64-byte vector (8      */
-/* float64 or 16 float32 lanes; AVX-512, or two AVX2 halves, picked at run time):              */
+/* The recursions run in probability space, W cells side by side in one vector (8 float64 or  */
+/* 16 float32 lanes with AVX-512, 4 or 8 with AVX2 and the baseline, picked at run time):      */
 /* - messages are not normalised by a division: every K steps (see tm_every: every step when   */
 /*   transitions are extreme, up to 256 steps in float64) they are multiplied by the power of  */
 /*   two that brings their sum into [1, 2) (exact, integer operations on the exponent; counted */
@@ -55,8 +55,9 @@ static int tm_level(void) { return 0; }
 /* ll includes the log_scale of pairs; for ratio inputs the caller adds it.                    */
 /* Two lane sets: 64-byte vectors (8 float64 / 16 float32 lanes) for AVX-512, 32-byte ones    */
 /* (4 / 8 lanes) for AVX2 and the baseline, whose 16 registers the wide set would overflow.    */
-/* The block code below is written in the names VD, VL, BD, BL, GD, WD (float64 lanes) and    */
-/* VF, VI, BF, BI, GF, WF (float32 lanes), defined to one set before each instantiation.      */
+/* The block code below is written in the names VD, VL, BD, BL, GD, WD, TRD, EVD, ODD         */
+/* (float64 lanes) and VF, VI, BF, BI, GF, WF, TRF, EVF, ODF, HF (float32 lanes), defined to   */
+/* one set before each instantiation.                                                          */
 typedef double tm_d8 __attribute__((vector_size(64)));
 typedef int64_t tm_l8 __attribute__((vector_size(64)));
 typedef float tm_f16 __attribute__((vector_size(64)));
