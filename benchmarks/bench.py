@@ -32,6 +32,12 @@ Sections:
    fit of each (the first fit of a process imports torch._dynamo and sympy, about 1.5 s each); also
    "em" with the L-BFGS-by-autograd M-step (``options={"precondition": False}``, what other
    priors use) and how far the three optima are apart.
+6. ``whiten``: the FFT prior's linear algebra at 300 x 300 cells (``--quick``: 64 x 64), each
+   against its baseline in the same run: the conjugate-gradient solve with K that whitens a cold
+   start (a constant field in both rows), plain and preconditioned by the torus inverse
+   (``FFTGRFPrior.inverse_matvec_approx``), in iterations and time, and how far the two
+   solutions are apart; ``to_logit`` forward and backward with its adjoint as the backward
+   against autograd through ``rfft2`` / ``irfft2``.
 
 Synthetic problems are drawn from the model itself: a GRF of logits (sampled matrix-free with
 ``FFTGRFPrior``), one Markov chain per cell, noisy log-odds +-(2..6) with the uneven coverage of
@@ -62,11 +68,11 @@ from torchmap.config import load_config
 from torchmap.inference.fit import fit_map
 from torchmap.model import hmm, native
 from torchmap.model.grid import Grid
-from torchmap.prior.fft import FFTGRFPrior
+from torchmap.prior.fft import FFTGRFPrior, conjugate_gradient
 from torchmap.prior.kernel import OUKernel
 
 __all__ = ["main", "synthetic_problem", "coverage_pattern", "bench_estep", "bench_solvers", "bench_scaling", "bench_pipeline",
-           "bench_em"]
+           "bench_em", "bench_whiten"]
 
 #: Relative tolerance for "reached the same objective".
 OBJECTIVE_RTOL = 1e-6
@@ -496,6 +502,66 @@ def bench_em(H: int, W: int, T: int, *, seed: int = 0, autograd: bool = True) ->
     return out
 
 
+def bench_whiten(side: int, *, lengthscale: float = 3.0, tol: float = 1e-10, repeats: int = 3) -> dict:
+    """The FFT prior's CG solve and ``to_logit`` gradient, each against its baseline (module docstring).
+
+    Args:
+        side: the grid is side x side cells of size 1; lengthscale: the OU kernel's, in cells
+        tol: the CG's relative residual; repeats: best of this many for the ``to_logit`` timings
+    """
+    grid = Grid((0.0, 0.0), 1.0, (side, side))
+    prior = FFTGRFPrior(grid, OUKernel(lengthscale, 25.0), 0.0, variance_samples=0)
+    b = torch.full((2, grid.n_cells), 2.0, dtype=torch.float64)  # a cold start's constant rows
+    out = {"cells": grid.n_cells, "torus": list(prior.torus_shape), "lengthscale": lengthscale, "tol": tol}
+    sols = {}
+    for name, pre in (("plain", None), ("preconditioned", prior.inverse_matvec_approx)):
+        t0 = time.perf_counter()
+        res = conjugate_gradient(prior.cov_matvec, b, tol=tol, precondition=pre)
+        out[name] = {"time_s": time.perf_counter() - t0, "iterations": res.iterations,
+                     "relative_residual": float(res.relative_residual.max())}
+        sols[name] = res.solution
+    out["cg_time_ratio"] = out["plain"]["time_s"] / out["preconditioned"]["time_s"]
+    out["solution_max_relative_difference"] = float(
+        (sols["plain"] - sols["preconditioned"]).abs().max() / sols["plain"].abs().max())
+
+    w = torch.randn(2, prior.n, dtype=torch.float64, generator=torch.Generator().manual_seed(0), requires_grad=True)
+    g = torch.randn(2, grid.n_cells, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+
+    def autograd_ffts(w_):  # the same operator, differentiated by autograd through the FFTs
+        z = w_.reshape(2, *prior.torus_shape)
+        return prior._restrict(prior._apply_spectrum(z, prior._sqrt_lam))
+
+    best, grads = {}, {}
+    for _ in range(repeats):
+        for name, f in (("autograd", autograd_ffts), ("adjoint", prior.to_logit)):
+            t0 = time.perf_counter()
+            (grads[name],) = torch.autograd.grad(f(w), w, g)
+            best[name] = min(best.get(name, math.inf), time.perf_counter() - t0)
+    out["to_logit_autograd_s"], out["to_logit_adjoint_s"] = best["autograd"], best["adjoint"]
+    out["to_logit_time_ratio"] = best["autograd"] / best["adjoint"]
+    out["to_logit_grad_max_abs_difference"] = float((grads["autograd"] - grads["adjoint"]).abs().max())
+    return out
+
+
+def _report_whiten(r: dict) -> None:
+    if "skipped" in r:
+        _print_table("FFT prior: whitening and to_logit", [("skipped", r["skipped"])])
+        return
+    rows = [("problem", f"{r['cells']} cells, torus {r['torus'][0]} x {r['torus'][1]}, OU length-scale "
+                        f"{r['lengthscale']:g} cells, CG tol {r['tol']:g}, constant right-hand sides")]
+    for k in ("plain", "preconditioned"):
+        x = r[k]
+        rows.append((f"CG {k}: time [s] / iterations / residual", f"{x['time_s']:.4g} / {x['iterations']} / "
+                                                                  f"{x['relative_residual']:.2g}"))
+    rows += [("CG plain time / preconditioned time (ratio)", r["cg_time_ratio"]),
+             ("max |u plain - u preconditioned| / max |u plain|", r["solution_max_relative_difference"]),
+             ("to_logit forward + backward: autograd / adjoint [s]",
+              f"{r['to_logit_autograd_s']:.4g} / {r['to_logit_adjoint_s']:.4g}"),
+             ("to_logit autograd time / adjoint time (ratio)", r["to_logit_time_ratio"]),
+             ("max |gradient difference|", r["to_logit_grad_max_abs_difference"])]
+    _print_table("FFT prior: whitening and to_logit, each against its baseline in the same run (ratios)", rows)
+
+
 def _report_em(r: dict) -> None:
     if "skipped" in r:
         _print_table("em vs map", [("skipped", r["skipped"])])
@@ -606,6 +672,8 @@ def _report(results: dict) -> None:
     _print_table("pipeline", [(k, v) for k, v in results["pipeline"].items()])
     if isinstance(results.get("em"), dict) and "skipped" not in results["em"]:
         _report_em(results["em"])
+    if isinstance(results.get("whiten"), dict):
+        _report_whiten(results["whiten"])
     for name, t in results.get("section_s", {}).items():
         print(f"section {name}: wall {t['wall']:.1f} s, CPU {t['cpu']:.1f} s")
     print(f"\nbenchmark wall time: {results['wall_s']:.1f} s (CPU time, this process and its children: "
@@ -617,8 +685,8 @@ def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(prog="python benchmarks/bench.py", description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="small sizes, about a minute of one core in all")
     ap.add_argument("--json", metavar="FILE", help="write the results as JSON")
-    ap.add_argument("--sections", default="estep,solvers,dense_vs_fft,scaling,pipeline,em",
-                    help="comma-separated subset of estep,solvers,dense_vs_fft,scaling,pipeline,em")
+    ap.add_argument("--sections", default="estep,solvers,dense_vs_fft,scaling,pipeline,em,whiten",
+                    help="comma-separated subset of estep,solvers,dense_vs_fft,scaling,pipeline,em,whiten")
     ap.add_argument("--sizes", default=None, help="comma-separated cell counts for the scaling section")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--paper-max-iter", type=int, default=None,
@@ -631,7 +699,7 @@ def main(argv: list[str] | None = None) -> dict:
             ap.error("--threads must be >= 1")
         torch.set_num_threads(args.threads)
     sections = {s.strip() for s in args.sections.split(",") if s.strip()}
-    unknown = sections - {"estep", "solvers", "dense_vs_fft", "scaling", "pipeline", "em"}
+    unknown = sections - {"estep", "solvers", "dense_vs_fft", "scaling", "pipeline", "em", "whiten"}
     if unknown:
         ap.error(f"--sections: unknown {sorted(unknown)}")
     if args.sizes is not None:
@@ -665,6 +733,7 @@ def main(argv: list[str] | None = None) -> dict:
         "scaling": lambda: bench_scaling(sizes, 50 if q else 100, max_iter=2 if q else 10, seed=args.seed),
         "pipeline": lambda: bench_pipeline(q),
         "em": lambda: bench_em(*((16, 16, 50) if q else (32, 32, 100)), seed=args.seed),
+        "whiten": lambda: bench_whiten(64 if q else 300),
     }
     results["section_s"] = {}
     for name, call in runs.items():

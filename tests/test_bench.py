@@ -182,6 +182,20 @@ def test_em_section_tiny(monkeypatch):
     assert "em_autograd" not in bench.bench_em(6, 7, 10, seed=2, autograd=False)
 
 
+def test_whiten_section_tiny():
+    """Both CG solves reach the tolerance and agree with each other; the preconditioned one in
+    fewer iterations; to_logit's adjoint backward gives autograd's gradient; each ratio is the
+    quotient of the two times it names."""
+    r = bench.bench_whiten(16, repeats=1)
+    assert r["cells"] == 256 and r["plain"]["relative_residual"] <= 1e-10
+    assert r["preconditioned"]["relative_residual"] <= 1e-10
+    assert r["preconditioned"]["iterations"] < r["plain"]["iterations"]
+    assert r["cg_time_ratio"] == pytest.approx(r["plain"]["time_s"] / r["preconditioned"]["time_s"], rel=1e-12)
+    assert r["to_logit_time_ratio"] == pytest.approx(r["to_logit_autograd_s"] / r["to_logit_adjoint_s"], rel=1e-12)
+    assert r["solution_max_relative_difference"] < 1e-6
+    assert r["to_logit_grad_max_abs_difference"] < 1e-12
+
+
 def test_main_writes_json(tmp_path, capsys, monkeypatch):
     """The JSON file: its schema, the sections not asked for, the pipeline section's arithmetic
     (torchmap.cli.fit.run stubbed: a real fit is tested in test_fit.py; here its report's timings are
@@ -204,11 +218,11 @@ def test_main_writes_json(tmp_path, capsys, monkeypatch):
     loaded = json.loads(out.read_text())
     assert loaded == json.loads(json.dumps(results, default=str))  # the file is the returned results
     assert set(loaded) == {"command", "machine", "quick", "estep", "solvers", "dense_vs_fft", "scaling",
-                           "pipeline", "em", "section_s", "wall_s", "cpu_s"}
+                           "pipeline", "em", "whiten", "section_s", "wall_s", "cpu_s"}
     assert loaded["command"] == "python benchmarks/bench.py --quick --sections estep,pipeline --json " + str(out)
     assert set(loaded["machine"]) == {"platform", "python", "torch", "threads", "cpus"}
     assert loaded["machine"]["torch"] == torch.__version__ and loaded["quick"] is True
-    for name in ("solvers", "dense_vs_fft", "scaling", "em"):
+    for name in ("solvers", "dense_vs_fft", "scaling", "em", "whiten"):
         assert loaded[name] == {"skipped": "not requested (--sections)"}, name
     assert set(loaded["estep"]) == {"cells", "T", "baseline_cells", "repeats", "native", "floors", "rows",
                                     "torch_recursions_s", "hmmlearn_s", "pairs_f64_vs_torch_recursions",
