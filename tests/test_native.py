@@ -163,6 +163,17 @@ def test_nan_in_the_pairs_is_an_error(dtype):
     both[5, 2] = -math.inf
     with pytest.raises(ValueError, match="both states are impossible"):
         hmm.forward_backward(both, la, li)
+    # 37 steps: steps 0-31 are read in transposed tiles, 32-36 one value at a time
+    le, la, li = _problem(24, 21, 37, dtype)
+    for cell, step in ((0, 3), (20, 3), (7, 35)):
+        bad = le.clone()
+        bad[cell, step, 0] = math.nan
+        with pytest.raises(ValueError, match="NaN"):
+            hmm.forward_backward(bad, la, li)
+        both = le.clone()
+        both[cell, step] = -math.inf
+        with pytest.raises(ValueError, match="both states are impossible"):
+            hmm.forward_backward(both, la, li)
 
 
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
