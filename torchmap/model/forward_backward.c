@@ -201,6 +201,18 @@ typedef int32_t tm_i8 __attribute__((vector_size(32)));
 #define TM_ADD_HALVES(V, LO, HI) do { const VF v_ = (V); HF h_[2]; memcpy(h_, &v_, sizeof h_); \
     LO += __builtin_convertvector(h_[0], VD); HI += __builtin_convertvector(h_[1], VD); } while (0)
 
+/* E = the biased exponent of the positive vector S, F = the power of two 2^(bias - E) that    */
+/* brings S into [1, 2) (exact); float64 and float32 lanes.                                    */
+#define TM_POW2_D(S, E, F) const VL E = ((VL)(S) >> 52) & BL(0x7ff); const VD F = (VD)((BL(2046) - E) << 52)
+#define TM_POW2_F(S, E, F) const VI E = ((VI)(S) >> 23) & BI(0xff); const VF F = (VF)((BI(254) - E) << 23)
+/* The next block's rows (contiguous: W rows of T steps of E, times 2 for pairs) are fetched  */
+/* into cache while this block's forward pass runs, a T-th of them per step.                   */
+#define TM_PREFETCH_SETUP(E, PAIRS) \
+  const uintptr_t pf_ = (uintptr_t)in + (uintptr_t)((n0 + W) * T * (PAIRS ? 2 : 1) * (int64_t)sizeof(E)); \
+  const int64_t pf_step_ = ((int64_t)(W * T * (PAIRS ? 2 : 1) * sizeof(E) / 64) + T - 1) / T
+#define TM_PREFETCH_STEP(t) \
+  for (int64_t j_ = 0; j_ < pf_step_; ++j_) __builtin_prefetch((const void*)(pf_ + 64 * ((t) * pf_step_ + j_)))
+
 /* How often a block renormalises its messages: every K steps instead of every step, so that   */
 /* the check is off the recursion's critical path most of the time. One step shrinks the sum of */
 /* the forward messages by at most amin, the smallest transition probability of the block      */
@@ -233,7 +245,7 @@ ATTR static int64_t NAME(const E* in, const S* lA, const S* lp, S* gam, S* xi, S
   const E* row[W]; \
   for (int k = 0; k < W; ++k) row[k] = in + (n0 + k) * T * (PAIRS ? 2 : 1); \
   const VD one = BD(1.0); \
-  const VL maxi = BL(INT64_MAX), ebits = BL(0x7ff); \
+  const VL maxi = BL(INT64_MAX); \
   VD A00, A01, A10, A11, x0, x1, q0, q1, r, ls = BD(0.0); \
   VL bad = BL(0), cnt = BL(0); \
   double amin = 1.0; \
@@ -269,11 +281,9 @@ ATTR static int64_t NAME(const E* in, const S* lA, const S* lp, S* gam, S* xi, S
     else rr[t] = (VD)GD(row, t); \
   } \
   int64_t left = kf; \
-  /* the next block's rows (contiguous) are fetched into cache while this one runs */ \
-  const uintptr_t pf_ = (uintptr_t)in + (uintptr_t)((n0 + W) * T * (PAIRS ? 2 : 1) * (int64_t)sizeof(E)); \
-  const int64_t pf_lines_ = (int64_t)(W * T * (PAIRS ? 2 : 1) * sizeof(E) / 64), pf_step_ = (pf_lines_ + T - 1) / T; \
+  TM_PREFETCH_SETUP(E, PAIRS); \
   for (t = 0;; ) { \
-    for (int64_t j_ = 0; j_ < pf_step_; ++j_) __builtin_prefetch((const void*)(pf_ + 64 * (t * pf_step_ + j_))); \
+    TM_PREFETCH_STEP(t); \
     TM_Q(VD, VL, 63, maxi, one, rr[t], q0, q1); \
     if (t == 0) { x0 *= q0; x1 *= q1; } \
     else { \
@@ -282,9 +292,7 @@ ATTR static int64_t NAME(const E* in, const S* lA, const S* lp, S* gam, S* xi, S
     } \
     if (--left == 0) { \
       left = kf; \
-      /* times 2^(1023 - e), e = the biased exponent of the sum: the sum lands in [1, 2) */ \
-      const VL e = ((VL)(x0 + x1) >> 52) & ebits; \
-      const VD f = (VD)((BL(2046) - e) << 52); \
+      TM_POW2_D(x0 + x1, e, f); \
       cnt += e - BL(1023); x0 *= f; x1 *= f; \
     } \
     a0[t] = x0; a1[t] = x1; \
@@ -315,8 +323,7 @@ ATTR static int64_t NAME(const E* in, const S* lA, const S* lp, S* gam, S* xi, S
     b0 = A00 * u0 + A01 * u1; b1 = A10 * u0 + A11 * u1; \
     if (--left == 0) { \
       left = kb; \
-      const VL e = ((VL)(b0 + b1) >> 52) & ebits; \
-      const VD f = (VD)((BL(2046) - e) << 52); \
+      TM_POW2_D(b0 + b1, e, f); \
       b0 *= f; b1 *= f; \
     } \
   } \
@@ -344,7 +351,7 @@ ATTR static int64_t NAME(const E* in, const S* lA, const S* lp, S* gam, S* xi, S
   const E* row[W]; \
   for (int k = 0; k < W; ++k) row[k] = in + (n0 + k) * T * (PAIRS ? 2 : 1); \
   const VF one = BF(1.0f); \
-  const VI maxi = BI(INT32_MAX), ebits = BI(0xff); \
+  const VI maxi = BI(INT32_MAX); \
   VF A00, A01, A10, A11, x0, x1, q0, q1, r; \
   VI bad = BI(0), cnt = BI(0); \
   VD lsl = BD(0.0), lsh = lsl, X00l = lsl, X00h = lsl, X01l = lsl, X01h = lsl, X10l = lsl, X10h = lsl, X11l = lsl, X11h = lsl; \
@@ -381,11 +388,9 @@ ATTR static int64_t NAME(const E* in, const S* lA, const S* lp, S* gam, S* xi, S
     else { const VF v_ = GF(row, t); rr[t] = v_; } \
   } \
   int64_t left = kf; \
-  /* the next block's rows (contiguous) are fetched into cache while this one runs */ \
-  const uintptr_t pf_ = (uintptr_t)in + (uintptr_t)((n0 + W) * T * (PAIRS ? 2 : 1) * (int64_t)sizeof(E)); \
-  const int64_t pf_lines_ = (int64_t)(W * T * (PAIRS ? 2 : 1) * sizeof(E) / 64), pf_step_ = (pf_lines_ + T - 1) / T; \
+  TM_PREFETCH_SETUP(E, PAIRS); \
   for (t = 0;; ) { \
-    for (int64_t j_ = 0; j_ < pf_step_; ++j_) __builtin_prefetch((const void*)(pf_ + 64 * (t * pf_step_ + j_))); \
+    TM_PREFETCH_STEP(t); \
     TM_Q(VF, VI, 31, maxi, one, rr[t], q0, q1); \
     if (t == 0) { x0 *= q0; x1 *= q1; } \
     else { \
@@ -394,9 +399,7 @@ ATTR static int64_t NAME(const E* in, const S* lA, const S* lp, S* gam, S* xi, S
     } \
     if (--left == 0) { \
       left = kf; \
-      /* times 2^(127 - e), e = the biased exponent of the sum: the sum lands in [1, 2) */ \
-      const VI e = ((VI)(x0 + x1) >> 23) & ebits; \
-      const VF f = (VF)((BI(254) - e) << 23); \
+      TM_POW2_F(x0 + x1, e, f); \
       cnt += e - BI(127); x0 *= f; x1 *= f; \
     } \
     a0[t] = x0; a1[t] = x1; \
@@ -435,8 +438,7 @@ ATTR static int64_t NAME(const E* in, const S* lA, const S* lp, S* gam, S* xi, S
     b0 = A00 * u0 + A01 * u1; b1 = A10 * u0 + A11 * u1; \
     if (--left == 0) { \
       left = kb; \
-      const VI e = ((VI)(b0 + b1) >> 23) & ebits; \
-      const VF f = (VF)((BI(254) - e) << 23); \
+      TM_POW2_F(b0 + b1, e, f); \
       b0 *= f; b1 *= f; \
     } \
   } \
