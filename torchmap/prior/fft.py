@@ -255,6 +255,7 @@ class FFTGRFPrior:
         self.eigenvalues = lam.to(dtype)  # (P, Q//2 + 1)
         self.min_eigenvalue_ratio = ratio
         self._sqrt_lam = lam.sqrt().to(dtype)
+        self._inv_lam = 1.0 / self.eigenvalues  # C^-1's spectrum: the CG preconditioner
         self.cells = torch.arange(n_cells, device=self.device)
         self.mean = torch.as_tensor(mean, dtype=dtype, device=self.device)
         if self.mean.ndim > 0 and self.mean.shape[-1] not in (1, n_cells):
@@ -372,10 +373,7 @@ class FFTGRFPrior:
         plus a part living at the edges, and CG needs 14-20 products with K instead of 120-175
         (64^2 and 300^2 cells, l = 3 cells, constant right-hand sides, tol 1e-10).
         """
-        inv = self.__dict__.get("_inverse_eigenvalues")
-        if inv is None or inv.dtype != v.dtype:
-            inv = self.__dict__["_inverse_eigenvalues"] = (1.0 / self.eigenvalues).to(v.dtype)
-        return self._restrict(self._apply_spectrum(self._embed(v), inv))
+        return self._restrict(self._apply_spectrum(self._embed(v), self._inv_lam.to(v.dtype)))
 
     def _solve(self, r: torch.Tensor, tol: float, max_iter: int | None) -> torch.Tensor:
         """K^-1 r over all cells, (..., H*W), by CG preconditioned with the torus inverse."""
