@@ -387,7 +387,6 @@ def test_the_avx2_and_baseline_blocks_match_the_kernel_in_use(tmp_path, level):
     within round-off (the baseline has no fused multiply-add), float32 within its own."""
     import ctypes
     import shutil
-    import subprocess
 
     cc = shutil.which("cc") or shutil.which("gcc")
     if cc is None:
@@ -395,8 +394,7 @@ def test_the_avx2_and_baseline_blocks_match_the_kernel_in_use(tmp_path, level):
     src = tmp_path / "fb.c"
     src.write_text(native._source())
     lib_path = tmp_path / f"fb{level}.so"
-    subprocess.run([cc, "-O3", "-fopenmp", "-fPIC", "-shared", "-std=gnu11", f"-DTM_LEVEL={level}", str(src), "-o",
-                    str(lib_path), "-lm"], check=True, capture_output=True, timeout=120)
+    native.compile_library(cc, src, lib_path, (f"TM_LEVEL={level}",))
     lib = ctypes.CDLL(str(lib_path))
     for dtype, tol in ((torch.float64, 1e-12), (torch.float32, 3e-6)):
         le, la, li = _problem(41, 37, 29, dtype)

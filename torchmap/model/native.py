@@ -51,7 +51,7 @@ from pathlib import Path
 
 import torch
 
-__all__ = ["available", "forward_backward", "forward_backward_scaled", "scale_pairs", "status"]
+__all__ = ["available", "compile_library", "forward_backward", "forward_backward_scaled", "scale_pairs", "status"]
 
 #: The C source of the kernel, a package file beside this module (read when the kernel is built).
 SOURCE_FILE = "forward_backward.c"
@@ -82,6 +82,17 @@ def _library_path(source: str) -> Path:
     return _cache_dir() / f"fb_{digest}.so"
 
 
+def compile_library(cc: str, source: Path, out: Path, defines: tuple[str, ...] = ()) -> None:
+    """Compile the kernel's C ``source`` into the shared library ``out`` with compiler ``cc``.
+
+    ``defines``: extra ``-D`` settings, e.g. ``("TM_LEVEL=1",)`` to fix the instruction set
+    (the tests build the code paths this machine would not pick). Raises
+    ``subprocess.CalledProcessError`` / ``TimeoutExpired`` when the build fails.
+    """
+    subprocess.run([cc, "-O3", "-fopenmp", "-fPIC", "-shared", "-std=gnu11", *(f"-D{d}" for d in defines), str(source),
+                    "-o", str(out), "-lm"], check=True, capture_output=True, timeout=120)
+
+
 def _build() -> ctypes.CDLL | None:
     """Compile (once per machine and source version) and load the library, or None."""
     if os.environ.get("TORCHMAP_NATIVE", "1") == "0":
@@ -104,8 +115,7 @@ def _build() -> ctypes.CDLL | None:
                 src = Path(tmp) / "fb.c"
                 src.write_text(source)
                 out = Path(tmp) / "fb.so"
-                subprocess.run([cc, "-O3", "-fopenmp", "-fPIC", "-shared", "-std=gnu11", str(src), "-o", str(out), "-lm"],
-                               check=True, capture_output=True, timeout=120)
+                compile_library(cc, src, out)
                 os.replace(out, target)  # atomic: a concurrent build loses nothing
         except (OSError, subprocess.SubprocessError) as err:
             _state["why"] = f"building the kernel failed: {err}"
