@@ -445,8 +445,12 @@ def ray_messages(
     log_real = math.log1p(-params.eps)
 
     ray_e = rays.ray_of_entry()
-    key = rays.step[ray_e] * N + rays.cell  # (E,) flat (step, cell)
-    mu = occ_flat[key]  # (E,)
+
+    def per_entry(x: torch.Tensor) -> torch.Tensor:  # (R, ...) -> (E, ...): each entry's ray's value
+        return x.index_select(0, ray_e)  # index_select: a plain gather, 3-4x faster than x[ray_e]
+
+    key = per_entry(rays.step) * N + rays.cell  # (E,) flat (step, cell)
+    mu = occ_flat.index_select(0, key)  # (E,)
     xbar = mu * log_1mq[0] + (1.0 - mu) * log_1mq[1]  # (E,) expected log transmission of each entry
     first = rays.offsets[:-1]  # (R,)
     n_of_ray = rays.offsets[1:] - first
@@ -456,13 +460,13 @@ def ray_messages(
     # that grazes a face crosses several cells within a few sigma of it), from the cell before
     # the one holding the reading (the last cell entered at or before it), at most `window` ---
     pos = torch.arange(E, dtype=torch.int64)
-    r_e = rays.reading[ray_e]
+    r_e = per_entry(rays.reading)
     before = rays.d0 <= r_e
     k_star = torch.full((R,), -1, dtype=torch.int64).scatter_reduce_(
         0, ray_e, torch.where(before, pos, torch.full_like(pos, -1)), "amax")
     k_star = torch.where(k_star < 0, first, k_star)  # reading before the grid: the first cell
     sd_ray = params.noise_sd(rays.reading, rays.pose_var)  # (R,)
-    band = reach * sd_ray[ray_e]
+    band = reach * per_entry(sd_ray)
     near = rays.d1 > r_e - band  # cells not wholly before the reading's band
     w0 = torch.full((R,), E, dtype=torch.int64).scatter_reduce_(
         0, ray_e, torch.where(near, pos, torch.full_like(pos, E)), "amin")
@@ -472,9 +476,7 @@ def ray_messages(
         0, ray_e, torch.where(ahead, pos, torch.full_like(pos, -1)), "amax")
     w_len = (torch.maximum(w_last, k_star) - w0 + 1).clamp(1, window)  # (R,)
     w0 = torch.where(finite, w0, rays.offsets[1:])  # no-return rays: every entry is a pass
-    slot = pos - w0[ray_e]  # (E,) position relative to the window start
-    in_prefix = slot < 0
-    in_window = (slot >= 0) & (slot < w_len[ray_e]) & finite[ray_e]
+    in_prefix = pos < per_entry(w0)  # (E,) the entry lies before its ray's window
 
     # expected log transmission through the cells before the window, per ray
     EX = _segment_sum(torch.where(in_prefix, xbar, torch.zeros_like(xbar)), ray_e, R)  # (R,)
@@ -536,10 +538,12 @@ def ray_messages(
     # a window slot passed the beam when a later slot stopped it
     later = torch.flip(torch.cumsum(torch.flip(rho_stop, [2]), 2), [2]) - rho_stop  # (Rf, C, w)
     p_later = P[:, :, None] * later
+    wvalid_f = wvalid[:, None, :].to(torch.float64)
     for s in (0, 1):
         sel = (state == s)[None]  # (1, C, w)
+        sel = sel.to(torch.float64)  # float masks: a bool operand takes torch's slow casting loop
         stops[s] = (p_stop * sel).sum()
-        passes[s] = (p_later * sel * wvalid[:, None, :]).sum()
+        passes[s] = (p_later * sel * wvalid_f).sum()
 
     # --- the cells before the window (and every cell of a no-return ray) -------------------
     e_occ = torch.zeros(T * N, dtype=torch.float64)
@@ -548,27 +552,29 @@ def ray_messages(
     real_of_ray = torch.ones(R, dtype=torch.float64)
     real_of_ray[fr] = 1.0 - junk
     pidx = in_prefix.nonzero().squeeze(-1)
+    ray_p = ray_e.index_select(0, pidx)  # (n_prefix,) the ray of each prefix entry
     # no-return rays: log p = log(1 - eps) + sum_i log(1 - q_{m_i}): exact, linear in each cell
-    nr = pidx[rays.no_return[ray_e[pidx]]]
+    nr = pidx[rays.no_return.index_select(0, ray_p)]
     e_occ.index_add_(0, key[nr], torch.full((nr.numel(),), float(log_1mq[0]), dtype=torch.float64))
     e_free.index_add_(0, key[nr], torch.full((nr.numel(),), float(log_1mq[1]), dtype=torch.float64))
     seen[key[nr]] = True
     # finite rays: E over the window of log p with the cell's transmission set by its state
-    fpre = pidx[finite[ray_e[pidx]]]
+    fpre = pidx[finite.index_select(0, ray_p)]
     row_of_ray = torch.full((R,), -1, dtype=torch.int64)
     row_of_ray[fr] = torch.arange(Rf)
     for c0 in range(0, fpre.numel(), max(1, chunk_entries // (2 * C))):
         idx = fpre[c0 : c0 + max(1, chunk_entries // (2 * C))]
-        ray_i, key_i = ray_e[idx], key[idx]
-        row = row_of_ray[ray_i]
-        base = log_real + (EX[ray_i] - xbar[idx])[:, None] + log_S[row]  # (n, C)
-        P_row, junk_floor = P[row], torch.full_like(base, log_junk)
+        ray_i, key_i = ray_e.index_select(0, idx), key.index_select(0, idx)
+        row = row_of_ray.index_select(0, ray_i)
+        base = log_real + (EX.index_select(0, ray_i) - xbar.index_select(0, idx))[:, None] + log_S.index_select(0, row)
+        P_row, junk_floor = P.index_select(0, row), torch.full_like(base, log_junk)  # (n, C)
         for s, out in ((0, e_occ), (1, e_free)):
             g = torch.logaddexp(junk_floor, base + log_1mq[s])
             out.index_add_(0, key_i, (P_row * g).sum(dim=1))
         seen[key_i] = True
-    passes[0] += (mu[pidx] * real_of_ray[ray_e[pidx]]).sum()
-    passes[1] += ((1.0 - mu[pidx]) * real_of_ray[ray_e[pidx]]).sum()
+    mu_p, real_p = mu.index_select(0, pidx), real_of_ray.index_select(0, ray_p)
+    passes[0] += (mu_p * real_p).sum()
+    passes[1] += ((1.0 - mu_p) * real_p).sum()
 
     # window cells: those up to the reading's own cell are observed; past it, only a cell that
     # plausibly stopped the beam
