@@ -206,12 +206,15 @@ typedef int32_t tm_i8 __attribute__((vector_size(32)));
 #define TM_POW2_D(S, E, F) const VL E = ((VL)(S) >> 52) & BL(0x7ff); const VD F = (VD)((BL(2046) - E) << 52)
 #define TM_POW2_F(S, E, F) const VI E = ((VI)(S) >> 23) & BI(0xff); const VF F = (VF)((BI(254) - E) << 23)
 /* The next block's rows (contiguous: W rows of T steps of E, times 2 for pairs) are fetched  */
-/* into cache while this block's forward pass runs, a T-th of them per step.                   */
+/* into L2 while this block's forward pass runs, a T-th of them per step. Into L2, not L1: the */
+/* block's three T-vector buffers and the next block's rows (19 + 13 kB at T = 100) would fill */
+/* Zen 4's 32 kB L1, and rows fetched into L1 were evicted before the tile loads read them     */
+/* (perf: a fifth of the float32 pairs pass on those loads; 0.80-0.84x its time into L2).      */
 #define TM_PREFETCH_SETUP(E, PAIRS) \
   const uintptr_t pf_ = (uintptr_t)in + (uintptr_t)((n0 + W) * T * (PAIRS ? 2 : 1) * (int64_t)sizeof(E)); \
   const int64_t pf_step_ = ((int64_t)(W * T * (PAIRS ? 2 : 1) * sizeof(E) / 64) + T - 1) / T
 #define TM_PREFETCH_STEP(t) \
-  for (int64_t j_ = 0; j_ < pf_step_; ++j_) __builtin_prefetch((const void*)(pf_ + 64 * ((t) * pf_step_ + j_)))
+  for (int64_t j_ = 0; j_ < pf_step_; ++j_) __builtin_prefetch((const void*)(pf_ + 64 * ((t) * pf_step_ + j_)), 0, 2)
 
 /* How often a block renormalises its messages: every K steps instead of every step, so that   */
 /* the check is off the recursion's critical path most of the time. One step shrinks the sum of */
