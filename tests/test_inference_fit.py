@@ -500,3 +500,21 @@ def test_a_warm_start_of_the_same_prior_starts_from_its_own_whitened_parameters(
     other = {**kw, "lengthscale": 2.0 * kw["lengthscale"]}
     fit_map(pr.log_odds, pr.grid, max_iter=3, warm_start=first, **other)
     assert len(solves) == 2
+
+
+def test_seen_steps_matches_the_dense_mask():
+    """fit_map's per-cell record of observed steps, built a step at a time, against the
+    (T, H, W) mask indexed at once; with counts, a step with a hit or a pass is observed."""
+    from torchmap.inference.fit import _seen_steps
+
+    g = torch.Generator().manual_seed(3)
+    T, H, W = 7, 5, 6
+    L = torch.randn(T, H, W, generator=g, dtype=torch.float64) * (torch.rand(T, H, W, generator=g) < 0.4)
+    hits = (torch.rand(T, H, W, generator=g) < 0.2).to(torch.float64)
+    passes = (torch.rand(T, H, W, generator=g) < 0.2).to(torch.float64)
+    cells = torch.tensor([0, 3, 4, 11, 29], dtype=torch.int64)
+    dense = (L != 0).reshape(T, -1)[:, cells].T
+    assert torch.equal(_seen_steps(L, None, cells), dense)
+    with_counts = ((L != 0) | (hits + passes > 0)).reshape(T, -1)[:, cells].T
+    assert torch.equal(_seen_steps(L, (hits, passes), cells), with_counts)
+    assert not torch.equal(with_counts, dense)  # the counts mark steps the log-odds do not

@@ -106,3 +106,36 @@ def test_a_step_does_not_import_torch_dynamo():
             "print('torch._dynamo' in sys.modules)\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+@pytest.mark.parametrize("max_iter", [1, 4])
+def test_kept_pair_buffers_give_torch_iterates_and_are_reused(max_iter):
+    """The curvature pairs are copied into reused buffers after each step: the iterates stay
+    torch's bit for bit while the history wraps many times, and the buffers stop growing at
+    two per pair kept."""
+    x0 = torch.linspace(-1.5, 1.2, 12, dtype=torch.float64)
+    kw = dict(max_iter=max_iter, max_eval=30 * max_iter, history_size=3, line_search_fn="strong_wolfe",
+              tolerance_grad=1e-14, tolerance_change=1e-16)
+    ours = _run(lambda x, **k: LBFGS(x, **k), x0, 25, **kw)
+    theirs = _run(lambda x, **k: torch.optim.LBFGS([x], **k), x0, 25, **kw)
+    torch.testing.assert_close(ours[0], theirs[0], rtol=0.0, atol=0.0)
+    assert ours[1] == theirs[1]
+    assert ours[2]["n_iter"] == theirs[2]["n_iter"] > 3 * 3  # the history wrapped
+    for key in ("old_dirs", "old_stps"):
+        assert len(ours[2][key]) == 3
+        for a, b in zip(ours[2][key], theirs[2][key]):
+            torch.testing.assert_close(a, b, rtol=0.0, atol=0.0)
+    x = torch.zeros(12, dtype=torch.float64, requires_grad=True)
+    opt = LBFGS(x, **kw)
+
+    def closure():
+        opt.zero_grad()
+        f = _rosenbrock(x)
+        f.backward()
+        return f
+
+    for _ in range(25):
+        opt.step(closure)
+    pool = {id(b) for b in opt._pair_buffers}
+    assert len(pool) <= 2 * 3 + 2 * max_iter  # at most one step's new pairs beyond the history
+    assert all(id(t) in pool for key in ("old_dirs", "old_stps") for t in opt.state[x][key])

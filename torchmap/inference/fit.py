@@ -98,6 +98,21 @@ def _positive(name: str, value) -> float:
 # --------------------------------------------------------------------------------------
 # The public entry point
 # --------------------------------------------------------------------------------------
+def _seen_steps(log_odds: torch.Tensor, counts, cells: torch.Tensor) -> torch.Tensor:
+    """(n, T) bool: the steps in which each of ``cells`` was observed (L != 0, or a count).
+
+    Built one step at a time from the (T, H, W) evidence, so that no (T, n) temporary is made.
+    """
+    T = log_odds.shape[0]
+    out = torch.empty((cells.numel(), T), dtype=torch.bool, device=log_odds.device)
+    for t in range(T):  # T steps, each vectorised over the cells
+        s = log_odds[t].reshape(-1).index_select(0, cells) != 0
+        if counts is not None:
+            s |= (counts[0][t].reshape(-1).index_select(0, cells) + counts[1][t].reshape(-1).index_select(0, cells)) > 0
+        out[:, t] = s
+    return out
+
+
 def fit_map(
     evidence,
     grid: Grid,
@@ -236,6 +251,7 @@ def fit_map(
         counts = tuple(c.to(device=device, dtype=dtype) for c in counts)
         seen = seen | (counts[0] + counts[1] > 0)
     observed = seen.any(dim=0)  # (H, W)
+    del seen  # (T, H, W): 95 MB at 10^6 cells x 100 loops, not held through the solve (_seen_steps)
     obs_cells = torch.nonzero(observed.reshape(-1)).squeeze(-1)  # (n_obs,)
     n_obs = int(obs_cells.numel())
     if n_obs == 0:
@@ -313,7 +329,7 @@ def fit_map(
     # (DynamicMap.classify), computed once here where the emission model is at hand.
     with torch.no_grad():
         stats = hmm.record_statistics(emission_model.scaled(), logit[0, obs_cells], logit[1, obs_cells],
-                                      rho[obs_cells], seen.reshape(T, -1)[:, obs_cells].T)
+                                      rho[obs_cells], _seen_steps(log_odds, counts, obs_cells))
     state_counts = torch.full((len(STATE_COUNT_LAYERS), n_cells), math.nan, dtype=torch.float64, device=device)
     state_counts[:, obs_cells] = stats
     t_end = time.perf_counter()

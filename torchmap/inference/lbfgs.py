@@ -7,6 +7,8 @@ they are wrapped in ``torch._disable_dynamo``, whose first call imports ``torch.
 (1.75 s of CPU time on this project's machine, once per process), and a parameter-group,
 hook and profiler machinery that one tensor does not need, and the copy by which torch
 concatenates the gradients of its parameters (one tensor's gradient is its own flat view).
+What it adds: the curvature pairs torch stores are moved into buffers the optimiser reuses
+(the same values), so that a long run's history does not fragment the heap.
 Every LBFGS in torchmap (the map solver, the em M-step, the pose alignment, the follower fit)
 is this one.
 """
@@ -74,3 +76,42 @@ class LBFGS(torch.optim.LBFGS):
                 p.grad = None
             else:
                 p.grad.detach_().zero_()
+
+    def step(self, closure):
+        """torch's ``LBFGS.step(closure)``; then the curvature pair it stored, if any, is moved
+        into a kept buffer (:meth:`_keep_pairs`)."""
+        loss = super().step(closure)
+        self._keep_pairs()
+        return loss
+
+    def _keep_pairs(self) -> None:
+        """Move the (y, s) pairs torch stored in this step into buffers this optimiser reuses.
+
+        torch stores each pair as two fresh tensors and frees the oldest pair when the history
+        is full: at 10^6 cells two 26 MB blocks that live ``history_size`` iterations are
+        allocated among each iteration's temporaries, and the heap fragments around them.
+        Here each new pair is copied (exact) into buffers freed by the pairs torch dropped, so
+        the history's blocks are allocated once; the fresh tensors die with the iteration's
+        other temporaries. The two-loop recursion reads the same values.
+        """
+        st = self.state.get(self._params[0])
+        if not st or not st.get("old_dirs"):
+            return
+        pool = self.__dict__.setdefault("_pair_buffers", [])
+        lists = (st["old_dirs"], st["old_stps"])
+        kept = {id(b) for b in pool}
+        if all(id(t) in kept for lst in lists for t in lst):
+            return  # no new pair this step
+        in_use = {id(t) for lst in lists for t in lst}
+        free = [b for b in pool if id(b) not in in_use]
+        for lst in lists:
+            for i, new in enumerate(lst):
+                if id(new) in kept:
+                    continue
+                if free and free[-1].shape == new.shape and free[-1].dtype == new.dtype:
+                    buf = free.pop()
+                else:
+                    buf = torch.empty_like(new)
+                    pool.append(buf)
+                buf.copy_(new)
+                lst[i] = buf

@@ -212,7 +212,14 @@ def solve_map(p: Problem) -> Solution:
         opt.zero_grad()
         loss = -objective(x)
         loss.backward()
-        cache.update(x=xd.clone(), loss=loss.detach(), grad=x.grad.detach())
+        # the point copied into the buffer of the last one: a fresh clone per evaluation would be
+        # one more parameter-sized block in the heap's churn (26 MB at 10^6 cells)
+        point = cache.get("x")
+        if point is None:
+            point = xd.clone()
+        else:
+            point.copy_(xd)
+        cache.update(x=point, loss=loss.detach(), grad=x.grad.detach())
         return loss
 
     def current() -> tuple[float, float]:
