@@ -98,18 +98,27 @@ def _positive(name: str, value) -> float:
 # --------------------------------------------------------------------------------------
 # The public entry point
 # --------------------------------------------------------------------------------------
+def _seen(log_odds: torch.Tensor, counts) -> torch.Tensor:
+    """Where the evidence observed a cell: L != 0, or a hit or a pass counted (any shape)."""
+    seen = log_odds != 0
+    if counts is not None:
+        seen = seen | (counts[0] + counts[1] > 0)
+    return seen
+
+
 def _seen_steps(log_odds: torch.Tensor, counts, cells: torch.Tensor) -> torch.Tensor:
-    """(n, T) bool: the steps in which each of ``cells`` was observed (L != 0, or a count).
+    """(n, T) bool: the steps in which each of ``cells`` was observed (:func:`_seen`).
 
     Built one step at a time from the (T, H, W) evidence, so that no (T, n) temporary is made.
     """
     T = log_odds.shape[0]
     out = torch.empty((cells.numel(), T), dtype=torch.bool, device=log_odds.device)
+
+    def at(x: torch.Tensor, t: int) -> torch.Tensor:
+        return x[t].reshape(-1).index_select(0, cells)
+
     for t in range(T):  # T steps, each vectorised over the cells
-        s = log_odds[t].reshape(-1).index_select(0, cells) != 0
-        if counts is not None:
-            s |= (counts[0][t].reshape(-1).index_select(0, cells) + counts[1][t].reshape(-1).index_select(0, cells)) > 0
-        out[:, t] = s
+        out[:, t] = _seen(at(log_odds, t), None if counts is None else tuple(at(c, t) for c in counts))
     return out
 
 
@@ -246,12 +255,10 @@ def fit_map(
     T = log_odds.shape[0]
     log_odds, prepared = solver.prepare(log_odds)  # the solver's own changes to the evidence (e.g. the paper's)
 
-    seen = log_odds != 0
     if counts is not None:
         counts = tuple(c.to(device=device, dtype=dtype) for c in counts)
-        seen = seen | (counts[0] + counts[1] > 0)
-    observed = seen.any(dim=0)  # (H, W)
-    del seen  # (T, H, W): 95 MB at 10^6 cells x 100 loops, not held through the solve (_seen_steps)
+    # the (T, H, W) mask (95 MB at 10^6 cells x 100 loops) is not held through the solve (_seen_steps)
+    observed = _seen(log_odds, counts).any(dim=0)  # (H, W)
     obs_cells = torch.nonzero(observed.reshape(-1)).squeeze(-1)  # (n_obs,)
     n_obs = int(obs_cells.numel())
     if n_obs == 0:

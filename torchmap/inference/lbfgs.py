@@ -100,9 +100,9 @@ class LBFGS(torch.optim.LBFGS):
         pool = self.__dict__.setdefault("_pair_buffers", [])
         lists = (st["old_dirs"], st["old_stps"])
         kept = {id(b) for b in pool}
-        if all(id(t) in kept for lst in lists for t in lst):
-            return  # no new pair this step
         in_use = {id(t) for lst in lists for t in lst}
+        if in_use <= kept:
+            return  # no new pair this step
         free = [b for b in pool if id(b) not in in_use]
         for lst in lists:
             for i, new in enumerate(lst):

@@ -540,8 +540,7 @@ def ray_messages(
     p_later = P[:, :, None] * later
     wvalid_f = wvalid[:, None, :].to(torch.float64)
     for s in (0, 1):
-        sel = (state == s)[None]  # (1, C, w)
-        sel = sel.to(torch.float64)  # float masks: a bool operand takes torch's slow casting loop
+        sel = (state == s)[None].to(torch.float64)  # (1, C, w); float masks: a bool operand takes torch's slow casting loop
         stops[s] = (p_stop * sel).sum()
         passes[s] = (p_later * sel * wvalid_f).sum()
 
